@@ -1,0 +1,7 @@
+"""Allow ``python -m lyftprep``."""
+
+import sys
+
+from lyftprep.cli import main
+
+sys.exit(main())

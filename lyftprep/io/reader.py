@@ -1,0 +1,321 @@
+"""Read l5kit-format zarr v2 stores with zarr 3.
+
+zarr 3 cannot open arrays whose structured dtype has sub-array fields (``('centroid', '<f8', (2,))``; zarr-python
+issues #3582/#3583). :class:`_VoidDtypeStore` presents each ``.zarray``'s dtype as ``|V<itemsize>`` so zarr 3
+decodes the chunks itself (Blosc through numcodecs), and the bytes are viewed back as the real dtype. This keeps
+zarr in charge of chunking, codecs and remote stores instead of a hand-written chunk decoder.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from typing import Any
+
+import numpy as np
+import zarr
+from zarr.storage import FsspecStore, LocalStore, WrapperStore
+
+from lyftprep.errors import StoreError, location
+from lyftprep.io.format import ARRAY_CHUNKS, ARRAY_DTYPES, dtype_from_zarr_descr
+from lyftprep.io.validate import check_intervals, check_scene
+from lyftprep.scene import Scene
+
+
+class _VoidDtypeStore(WrapperStore):
+    """Presents structured dtypes as opaque ``|V<n>`` and records the real dtype of every array it saw."""
+
+    def __init__(self, store: Any) -> None:
+        super().__init__(store)
+        self.real_dtypes: dict[str, np.dtype] = {}
+        self.raw_meta: dict[str, bytes] = {}
+
+    def _with_store(self, store: Any) -> _VoidDtypeStore:
+        clone = type(self)(store)
+        clone.real_dtypes = self.real_dtypes
+        clone.raw_meta = self.raw_meta
+        return clone
+
+    async def get(self, key: str, prototype: Any, byte_range: Any = None) -> Any:
+        buf = await self._store.get(key, prototype, byte_range)
+        if buf is None or not key.endswith(".zarray") or byte_range is not None:
+            return buf
+        raw = buf.to_bytes()
+        self.raw_meta[key] = raw
+        meta = json.loads(raw)
+        if isinstance(meta.get("dtype"), list):
+            real = dtype_from_zarr_descr(meta["dtype"])
+            self.real_dtypes[key.rsplit("/", 1)[0] if "/" in key else ""] = real
+            meta["dtype"] = f"|V{real.itemsize}"
+            meta["fill_value"] = None  # a base64 fill of the structured dtype means nothing to a void dtype
+            buf = prototype.buffer.from_bytes(json.dumps(meta).encode())
+        return buf
+
+
+def _is_url(path: str) -> bool:
+    return "://" in path and not path.startswith("file://")
+
+
+def _base_store(path: str) -> Any:
+    if _is_url(path):
+        return FsspecStore.from_url(path, read_only=True)
+    local = path.removeprefix("file://")
+    if not os.path.isdir(local):
+        raise StoreError(location(store=path), "no such zarr store (not a directory)")
+    return LocalStore(local, read_only=True)
+
+
+class L5KitStore:
+    """An opened l5kit-format store: metadata checked, ``scenes`` loaded, everything else read on demand."""
+
+    def __init__(self, path: str) -> None:
+        self.path = str(path)
+        self._store = _VoidDtypeStore(_base_store(self.path))
+        try:
+            self._group = zarr.open_group(self._store, mode="r", zarr_format=2)
+        except Exception as exc:  # zarr raises several types for a folder that is not a group
+            raise StoreError(location(store=self.path), f"not a zarr v2 group ({type(exc).__name__}: {exc})") from exc
+        self.attrs: dict[str, Any] = dict(self._group.attrs)
+        self._arrays: dict[str, Any] = {}
+        self.dtypes: dict[str, np.dtype] = {}
+        for name, expected in ARRAY_DTYPES.items():
+            try:
+                arr = self._group[name]
+            except KeyError:
+                raise StoreError(location(store=self.path, array=name), "array is missing") from None
+            except Exception as exc:
+                raise StoreError(
+                    location(store=self.path, array=name),
+                    f"unreadable metadata ({type(exc).__name__}: {exc})",
+                ) from exc
+            real = self._store.real_dtypes.get(name)
+            if real is None:
+                raise StoreError(location(store=self.path, array=name), f"dtype {arr.dtype} is not a structured dtype")
+            if real != expected:
+                raise StoreError(
+                    location(store=self.path, array=name),
+                    f"wrong dtype: expected fields {_describe(expected)}, found {_describe(real)}",
+                )
+            if arr.ndim != 1:
+                raise StoreError(location(store=self.path, array=name), f"expected a 1-d array, shape is {arr.shape}")
+            self._arrays[name] = arr
+            self.dtypes[name] = real
+        self.scenes = self._read("scenes", 0, self._arrays["scenes"].shape[0])
+
+    # ---- sizes -------------------------------------------------------------------------------------------
+    @property
+    def n_scenes(self) -> int:
+        return int(self._arrays["scenes"].shape[0])
+
+    @property
+    def n_frames(self) -> int:
+        return int(self._arrays["frames"].shape[0])
+
+    @property
+    def n_agents(self) -> int:
+        return int(self._arrays["agents"].shape[0])
+
+    @property
+    def n_tl_faces(self) -> int:
+        return int(self._arrays["traffic_light_faces"].shape[0])
+
+    def chunk_rows(self, name: str) -> int:
+        return int(self._arrays[name].chunks[0])
+
+    # ---- raw reads ---------------------------------------------------------------------------------------
+    def _read(self, name: str, start: int, stop: int) -> np.ndarray:
+        """Rows ``start:stop`` of array ``name`` as the real structured dtype, errors naming array and chunk."""
+        arr = self._arrays[name]
+        start, stop = int(start), int(stop)
+        if not 0 <= start <= stop <= arr.shape[0]:
+            raise StoreError(
+                location(store=self.path, array=name),
+                f"rows {start}:{stop} are outside the array (length {arr.shape[0]})",
+            )
+        if start == stop:
+            return np.zeros(0, dtype=self.dtypes[name])
+        chunk = arr.chunks[0]
+        first, last = start // chunk, (stop - 1) // chunk
+        for c in range(first, last + 1):
+            if not self._chunk_exists(name, c):
+                raise StoreError(
+                    location(store=self.path, array=name),
+                    f"chunk file '{name}/{c}' (rows {c * chunk}:{min((c + 1) * chunk, arr.shape[0])}) is missing",
+                )
+        try:
+            raw = arr[start:stop]
+        except Exception as exc:
+            raise StoreError(
+                location(store=self.path, array=name),
+                f"rows {start}:{stop} (chunks {first}..{last}) could not be decoded: "
+                f"{type(exc).__name__}: {exc} (truncated or corrupt chunk file?)",
+            ) from exc
+        return raw.view(self.dtypes[name])
+
+    def _chunk_exists(self, name: str, chunk: int) -> bool:
+        key = f"{name}/{chunk}"
+        cache = self.__dict__.setdefault("_chunk_keys", {})
+        if name not in cache:
+            cache[name] = _sync(self._store._store.list_prefix(f"{name}/"))
+        return key in cache[name]
+
+    def read_frames(self, start: int, stop: int) -> np.ndarray:
+        return self._read("frames", start, stop)
+
+    def read_agents(self, start: int, stop: int) -> np.ndarray:
+        return self._read("agents", start, stop)
+
+    def read_tl_faces(self, start: int, stop: int) -> np.ndarray:
+        return self._read("traffic_light_faces", start, stop)
+
+    # ---- scenes ------------------------------------------------------------------------------------------
+    def scene_frame_range(self, scene_index: int) -> tuple[int, int]:
+        if not 0 <= scene_index < self.n_scenes:
+            raise StoreError(
+                location(store=self.path, scene=scene_index), f"no such scene (the store has {self.n_scenes})"
+            )
+        f0, f1 = (int(v) for v in self.scenes["frame_index_interval"][scene_index])
+        return f0, f1
+
+    def read_scene(self, scene_index: int, validate: bool = True) -> Scene:
+        """One scene as a :class:`Scene`; its agents (and faces) are read as one contiguous range.
+
+        With ``validate`` the scene's intervals and values are checked (see ``lyftprep.io.validate``).
+        """
+        f0, f1 = self.scene_frame_range(scene_index)
+        where = location(store=self.path, array="scenes", scene=scene_index)
+        if f1 <= f0:
+            raise StoreError(where, f"empty scene (frame_index_interval [{f0}, {f1}))")
+        if f0 < 0 or f1 > self.n_frames:
+            raise StoreError(where, f"frame_index_interval [{f0}, {f1}) is outside 'frames' (length {self.n_frames})")
+        frames = self.read_frames(f0, f1)
+        ai = frames["agent_index_interval"]
+        ti = frames["traffic_light_faces_index_interval"]
+        a0, a1 = int(ai[0, 0]), int(ai[-1, 1])
+        t0, t1 = int(ti[0, 0]), int(ti[-1, 1])
+        if validate:
+            check_intervals(ai, self.n_agents, self.path, "frames", "agent_index_interval", scene_index, f0)
+            check_intervals(
+                ti,
+                self.n_tl_faces,
+                self.path,
+                "frames",
+                "traffic_light_faces_index_interval",
+                scene_index,
+                f0,
+            )
+        agents = self.read_agents(a0, a1)
+        faces = self.read_tl_faces(t0, t1)
+        scene = Scene(
+            scene_index=int(scene_index),
+            host=str(self.scenes["host"][scene_index]),
+            timestamp_ns=frames["timestamp"].astype(np.int64),
+            ego_translation_m=np.ascontiguousarray(frames["ego_translation"], dtype=np.float64),
+            ego_rotation=np.ascontiguousarray(frames["ego_rotation"], dtype=np.float64),
+            agent_offsets=np.concatenate([ai[:, 0], ai[-1:, 1]]).astype(np.int64) - a0,
+            centroid_m=np.ascontiguousarray(agents["centroid"], dtype=np.float64),
+            extent_m=np.ascontiguousarray(agents["extent"], dtype=np.float32),
+            yaw_rad=np.ascontiguousarray(agents["yaw"], dtype=np.float32),
+            velocity_mps=np.ascontiguousarray(agents["velocity"], dtype=np.float32),
+            track_id=agents["track_id"].astype(np.int64),
+            label_probabilities=np.ascontiguousarray(agents["label_probabilities"], dtype=np.float32),
+            tl_offsets=np.concatenate([ti[:, 0], ti[-1:, 1]]).astype(np.int64) - t0,
+            tl_face_id=faces["face_id"].copy(),
+            tl_light_id=faces["traffic_light_id"].copy(),
+            tl_face_status=np.ascontiguousarray(faces["traffic_light_face_status"], dtype=np.float32),
+            agent_row0=a0,
+            frame0=f0,
+            start_time_ns=int(self.scenes["start_time"][scene_index]),
+            end_time_ns=int(self.scenes["end_time"][scene_index]),
+        )
+        if validate:
+            check_scene(scene, self.path)
+        return scene
+
+    def iter_frames(self, block: int | None = None):
+        """Yield ``(start, frames)`` blocks of the whole ``frames`` array, one zarr chunk at a time."""
+        block = block or self.chunk_rows("frames")
+        for start in range(0, self.n_frames, block):
+            yield start, self.read_frames(start, min(start + block, self.n_frames))
+
+    # ---- fingerprints ------------------------------------------------------------------------------------
+    def metadata_digest(self) -> str:
+        """sha256 of the arrays' ``.zarray`` documents and the root attrs (not the path: moving a store keeps it)."""
+        h = hashlib.sha256()
+        for name in sorted(ARRAY_DTYPES):
+            h.update(name.encode())
+            h.update(self._store.raw_meta.get(f"{name}/.zarray", b""))
+        h.update(json.dumps(self.attrs, sort_keys=True, default=str).encode())
+        return h.hexdigest()
+
+    def chunk_sizes(self, name: str) -> dict[int, int]:
+        """{chunk index: byte size} of array ``name``'s chunk files."""
+        cache = self.__dict__.setdefault("_chunk_sizes", {})
+        if name not in cache:
+            keys = sorted(
+                k for k in _sync(self._store._store.list_prefix(f"{name}/")) if k.rsplit("/", 1)[-1].isdigit()
+            )
+            sizes = {}
+            for key in keys:
+                sizes[int(key.rsplit("/", 1)[-1])] = int(_sync(self._store._store.getsize(key)))
+            cache[name] = sizes
+        return cache[name]
+
+    def scene_digest(self, scene_index: int) -> str:
+        """Fingerprint of one scene's input: store metadata, the scene's row ranges, the sizes of its chunks.
+
+        Changing a chunk that holds the scene's rows (a re-export, a repaired file) changes it; changing
+        other scenes' chunks, or moving the store, does not.
+        """
+        f0, f1 = self.scene_frame_range(scene_index)
+        frames = self.read_frames(f0, f1) if f1 > f0 else None
+        ranges = {"frames": (f0, f1)}
+        if frames is not None:
+            ranges["agents"] = (
+                int(frames["agent_index_interval"][0, 0]),
+                int(frames["agent_index_interval"][-1, 1]),
+            )
+            ranges["traffic_light_faces"] = (
+                int(frames["traffic_light_faces_index_interval"][0, 0]),
+                int(frames["traffic_light_faces_index_interval"][-1, 1]),
+            )
+        h = hashlib.sha256(self.metadata_digest().encode())
+        h.update(repr(self.scenes[scene_index].tobytes()).encode())
+        for name, (r0, r1) in sorted(ranges.items()):
+            chunk = self.chunk_rows(name)
+            sizes = self.chunk_sizes(name)
+            chunks = range(r0 // chunk, (max(r1, r0 + 1) - 1) // chunk + 1)
+            h.update(f"{name}:{r0}:{r1}:".encode())
+            h.update(",".join(f"{c}={sizes.get(c, -1)}" for c in chunks).encode())
+        return h.hexdigest()[:32]
+
+
+def _describe(dtype: np.dtype) -> str:
+    """``centroid <f8(2,), yaw <f4`` for error messages."""
+    parts = []
+    for name in dtype.names or ():
+        sub = dtype.fields[name][0]
+        parts.append(f"{name} {sub.str}" if sub.subdtype is None else f"{name} {sub.subdtype[0].str}{sub.subdtype[1]}")
+    return ", ".join(parts)
+
+
+def _sync(coro_or_iter: Any) -> Any:
+    """Run a zarr store coroutine (or drain an async iterator) on zarr's own event loop."""
+    from zarr.core.sync import sync
+
+    if hasattr(coro_or_iter, "__aiter__"):
+
+        async def drain() -> list:
+            return [item async for item in coro_or_iter]
+
+        return set(sync(drain()))
+    return sync(coro_or_iter)
+
+
+def open_store(path: str | os.PathLike[str]) -> L5KitStore:
+    """Open an l5kit-format zarr store (local path or fsspec URL) and check its arrays and dtypes."""
+    return L5KitStore(os.fspath(path))
+
+
+__all__ = ["ARRAY_CHUNKS", "L5KitStore", "open_store"]

@@ -1,0 +1,155 @@
+"""Checks of an l5kit-format store: intervals, identities and values, each failure naming where it is.
+
+Pure functions over numpy arrays; :mod:`lyftprep.io.reader` calls them on every scene it reads, and
+:func:`validate_store` runs them over a whole store (``lyftprep inspect``).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from lyftprep.errors import StoreError, location
+
+if TYPE_CHECKING:
+    from lyftprep.io.reader import L5KitStore
+    from lyftprep.scene import Scene
+
+
+def check_intervals(
+    intervals: np.ndarray,
+    n_target: int,
+    store: str,
+    array: str,
+    field: str,
+    scene: int | None = None,
+    first_row: int = 0,
+    expect_start: int | None = None,
+) -> None:
+    """Half-open ``[start, end)`` intervals must be ordered, contiguous and inside ``[0, n_target]``.
+
+    ``first_row`` is the global index of ``intervals[0]`` (a frame or scene number), used in messages.
+    """
+    iv = np.asarray(intervals, dtype=np.int64).reshape(-1, 2)
+    if iv.shape[0] == 0:
+        return
+    label = "frame" if array == "frames" else "scene"
+
+    def fail(i: int, problem: str) -> None:
+        kw = {"frame": first_row + i} if label == "frame" else {"scene": first_row + i}
+        if label == "frame" and scene is not None:
+            kw["scene"] = scene
+        raise StoreError(location(store=store, array=array, **kw), f"{field} {problem}")
+
+    bad = np.flatnonzero(iv[:, 1] < iv[:, 0])
+    if bad.size:
+        i = int(bad[0])
+        fail(i, f"[{iv[i, 0]}, {iv[i, 1]}) ends before it starts")
+    bad = np.flatnonzero((iv[:, 0] < 0) | (iv[:, 1] > n_target))
+    if bad.size:
+        i = int(bad[0])
+        fail(i, f"[{iv[i, 0]}, {iv[i, 1]}) is outside the target array (length {n_target})")
+    gaps = np.flatnonzero(iv[1:, 0] != iv[:-1, 1])
+    if gaps.size:
+        i = int(gaps[0]) + 1
+        fail(
+            i,
+            f"[{iv[i, 0]}, {iv[i, 1]}) does not start where the previous one ends ({iv[i - 1, 1]}): not contiguous",
+        )
+    if expect_start is not None and iv[0, 0] != expect_start:
+        fail(0, f"starts at {iv[0, 0]}, expected {expect_start} (not contiguous with the previous one)")
+
+
+def check_scene(scene: Scene, store: str) -> None:
+    """Values of one scene: finite poses, centroids and yaws; at most one row per track id per frame."""
+    s = scene.scene_index
+    if scene.n_frames == 0:
+        raise StoreError(location(store=store, array="scenes", scene=s), "empty scene (no frames)")
+    global_frame = scene.frame0 + np.arange(scene.n_frames)
+
+    def frame_of_row(row: int) -> int:
+        return int(global_frame[scene.agent_frame[row]])
+
+    pose_ok = np.isfinite(scene.ego_translation_m).all(axis=1) & np.isfinite(scene.ego_rotation).all(axis=(1, 2))
+    if not pose_ok.all():
+        f = int(np.flatnonzero(~pose_ok)[0])
+        raise StoreError(
+            location(store=store, array="frames", scene=s, frame=int(global_frame[f])), "non-finite ego pose"
+        )
+    for name, values in (("centroid", scene.centroid_m), ("yaw", scene.yaw_rad), ("extent", scene.extent_m)):
+        v = values.reshape(values.shape[0], -1)
+        ok = np.isfinite(v).all(axis=1)
+        if not ok.all():
+            row = int(np.flatnonzero(~ok)[0])
+            raise StoreError(
+                location(store=store, array="agents", scene=s, frame=frame_of_row(row), row=scene.agent_row0 + row),
+                f"non-finite {name} {values[row].tolist()}",
+            )
+    probs_ok = np.isfinite(scene.label_probabilities).all(axis=1)
+    if not probs_ok.all():
+        row = int(np.flatnonzero(~probs_ok)[0])
+        raise StoreError(
+            location(store=store, array="agents", scene=s, frame=frame_of_row(row), row=scene.agent_row0 + row),
+            "non-finite label_probabilities",
+        )
+    if scene.n_agents:
+        key = scene.agent_frame * (int(scene.track_id.max()) + 1) + scene.track_id
+        order = np.argsort(key, kind="stable")
+        dup = np.flatnonzero(key[order][1:] == key[order][:-1])
+        if dup.size:
+            row = int(order[dup[0] + 1])
+            raise StoreError(
+                location(store=store, array="agents", scene=s, frame=frame_of_row(row), row=scene.agent_row0 + row),
+                f"track_id {int(scene.track_id[row])} appears more than once in the frame",
+            )
+
+
+def validate_store(store: L5KitStore, deep: bool = True) -> None:
+    """Whole-store checks: scene intervals against ``frames``, every frame's intervals, then (``deep``)
+    every scene's values. Reads ``frames`` one chunk at a time so memory stays bounded."""
+    scenes_iv = store.scenes["frame_index_interval"]
+    check_intervals(scenes_iv, store.n_frames, store.path, "scenes", "frame_index_interval", expect_start=0)
+    empty = np.flatnonzero(scenes_iv[:, 1] == scenes_iv[:, 0])
+    if empty.size:
+        raise StoreError(location(store=store.path, array="scenes", scene=int(empty[0])), "empty scene (no frames)")
+    if store.n_scenes and scenes_iv[-1, 1] != store.n_frames:
+        raise StoreError(
+            location(store=store.path, array="scenes", scene=store.n_scenes - 1),
+            f"frame_index_interval ends at {scenes_iv[-1, 1]}, but 'frames' has {store.n_frames} rows",
+        )
+    prev_a, prev_t = 0, 0
+    last = None
+    for start, frames in store.iter_frames():
+        ai = frames["agent_index_interval"]
+        ti = frames["traffic_light_faces_index_interval"]
+        check_intervals(ai, store.n_agents, store.path, "frames", "agent_index_interval", None, start, prev_a)
+        check_intervals(
+            ti,
+            store.n_tl_faces,
+            store.path,
+            "frames",
+            "traffic_light_faces_index_interval",
+            None,
+            start,
+            prev_t,
+        )
+        prev_a, prev_t = int(ai[-1, 1]), int(ti[-1, 1])
+        last = frames[-1]
+    if last is not None:
+        if int(last["agent_index_interval"][1]) != store.n_agents:
+            raise StoreError(
+                location(store=store.path, array="frames", frame=store.n_frames - 1),
+                f"agent_index_interval ends at {int(last['agent_index_interval'][1])}, "
+                f"but 'agents' has {store.n_agents} rows",
+            )
+        if int(last["traffic_light_faces_index_interval"][1]) != store.n_tl_faces:
+            raise StoreError(
+                location(store=store.path, array="frames", frame=store.n_frames - 1),
+                "traffic_light_faces_index_interval ends at "
+                f"{int(last['traffic_light_faces_index_interval'][1])}, but 'traffic_light_faces' has "
+                f"{store.n_tl_faces} rows",
+            )
+    if deep:
+        for s in range(store.n_scenes):
+            store.read_scene(s, validate=True)
