@@ -266,11 +266,15 @@ def main() -> int:
             else:  # l5kit would write the mask into the store: use a temporary copy
                 ads_src = ChunkedDataset(str(copy_store(src, tmp / "store"))).open()
                 copied = True
-            t0 = time.perf_counter()
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                ads = AgentDataset(cfg_box, ads_src, box)
-            build_s = time.perf_counter() - t0
+            old_tempdir, tempfile.tempdir = tempfile.tempdir, str(tmp)  # l5kit's mask-sync folder goes here
+            try:
+                t0 = time.perf_counter()
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    ads = AgentDataset(cfg_box, ads_src, box)
+                build_s = time.perf_counter() - t0
+            finally:
+                tempfile.tempdir = old_tempdir
             res["agent_dataset_init"] = {
                 "what": "AgentDataset(...) construction" + (
                     f", including l5kit's agents-mask computation (multiprocessing.Pool of {os.cpu_count()})"

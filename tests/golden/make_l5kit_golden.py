@@ -128,9 +128,14 @@ def main() -> int:
         rast = build_rasterizer(CFG, dm)
 
         # ---- a. agents mask (computed and written by l5kit into the temp copy) ----
-        with warnings.catch_warnings(), contextlib.redirect_stdout(sys.stderr):  # l5kit prints its report
-            warnings.simplefilter("ignore", RuntimeWarning)
-            agent_ds = AgentDataset(CFG, ds, rast)
+        # l5kit prints its report (to stderr here) and puts a zarr ProcessSynchronizer folder in gettempdir()
+        old_tempdir, tempfile.tempdir = tempfile.tempdir, str(tmp)
+        try:
+            with warnings.catch_warnings(), contextlib.redirect_stdout(sys.stderr):
+                warnings.simplefilter("ignore", RuntimeWarning)
+                agent_ds = AgentDataset(CFG, ds, rast)
+        finally:
+            tempfile.tempdir = old_tempdir
         mask = np.asarray(zarr.load(str(store / f"agents_mask/{THRESHOLD}")))
         assert mask.dtype == np.uint32 and mask.shape == (len(ds.agents), 2), (mask.dtype, mask.shape)
         np.savez_compressed(args.out / "l5kit_agents_mask.npz", agents_mask=mask,
