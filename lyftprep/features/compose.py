@@ -1,0 +1,59 @@
+"""Compose a setting's identity-dependent tensors from the identity-free sample and the setting's indices.
+
+Used at load time (the shards store only indices per setting) and by tests. Pure numpy; the dense
+displacement channels are one gather per step, ``vectors[k][labels[k]]``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lyftprep.features.samples import AV_LINK
+
+DISPLACEMENT_DTYPE = np.float32
+
+
+def compose_history(xy: np.ndarray, pool_xy: np.ndarray, history_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(A, P, 2) past positions minus the present position (BEV), and (A, P) availability."""
+    avail = history_index >= 0
+    hist = pool_xy[np.maximum(history_index, 0)] - xy[:, None, :]
+    hist[~avail] = 0.0
+    return hist.astype(np.float32), avail
+
+
+def compose_box_vectors(
+    n_steps: int,
+    n_slots: int,
+    pool_xy: np.ndarray,
+    ego_xy: np.ndarray,
+    box_step: np.ndarray,
+    box_slot: np.ndarray,
+    box_pool: np.ndarray,
+    box_link: np.ndarray,
+) -> np.ndarray:
+    """(P, n_slots + 1, 2) float32: per step and slot, the vector from the box's centre at t − k to the centre
+    of the same identity at t (BEV metres). Slot 0 (no box), absent identities and step 0 are zero."""
+    vectors = np.zeros((n_steps, n_slots + 1, 2), dtype=np.float32)
+    if box_step.size == 0:
+        return vectors
+    step = box_step.astype(np.int64)
+    is_av = box_pool == AV_LINK
+    past = np.where(is_av[:, None], ego_xy[step], pool_xy[np.maximum(box_pool, 0)])
+    linked = is_av | (box_link >= 0)
+    present = np.where(is_av[:, None], ego_xy[0], pool_xy[np.maximum(box_link, 0)])
+    vec = np.where(linked[:, None], present - past, 0.0)
+    vec[step == 0] = 0.0
+    vectors[step, box_slot] = vec
+    return vectors
+
+
+def compose_displacement(labels: np.ndarray, vectors: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Dense (2 (P − 1), H, W) displacement channels for steps 1 … P − 1: (dx, dy) of step k at 2(k − 1)."""
+    p, h, w = labels.shape
+    if out is None:
+        out = np.empty((2 * (p - 1), h, w), dtype=DISPLACEMENT_DTYPE)
+    for k in range(1, p):
+        lut_x, lut_y = vectors[k, :, 0], vectors[k, :, 1]
+        np.take(lut_x, labels[k], out=out[2 * (k - 1)])
+        np.take(lut_y, labels[k], out=out[2 * (k - 1) + 1])
+    return out

@@ -1,0 +1,109 @@
+"""Per-step agent label rasters: the identity-free source of both occupancy and displacement channels.
+
+For history step k (frame t − k) every drawn box — the AV (with l5kit's ego extent) and every agent passing the
+label filter in that frame — is filled with its *slot* number, using the present frame's ``raster_from_world``
+(l5kit draws every step with the present transform). Occupancy is ``label > 0``: a true union of the boxes,
+unlike l5kit's single even-odd ``fillPoly`` call where overlapping boxes cancel. Displacement channels are
+``vectors[k][label]`` (see :mod:`lyftprep.features.displacement`).
+
+Slots: 1 is the AV; agents get 2, 3, … in order of their dataset track id over the sample's whole history
+window, so a parked car keeps its slot (and its pixels) from step to step, which is what makes the stack
+compress well. Where boxes overlap, the smaller box is drawn last and wins (a pedestrian beside a bus stays
+visible); equal areas fall back to slot order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from lyftprep.features.config import EGO_EXTENT_M, FeatureParams
+from lyftprep.features.geometry import box_corners_world, transform_points
+from lyftprep.scene import Scene
+
+SUBPIXEL_SHIFT = 9  # l5kit's CV2_SHIFT: corners × 2^9, truncated
+AV_SLOT = 1
+
+
+@dataclass(frozen=True)
+class SampleBoxes:
+    """The boxes drawn in one sample's label rasters (identity-free).
+
+    ``step[b]`` history step, ``row[b]`` scene-relative agent row (−1 for the AV), ``slot[b]`` label value.
+    ``n_slots`` = max slot; ``slot_track_id[s]`` the dataset id behind slot s (−1 for the AV, 0 for slot 0).
+    """
+
+    step: np.ndarray
+    row: np.ndarray
+    slot: np.ndarray
+    n_slots: int
+    slot_track_id: np.ndarray
+
+
+def sample_boxes(scene: Scene, t: int, params: FeatureParams) -> SampleBoxes:
+    """Which boxes sample ``t``'s label rasters hold, and their slots (no drawing)."""
+    p = params.history_steps
+    steps, rows = [], []
+    passes = scene.label_pass(params.filter_threshold)
+    for k in range(p):
+        f = t - k
+        if f < 0:
+            break
+        r = np.arange(*scene.frame_rows(f).indices(scene.n_agents))
+        r = r[passes[r]]
+        if params.render_ego_history or k == 0:
+            steps.append(np.array([k]))
+            rows.append(np.array([-1]))
+        steps.append(np.full(r.size, k))
+        rows.append(r)
+    step = np.concatenate(steps).astype(np.int64) if steps else np.zeros(0, np.int64)
+    row = np.concatenate(rows).astype(np.int64) if rows else np.zeros(0, np.int64)
+    tid = np.where(row >= 0, scene.track_id[np.maximum(row, 0)], -1)
+    agent_ids = np.unique(tid[row >= 0])
+    slot = np.where(row >= 0, np.searchsorted(agent_ids, tid) + 2, AV_SLOT).astype(np.int64)
+    slot_track_id = np.concatenate([[0, -1], agent_ids]).astype(np.int64)
+    return SampleBoxes(step=step, row=row, slot=slot, n_slots=int(agent_ids.size + 1), slot_track_id=slot_track_id)
+
+
+def box_corners_for(scene: Scene, boxes: SampleBoxes, t: int) -> np.ndarray:
+    """(B, 4, 2) world corners of the boxes (the AV's from its pose at that step's frame)."""
+    frame = t - boxes.step
+    is_av = boxes.row < 0
+    r = np.maximum(boxes.row, 0)
+    centroid = np.where(is_av[:, None], scene.ego_translation_m[frame, :2], scene.centroid_m[r])
+    yaw = np.where(is_av, scene.ego_yaw_rad[frame], scene.yaw_rad[r].astype(np.float64))
+    extent = np.where(is_av[:, None], np.array(EGO_EXTENT_M), scene.extent_m[r, :2].astype(np.float64))
+    return box_corners_world(centroid, yaw, extent)
+
+
+def label_dtype(n_slots: int) -> np.dtype:
+    """uint8 while every slot fits (≤ 255), else uint16."""
+    return np.dtype(np.uint8) if n_slots <= 255 else np.dtype(np.uint16)
+
+
+def draw_label_rasters(
+    corners_world: np.ndarray,
+    boxes: SampleBoxes,
+    raster_from_world: np.ndarray,
+    params: FeatureParams,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
+    """(P, H, W) label rasters: slot numbers of the boxes, 0 where no box is. One ``fillConvexPoly`` per box."""
+    w, h = params.raster_size_px
+    dtype = label_dtype(boxes.n_slots)
+    if out is None:
+        out = np.zeros((params.history_steps, h, w), dtype=dtype)
+    else:
+        out[...] = 0
+    if boxes.step.size == 0:
+        return out
+    px = transform_points(corners_world.reshape(-1, 2), raster_from_world).reshape(-1, 4, 2)
+    fixed = (px * (1 << SUBPIXEL_SHIFT)).astype(np.int64)  # truncation toward zero, as l5kit
+    area = np.abs(np.cross(px[:, 2] - px[:, 0], px[:, 3] - px[:, 1])) / 2.0
+    order = np.lexsort((boxes.slot, -area))
+    fixed = np.clip(fixed, -(1 << 30), (1 << 30)).astype(np.int32)
+    for b in order:
+        cv2.fillConvexPoly(out[boxes.step[b]], fixed[b], int(boxes.slot[b]), lineType=cv2.LINE_8, shift=SUBPIXEL_SHIFT)
+    return out
