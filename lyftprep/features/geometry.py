@@ -41,7 +41,7 @@ def angular_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def box_corners_local(extent_lw_m: np.ndarray) -> np.ndarray:
-    """(N, 4, 2) box corners in each box's own frame, l5kit's order (−l/2,−w/2), (−l/2,+w/2), (+l/2,+w/2), (+l/2,−w/2)."""
+    """(N, 4, 2) local box corners in l5kit's order (−l/2,−w/2), (−l/2,+w/2), (+l/2,+w/2), (+l/2,−w/2)."""
     half = np.asarray(extent_lw_m, dtype=np.float64)[:, :2] / 2.0
     signs = np.array([[-1.0, -1.0], [-1.0, 1.0], [1.0, 1.0], [1.0, -1.0]])
     return half[:, None, :] * signs[None, :, :]

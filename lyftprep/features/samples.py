@@ -19,7 +19,7 @@ import numpy as np
 from lyftprep.features.config import FeatureParams
 from lyftprep.features.geometry import angular_distance, invert_rigid, pose_matrices, transform_points
 from lyftprep.features.rasters import SampleBoxes, box_corners_for, draw_label_rasters, sample_boxes
-from lyftprep.features.selection import in_l5kit_population, l5kit_agents_mask, sample_frames
+from lyftprep.features.selection import l5kit_agents_mask, sample_frames
 from lyftprep.features.trajectories import TrackLookup, gather_headings, gather_relative
 from lyftprep.scene import Scene
 
