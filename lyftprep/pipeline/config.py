@@ -1,0 +1,288 @@
+"""``catalog.yaml``: typed, validated configuration of sources, features, noise settings, shards and cache.
+
+Every error names the catalog file and the key at fault (``sources.sample.store``). Relative paths are relative
+to the catalog file, so a catalog and its data can move together.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from lyftprep.errors import CatalogError
+from lyftprep.features.config import FeatureParams
+from lyftprep.tracking.settings import NoiseSetting
+
+CATALOG_VERSION = 1
+DEFAULT_CACHE = ".lyftprep/cache"
+SPLITS = ("train", "validation", "test")
+
+
+@dataclass(frozen=True)
+class SyntheticSpec:
+    """An embedded synthetic Lyft-style dataset, generated on first use into the cache."""
+
+    scenes: int = 8
+    seed: int = 0
+    frames: int = 248
+    density: float | None = None
+
+
+@dataclass(frozen=True)
+class SourceConfig:
+    """One l5kit-format store (or an embedded synthetic one) with its map and split."""
+
+    name: str
+    split: str = "train"
+    store: str | None = None
+    map: str | None = None
+    meta: str | None = None
+    synthetic: SyntheticSpec | None = None
+    exclude_scenes: tuple[int, ...] = ()
+    max_scenes: int | None = None  # build only the first N scenes (quick looks at a big store)
+
+
+@dataclass(frozen=True)
+class ShardConfig:
+    scenes_per_shard: int = 1
+
+
+@dataclass(frozen=True)
+class CatalogConfig:
+    path: str  # the catalog file
+    cache: str  # cache root: a local path or an fsspec URL
+    sources: dict[str, SourceConfig]
+    features: FeatureParams
+    noise: tuple[NoiseSetting, ...]
+    shards: ShardConfig = field(default_factory=ShardConfig)
+    noise_seed: int = 0
+
+    @property
+    def noise_names(self) -> list[str]:
+        return [s.name for s in self.noise]
+
+    def setting(self, name: str) -> NoiseSetting:
+        for s in self.noise:
+            if s.name == name:
+                return s
+        raise CatalogError(
+            f"catalog '{self.path}'", f"unknown noise setting {name!r}; declared: {', '.join(self.noise_names)}"
+        )
+
+    def source(self, name: str) -> SourceConfig:
+        if name not in self.sources:
+            raise CatalogError(
+                f"catalog '{self.path}'", f"unknown source {name!r}; declared: {', '.join(self.sources)}"
+            )
+        return self.sources[name]
+
+
+def _fail(path: str, key: str, problem: str) -> CatalogError:
+    return CatalogError(f"catalog '{path}', key '{key}'", problem)
+
+
+def _check_keys(path: str, prefix: str, obj: dict, allowed: set[str]) -> None:
+    unknown = sorted(set(obj) - allowed)
+    if unknown:
+        key = f"{prefix}.{unknown[0]}" if prefix else unknown[0]
+        raise _fail(path, key, f"unknown key; allowed here: {', '.join(sorted(allowed))}")
+
+
+def _mapping(path: str, key: str, obj: Any) -> dict:
+    if obj is None:
+        return {}
+    if not isinstance(obj, dict):
+        raise _fail(path, key, f"expected a mapping, got {type(obj).__name__}")
+    return obj
+
+
+def _int(path: str, key: str, value: Any, minimum: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise _fail(path, key, f"expected an integer, got {value!r}")
+    if minimum is not None and value < minimum:
+        raise _fail(path, key, f"must be >= {minimum}, got {value}")
+    return value
+
+
+def _resolve(base: Path, value: str) -> str:
+    if "://" in value:
+        return value
+    p = Path(os.path.expanduser(value))
+    return str(p if p.is_absolute() else (base / p).resolve())
+
+
+def _features(path: str, obj: Any) -> FeatureParams:
+    obj = _mapping(path, "features", obj)
+    fields = {f.name: f for f in dataclasses.fields(FeatureParams)}
+    _check_keys(path, "features", obj, set(fields))
+    kwargs: dict[str, Any] = {}
+    for key, value in obj.items():
+        default = getattr(FeatureParams(), key)
+        where = f"features.{key}"
+        if isinstance(default, tuple):
+            if not isinstance(value, list | tuple) or len(value) != len(default):
+                raise _fail(path, where, f"expected a list of {len(default)} numbers, got {value!r}")
+            kind = type(default[0])
+            try:
+                kwargs[key] = tuple(kind(v) for v in value)
+            except (TypeError, ValueError):
+                raise _fail(path, where, f"expected numbers, got {value!r}") from None
+        elif isinstance(default, bool):
+            if not isinstance(value, bool):
+                raise _fail(path, where, f"expected true or false, got {value!r}")
+            kwargs[key] = value
+        elif isinstance(default, int):
+            kwargs[key] = _int(path, where, value, minimum=0)
+        else:
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise _fail(path, where, f"expected a number, got {value!r}")
+            kwargs[key] = float(value)
+    try:
+        return FeatureParams(**kwargs)
+    except ValueError as exc:
+        raise _fail(path, "features", str(exc)) from None
+
+
+def _synthetic(path: str, key: str, obj: Any) -> SyntheticSpec:
+    if obj is True:
+        return SyntheticSpec()
+    obj = _mapping(path, key, obj)
+    _check_keys(path, key, obj, {"scenes", "seed", "frames", "density"})
+    spec = SyntheticSpec()
+    kwargs: dict[str, Any] = {}
+    for name in ("scenes", "seed", "frames"):
+        if name in obj:
+            kwargs[name] = _int(path, f"{key}.{name}", obj[name], minimum=1 if name != "seed" else 0)
+    if "density" in obj:
+        if isinstance(obj["density"], bool) or not isinstance(obj["density"], int | float) or obj["density"] <= 0:
+            raise _fail(path, f"{key}.density", f"expected a positive number, got {obj['density']!r}")
+        kwargs["density"] = float(obj["density"])
+    return dataclasses.replace(spec, **kwargs)
+
+
+def _sources(path: str, base: Path, obj: Any) -> dict[str, SourceConfig]:
+    obj = _mapping(path, "sources", obj)
+    if not obj:
+        raise _fail(path, "sources", "declare at least one source")
+    out = {}
+    for name, spec in obj.items():
+        key = f"sources.{name}"
+        if not isinstance(name, str) or not name.replace("-", "").replace("_", "").isalnum():
+            raise _fail(path, key, "a source name must be letters, digits, '-' or '_'")
+        spec = _mapping(path, key, spec)
+        _check_keys(path, key, spec, {"store", "map", "meta", "split", "synthetic", "exclude_scenes", "max_scenes"})
+        has_store, has_synth = "store" in spec, "synthetic" in spec
+        if has_store == has_synth:
+            raise _fail(path, key, "give exactly one of 'store' (an l5kit zarr) or 'synthetic'")
+        split = spec.get("split", "train")
+        if split not in SPLITS:
+            raise _fail(path, f"{key}.split", f"expected one of {', '.join(SPLITS)}, got {split!r}")
+        for k in ("store", "map", "meta"):
+            if k in spec and not isinstance(spec[k], str):
+                raise _fail(path, f"{key}.{k}", f"expected a path, got {spec[k]!r}")
+        if "map" in spec and "meta" not in spec:
+            raise _fail(path, f"{key}.meta", "a map needs its meta.json (world_to_ecef)")
+        exclude = spec.get("exclude_scenes", [])
+        if not isinstance(exclude, list):
+            raise _fail(path, f"{key}.exclude_scenes", "expected a list of scene indices")
+        out[name] = SourceConfig(
+            name=name,
+            split=split,
+            store=_resolve(base, spec["store"]) if has_store else None,
+            map=_resolve(base, spec["map"]) if "map" in spec else None,
+            meta=_resolve(base, spec["meta"]) if "meta" in spec else None,
+            synthetic=_synthetic(path, f"{key}.synthetic", spec["synthetic"]) if has_synth else None,
+            exclude_scenes=tuple(_int(path, f"{key}.exclude_scenes", v, 0) for v in exclude),
+            max_scenes=_int(path, f"{key}.max_scenes", spec["max_scenes"], 1) if "max_scenes" in spec else None,
+        )
+    return out
+
+
+def _noise_entries(path: str, base: Path, obj: Any, key: str, depth: int = 0) -> list[Any]:
+    """Flatten the settings list: names, {name, seed, ...} mappings and {include: file} lists."""
+    if not isinstance(obj, list):
+        raise _fail(path, key, "expected a list of noise settings")
+    out: list[Any] = []
+    for i, entry in enumerate(obj):
+        where = f"{key}[{i}]"
+        if isinstance(entry, dict) and "include" in entry:
+            _check_keys(path, where, entry, {"include"})
+            inc = Path(_resolve(base, entry["include"]))
+            if depth > 3:
+                raise _fail(path, where, "includes nest too deeply")
+            try:
+                doc = yaml.safe_load(inc.read_text())
+            except (OSError, yaml.YAMLError) as exc:
+                raise _fail(path, f"{where}.include", f"cannot read {inc}: {exc}") from None
+            settings = doc.get("settings") if isinstance(doc, dict) else doc
+            out.extend(_noise_entries(str(inc), inc.parent, settings, "settings", depth + 1))
+        else:
+            out.append((where, entry))
+    return out
+
+
+def _noise(path: str, base: Path, obj: Any) -> tuple[tuple[NoiseSetting, ...], int]:
+    obj = _mapping(path, "noise", obj)
+    _check_keys(path, "noise", obj, {"seed", "settings"})
+    seed = _int(path, "noise.seed", obj.get("seed", 0), minimum=0)
+    entries = _noise_entries(path, base, obj.get("settings", ["none"]), "noise.settings")
+    settings: dict[str, NoiseSetting] = {}
+    for where, entry in entries:
+        if isinstance(entry, str):
+            name, overrides, s_seed = entry, {}, seed
+        elif isinstance(entry, dict) and "name" in entry:
+            overrides = {k: v for k, v in entry.items() if k not in ("name", "seed")}
+            name, s_seed = entry["name"], entry.get("seed", seed)
+        else:
+            raise _fail(path, where, f"expected a setting name or a mapping with 'name', got {entry!r}")
+        try:
+            setting = NoiseSetting.parse(name, seed=s_seed, **overrides)
+        except CatalogError as exc:
+            raise _fail(path, where, exc.problem) from None
+        if name in settings and settings[name] != setting:
+            raise _fail(path, where, f"noise setting {name!r} is declared twice with different parameters")
+        settings[name] = setting
+    if "none" not in settings:
+        settings = {"none": NoiseSetting.parse("none", seed=seed), **settings}
+    return tuple(settings.values()), seed
+
+
+def load_catalog(path: str | os.PathLike[str], cache: str | None = None) -> CatalogConfig:
+    """Read and validate a catalog file; ``cache`` overrides its cache root (``--cache``)."""
+    path = str(path)
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise CatalogError(f"catalog '{path}'", f"cannot read it: {exc.strerror or exc}") from None
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise CatalogError(f"catalog '{path}'", f"not valid YAML: {exc}") from None
+    doc = _mapping(path, "(top level)", doc)
+    _check_keys(path, "", doc, {"version", "cache", "sources", "features", "noise", "shards"})
+    version = doc.get("version", CATALOG_VERSION)
+    if version != CATALOG_VERSION:
+        raise _fail(path, "version", f"this lyftprep reads catalog version {CATALOG_VERSION}, got {version!r}")
+    base = Path(path).resolve().parent
+    cache_root = cache if cache is not None else doc.get("cache", DEFAULT_CACHE)
+    if not isinstance(cache_root, str):
+        raise _fail(path, "cache", f"expected a path or URL, got {cache_root!r}")
+    shards = _mapping(path, "shards", doc.get("shards"))
+    _check_keys(path, "shards", shards, {"scenes_per_shard"})
+    noise, seed = _noise(path, base, doc.get("noise"))
+    return CatalogConfig(
+        path=str(Path(path).resolve()),
+        cache=_resolve(Path.cwd() if cache is not None else base, cache_root),
+        sources=_sources(path, base, doc.get("sources")),
+        features=_features(path, doc.get("features")),
+        noise=noise,
+        shards=ShardConfig(
+            scenes_per_shard=_int(path, "shards.scenes_per_shard", shards.get("scenes_per_shard", 1), 1)
+        ),
+        noise_seed=seed,
+    )

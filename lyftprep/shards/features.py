@@ -1,0 +1,216 @@
+"""Write one shard's feature groups (identity-free, and per noise setting) from its scenes.
+
+The shard's padded dims come from a cheap planning pass (no drawing), so the identity-free and the per-setting
+groups of a shard always agree on them without reading each other.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import polars as pl
+
+from lyftprep.features.config import FeatureParams
+from lyftprep.features.rasters import sample_boxes
+from lyftprep.features.samples import (
+    SceneGeometry,
+    StaticSample,
+    identity_samples,
+    select_sample_agents,
+    static_samples,
+)
+from lyftprep.features.selection import in_l5kit_population, sample_frames
+from lyftprep.labels import short_label
+from lyftprep.scene import Scene
+from lyftprep.schemas.shards import AGENT_INDEX, AGENT_NOISE_INDEX, IDENTITY, SAMPLE_INDEX, STATIC
+from lyftprep.shards.arrays import ArrayGroupWriter
+
+LightStateFn = Callable[[Scene, int], np.ndarray]
+
+
+@dataclass(frozen=True)
+class ShardPlan:
+    """Sample frames of each scene and the shard's padded dims."""
+
+    frames: tuple[np.ndarray, ...]
+    dims: dict[str, int]
+
+    @property
+    def n_samples(self) -> int:
+        return int(sum(f.size for f in self.frames))
+
+
+def plan_shard(scenes: Sequence[Scene], params: FeatureParams) -> ShardPlan:
+    """Count agents, pool rows, boxes and slots of every sample (cheap: selection only, no rasters)."""
+    a_max = r_max = b_max = s_max = 1
+    frames = []
+    p = params.history_steps
+    for scene in scenes:
+        geo = SceneGeometry.of(scene, params)
+        fr = sample_frames(scene.n_frames, params)
+        frames.append(fr)
+        for t in fr.tolist():
+            a_max = max(a_max, select_sample_agents(scene, t, params, geo.raster_from_world[t]).size)
+            lo = int(scene.agent_offsets[max(t - p + 1, 0)])
+            r_max = max(r_max, int(scene.agent_offsets[t + 1]) - lo)
+            boxes = sample_boxes(scene, t, params)
+            b_max = max(b_max, boxes.step.size)
+            s_max = max(s_max, boxes.n_slots)
+    w, h = params.raster_size_px
+    dims = {"A": a_max, "R": r_max, "B": b_max, "S": s_max, "P": p, "F": params.future_steps, "H": h, "W": w}
+    return ShardPlan(tuple(frames), dims)
+
+
+def _static_arrays(s: StaticSample) -> dict[str, np.ndarray]:
+    agents = np.column_stack([s.xy, s.yaw, s.extent, s.speed_mps, s.nn_dist_m]).astype(np.float32)
+    ids = np.column_stack(
+        [s.agent_row, s.track_id, s.label.astype(np.int64), s.cell.astype(np.int64), s.cell_rank.astype(np.int64)]
+    ).astype(np.int64)
+    targets = np.concatenate([s.targets, s.targets_yaw[..., None]], axis=-1)
+    boxes = np.column_stack([s.box_step.astype(np.int32), s.box_slot, s.box_pool]).astype(np.int32)
+    ego = np.column_stack([s.ego_xy, s.ego_avail.astype(np.float32)]).astype(np.float32)
+    return {
+        "labels": s.labels,
+        "agents": agents.reshape(-1, 7),
+        "agent_ids": ids.reshape(-1, 6),
+        "targets": targets,
+        "targets_avail": s.targets_avail,
+        "pool_xy": s.pool_xy,
+        "boxes": boxes.reshape(-1, 3),
+        "ego": ego,
+    }
+
+
+def _schema(table) -> dict[str, pl.DataType]:
+    names = {
+        "Int64": pl.Int64,
+        "Int32": pl.Int32,
+        "Int16": pl.Int16,
+        "Int8": pl.Int8,
+        "UInt32": pl.UInt32,
+        "Float64": pl.Float64,
+        "Float32": pl.Float32,
+        "Boolean": pl.Boolean,
+        "String": pl.String,
+        "List(Int32)": pl.List(pl.Int32),
+        "List(Float64)": pl.List(pl.Float64),
+    }
+    return {c.name: names[c.dtype] for c in table.columns}
+
+
+def polars_schema(table) -> dict[str, pl.DataType]:
+    """The polars schema a :class:`~lyftprep.schemas.shards.Table` declares."""
+    return _schema(table)
+
+
+def write_static_shard(
+    path: str,
+    scenes: Sequence[Scene],
+    params: FeatureParams,
+    split: str,
+    shard: str,
+    light_state: LightStateFn | None = None,
+    plan: ShardPlan | None = None,
+) -> tuple[pl.DataFrame, pl.DataFrame, ShardPlan]:
+    """Write the identity-free group to ``path/static.zarr``; return (sample rows, agent rows, plan)."""
+    plan = plan or plan_shard(scenes, params)
+    writer = ArrayGroupWriter(os.path.join(path, "static.zarr"), STATIC, plan.n_samples, plan.dims)
+    samples: dict[str, list] = {c: [] for c in SAMPLE_INDEX.names if c != "sample_id"}
+    agents: dict[str, list] = {c: [] for c in AGENT_INDEX.names if c != "sample_id"}
+    agents["offset"] = []
+    offset = 0
+    for scene, frames in zip(scenes, plan.frames):
+        for s in static_samples(scene, params, frames):
+            writer.add(_static_arrays(s))
+            t = s.frame_index
+            a = s.agent_row.size
+            samples["scene_index"].append(scene.scene_index)
+            samples["frame_index"].append(t)
+            samples["timestamp"].append(s.timestamp_ns)
+            samples["split"].append(split)
+            samples["shard"].append(shard)
+            samples["offset"].append(offset)
+            samples["n_agents"].append(a)
+            samples["n_pool"].append(s.pool_xy.shape[0])
+            samples["n_boxes"].append(s.box_step.size)
+            samples["n_slots"].append(s.n_slots)
+            samples["pool_offsets"].append(s.pool_offsets.astype(np.int32).tolist())
+            samples["world_from_bev"].append(s.world_from_bev.reshape(-1).tolist())
+            samples["ego_x_m"].append(float(scene.ego_translation_m[t, 0]))
+            samples["ego_y_m"].append(float(scene.ego_translation_m[t, 1]))
+            samples["ego_yaw_rad"].append(float(scene.ego_yaw_rad[t]))
+            dt = (scene.timestamp_ns[t] - scene.timestamp_ns[t - 1]) * 1e-9 if t > 0 else 0.0
+            speed = (
+                float(np.linalg.norm(scene.ego_translation_m[t, :2] - scene.ego_translation_m[t - 1, :2]) / dt)
+                if t > 0 and dt > 0
+                else None
+            )
+            samples["ego_speed_mps"].append(speed)
+            tl = light_state(scene, t) if light_state is not None else np.zeros(0, dtype=np.int32)
+            samples["tl_state"].append(np.asarray(tl, dtype=np.int32).tolist())
+            agents["scene_index"].extend([scene.scene_index] * a)
+            agents["frame_index"].extend([t] * a)
+            agents["timestamp"].extend([s.timestamp_ns] * a)
+            agents["split"].extend([split] * a)
+            agents["offset"].extend([offset] * a)
+            agents["agent_index"].extend(range(a))
+            agents["agent_row"].extend((s.agent_row + scene.agent_row0).tolist())
+            agents["track_id"].extend(s.track_id.tolist())
+            agents["label"].extend(short_label(int(v)) for v in s.label)
+            agents["x_m"].extend(s.xy[:, 0].tolist())
+            agents["y_m"].extend(s.xy[:, 1].tolist())
+            agents["dist_to_ego_m"].extend(np.linalg.norm(s.xy, axis=1).tolist())
+            agents["speed_mps"].extend(None if np.isnan(v) else float(v) for v in s.speed_mps)
+            agents["nn_dist_m"].extend(None if np.isnan(v) else float(v) for v in s.nn_dist_m)
+            agents["cell_row"].extend(s.cell[:, 0].tolist())
+            agents["cell_col"].extend(s.cell[:, 1].tolist())
+            agents["cell_rank"].extend(s.cell_rank.tolist())
+            agents["future_steps"].extend(s.targets_avail.sum(axis=1).tolist())
+            agents["history_steps_true"].extend([0] * a)  # filled from the dataset-identity pass below
+            agents["l5kit_past"].extend(s.l5kit_mask[:, 0].tolist())
+            agents["l5kit_future"].extend(s.l5kit_mask[:, 1].tolist())
+            agents["l5kit_agent"].extend(in_l5kit_population(s.l5kit_mask).tolist())
+            offset += 1
+    writer.flush()
+    true_steps = []
+    for scene, frames in zip(scenes, plan.frames):
+        for _, ident in identity_samples(scene, scene.track_id, params, frames):
+            true_steps.extend((ident.history_index >= 0).sum(axis=1).tolist())
+    agents["history_steps_true"] = true_steps
+    sample_schema = {k: v for k, v in _schema(SAMPLE_INDEX).items() if k != "sample_id"}
+    agent_schema = {k: v for k, v in _schema(AGENT_INDEX).items() if k != "sample_id"}
+    agent_schema["offset"] = pl.Int32
+    return pl.DataFrame(samples, schema=sample_schema), pl.DataFrame(agents, schema=agent_schema), plan
+
+
+def write_identity_shard(
+    path: str,
+    scenes: Sequence[Scene],
+    track_ids: Sequence[np.ndarray],
+    params: FeatureParams,
+    plan: ShardPlan,
+) -> pl.DataFrame:
+    """Write one noise setting's group to ``path/identity.zarr``; return its per-agent index rows."""
+    writer = ArrayGroupWriter(os.path.join(path, "identity.zarr"), IDENTITY, plan.n_samples, plan.dims)
+    rows: dict[str, list] = {"offset": [], "agent_index": [], "history_steps": [], "history_switched": []}
+    offset = 0
+    for scene, ids, frames in zip(scenes, track_ids, plan.frames):
+        truth = identity_samples(scene, scene.track_id, params, frames)
+        for (_, ident), (_, true_ident) in zip(identity_samples(scene, ids, params, frames), truth):
+            writer.add({"history_index": ident.history_index, "box_link": ident.box_link})
+            a = ident.history_index.shape[0]
+            steps = (ident.history_index >= 0).sum(axis=1)
+            # a different row (another track, or none) at any step than the dataset identities give
+            switched = (ident.history_index != true_ident.history_index).any(axis=1)
+            rows["offset"].extend([offset] * a)
+            rows["agent_index"].extend(range(a))
+            rows["history_steps"].extend(steps.tolist())
+            rows["history_switched"].extend(switched.tolist())
+            offset += 1
+    writer.flush()
+    schema = {k: v for k, v in _schema(AGENT_NOISE_INDEX).items() if k != "sample_id"}
+    schema["offset"] = pl.Int32
+    return pl.DataFrame(rows, schema=schema)

@@ -1,0 +1,239 @@
+"""Declarations of every shard lyftprep writes: one place that writers, readers and the pipeline share.
+
+A per-sample tensor is a zarr 3 array of shape ``(n_samples, *inner)``: one inner chunk per sample (zstd), the
+chunks of several samples grouped into one shard file (zarr's sharding codec) so a scene is a handful of files,
+and a sample is one ranged read. Ragged dimensions (agents ``A``, pool rows ``R``, boxes ``B``, slots ``S``) are
+padded to the shard's maximum; the true counts are columns of the sample index. Tables are Parquet (zstd).
+See ``README.md`` here for the layout in words; bump a group's ``version`` whenever its bytes change meaning.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class ArrayField:
+    """One per-sample array: ``dims`` names the inner axes (symbols resolved per shard, or integers)."""
+
+    name: str
+    dtype: str
+    dims: tuple[str | int, ...]
+    doc: str
+    columns: tuple[str, ...] = ()  # names of the last axis' entries, for packed records
+
+
+@dataclass(frozen=True)
+class ColumnField:
+    """One Parquet column."""
+
+    name: str
+    dtype: str  # a polars dtype name: Int64, Int32, Int16, Int8, UInt32, Float64, Float32, Boolean, String, List(...)
+    doc: str
+    nullable: bool = False
+
+
+@dataclass(frozen=True)
+class ArrayGroup:
+    name: str
+    version: int
+    arrays: tuple[ArrayField, ...]
+    doc: str
+    samples_per_file: int = 32  # inner chunks per shard file
+
+    def field(self, name: str) -> ArrayField:
+        for f in self.arrays:
+            if f.name == name:
+                return f
+        raise KeyError(name)
+
+
+@dataclass(frozen=True)
+class Table:
+    name: str
+    version: int
+    columns: tuple[ColumnField, ...]
+    doc: str
+    sort_by: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def names(self) -> list[str]:
+        return [c.name for c in self.columns]
+
+
+AGENT_FLOAT_COLUMNS = ("x_m", "y_m", "yaw_rad", "length_m", "width_m", "speed_mps", "nn_dist_m")
+AGENT_INT_COLUMNS = ("agent_row", "track_id", "label", "cell_row", "cell_col", "cell_rank")
+TARGET_COLUMNS = ("dx_m", "dy_m", "yaw_rad")
+BOX_COLUMNS = ("step", "slot", "pool_index")
+EGO_COLUMNS = ("x_m", "y_m", "avail")
+
+# Identity-free tensors of every sample of a shard (written once per source, whatever the noise settings).
+STATIC = ArrayGroup(
+    name="static",
+    version=1,
+    doc="identity-free per-sample tensors",
+    arrays=(
+        ArrayField(
+            "labels",
+            "label",  # uint8, or uint16 when a shard has a sample with more than 255 slots
+            ("P", "H", "W"),
+            "per history step k (frame t-k), the slot of the box covering each pixel (0: none); occupancy is "
+            "labels > 0; drawn with the present frame's raster_from_world",
+        ),
+        ArrayField(
+            "agents",
+            "float32",
+            ("A", len(AGENT_FLOAT_COLUMNS)),
+            "agents at t: BEV position, BEV heading, (length, width), present speed (NaN: no past), nearest "
+            "neighbour distance (NaN: alone)",
+            AGENT_FLOAT_COLUMNS,
+        ),
+        ArrayField(
+            "agent_ids",
+            "int64",
+            ("A", len(AGENT_INT_COLUMNS)),
+            "agents at t: global agents row, dataset track id, arg-max label, output-grid (row, col), rank in the "
+            "cell by distance to its centre (0 = the cell's agent)",
+            AGENT_INT_COLUMNS,
+        ),
+        ArrayField(
+            "targets",
+            "float32",
+            ("A", "F", len(TARGET_COLUMNS)),
+            "future positions minus the present position (BEV) and BEV headings, t+1 … t+F, dataset identities, "
+            "0 where unavailable",
+            TARGET_COLUMNS,
+        ),
+        ArrayField("targets_avail", "bool", ("A", "F"), "availability of each future step"),
+        ArrayField(
+            "pool_xy",
+            "float32",
+            ("R", 2),
+            "BEV positions of every agent row of frames t-k, k = 0 … P-1 (step-major, storage order within a "
+            "frame; offsets in the sample index), whatever the label: what history indices point into",
+        ),
+        ArrayField(
+            "boxes",
+            "int32",
+            ("B", len(BOX_COLUMNS)),
+            "every box drawn in labels: history step, slot, pool index of its row (-2: the AV)",
+            BOX_COLUMNS,
+        ),
+        ArrayField(
+            "ego", "float32", ("P", len(EGO_COLUMNS)), "the AV's BEV position at t-k and its availability", EGO_COLUMNS
+        ),
+    ),
+)
+
+# Identity-dependent indices of every sample of a shard, one group per noise setting.
+IDENTITY = ArrayGroup(
+    name="identity",
+    version=1,
+    doc="per noise setting: indices into the static pool",
+    arrays=(
+        ArrayField(
+            "history_index",
+            "int32",
+            ("A", "P"),
+            "pool index of agent a's row at t-k under the setting's identities (-1: absent)",
+        ),
+        ArrayField(
+            "box_link",
+            "int32",
+            ("B",),
+            "pool index (step 0) of the row at t holding the box's identity (-1: absent at t, -2: the AV)",
+        ),
+    ),
+)
+
+SAMPLE_INDEX = Table(
+    name="samples",
+    version=1,
+    doc="one row per sample (frame): keys, transforms, counts, and where its tensors are",
+    sort_by=("scene_index", "frame_index"),
+    columns=(
+        ColumnField("sample_id", "Int64", "position in the source's sample order (scene, frame)"),
+        ColumnField("scene_index", "Int32", "scene in the source store"),
+        ColumnField("frame_index", "Int32", "scene-relative frame t"),
+        ColumnField("timestamp", "Int64", "frame timestamp, ns"),
+        ColumnField("split", "String", "the source's split (train, validation, …)"),
+        ColumnField("shard", "String", "shard key (folder under the stage's directory)"),
+        ColumnField("offset", "Int32", "position of the sample inside the shard"),
+        ColumnField("n_agents", "Int32", "agents A"),
+        ColumnField("n_pool", "Int32", "pool rows R"),
+        ColumnField("n_boxes", "Int32", "boxes B"),
+        ColumnField("n_slots", "Int32", "highest slot number in labels"),
+        ColumnField("pool_offsets", "List(Int32)", "P + 1 offsets of each history step's rows in pool_xy"),
+        ColumnField("world_from_bev", "List(Float64)", "3 × 3, row-major"),
+        ColumnField("ego_x_m", "Float64", "AV world position"),
+        ColumnField("ego_y_m", "Float64", "AV world position"),
+        ColumnField("ego_yaw_rad", "Float64", "AV world heading"),
+        ColumnField("ego_speed_mps", "Float32", "AV speed over the last step", nullable=True),
+        ColumnField("tl_state", "List(Int32)", "traffic-light state for the map crop (schemas/MAP.md)"),
+    ),
+)
+
+AGENT_INDEX = Table(
+    name="agents",
+    version=1,
+    doc="one row per (sample, agent): the columns catalog queries filter on",
+    sort_by=("scene_index", "frame_index", "agent_index"),
+    columns=(
+        ColumnField("sample_id", "Int64", "the sample's row in the sample index"),
+        ColumnField("scene_index", "Int32", "scene"),
+        ColumnField("frame_index", "Int32", "scene-relative frame t"),
+        ColumnField("timestamp", "Int64", "ns"),
+        ColumnField("split", "String", "source split"),
+        ColumnField("agent_index", "Int32", "position of the agent in the sample (its row in the sample's arrays)"),
+        ColumnField("agent_row", "Int64", "global row in the store's agents array"),
+        ColumnField("track_id", "Int64", "dataset track id"),
+        ColumnField("label", "String", "arg-max perception label (CAR, PEDESTRIAN, …)"),
+        ColumnField("x_m", "Float32", "BEV position"),
+        ColumnField("y_m", "Float32", "BEV position"),
+        ColumnField("dist_to_ego_m", "Float32", "distance to the AV"),
+        ColumnField("speed_mps", "Float32", "present speed from dataset identities (null: no past)", nullable=True),
+        ColumnField(
+            "nn_dist_m", "Float32", "distance to the nearest other agent or the AV at t (null: alone)", nullable=True
+        ),
+        ColumnField("cell_row", "Int16", "output-grid row"),
+        ColumnField("cell_col", "Int16", "output-grid column"),
+        ColumnField("cell_rank", "Int16", "0 for the agent that owns its cell"),
+        ColumnField("future_steps", "Int16", "available future steps (of F)"),
+        ColumnField("history_steps_true", "Int16", "available history steps under dataset identities (of P)"),
+        ColumnField("l5kit_past", "UInt32", "l5kit agents_mask: consecutive valid frames before"),
+        ColumnField("l5kit_future", "UInt32", "l5kit agents_mask: consecutive valid frames after"),
+        ColumnField("l5kit_agent", "Boolean", "in l5kit's AgentDataset population (past >= 10, future >= 1)"),
+    ),
+)
+
+# Per-setting additions to the agent index (joined on sample_id, agent_index by Catalog.agents).
+AGENT_NOISE_INDEX = Table(
+    name="agents_noise",
+    version=1,
+    doc="per noise setting and (sample, agent): how the setting's identities changed its history",
+    sort_by=("sample_id", "agent_index"),
+    columns=(
+        ColumnField("sample_id", "Int64", "sample"),
+        ColumnField("agent_index", "Int32", "agent in the sample"),
+        ColumnField("history_steps", "Int16", "available history steps under the setting's identities"),
+        ColumnField("history_switched", "Boolean", "some history step comes from another dataset track (or none)"),
+    ),
+)
+
+TRACKS = Table(
+    name="tracks",
+    version=1,
+    doc="one row per agent row of the scenes: the identity a noise setting gives it",
+    sort_by=("scene_index", "agent_row"),
+    columns=(
+        ColumnField("scene_index", "Int32", "scene"),
+        ColumnField("frame_index", "Int32", "scene-relative frame"),
+        ColumnField("agent_row", "Int64", "global row in agents"),
+        ColumnField("track_id_true", "Int64", "dataset id"),
+        ColumnField("track_id", "Int64", "the setting's id"),
+        ColumnField("confirmed", "Boolean", "the tracker reports it (always true for synthetic settings)"),
+    ),
+)
+
+ARRAY_GROUPS = {g.name: g for g in (STATIC, IDENTITY)}
+TABLES = {t.name: t for t in (SAMPLE_INDEX, AGENT_INDEX, AGENT_NOISE_INDEX, TRACKS)}
