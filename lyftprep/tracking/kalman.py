@@ -165,12 +165,19 @@ class TrackerResult:
     track_id: np.ndarray  # (N,) int64 per agent row
     confirmed: np.ndarray  # (N,) bool
     stats: dict
+    state: np.ndarray | None = None  # (N, 8) the row's track state after its frame's update (NaN: untracked)
 
 
 def track_scene(
-    scene: Scene, preset: TrackerPreset | str = DEFAULT_PRESET, label_threshold: float = 0.5
+    scene: Scene,
+    preset: TrackerPreset | str = DEFAULT_PRESET,
+    label_threshold: float = 0.5,
+    with_state: bool = False,
 ) -> TrackerResult:
-    """Run the tracker over one scene's frames; IDs start at 1 in every scene."""
+    """Run the tracker over one scene's frames; IDs start at 1 in every scene.
+
+    ``with_state`` also returns each row's filtered track state (for tests and diagnostics).
+    """
     if isinstance(preset, str):
         preset = PRESETS[preset]
     n_rows = scene.n_agents
@@ -178,6 +185,7 @@ def track_scene(
     z_all = measurements(scene)
     out_id = np.zeros(n_rows, dtype=np.int64)
     confirmed = np.zeros(n_rows, dtype=bool)
+    row_state = np.full((n_rows, STATE_DIM), np.nan) if with_state else None
     states = [
         _ClassState(p0=np.diag(m.p0), q=np.diag(m.q), r=np.diag(m.r))
         for m in (preset.classes[name] for name in TRACKER_CLASSES)
@@ -239,6 +247,8 @@ def track_scene(
                 det_track[births] = np.arange(n_trk, n_trk + n_new)
                 next_id += n_new
             out_id[rows] = st.ids[det_track]
+            if row_state is not None:
+                row_state[rows] = st.x[det_track]
             # Every track holding a detection now has since_update == 0 < max_age: the reported rule reduces to
             # the hits test (or the class's first min_hits frames).
             confirmed[rows] = (st.hits[det_track] >= min_hits) | (st.frame_count <= min_hits)
@@ -254,4 +264,4 @@ def track_scene(
         "confirmed_rows": int(confirmed.sum()),
         "dropped_nan": dropped_nan,
     }
-    return TrackerResult(track_id=out_id, confirmed=confirmed, stats=stats)
+    return TrackerResult(track_id=out_id, confirmed=confirmed, stats=stats, state=row_state)

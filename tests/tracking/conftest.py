@@ -86,3 +86,15 @@ def crossing_scene(n_frames: int = 40) -> Scene:
 @pytest.fixture(scope="session")
 def mixed_scenes() -> list[Scene]:
     return [mixed_scene(seed) for seed in range(3)]
+
+
+@pytest.fixture(scope="session")
+def real_scene_or_none():
+    """The real sample's scene where ../shared has it, else None (tests then run on synthetic scenes only)."""
+    from tests.conftest import REAL_ZARR
+
+    if not REAL_ZARR.is_dir():
+        return None
+    from lyftprep.io import open_store
+
+    return open_store(REAL_ZARR).read_scene(0)

@@ -88,11 +88,12 @@ class RefTrack:
 
 
 def reference_track(scene: Scene, preset: TrackerPreset, label_threshold: float = 0.5):
-    """(track_id (N,), confirmed (N,)) per agent row, like ``track_scene``."""
+    """(track_id (N,), confirmed (N,), state (N, 8)) per agent row, like ``track_scene(..., with_state=True)``."""
     cls = tracker_class(scene.label_probabilities, label_threshold)
     n = scene.n_agents
     out = np.zeros(n, dtype=np.int64)
     conf = np.zeros(n, dtype=bool)
+    state = np.full((n, 8), np.nan)
     tracks: dict[str, list[RefTrack]] = {c: [] for c in TRACKER_CLASSES}
     frame_count = dict.fromkeys(TRACKER_CLASSES, 0)
     next_id = 1
@@ -143,6 +144,7 @@ def reference_track(scene: Scene, preset: TrackerPreset, label_threshold: float 
                     next_id += 1
                     trks.append(trk)
                 out[r] = trk.id
+                state[r] = trk.kf.x[:, 0]
                 conf[r] = trk.since_update < preset.max_age_frames and (
                     trk.hits >= preset.min_hits_frames or frame_count[c] <= preset.min_hits_frames
                 )
@@ -151,4 +153,4 @@ def reference_track(scene: Scene, preset: TrackerPreset, label_threshold: float 
         if cls[r] < 0:
             out[r] = next_id
             next_id += 1
-    return out, conf
+    return out, conf, state
