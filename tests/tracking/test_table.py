@@ -1,0 +1,39 @@
+"""The tracks table: exactly the declared columns, and a lossless round trip back to identities."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import polars as pl
+import pytest
+from lyftprep.schemas.shards import TRACKS
+
+from lyftprep.errors import CacheError
+from lyftprep.tracking import NoiseSetting, assign_identities
+from lyftprep.tracking.table import identities_from_frame, tracks_frame
+from tests.tracking.conftest import mixed_scene
+
+
+def test_columns_match_the_declared_schema():
+    scene = dataclasses.replace(mixed_scene(0), scene_index=4, agent_row0=1000, _cache={})
+    df = tracks_frame(scene, assign_identities(scene, NoiseSetting.parse("tracker-lyft-10hz")))
+    assert [(c, str(t)) for c, t in df.schema.items()] == [(c.name, c.dtype) for c in TRACKS.columns]
+    assert df.height == scene.n_agents
+    assert df["agent_row"].to_list() == list(range(1000, 1000 + scene.n_agents))
+    assert df["agent_row"].is_sorted() and (df["scene_index"] == 4).all()
+    np.testing.assert_array_equal(df["track_id_true"].to_numpy(), scene.track_id)
+
+
+@pytest.mark.parametrize("name", ["none", "idswitch-p0.3-N", "tracker-nuscenes-verbatim"])
+def test_round_trip(name):
+    scenes = [dataclasses.replace(mixed_scene(s), scene_index=s, agent_row0=5000 * s, _cache={}) for s in range(2)]
+    setting = NoiseSetting.parse(name)
+    idents = [assign_identities(s, setting) for s in scenes]
+    table = pl.concat([tracks_frame(s, i) for s, i in zip(scenes, idents)]).sample(fraction=1.0, shuffle=True, seed=1)
+    for scene, ident in zip(scenes, idents):
+        back = identities_from_frame(scene, table)
+        np.testing.assert_array_equal(back.track_id, ident.track_id)
+        np.testing.assert_array_equal(back.confirmed, ident.confirmed)
+    with pytest.raises(CacheError, match="scene 0"):
+        identities_from_frame(scenes[0], table.filter(pl.col("agent_row") != 3))
