@@ -1,0 +1,88 @@
+"""The build DAG in one place: stages, what each consumes and produces, how its fingerprint is formed.
+
+    store ─► scenes ─┬─► tracks[setting] ──► identity[setting] ──► noise_index[setting]
+                     └─► static ────────────────────────────────► index
+    map   ─► light groups ─► static            map ─► map_raster (read by loaders and `render`)
+
+* ``scenes`` — a shard's scenes read from the store and validated (in memory only: re-reading the raw zarr is
+  cheaper than a second copy of it in the cache); keyed by each scene's digest (store metadata, the scene's
+  row ranges, its chunk sizes).
+* ``tracks[setting]`` — identities of every agent row under a noise setting (``tracks.parquet``).
+* ``static`` — identity-free features of the shard's samples (``static.zarr``, ``samples.parquet``,
+  ``agents.parquet``): rasters, targets, agents, the history pool, traffic-light state.
+* ``identity[setting]`` — a setting's indices into the static pool (``identity.zarr``, ``agents_noise.parquet``).
+* ``index`` / ``noise_index[setting]`` — the source's Parquet sample and agent indices, merged from the shards,
+  with each shard's fingerprint, so readers find everything from the catalog without listing directories.
+* ``map_raster`` — the global semantic-map raster, once per (map file, raster parameters).
+
+Each fingerprint covers the stage's inputs' fingerprints, its parameters and its version, so a changed
+noise setting touches only ``tracks``/``identity``/``noise_index`` of that setting, a changed raster parameter
+never reuses a stale shard, and an unchanged catalog rebuilds nothing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from lyftprep.features.config import FeatureParams
+from lyftprep.pipeline.fingerprint import digest
+from lyftprep.schemas.shards import AGENT_INDEX, AGENT_NOISE_INDEX, IDENTITY, SAMPLE_INDEX, STATIC, TRACKS
+from lyftprep.tracking.settings import NoiseSetting
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    version: int
+    per: str  # "shard", "shard × setting", "source", "source × setting", "map"
+    inputs: tuple[str, ...]
+    outputs: tuple[str, ...]
+
+
+# Bump a stage's version when its code changes what it writes for the same inputs.
+STAGES: tuple[Stage, ...] = (
+    Stage("scenes", 1, "shard", ("store",), ()),
+    Stage("tracks", 1 + TRACKS.version * 100, "shard × setting", ("scenes",), ("tracks.parquet",)),
+    Stage(
+        "static",
+        1 + STATIC.version * 100 + SAMPLE_INDEX.version * 10_000 + AGENT_INDEX.version * 1_000_000,
+        "shard",
+        ("scenes", "map"),
+        ("static.zarr", "samples.parquet", "agents.parquet"),
+    ),
+    Stage(
+        "identity",
+        1 + IDENTITY.version * 100 + AGENT_NOISE_INDEX.version * 10_000,
+        "shard × setting",
+        ("scenes", "tracks"),
+        ("identity.zarr", "agents_noise.parquet"),
+    ),
+    Stage("index", 1, "source", ("static",), ("samples.parquet", "agents.parquet", "shards.json")),
+    Stage("noise_index", 1, "source × setting", ("identity",), ("agents_noise.parquet", "shards.json")),
+    Stage("map_raster", 1, "map", ("map",), ("raster zarr",)),
+)
+STAGE = {s.name: s for s in STAGES}
+
+
+def scenes_fingerprint(scene_digests: list[str], exclude: tuple[int, ...] = ()) -> str:
+    return digest("scenes", STAGE["scenes"].version, scene_digests)
+
+
+def tracks_fingerprint(scenes_fp: str, setting: NoiseSetting) -> str:
+    return digest("tracks", STAGE["tracks"].version, scenes_fp, setting.fingerprint())
+
+
+def static_fingerprint(scenes_fp: str, params: FeatureParams, map_fp: str | None, split: str) -> str:
+    return digest("static", STAGE["static"].version, scenes_fp, params.fingerprint(), map_fp, split)
+
+
+def identity_fingerprint(scenes_fp: str, params: FeatureParams, tracks_fp: str) -> str:
+    return digest("identity", STAGE["identity"].version, scenes_fp, params.fingerprint(), tracks_fp)
+
+
+def index_fingerprint(static_fps: list[str]) -> str:
+    return digest("index", STAGE["index"].version, static_fps)
+
+
+def noise_index_fingerprint(identity_fps: list[str]) -> str:
+    return digest("noise_index", STAGE["noise_index"].version, identity_fps)

@@ -1,0 +1,35 @@
+"""Named fault-injection points for the fault tests (SIGKILL, ENOSPC), inert unless the test sets the env var.
+
+``LYFTPREP_FAULT=<action>:<point>[:<n>]`` — at the n-th time (default 1st) the point is reached in a process,
+``kill`` sends SIGKILL to the whole build (its process group, Dask workers included) and ``enospc`` raises
+``OSError(ENOSPC)`` as a full disk would.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import signal
+from collections import Counter
+
+_seen: Counter[str] = Counter()
+
+
+def fault_point(point: str) -> None:
+    spec = os.environ.get("LYFTPREP_FAULT")
+    if not spec:
+        return
+    parts = spec.split(":")
+    if len(parts) < 2 or parts[1] != point:
+        return
+    _seen[point] += 1
+    nth = int(parts[2]) if len(parts) > 2 else 1
+    if _seen[point] != nth:
+        return
+    if parts[0] == "kill":
+        try:
+            os.killpg(os.getpgid(0), signal.SIGKILL)
+        finally:
+            os.kill(os.getpid(), signal.SIGKILL)
+    if parts[0] == "enospc":
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), f"<fault point {point}>")

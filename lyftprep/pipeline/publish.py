@@ -1,0 +1,153 @@
+"""Atomic publishing of stage outputs with manifests, and their verification.
+
+A stage writes into a fresh staging folder next to its final place, writes ``MANIFEST.json`` (fingerprint, row
+counts, every file's size and sha256) last, then renames the folder into place. A folder without a manifest,
+or whose manifest does not match its files, is never treated as complete; a killed build leaves at most a
+staging folder, which the next build removes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from lyftprep.errors import CacheError
+
+MANIFEST = "MANIFEST.json"
+STAGING_PREFIX = ".staging-"
+RETIRED_PREFIX = ".retired-"
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def staging_dir(final: str | os.PathLike[str]) -> str:
+    """A fresh, empty folder beside ``final`` to write a stage's output into."""
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.parent / f"{STAGING_PREFIX}{final.name}-{uuid.uuid4().hex[:10]}"
+    tmp.mkdir()
+    return str(tmp)
+
+
+def _files(root: Path) -> list[str]:
+    out = []
+    for dirpath, _, names in os.walk(root):
+        for n in names:
+            rel = os.path.relpath(os.path.join(dirpath, n), root)
+            if rel != MANIFEST:
+                out.append(rel)
+    return sorted(out)
+
+
+def write_manifest(tmp: str, stage: str, fingerprint: str, rows: dict[str, int], extra: dict | None = None) -> dict:
+    root = Path(tmp)
+    files = {rel: {"bytes": (root / rel).stat().st_size, "sha256": sha256_file(root / rel)} for rel in _files(root)}
+    manifest = {
+        "stage": stage,
+        "fingerprint": fingerprint,
+        "rows": rows,
+        "files": files,
+        "bytes": sum(f["bytes"] for f in files.values()),
+        **(extra or {}),
+    }
+    with open(root / MANIFEST, "w") as fh:
+        json.dump(manifest, fh, indent=1, sort_keys=True)
+        fh.flush()
+        os.fsync(fh.fileno())
+    return manifest
+
+
+def publish(tmp: str, final: str | os.PathLike[str]) -> None:
+    """Move a staged folder (with its manifest) into place, replacing an older version."""
+    final = Path(final)
+    if not (Path(tmp) / MANIFEST).is_file():
+        raise RuntimeError(f"refusing to publish {tmp}: no {MANIFEST}")
+    retired = None
+    if final.exists():
+        retired = final.parent / f"{RETIRED_PREFIX}{final.name}-{uuid.uuid4().hex[:10]}"
+        os.rename(final, retired)
+    os.rename(tmp, final)
+    if retired is not None:
+        shutil.rmtree(retired, ignore_errors=True)
+
+
+def read_manifest(folder: str | os.PathLike[str]) -> dict | None:
+    """The folder's manifest, or None when it is missing or unreadable (then the folder is not complete)."""
+    try:
+        with open(Path(folder) / MANIFEST) as fh:
+            manifest = json.load(fh)
+    except (OSError, json.JSONDecodeError):
+        return None
+    return manifest if isinstance(manifest, dict) and "fingerprint" in manifest else None
+
+
+def is_current(folder: str | os.PathLike[str], fingerprint: str) -> bool:
+    m = read_manifest(folder)
+    return m is not None and m.get("fingerprint") == fingerprint
+
+
+@dataclass
+class VerifyProblem:
+    folder: str
+    problem: str
+
+
+def verify_folder(folder: str | os.PathLike[str], deep: bool = True) -> list[VerifyProblem]:
+    """Files against the manifest: every listed file present with its size (and hash when ``deep``), no extras."""
+    folder = Path(folder)
+    manifest = read_manifest(folder)
+    if manifest is None:
+        return [VerifyProblem(str(folder), f"missing or unreadable {MANIFEST}")]
+    problems = []
+    listed = manifest.get("files", {})
+    present = set(_files(folder))
+    for rel, info in sorted(listed.items()):
+        p = folder / rel
+        if rel not in present:
+            problems.append(VerifyProblem(str(p), "listed in the manifest but missing"))
+            continue
+        size = p.stat().st_size
+        if size != info["bytes"]:
+            problems.append(VerifyProblem(str(p), f"size {size} != manifest {info['bytes']}"))
+        elif deep and sha256_file(p) != info["sha256"]:
+            problems.append(VerifyProblem(str(p), "sha256 differs from the manifest"))
+    for rel in sorted(present - set(listed)):
+        problems.append(VerifyProblem(str(folder / rel), "not listed in the manifest"))
+    return problems
+
+
+def clean_staging(root: str | os.PathLike[str]) -> int:
+    """Remove leftover staging/retired folders under ``root`` (a killed build's); returns how many."""
+    n = 0
+    root = Path(root)
+    if not root.exists():
+        return 0
+    for dirpath, dirnames, _ in os.walk(root):
+        for d in list(dirnames):
+            if d.startswith((STAGING_PREFIX, RETIRED_PREFIX)):
+                shutil.rmtree(os.path.join(dirpath, d), ignore_errors=True)
+                dirnames.remove(d)
+                n += 1
+    return n
+
+
+def require_manifest(folder: str | os.PathLike[str], fingerprint: str | None = None) -> dict[str, Any]:
+    """The manifest of a folder a reader needs, or a CacheError that names it."""
+    m = read_manifest(folder)
+    if m is None:
+        raise CacheError(f"cache folder '{folder}'", f"incomplete: no readable {MANIFEST} (rerun `lyftprep build`)")
+    if fingerprint is not None and m["fingerprint"] != fingerprint:
+        raise CacheError(f"cache folder '{folder}'", "stale: built from other inputs (rerun `lyftprep build`)")
+    return m

@@ -1,0 +1,583 @@
+"""``lyftprep build``: plan the DAG against the cache, run the stale shard tasks on Dask, write the indices.
+
+The driver holds the cache lock, decides what is stale from fingerprints (``BUILD.json`` first, shard
+manifests second), submits one task per stale shard, records failures in the ledger, and publishes each
+source's index only when every one of its shards is complete, so nothing stale or partial is ever served.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import polars as pl
+
+from lyftprep.errors import BuildError, CatalogError
+from lyftprep.features.selection import sample_frames
+from lyftprep.io import open_store
+from lyftprep.pipeline import dag
+from lyftprep.pipeline.config import CatalogConfig
+from lyftprep.pipeline.faults import fault_point
+from lyftprep.pipeline.fingerprint import digest
+from lyftprep.pipeline.inputs import SourceInputs, resolve_inputs
+from lyftprep.pipeline.publish import (
+    clean_staging,
+    publish,
+    read_manifest,
+    sha256_file,
+    staging_dir,
+    write_manifest,
+)
+from lyftprep.pipeline.stages import ShardJob, ShardResult, identity_dir, run_shard, static_dir, tracks_dir
+from lyftprep.tracking.settings import NoiseSetting
+
+BUILD_STATE = "BUILD.json"
+LEDGER = "ledger.jsonl"
+LOCK = ".lock"
+
+# Per-sample costs and sizes measured on the real sample scene on this machine kind (benchmarks/), used by the
+# dry run until a source has built shards of its own to average over.
+EST_STATIC_BYTES = 22_000
+EST_IDENTITY_BYTES = 700
+EST_STATIC_S = 0.0035
+EST_IDENTITY_S = 0.0008
+EST_TRACKER_S_PER_ROW = 2e-5
+
+
+def source_dir(cache: str, source: str) -> str:
+    return os.path.join(cache, "sources", source)
+
+
+def index_dir(cache: str, source: str) -> str:
+    return os.path.join(source_dir(cache, source), "index")
+
+
+def noise_index_dir(cache: str, source: str, setting: str) -> str:
+    return os.path.join(source_dir(cache, source), "noise_index", setting)
+
+
+def shard_key(scenes: tuple[int, ...]) -> str:
+    return f"s{scenes[0]:06d}-{scenes[-1]:06d}"
+
+
+@dataclass
+class ShardPlanEntry:
+    key: str
+    scenes: tuple[int, ...]
+    n_samples: int
+    scenes_fp: str
+    static_fp: str
+    tracks_fp: dict[str, str]
+    identity_fp: dict[str, str]
+
+
+@dataclass
+class SourcePlan:
+    name: str
+    inputs: SourceInputs | None
+    split: str
+    shards: list[ShardPlanEntry]
+    map_fp: str | None
+    n_agents: int = 0
+
+
+@dataclass
+class BuildPlan:
+    sources: dict[str, SourcePlan]
+    settings: tuple[NoiseSetting, ...]
+    jobs: list[ShardJob]
+    stale: Counter = field(default_factory=Counter)
+    total: Counter = field(default_factory=Counter)
+    index_stale: list[str] = field(default_factory=list)  # "source" or "source/setting"
+    est_bytes: int = 0
+    est_seconds: float = 0.0
+
+
+@dataclass
+class BuildReport:
+    plan: BuildPlan
+    ran: Counter
+    failures: list[dict]
+    seconds: float
+    indices_written: list[str]
+
+    @property
+    def nothing_to_do(self) -> bool:
+        return not self.plan.jobs and not self.plan.index_stale
+
+
+@contextlib.contextmanager
+def cache_lock(cache: str, log=print, timeout_s: float | None = None):
+    """Exclusive lock on the cache: a second build waits (saying so) instead of writing over the first."""
+    os.makedirs(cache, exist_ok=True)
+    path = os.path.join(cache, LOCK)
+    fh = open(path, "a+")  # held for the whole build
+    try:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.seek(0)
+            holder = fh.read().strip() or "another process"
+            log(f"waiting for the cache lock held by {holder} ({path})")
+            start = time.monotonic()
+            while True:
+                try:
+                    fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    if timeout_s is not None and time.monotonic() - start > timeout_s:
+                        raise BuildError(f"the cache {cache} is locked by {holder}") from None
+                    time.sleep(0.2)
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"pid {os.getpid()}")
+        fh.flush()
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            fcntl.flock(fh, fcntl.LOCK_UN)
+        fh.close()
+
+
+def _read_json(path: str) -> dict:
+    try:
+        with open(path) as fh:
+            return json.load(fh)
+    except (OSError, json.JSONDecodeError):
+        return {}
+
+
+def _write_json_atomic(path: str, obj: dict) -> None:
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w") as fh:
+        json.dump(obj, fh, indent=1, sort_keys=True)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def _current(folder: str, fp: str, recorded: str | None) -> bool:
+    """Current when BUILD.json recorded this fingerprint and the folder's manifest agrees (one small read)."""
+    m = read_manifest(folder)
+    return m is not None and m.get("fingerprint") == fp and (recorded is None or recorded == fp)
+
+
+def map_fingerprint(inputs: SourceInputs | None) -> str | None:
+    if inputs is None or inputs.map_pb is None or inputs.meta is None:
+        return None
+    return digest("map", sha256_file(inputs.map_pb), sha256_file(inputs.meta))
+
+
+def _select_settings(cfg: CatalogConfig, noise: list[str] | None) -> tuple[NoiseSetting, ...]:
+    if not noise:
+        return cfg.noise
+    return tuple(cfg.setting(n) for n in dict.fromkeys(noise))
+
+
+def plan_build(cfg: CatalogConfig, noise: list[str] | None = None, generate: bool = True, log=print) -> BuildPlan:
+    """What is stale, per stage, and the shard jobs that rebuild it."""
+    settings = _select_settings(cfg, noise)
+    state = _read_json(os.path.join(cfg.cache, BUILD_STATE))
+    plan = BuildPlan(sources={}, settings=settings, jobs=[])
+    per = cfg.shards.scenes_per_shard
+    for name, source in cfg.sources.items():
+        inputs = resolve_inputs(cfg.cache, source, generate=generate, log=log)
+        sdir = source_dir(cfg.cache, name)
+        recorded = state.get("sources", {}).get(name, {}).get("shards", {})
+        if inputs is None:  # a synthetic source that a dry run does not generate
+            spec = source.synthetic
+            assert spec is not None
+            n_samples = len(sample_frames(spec.frames, cfg.features)) * spec.scenes
+            n_shards = -(-spec.scenes // per)
+            plan.sources[name] = SourcePlan(name, None, source.split, [], None)
+            for st in ("static",):
+                plan.stale[st] += n_shards
+                plan.total[st] += n_shards
+            for s in settings:
+                plan.stale[f"tracks:{s.name}"] += n_shards
+                plan.stale[f"identity:{s.name}"] += n_shards
+                plan.total[f"tracks:{s.name}"] += n_shards
+                plan.total[f"identity:{s.name}"] += n_shards
+            plan.est_bytes += n_samples * (EST_STATIC_BYTES + EST_IDENTITY_BYTES * len(settings))
+            plan.est_seconds += n_samples * (EST_STATIC_S + EST_IDENTITY_S * len(settings))
+            plan.index_stale.append(name)
+            continue
+        store = open_store(inputs.store)
+        map_fp = map_fingerprint(inputs)
+        scenes = [s for s in range(store.n_scenes) if s not in set(source.exclude_scenes)]
+        if source.max_scenes is not None:
+            scenes = scenes[: source.max_scenes]
+        if not scenes:
+            raise CatalogError(f"source '{name}'", f"no scenes to build in {inputs.store}")
+        entries = []
+        for i in range(0, len(scenes), per):
+            group = tuple(scenes[i : i + per])
+            digests = [store.scene_digest(s) for s in group]
+            scenes_fp = dag.scenes_fingerprint(digests)
+            n_samples = sum(
+                len(sample_frames(int(iv[1] - iv[0]), cfg.features))
+                for iv in store.scenes["frame_index_interval"][list(group)]
+            )
+            tracks_fp = {s.name: dag.tracks_fingerprint(scenes_fp, s) for s in settings}
+            entries.append(
+                ShardPlanEntry(
+                    key=shard_key(group),
+                    scenes=group,
+                    n_samples=n_samples,
+                    scenes_fp=scenes_fp,
+                    static_fp=dag.static_fingerprint(scenes_fp, cfg.features, map_fp, source.split),
+                    tracks_fp=tracks_fp,
+                    identity_fp={
+                        s.name: dag.identity_fingerprint(scenes_fp, cfg.features, tracks_fp[s.name]) for s in settings
+                    },
+                )
+            )
+        plan.sources[name] = SourcePlan(name, inputs, source.split, entries, map_fp, store.n_agents)
+        n_rows_per_sample = store.n_agents / max(store.n_frames, 1)
+        for e in entries:
+            rec = recorded.get(e.key, {})
+            static_stale = not _current(static_dir(sdir, e.key), e.static_fp, rec.get("static"))
+            stale_tracks, stale_identity = [], []
+            for s in settings:
+                t_fp, i_fp = e.tracks_fp[s.name], e.identity_fp[s.name]
+                t_stale = not _current(tracks_dir(sdir, s.name, e.key), t_fp, rec.get("tracks", {}).get(s.name))
+                i_stale = t_stale or not _current(
+                    identity_dir(sdir, s.name, e.key), i_fp, rec.get("identity", {}).get(s.name)
+                )
+                if t_stale:
+                    stale_tracks.append((s, t_fp))
+                if i_stale:
+                    stale_identity.append((s, t_fp, i_fp))
+                for stage, stale in (("tracks", t_stale), ("identity", i_stale)):
+                    plan.total[f"{stage}:{s.name}"] += 1
+                    plan.stale[f"{stage}:{s.name}"] += int(stale)
+            plan.total["static"] += 1
+            plan.stale["static"] += int(static_stale)
+            if static_stale or stale_tracks or stale_identity:
+                plan.jobs.append(
+                    ShardJob(
+                        source=name,
+                        split=source.split,
+                        store=inputs.store,
+                        scenes=e.scenes,
+                        shard=e.key,
+                        source_dir=sdir,
+                        params=cfg.features,
+                        map_pb=inputs.map_pb,
+                        meta=inputs.meta,
+                        static_fp=e.static_fp if static_stale else None,
+                        tracks=tuple(stale_tracks),
+                        identity=tuple(stale_identity),
+                    )
+                )
+                plan.est_bytes += e.n_samples * (
+                    EST_STATIC_BYTES * static_stale + EST_IDENTITY_BYTES * len(stale_identity)
+                )
+                n_rows = e.n_samples * n_rows_per_sample
+                n_tracker = sum(1 for s, _ in stale_tracks if s.kind == "tracker")
+                plan.est_seconds += (
+                    e.n_samples * (EST_STATIC_S * static_stale + EST_IDENTITY_S * len(stale_identity))
+                    + n_rows * EST_TRACKER_S_PER_ROW * n_tracker
+                )
+        index_fp = dag.index_fingerprint([e.static_fp for e in entries])
+        if (
+            read_manifest(index_dir(cfg.cache, name)) is None
+            or read_manifest(index_dir(cfg.cache, name))["fingerprint"] != index_fp
+        ):
+            plan.index_stale.append(name)
+        for s in settings:
+            nfp = dag.noise_index_fingerprint([e.identity_fp[s.name] for e in entries])
+            m = read_manifest(noise_index_dir(cfg.cache, name, s.name))
+            if m is None or m["fingerprint"] != nfp:
+                plan.index_stale.append(f"{name}/{s.name}")
+    return plan
+
+
+def describe_plan(plan: BuildPlan) -> list[str]:
+    lines = []
+    for stage in ("static", *sorted(k for k in plan.total if k != "static")):
+        lines.append(f"  {stage:32s} {plan.stale[stage]:6d} of {plan.total[stage]:6d} shards to build")
+    if plan.index_stale:
+        lines.append(f"  {'index':32s} {len(plan.index_stale):6d} indices to write")
+    n_workers = max(1, os.cpu_count() or 1)
+    lines.append(
+        f"  estimate: {plan.est_bytes / 1e6:.1f} MB to write, {plan.est_seconds:.0f} CPU-s "
+        f"(~{plan.est_seconds / n_workers:.0f} s on {n_workers} workers)"
+    )
+    return lines
+
+
+def _ledger(cache: str, failures: list[dict]) -> None:
+    if not failures:
+        return
+    with open(os.path.join(cache, LEDGER), "a") as fh:
+        stamp = time.strftime("%Y-%m-%dT%H:%M:%S")
+        for f in failures:
+            fh.write(json.dumps({"time": stamp, **f}) + "\n")
+
+
+@contextlib.contextmanager
+def dask_client(scheduler: str | None, n_jobs: int, workers: int | None = None):
+    """An existing cluster (``--scheduler``) or an embedded LocalCluster sized to the machine."""
+    import dask
+    from distributed import Client, LocalCluster
+
+    with dask.config.set(
+        {"distributed.scheduler.worker-saturation": "inf", "distributed.logging.distributed": "error"}
+    ):
+        if scheduler:
+            client = Client(scheduler, timeout="20s")
+            try:
+                yield client
+            finally:
+                client.close()
+            return
+        n = max(1, min(workers or (os.cpu_count() or 1), max(n_jobs, 1)))
+        cluster = LocalCluster(
+            n_workers=n,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            silence_logs=40,
+            host="127.0.0.1",
+        )
+        client = Client(cluster)
+        try:
+            yield client
+        finally:
+            client.close()
+            cluster.close()
+
+
+def _run_jobs(jobs: list[ShardJob], scheduler: str | None, workers: int | None, progress: bool) -> list[ShardResult]:
+    if not jobs:
+        return []
+    if workers == 0:  # in-process, for debugging and tests
+        return [run_shard(j) for j in jobs]
+    from distributed import as_completed
+    from tqdm import tqdm
+
+    results = []
+    with dask_client(scheduler, len(jobs), workers) as client:
+        futures = [client.submit(run_shard, job, key=f"shard-{job.source}-{job.shard}", retries=2) for job in jobs]
+        bar = tqdm(total=len(futures), desc="shards", unit="shard", disable=not progress, file=sys.stderr)
+        for fut in as_completed(futures):
+            try:
+                results.append(fut.result())
+            except Exception as exc:  # a task that failed even after retries (a worker died, say)
+                job = jobs[futures.index(fut)]
+                results.append(
+                    ShardResult(
+                        shard=job.shard,
+                        source=job.source,
+                        failures=[
+                            {
+                                "source": job.source,
+                                "shard": job.shard,
+                                "scenes": list(job.scenes),
+                                "stage": "task",
+                                "error": type(exc).__name__,
+                                "bad_input": False,
+                                "message": str(exc),
+                                "traceback": "",
+                            }
+                        ],
+                    )
+                )
+            bar.update(1)
+        bar.close()
+    return results
+
+
+def write_index(cfg: CatalogConfig, sp: SourcePlan) -> None:
+    """Merge the source's static shard tables into its sample and agent index (sample_id = row order)."""
+    sdir = source_dir(cfg.cache, sp.name)
+    samples, agents, shards = [], [], {}
+    for e in sp.shards:
+        folder = static_dir(sdir, e.key)
+        m = read_manifest(folder)
+        if m is None or m["fingerprint"] != e.static_fp:
+            raise BuildError(f"index of source {sp.name!r}: shard {e.key} is not complete")
+        samples.append(pl.read_parquet(os.path.join(folder, "samples.parquet")))
+        agents.append(
+            pl.read_parquet(os.path.join(folder, "agents.parquet")).with_columns(pl.lit(e.key).alias("shard"))
+        )
+        shards[e.key] = {
+            "fingerprint": e.static_fp,
+            "scenes": list(e.scenes),
+            "dims": m.get("dims"),
+            "bytes": m["bytes"],
+        }
+    s = pl.concat(samples).sort("scene_index", "frame_index")
+    s = s.with_row_index("sample_id").with_columns(pl.col("sample_id").cast(pl.Int64))
+    key = s.select("shard", "offset", "sample_id")
+    a = pl.concat(agents).join(key, on=["shard", "offset"], how="left") if agents else pl.DataFrame()
+    from lyftprep.schemas.shards import AGENT_INDEX, SAMPLE_INDEX
+
+    a = a.select(["shard", "offset", *AGENT_INDEX.names]).sort("sample_id", "agent_index")
+    s = s.select([*SAMPLE_INDEX.names])
+    final = index_dir(cfg.cache, sp.name)
+    tmp = staging_dir(final)
+    s.write_parquet(os.path.join(tmp, "samples.parquet"), compression="zstd", statistics=True)
+    fault_point("index:mid-write")
+    a.write_parquet(os.path.join(tmp, "agents.parquet"), compression="zstd", statistics=True, row_group_size=64_000)
+    with open(os.path.join(tmp, "shards.json"), "w") as fh:
+        json.dump(
+            {
+                "source": sp.name,
+                "split": sp.split,
+                "store": sp.inputs.store if sp.inputs else None,
+                "map": sp.inputs.map_pb if sp.inputs else None,
+                "meta": sp.inputs.meta if sp.inputs else None,
+                "params": cfg.features.to_dict(),
+                "shards": shards,
+            },
+            fh,
+            indent=1,
+            sort_keys=True,
+        )
+    write_manifest(
+        tmp,
+        "index",
+        dag.index_fingerprint([e.static_fp for e in sp.shards]),
+        {"samples": s.height, "agents": a.height},
+    )
+    publish(tmp, final)
+
+
+def write_noise_index(cfg: CatalogConfig, sp: SourcePlan, setting: NoiseSetting) -> None:
+    sdir = source_dir(cfg.cache, sp.name)
+    index = pl.read_parquet(
+        os.path.join(index_dir(cfg.cache, sp.name), "samples.parquet"), columns=["sample_id", "shard"]
+    )
+    offsets = index.with_columns(pl.col("sample_id").rank("ordinal").over("shard").cast(pl.Int32).alias("offset") - 1)
+    frames, shards = [], {}
+    for e in sp.shards:
+        folder = identity_dir(sdir, setting.name, e.key)
+        m = read_manifest(folder)
+        if m is None or m["fingerprint"] != e.identity_fp[setting.name]:
+            raise BuildError(f"noise index {sp.name}/{setting.name}: shard {e.key} is not complete")
+        df = pl.read_parquet(os.path.join(folder, "agents_noise.parquet")).with_columns(pl.lit(e.key).alias("shard"))
+        frames.append(df)
+        shards[e.key] = {"fingerprint": e.identity_fp[setting.name], "tracks_fingerprint": e.tracks_fp[setting.name]}
+    df = pl.concat(frames).join(offsets, on=["shard", "offset"], how="left")
+    from lyftprep.schemas.shards import AGENT_NOISE_INDEX
+
+    df = df.select(AGENT_NOISE_INDEX.names).sort("sample_id", "agent_index")
+    final = noise_index_dir(cfg.cache, sp.name, setting.name)
+    tmp = staging_dir(final)
+    df.write_parquet(os.path.join(tmp, "agents_noise.parquet"), compression="zstd", statistics=True)
+    with open(os.path.join(tmp, "shards.json"), "w") as fh:
+        json.dump(
+            {"setting": setting.name, "fingerprint": setting.fingerprint(), "shards": shards},
+            fh,
+            indent=1,
+            sort_keys=True,
+        )
+    write_manifest(
+        tmp,
+        "noise_index",
+        dag.noise_index_fingerprint([e.identity_fp[setting.name] for e in sp.shards]),
+        {"agents": df.height},
+    )
+    publish(tmp, final)
+
+
+def _record_state(cfg: CatalogConfig, plan: BuildPlan) -> None:
+    path = os.path.join(cfg.cache, BUILD_STATE)
+    state = _read_json(path)
+    sources = state.setdefault("sources", {})
+    for name, sp in plan.sources.items():
+        rec = sources.setdefault(name, {}).setdefault("shards", {})
+        sdir = source_dir(cfg.cache, name)
+        for e in sp.shards:
+            r = rec.setdefault(e.key, {"tracks": {}, "identity": {}})
+            if _current(static_dir(sdir, e.key), e.static_fp, None):
+                r["static"] = e.static_fp
+            for s in plan.settings:
+                if _current(tracks_dir(sdir, s.name, e.key), e.tracks_fp[s.name], None):
+                    r["tracks"][s.name] = e.tracks_fp[s.name]
+                if _current(identity_dir(sdir, s.name, e.key), e.identity_fp[s.name], None):
+                    r["identity"][s.name] = e.identity_fp[s.name]
+    state["catalog"] = cfg.path
+    _write_json_atomic(path, state)
+
+
+def map_rasters(cfg: CatalogConfig, plan: BuildPlan, log=print) -> None:
+    """Build each source's global map raster once (the ``map_raster`` stage)."""
+    done = set()
+    for sp in plan.sources.values():
+        if sp.inputs is None or sp.inputs.map_pb is None or sp.map_fp in done:
+            continue
+        from lyftprep.maps.raster import MapRaster, RasterParams
+        from lyftprep.maps.reader import read_meta
+
+        t = time.perf_counter()
+        MapRaster.build_or_open(
+            sp.inputs.map_pb,
+            read_meta(sp.inputs.meta),
+            os.path.join(cfg.cache, "maps"),
+            RasterParams(pixel_size_m=cfg.features.pixel_size_m),
+        )
+        done.add(sp.map_fp)
+        log(f"stage map_raster: {Path(sp.inputs.map_pb).name} ready ({time.perf_counter() - t:.1f} s)")
+
+
+def run_build(
+    cfg: CatalogConfig,
+    noise: list[str] | None = None,
+    scheduler: str | None = None,
+    dry_run: bool = False,
+    workers: int | None = None,
+    progress: bool = True,
+    log=print,
+) -> BuildReport:
+    t0 = time.perf_counter()
+    if dry_run:
+        plan = plan_build(cfg, noise, generate=False, log=log)
+        return BuildReport(plan, Counter(), [], time.perf_counter() - t0, [])
+    with cache_lock(cfg.cache, log):
+        removed = clean_staging(cfg.cache)
+        if removed:
+            log(f"removed {removed} unfinished staging folder(s) left by an interrupted build")
+        plan = plan_build(cfg, noise, generate=True, log=log)
+        for line in describe_plan(plan):
+            log(line)
+        map_rasters(cfg, plan, log)
+        results = _run_jobs(plan.jobs, scheduler, workers, progress)
+        ran: Counter = Counter()
+        failures: list[dict] = []
+        seconds: Counter = Counter()
+        for r in results:
+            for stage in r.ran:
+                ran[stage.split(":")[0]] += 1
+            for k, v in r.seconds.items():
+                seconds[k.split(":")[0]] += v
+            failures.extend(r.failures)
+        for stage in ("tracks", "static", "identity"):
+            if ran[stage]:
+                log(f"stage {stage}: built {ran[stage]} shard output(s) in {seconds[stage]:.1f} worker-s")
+        _ledger(cfg.cache, failures)
+        failed_sources = {f["source"] for f in failures}
+        written = []
+        for name, sp in plan.sources.items():
+            if name in failed_sources:
+                continue
+            if name in plan.index_stale:
+                write_index(cfg, sp)
+                written.append(name)
+            for s in plan.settings:
+                if f"{name}/{s.name}" in plan.index_stale:
+                    write_noise_index(cfg, sp, s)
+                    written.append(f"{name}/{s.name}")
+        if written:
+            log(f"stage index: wrote {len(written)} index(es)")
+        _record_state(cfg, plan)
+        return BuildReport(plan, ran, failures, time.perf_counter() - t0, written)
