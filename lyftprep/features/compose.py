@@ -48,12 +48,25 @@ def compose_box_vectors(
 
 
 def compose_displacement(labels: np.ndarray, vectors: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """Dense (2 (P − 1), H, W) displacement channels for steps 1 … P − 1: (dx, dy) of step k at 2(k − 1)."""
+    """Dense (2 (P − 1), H, W) displacement channels for steps 1 … P − 1: (dx, dy) of step k at 2(k − 1).
+
+    uint8 labels go through ``cv2.LUT`` with a 256-entry float32 table (~5× faster than ``np.take`` here, the
+    difference between memory-bound and not); uint16 labels (shards with > 255 slots) through ``np.take``.
+    """
     p, h, w = labels.shape
     if out is None:
         out = np.empty((2 * (p - 1), h, w), dtype=DISPLACEMENT_DTYPE)
+    if labels.dtype == np.uint8:
+        import cv2
+
+        lut = np.zeros((p, 256, 2), dtype=np.float32)
+        n = min(vectors.shape[1], 256)
+        lut[:, :n] = vectors[:, :n]
+        for k in range(1, p):
+            cv2.LUT(labels[k], np.ascontiguousarray(lut[k, :, 0]), dst=out[2 * (k - 1)])
+            cv2.LUT(labels[k], np.ascontiguousarray(lut[k, :, 1]), dst=out[2 * (k - 1) + 1])
+        return out
     for k in range(1, p):
-        lut_x, lut_y = vectors[k, :, 0], vectors[k, :, 1]
-        np.take(lut_x, labels[k], out=out[2 * (k - 1)])
-        np.take(lut_y, labels[k], out=out[2 * (k - 1) + 1])
+        np.take(vectors[k, :, 0], labels[k], out=out[2 * (k - 1)])
+        np.take(vectors[k, :, 1], labels[k], out=out[2 * (k - 1) + 1])
     return out

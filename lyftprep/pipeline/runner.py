@@ -437,6 +437,7 @@ def write_index(cfg: CatalogConfig, sp: SourcePlan) -> None:
                 "map": sp.inputs.map_pb if sp.inputs else None,
                 "meta": sp.inputs.meta if sp.inputs else None,
                 "params": cfg.features.to_dict(),
+                "params_fingerprint": cfg.features.fingerprint(),
                 "shards": shards,
             },
             fh,

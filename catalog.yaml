@@ -1,0 +1,29 @@
+# lyftprep's default catalog: the embedded synthetic Lyft-style sample (generated on first use), every feature
+# the study's three models consume, and every noise setting the study evaluates.
+# `lyftprep build` builds it; `lyftprep init DATASET_DIR` writes one like it for the real dataset.
+version: 1
+cache: .lyftprep/cache          # relative to this file; a local path or an fsspec URL
+sources:
+  sample:
+    synthetic: {scenes: 8, seed: 0, frames: 248}
+    split: train
+features:                        # the study's input: 512 × 512 at 0.25 m/px, 10 past + present, 5 s future
+  raster_size_px: [512, 512]
+  pixel_size_m: 0.25
+  ego_center: [0.5, 0.5]
+  history_steps: 11
+  future_steps: 50
+  output_grid: 128
+  filter_threshold: 0.5
+  min_history_frames: 1
+  min_future_frames: 1
+  frame_stride: 1
+noise:
+  seed: 0
+  settings:
+    - none
+    - tracker-nuscenes-verbatim
+    - tracker-lyft-10hz
+    - include: pipelines/noise_sweep.yaml
+shards:
+  scenes_per_shard: 1

@@ -1,0 +1,226 @@
+"""The catalog: what is built, and queries over the sample and agent indices (polars).
+
+Everything is found from ``catalog.yaml``: the cache root, then each source's index folder and its
+``shards.json``, never by listing directories. An index built with other feature parameters than the
+catalog now declares is refused as stale rather than served.
+
+    cat = Catalog.open("catalog.yaml")
+    cat.query("speed_mps > 3 and nn_dist_m < 4", source="sample", noise="idswitch-p0.02-N")
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from functools import cached_property
+
+import polars as pl
+
+from lyftprep.errors import CacheError, CatalogError
+from lyftprep.pipeline.config import CatalogConfig, load_catalog
+from lyftprep.pipeline.publish import read_manifest
+from lyftprep.pipeline.runner import index_dir, noise_index_dir, source_dir
+from lyftprep.pipeline.stages import identity_dir, static_dir, tracks_dir
+
+DEFAULT_CATALOG = "catalog.yaml"
+
+
+@dataclass(frozen=True)
+class SourceIndex:
+    """A built source: its index folder and the shard table recorded with it."""
+
+    name: str
+    folder: str
+    shards: dict[str, dict]
+    info: dict
+
+    def shard_static(self, cache: str, shard: str) -> str:
+        return static_dir(source_dir(cache, self.name), shard)
+
+
+class Catalog:
+    """A catalog file and the cache it points to."""
+
+    def __init__(self, config: CatalogConfig) -> None:
+        self.config = config
+
+    @classmethod
+    def open(cls, path: str | os.PathLike[str] = DEFAULT_CATALOG, cache: str | None = None) -> Catalog:
+        """Open ``path``; ``cache`` overrides the catalog's cache root."""
+        return cls(load_catalog(path, cache=cache))
+
+    @property
+    def path(self) -> str:
+        return self.config.path
+
+    @property
+    def cache(self) -> str:
+        return self.config.cache
+
+    @property
+    def sources(self) -> list[str]:
+        return list(self.config.sources)
+
+    @property
+    def noise_settings(self) -> list[str]:
+        return self.config.noise_names
+
+    # ---- locating ---------------------------------------------------------------------------------------
+    def _source_name(self, source: str | None) -> str:
+        if source is None:
+            if len(self.config.sources) != 1:
+                raise CatalogError(
+                    f"catalog '{self.path}'", f"several sources ({', '.join(self.sources)}): pass source="
+                )
+            return self.sources[0]
+        self.config.source(source)
+        return source
+
+    def _noise_name(self, noise: str) -> str:
+        self.config.setting(noise)
+        return noise
+
+    @cached_property
+    def _indices(self) -> dict[str, SourceIndex]:
+        return {}
+
+    def source_index(self, source: str | None = None) -> SourceIndex:
+        name = self._source_name(source)
+        if name in self._indices:
+            return self._indices[name]
+        folder = index_dir(self.cache, name)
+        m = read_manifest(folder)
+        if m is None:
+            raise CacheError(
+                f"source '{name}' (cache '{self.cache}')", "not built yet: run `lyftprep build` with this catalog"
+            )
+        try:
+            with open(os.path.join(folder, "shards.json")) as fh:
+                info = json.load(fh)
+        except (OSError, json.JSONDecodeError) as exc:
+            raise CacheError(f"index '{folder}'", f"unreadable shards.json: {exc}") from None
+        if info.get("params_fingerprint") != self.config.features.fingerprint():
+            raise CacheError(
+                f"source '{name}' (cache '{self.cache}')",
+                "stale: built with other feature parameters than the catalog declares; run `lyftprep build`",
+            )
+        idx = SourceIndex(name, folder, info["shards"], info)
+        self._indices[name] = idx
+        return idx
+
+    def _noise_folder(self, source: str, noise: str) -> str:
+        folder = noise_index_dir(self.cache, source, noise)
+        m = read_manifest(folder)
+        if m is None:
+            raise CacheError(
+                f"source '{source}', noise setting '{noise}'",
+                f"not built yet: run `lyftprep build --noise {noise}`",
+            )
+        with open(os.path.join(folder, "shards.json")) as fh:
+            info = json.load(fh)
+        if info.get("fingerprint") != self.config.setting(noise).fingerprint():
+            raise CacheError(
+                f"source '{source}', noise setting '{noise}'",
+                "stale: built with other parameters than the catalog declares; run `lyftprep build`",
+            )
+        return folder
+
+    def static_shard(self, source: str, shard: str) -> str:
+        return static_dir(source_dir(self.cache, source), shard)
+
+    def identity_shard(self, source: str, noise: str, shard: str) -> str:
+        return identity_dir(source_dir(self.cache, source), noise, shard)
+
+    def tracks_shard(self, source: str, noise: str, shard: str) -> str:
+        return tracks_dir(source_dir(self.cache, source), noise, shard)
+
+    # ---- tables -----------------------------------------------------------------------------------------
+    def scan_samples(self, source: str | None = None) -> pl.LazyFrame:
+        idx = self.source_index(source)
+        return pl.scan_parquet(os.path.join(idx.folder, "samples.parquet"))
+
+    def scan_agents(self, source: str | None = None, noise: str = "none") -> pl.LazyFrame:
+        """Lazy agent index joined with the setting's per-agent columns (predicates are pushed down)."""
+        idx = self.source_index(source)
+        noise = self._noise_name(noise)
+        agents = pl.scan_parquet(os.path.join(idx.folder, "agents.parquet"))
+        extra = pl.scan_parquet(os.path.join(self._noise_folder(idx.name, noise), "agents_noise.parquet"))
+        return agents.join(extra, on=["sample_id", "agent_index"], how="left").with_columns(
+            pl.lit(noise).alias("noise")
+        )
+
+    def samples(self, source: str | None = None, noise: str = "none") -> pl.DataFrame:
+        """One row per sample (frame) of ``source``; ``noise`` must be a built setting."""
+        self._noise_folder(self._source_name(source), self._noise_name(noise))
+        return self.scan_samples(source).collect()
+
+    def agents(self, source: str | None = None, noise: str = "none") -> pl.DataFrame:
+        """One row per (sample, agent)."""
+        return self.scan_agents(source, noise).collect()
+
+    def query(self, expr: str, source: str | None = None, noise: str = "none") -> pl.DataFrame:
+        """Agent rows matching a SQL ``WHERE`` expression, e.g. ``"speed_mps > 3 and nn_dist_m < 4"``."""
+        return self.query_lazy(expr, source, noise).collect()
+
+    def query_lazy(self, expr: str, source: str | None = None, noise: str = "none") -> pl.LazyFrame:
+        lf = self.scan_agents(source, noise)
+        columns = lf.collect_schema().names()
+        try:
+            out = pl.SQLContext(agents=lf).execute(f"SELECT * FROM agents WHERE {expr}")
+            out.collect_schema()
+        except Exception as exc:
+            msg = str(exc).splitlines()[0]
+            for word in _identifiers(expr):
+                if word not in columns and word.lower() not in _SQL_WORDS:
+                    raise CatalogError(
+                        f"query {expr!r}", f"unknown column {word!r}; columns: {', '.join(columns)}"
+                    ) from None
+            raise CatalogError(f"query {expr!r}", f"not a valid filter: {msg}") from None
+        return out
+
+    def tracks(self, source: str | None = None, noise: str = "none") -> pl.DataFrame:
+        """One row per agent row of the source's scenes: dataset and setting identities, confirmed flag."""
+        idx = self.source_index(source)
+        noise = self._noise_name(noise)
+        folder = self._noise_folder(idx.name, noise)
+        with open(os.path.join(folder, "shards.json")) as fh:
+            shards = json.load(fh)["shards"]
+        files = [os.path.join(self.tracks_shard(idx.name, noise, s), "tracks.parquet") for s in sorted(shards)]
+        return pl.scan_parquet(files).sort("agent_row").collect()
+
+    def status(self) -> list[dict]:
+        """Per source and setting: built or not, with counts (``lyftprep catalog ls``)."""
+        rows = []
+        for name in self.sources:
+            try:
+                idx = self.source_index(name)
+                m = read_manifest(idx.folder) or {}
+                base = {
+                    "source": name,
+                    "split": self.config.sources[name].split,
+                    "built": True,
+                    "samples": m.get("rows", {}).get("samples"),
+                    "agents": m.get("rows", {}).get("agents"),
+                    "shards": len(idx.shards),
+                }
+            except CacheError as exc:
+                rows.append({"source": name, "noise": "*", "built": False, "problem": exc.problem})
+                continue
+            for noise in self.noise_settings:
+                try:
+                    self._noise_folder(name, noise)
+                    rows.append({**base, "noise": noise})
+                except CacheError as exc:
+                    rows.append({**base, "noise": noise, "built": False, "problem": exc.problem})
+        return rows
+
+
+_SQL_WORDS = {"and", "or", "not", "in", "is", "null", "true", "false", "like", "between", "abs", "sqrt"}
+
+
+def _identifiers(expr: str) -> list[str]:
+    import re
+
+    no_strings = re.sub(r"'[^']*'", "", expr)
+    return re.findall(r"\b[A-Za-z_][A-Za-z0-9_]*\b", no_strings)

@@ -1,0 +1,53 @@
+"""``lyftprep build``: build every shard the catalog declares (or only the named noise settings)."""
+
+from __future__ import annotations
+
+import argparse
+
+from lyftprep.cli.common import add_catalog_options
+from lyftprep.errors import BadInputError, BuildError, StoreError
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("build", help="build the catalog's shards (resumable; rebuilds only what changed)")
+    add_catalog_options(p)
+    p.add_argument("--noise", nargs="+", metavar="NAME", help="only these noise settings (plus what they need)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://10.0.0.5:8786")
+    p.add_argument("--workers", type=int, default=None, help="embedded cluster size (default: one per core)")
+    p.add_argument("--dry-run", action="store_true", help="show the stages that would run and estimates; build nothing")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from lyftprep.pipeline.config import load_catalog
+    from lyftprep.pipeline.runner import describe_plan, run_build
+
+    cfg = load_catalog(args.catalog, cache=args.cache)
+    if args.dry_run:
+        report = run_build(cfg, noise=args.noise, dry_run=True)
+        print(f"dry run of {cfg.path} (cache {cfg.cache}):")
+        for line in describe_plan(report.plan):
+            print(line)
+        return 0
+    print(f"building {cfg.path} into {cfg.cache}")
+    report = run_build(
+        cfg, noise=args.noise, scheduler=args.scheduler, workers=args.workers, progress=not args.no_progress
+    )
+    if report.failures:
+        for f in report.failures:
+            print(
+                f"  FAILED {f['source']} shard {f['shard']} (scenes {f['scenes']}) stage {f['stage']}: {f['message']}"
+            )
+        print(f"{len(report.failures)} failure(s), recorded in the ledger ({cfg.cache}/ledger.jsonl); rerun to retry")
+        if all(f["bad_input"] for f in report.failures):
+            raise StoreError("build", f"{len(report.failures)} shard(s) have bad input (see above)")
+        raise BuildError(f"{len(report.failures)} shard stage(s) failed")
+    if report.nothing_to_do:
+        print(f"nothing to do: every shard is up to date ({report.seconds:.1f} s)")
+    else:
+        print(f"done in {report.seconds:.1f} s")
+    return 0
+
+
+__all__ = ["BadInputError", "add_parser", "run"]

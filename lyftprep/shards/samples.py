@@ -1,0 +1,236 @@
+"""Random access to built samples as numpy dicts with CONTRACT.md's keys (torch-free; the Dataset wraps it).
+
+Per sample: one ranged read + zstd decode per array of the identity-free group and of the noise setting's
+group, the map crop from the global raster (one warp), then composition: occupancy = labels > 0; history,
+LSTM states and displacement vectors from the setting's pool indices. Readers open lazily and per process,
+so an instance can be pickled into DataLoader workers.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import polars as pl
+
+from lyftprep.errors import CatalogError
+from lyftprep.features.compose import compose_box_vectors, compose_displacement, compose_history
+from lyftprep.features.geometry import invert_rigid
+from lyftprep.features.trajectories import agent_states
+from lyftprep.schemas.shards import AGENT_FLOAT_COLUMNS, AGENT_INT_COLUMNS
+from lyftprep.shards.arrays import ArrayGroupReader
+
+INPUTS = ("trackfree", "trackbased", "hybrid")
+_F = {name: i for i, name in enumerate(AGENT_FLOAT_COLUMNS)}
+_I = {name: i for i, name in enumerate(AGENT_INT_COLUMNS)}
+
+
+@dataclass(frozen=True)
+class SampleLocation:
+    static: str  # static shard folder
+    identity: str  # the setting's identity shard folder
+    offset: int
+
+
+class SampleReader:
+    """Samples of one source under one noise setting.
+
+    ``inputs``: ``trackfree`` | ``hybrid`` give a uint8 image (map RGB, then occupancy at t, t−1, … as 0/255);
+    ``trackbased`` a float32 image (map RGB / 255, occupancy at t as 0/1, then (dx, dy) metres for t−1 … t−(P−1)).
+    ``compact=True`` (track-based only) returns the identity-free ``labels`` and per-slot ``box_vectors``
+    instead of the dense displacement channels, for the model to compose on its device.
+    ``with_map=False`` leaves the map channels white (255) — for sources without a map.
+    """
+
+    def __init__(
+        self,
+        catalog,
+        source: str | None = None,
+        noise: str = "none",
+        inputs: str = "trackfree",
+        compact: bool = False,
+        with_map: bool = True,
+        sample_ids: np.ndarray | None = None,
+    ) -> None:
+        if inputs not in INPUTS:
+            raise CatalogError(f"inputs={inputs!r}", f"expected one of {', '.join(INPUTS)}")
+        if compact and inputs != "trackbased":
+            raise CatalogError("compact=True", "the compact form exists for inputs='trackbased' only")
+        idx = catalog.source_index(source)
+        catalog._noise_folder(idx.name, noise)
+        self.source, self.noise, self.inputs, self.compact = idx.name, noise, inputs, compact
+        self.params = catalog.config.features
+        samples = catalog.scan_samples(idx.name).collect()
+        if sample_ids is not None:
+            samples = samples.filter(pl.col("sample_id").is_in(np.asarray(sample_ids, dtype=np.int64).tolist()))
+        self._columns = {
+            c: samples[c].to_numpy()
+            for c in (
+                "sample_id",
+                "scene_index",
+                "frame_index",
+                "timestamp",
+                "offset",
+                "n_agents",
+                "n_pool",
+                "n_boxes",
+                "n_slots",
+            )
+        }
+        self._shard = samples["shard"].to_numpy()
+        self._pool_offsets = samples["pool_offsets"].to_list()
+        self._wfb = np.array(samples["world_from_bev"].to_list(), dtype=np.float64).reshape(-1, 3, 3)
+        self._tl = samples["tl_state"].to_list()
+        shards = np.unique(self._shard)
+        self._static_dirs = {s: os.path.join(catalog.static_shard(idx.name, s), "static.zarr") for s in shards}
+        self._identity_dirs = {
+            s: os.path.join(catalog.identity_shard(idx.name, noise, s), "identity.zarr") for s in shards
+        }
+        self._map_path = None
+        info = idx.info
+        if with_map and info.get("map") and info.get("meta"):
+            self._map_args = (info["map"], info["meta"], os.path.join(catalog.cache, "maps"))
+        else:
+            self._map_args = None
+        self._readers: dict[str, ArrayGroupReader] = {}
+        self._map = None
+        self._raster_from_bev = self.params.raster_from_bev()
+
+    def __len__(self) -> int:
+        return int(self._columns["sample_id"].shape[0])
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_readers"] = {}
+        state["_map"] = None
+        return state
+
+    @property
+    def sample_ids(self) -> np.ndarray:
+        return self._columns["sample_id"]
+
+    def _reader(self, folder: str) -> ArrayGroupReader:
+        r = self._readers.get(folder)
+        if r is None:
+            r = self._readers[folder] = ArrayGroupReader(folder)
+        return r
+
+    def map_raster(self):
+        if self._map is None and self._map_args is not None:
+            from lyftprep.maps.crop import MapRaster
+            from lyftprep.maps.raster import RasterParams
+            from lyftprep.maps.reader import read_meta
+
+            pb, meta, cache = self._map_args
+            self._map = MapRaster.build_or_open(
+                pb, read_meta(meta), cache, RasterParams(pixel_size_m=self.params.pixel_size_m)
+            )
+        return self._map
+
+    def raster_from_world(self, i: int) -> np.ndarray:
+        return self._raster_from_bev @ invert_rigid(self._wfb[i])
+
+    def map_image(self, i: int, out: np.ndarray | None = None) -> np.ndarray:
+        """(H, W, 3) uint8 RGB map crop of sample ``i`` (white where the source has no map)."""
+        w, h = self.params.raster_size_px
+        m = self.map_raster()
+        if m is None:
+            img = np.full((h, w, 3), 255, dtype=np.uint8)
+        else:
+            img = m.crop(self.raster_from_world(i), np.asarray(self._tl[i], dtype=np.int32), size_px=(w, h))
+        if out is not None:
+            out[...] = img
+            return out
+        return img
+
+    def map_chw(self, i: int, out: np.ndarray) -> np.ndarray:
+        """The map crop written channel-first into ``out`` (3, H, W) uint8."""
+        if self._map_args is None:
+            out.fill(255)
+            return out
+        planes = cv2.split(self.map_image(i))
+        for c in range(3):
+            out[c] = planes[c]
+        return out
+
+    def __getitem__(self, i: int) -> dict:
+        i = int(i)
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        c = {k: int(v[i]) for k, v in self._columns.items()}
+        shard = self._shard[i]
+        st = self._reader(self._static_dirs[shard])
+        ident = self._reader(self._identity_dirs[shard])
+        off = c["offset"]
+        a, r, b, n_slots = c["n_agents"], c["n_pool"], c["n_boxes"], c["n_slots"]
+        p = self.params.history_steps
+        labels = st.read("labels", off)
+        agents = st.read("agents", off)[:a]
+        ids = st.read("agent_ids", off)[:a]
+        targets = st.read("targets", off)[:a]
+        pool_xy = st.read("pool_xy", off)[:r]
+        boxes = st.read("boxes", off)[:b]
+        ego = st.read("ego", off)
+        history_index = ident.read("history_index", off)[:a]
+        box_link = ident.read("box_link", off)[:b]
+        xy = agents[:, [_F["x_m"], _F["y_m"]]]
+        history, history_avail = compose_history(xy, pool_xy, history_index)
+        sample = {
+            "sample_id": c["sample_id"],
+            "scene_index": c["scene_index"],
+            "frame_index": c["frame_index"],
+            "timestamp": c["timestamp"],
+            "world_from_bev": self._wfb[i].copy(),
+            "raster_from_bev": self._raster_from_bev.copy(),
+            "agents_xy": np.ascontiguousarray(xy),
+            "agents_yaw": agents[:, _F["yaw_rad"]].copy(),
+            "agents_extent": agents[:, [_F["length_m"], _F["width_m"]]].copy(),
+            "agents_speed": agents[:, _F["speed_mps"]].copy(),
+            "agents_track_id": ids[:, _I["track_id"]].copy(),
+            "agents_label": ids[:, _I["label"]].copy(),
+            "agents_cell": ids[:, [_I["cell_row"], _I["cell_col"]]].copy(),
+            "agents_cell_rank": ids[:, _I["cell_rank"]].copy(),
+            "history": history,
+            "history_avail": history_avail,
+            "targets": np.ascontiguousarray(targets[..., :2]),
+            "targets_yaw": np.ascontiguousarray(targets[..., 2]),
+            "targets_avail": st.read("targets_avail", off)[:a].copy(),
+        }
+        w, h = self.params.raster_size_px
+        if self.inputs in ("trackfree", "hybrid"):
+            image = np.empty((3 + p, h, w), dtype=np.uint8)
+            self.map_chw(i, image[:3])
+            occupancy_u8(labels, image[3:])
+            sample["image"] = image
+            if self.inputs == "hybrid":
+                states, states_avail = agent_states(history, history_avail, self.params.step_time_s)
+                sample["states"], sample["states_avail"] = states, states_avail
+            return sample
+        vectors = compose_box_vectors(p, n_slots, pool_xy, ego[:, :2], boxes[:, 0], boxes[:, 1], boxes[:, 2], box_link)
+        if self.compact:
+            rgb = np.empty((3, h, w), dtype=np.uint8)
+            sample["map"] = self.map_chw(i, rgb)
+            sample["labels"] = labels.copy()
+            sample["box_vectors"] = vectors
+            return sample
+        image = np.empty((3 + 1 + 2 * (p - 1), h, w), dtype=np.float32)
+        rgb = np.empty((3, h, w), dtype=np.uint8)
+        self.map_chw(i, rgb)
+        np.multiply(rgb, np.float32(1 / 255), out=image[:3])
+        np.not_equal(labels[0], 0, out=image[3], casting="unsafe")
+        compose_displacement(labels, vectors, out=image[4:])
+        sample["image"] = image
+        return sample
+
+
+def occupancy_u8(labels: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """0/255 occupancy from label rasters into ``out`` (cv2.threshold: ~10× faster than numpy here)."""
+    if labels.dtype == np.uint8:
+        p, h, w = labels.shape
+        cv2.threshold(labels.reshape(p * h, w), 0, 255, cv2.THRESH_BINARY, dst=out.reshape(p * h, w))
+    else:
+        np.not_equal(labels, 0, out=out.view(bool))
+        out *= 255
+    return out
