@@ -517,7 +517,8 @@ def map_rasters(cfg: CatalogConfig, plan: BuildPlan, log=print) -> None:
     for sp in plan.sources.values():
         if sp.inputs is None or sp.inputs.map_pb is None or sp.map_fp in done:
             continue
-        from lyftprep.maps.raster import MapRaster, RasterParams
+        from lyftprep.maps.crop import MapRaster
+        from lyftprep.maps.raster import RasterParams
         from lyftprep.maps.reader import read_meta
 
         t = time.perf_counter()
