@@ -67,6 +67,13 @@ def sample_boxes(scene: Scene, t: int, params: FeatureParams) -> SampleBoxes:
     return SampleBoxes(step=step, row=row, slot=slot, n_slots=int(agent_ids.size + 1), slot_track_id=slot_track_id)
 
 
+def box_areas(scene: Scene, boxes: SampleBoxes) -> np.ndarray:
+    """(B,) box areas l·w in m² (from the extents, so the draw order never depends on the frame)."""
+    r = np.maximum(boxes.row, 0)
+    ext = np.where((boxes.row < 0)[:, None], np.array(EGO_EXTENT_M), scene.extent_m[r, :2].astype(np.float64))
+    return ext[:, 0] * ext[:, 1]
+
+
 def box_corners_for(scene: Scene, boxes: SampleBoxes, t: int) -> np.ndarray:
     """(B, 4, 2) world corners of the boxes (the AV's from its pose at that step's frame)."""
     frame = t - boxes.step
@@ -88,9 +95,11 @@ def draw_label_rasters(
     boxes: SampleBoxes,
     raster_from_world: np.ndarray,
     params: FeatureParams,
+    area_m2: np.ndarray,
     out: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(P, H, W) label rasters: slot numbers of the boxes, 0 where no box is. One ``fillConvexPoly`` per box."""
+    """(P, H, W) label rasters: slot numbers of the boxes, 0 where no box is. One ``fillConvexPoly`` per box;
+    larger boxes first (``area_m2``), so a smaller box drawn over a larger one keeps its pixels."""
     w, h = params.raster_size_px
     dtype = label_dtype(boxes.n_slots)
     if out is None:
@@ -101,8 +110,7 @@ def draw_label_rasters(
         return out
     px = transform_points(corners_world.reshape(-1, 2), raster_from_world).reshape(-1, 4, 2)
     fixed = (px * (1 << SUBPIXEL_SHIFT)).astype(np.int64)  # truncation toward zero, as l5kit
-    area = np.abs(np.cross(px[:, 2] - px[:, 0], px[:, 3] - px[:, 1])) / 2.0
-    order = np.lexsort((boxes.slot, -area))
+    order = np.lexsort((boxes.slot, -np.asarray(area_m2)))
     fixed = np.clip(fixed, -(1 << 30), (1 << 30)).astype(np.int32)
     for b in order:
         cv2.fillConvexPoly(out[boxes.step[b]], fixed[b], int(boxes.slot[b]), lineType=cv2.LINE_8, shift=SUBPIXEL_SHIFT)

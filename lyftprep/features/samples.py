@@ -18,7 +18,7 @@ import numpy as np
 
 from lyftprep.features.config import FeatureParams
 from lyftprep.features.geometry import angular_distance, invert_rigid, pose_matrices, transform_points
-from lyftprep.features.rasters import SampleBoxes, box_corners_for, draw_label_rasters, sample_boxes
+from lyftprep.features.rasters import SampleBoxes, box_areas, box_corners_for, draw_label_rasters, sample_boxes
 from lyftprep.features.selection import l5kit_agents_mask, sample_frames
 from lyftprep.features.trajectories import TrackLookup, gather_headings, gather_relative
 from lyftprep.scene import Scene
@@ -187,7 +187,9 @@ def static_samples(scene: Scene, params: FeatureParams, frames: np.ndarray | Non
         targets, targets_avail = gather_relative(future, scene.centroid_m, scene.centroid_m[rows], rot)
         ego_yaw = float(scene.ego_yaw_rad[t])
         boxes = sample_boxes(scene, t, params)
-        labels = draw_label_rasters(box_corners_for(scene, boxes, t), boxes, geo.raster_from_world[t], params)
+        labels = draw_label_rasters(
+            box_corners_for(scene, boxes, t), boxes, geo.raster_from_world[t], params, box_areas(scene, boxes)
+        )
         pool_offsets, pool_row = _pool(scene, t, p)
         ego_frames = t - np.arange(p)
         ego_avail = ego_frames >= 0
