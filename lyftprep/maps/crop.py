@@ -30,6 +30,9 @@ _LAYERS = {"rgb": (255, 3, np.uint8), "coverage": (0, 1, np.uint8), "label": (0,
 _DELTA_RGB = CODE_RGB.astype(np.int32) - np.array(LANE_NOTL_RGB, dtype=np.int32)
 _NEVER = np.iinfo(np.int64).max
 RANK_REUSE_M = 2.0
+# "linear" (bilinear: l5kit's anti-aliased lines at their exact sub-pixel place, slightly softened) or "nearest"
+# (~2.5× cheaper warp; lines keep their AA profile but snap by up to half a pixel)
+_INTERPOLATION = {"linear": cv2.INTER_LINEAR, "nearest": cv2.INTER_NEAREST}
 
 
 class _TileCache:
@@ -70,6 +73,34 @@ def _inv_affine(m: np.ndarray) -> np.ndarray:
     )
 
 
+def _direct_codec(array_dir: Path, tile_px: int):
+    """A zstd decoder when the array's chunks can be read as plain files, else None (then zarr reads them).
+
+    zarr's own read path costs ~1 ms per call (its async machinery); a tile file read and decoded here costs
+    ~0.1 ms. Only the exact layout the builder writes qualifies (zarr v3 spec: default chunk keys with '/',
+    codecs ``bytes`` (little endian) then ``zstd``, chunks of tile × tile on a local folder).
+    """
+    import json
+
+    import numcodecs
+
+    try:
+        meta = json.loads((array_dir / "zarr.json").read_text())
+    except (OSError, ValueError):
+        return None
+    codecs = meta.get("codecs", [])
+    ok = (
+        meta.get("chunk_key_encoding") == {"name": "default", "configuration": {"separator": "/"}}
+        and meta.get("chunk_grid", {}).get("configuration", {}).get("chunk_shape", [None])[:2] == [tile_px, tile_px]
+        and len(codecs) == 2
+        and codecs[0].get("name") == "bytes"
+        and codecs[0].get("configuration", {}).get("endian", "little") == "little"
+        and codecs[1].get("name") == "zstd"
+        and not meta.get("storage_transformers")
+    )
+    return numcodecs.Zstd() if ok else None
+
+
 class MapRaster:
     """A built global raster, opened lazily; :meth:`crop` gives a frame's (H, W, 3) uint8 RGB map image.
 
@@ -77,17 +108,27 @@ class MapRaster:
     gives a fresh object).
     """
 
-    def __init__(self, path: str | Path, cache_tiles: int = 256, window_margin_px: int = 96) -> None:
+    def __init__(
+        self, path: str | Path, cache_tiles: int = 256, window_margin_px: int = 96, interpolation: str = "linear"
+    ) -> None:
+        if interpolation not in _INTERPOLATION:
+            raise ValueError(f"interpolation must be one of {sorted(_INTERPOLATION)}, not {interpolation!r}")
         self.path = Path(path)
         self.cache_tiles = cache_tiles
         self.window_margin_px = window_margin_px
+        self.interpolation = interpolation
         self._opened = False
 
     def __getstate__(self) -> dict:
-        return {"path": str(self.path), "cache_tiles": self.cache_tiles, "window_margin_px": self.window_margin_px}
+        return {
+            "path": str(self.path),
+            "cache_tiles": self.cache_tiles,
+            "window_margin_px": self.window_margin_px,
+            "interpolation": self.interpolation,
+        }
 
     def __setstate__(self, state: dict) -> None:
-        self.__init__(state["path"], state["cache_tiles"], state["window_margin_px"])
+        self.__init__(**state)
 
     @classmethod
     def build_or_open(
@@ -127,6 +168,7 @@ class MapRaster:
         except Exception as exc:  # a missing or damaged cache folder
             raise CacheError(where, f"cannot open ({type(exc).__name__}: {exc})") from None
         self.attrs = attrs
+        self._direct = {name: _direct_codec(self.path / name, self.params.tile_px) for name in _LAYERS}
         self.global_from_world = np.array(attrs["global_from_world"], dtype=np.float64)
         self.world_from_global = _inv_affine(self.global_from_world)
         self.shape_hw = tuple(self._arrays["rgb"].shape[:2])
@@ -169,7 +211,7 @@ class MapRaster:
 
     # -- tiles and windows
     def _fetch(self, layer: str, mask: np.ndarray, ty0: int, ty1: int, tx0: int, tx1: int) -> None:
-        """Decode the missing non-empty tiles of a tile rectangle with one zarr read."""
+        """Decode the missing non-empty tiles of a tile rectangle (chunk files directly, else one zarr read)."""
         want = [
             (ty, tx)
             for ty in range(ty0, ty1)
@@ -178,11 +220,24 @@ class MapRaster:
         ]
         if not want:
             return
+        self._cache.misses += len(want)
         t = self.params.tile_px
+        direct = self._direct.get(layer)
+        if direct is not None:
+            fill, channels, dtype = _LAYERS[layer]
+            shape = (t, t, channels) if channels > 1 else (t, t)
+            suffix = "/0" if channels > 1 else ""
+            for ty, tx in want:
+                try:
+                    data = (self.path / layer / "c" / f"{ty}/{tx}{suffix}").read_bytes()
+                    tile = np.frombuffer(direct.decode(data), dtype=np.dtype(dtype).newbyteorder("<")).reshape(shape)
+                except FileNotFoundError:  # an all-fill chunk of a tile whose other layer is not empty
+                    tile = np.full(shape, fill, dtype=dtype)
+                self._cache.put((layer, ty, tx), tile)
+            return
         a0, a1 = min(w[0] for w in want), max(w[0] for w in want) + 1
         b0, b1 = min(w[1] for w in want), max(w[1] for w in want) + 1
         region = np.asarray(self._arrays[layer][a0 * t : a1 * t, b0 * t : b1 * t])
-        self._cache.misses += len(want)
         for ty, tx in want:
             piece = region[(ty - a0) * t : (ty - a0 + 1) * t, (tx - b0) * t : (tx - b0 + 1) * t]
             self._cache.put((layer, ty, tx), np.ascontiguousarray(piece))
@@ -217,7 +272,13 @@ class MapRaster:
         win = self._windows.get(layer)
         if win is None or not (win[0] <= r0 and r1 <= win[1] and win[2] <= c0 and c1 <= win[3]):
             height, width = self.shape_hw
+            # a margin pays off when the next crop falls inside it: keep one when this request is near the
+            # previous window (frames in order), not when it jumps elsewhere (random access)
             mg = self.window_margin_px
+            if win is not None:
+                gap = max(win[0] - r0, r1 - win[1], win[2] - c0, c1 - win[3])
+                if gap > mg:
+                    mg = 2
             wr0, wr1, wc0, wc1 = max(r0 - mg, 0), min(r1 + mg, height), max(c0 - mg, 0), min(c1 + mg, width)
             win = (wr0, wr1, wc0, wc1, self._assemble(layer, wr0, wr1, wc0, wc1))
             self._windows[layer] = win
@@ -266,7 +327,8 @@ class MapRaster:
         if lit or self._applied is not None:
             self._apply_lights(light_state if lit else None, raster_from_world, w, h)
         m_src = (m @ _translation(c0, r0))[:2]
-        cv2.warpAffine(rgb, m_src, (w, h), dst=out, flags=cv2.INTER_LINEAR, borderValue=(255, 255, 255))
+        flags = _INTERPOLATION[self.interpolation]
+        cv2.warpAffine(rgb, m_src, (w, h), dst=out, flags=flags, borderValue=(255, 255, 255))
         return out
 
     # -- traffic lights, applied to the rgb window before the warp

@@ -1,0 +1,64 @@
+"""``lyftprep render``: a PNG of one sample (map crop, agents with fading history, the AV)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from lyftprep.errors import BadInputError, location
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "render",
+        help="write a PNG of a sample in the study's figure-1 style",
+        description=(
+            "Render one sample (scene I, frame T of an l5kit-format store) as a PNG: the semantic map crop "
+            "(when --map and --meta are given; white otherwise), the label-filtered agents as boxes with a fading "
+            "history (older steps fainter and darker) and the AV in its own colour, 512 x 512 at 0.25 m/px with "
+            "the AV at the centre heading right."
+        ),
+    )
+    p.add_argument("--store", required=True, help="l5kit-format zarr store (path or fsspec URL)")
+    p.add_argument("--scene", type=int, default=0, metavar="I", help="scene index in the store (default 0)")
+    p.add_argument("--frame", type=int, default=0, metavar="T", help="scene-relative frame (default 0)")
+    p.add_argument("--map", dest="map_pb", default=None, metavar="PB", help="semantic_map.pb (optional)")
+    p.add_argument("--meta", default=None, metavar="JSON", help="meta.json with world_to_ecef (needed with --map)")
+    p.add_argument("--out", required=True, help="output PNG path")
+    p.add_argument("--cache", default=None, help="folder for the map raster cache (default: a temporary folder)")
+    p.add_argument("--history", type=int, default=11, help="history steps drawn, present included (default 11)")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from lyftprep.io import open_store
+    from lyftprep.render import RenderStyle, raster_from_world_for, render_sample, write_png
+
+    if args.history < 1:
+        raise BadInputError("option --history", f"must be at least 1 (got {args.history})")
+    if args.map_pb and not args.meta:
+        raise BadInputError("option --map", "needs --meta (the dataset's meta.json with world_to_ecef)")
+    store = open_store(args.store)
+    scene = store.read_scene(args.scene)
+    if not 0 <= args.frame < scene.n_frames:
+        raise BadInputError(
+            location(store=args.store, scene=args.scene, frame=args.frame),
+            f"no such frame (the scene has {scene.n_frames})",
+        )
+    style = RenderStyle(history=args.history)
+    map_image = None
+    if args.map_pb:
+        from lyftprep.maps.crop import MapRaster
+        from lyftprep.maps.reader import read_meta
+
+        world_to_ecef = read_meta(args.meta)
+        with tempfile.TemporaryDirectory() as tmp:
+            raster = MapRaster.build_or_open(args.map_pb, world_to_ecef, args.cache or tmp)
+            map_image = raster.crop(
+                raster_from_world_for(scene, args.frame, style), raster.light_state(scene, args.frame), style.size_px
+            ).copy()
+    out = write_png(Path(args.out), render_sample(scene, args.frame, map_image, style))
+    print(out)
+    return 0
