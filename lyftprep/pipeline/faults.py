@@ -1,8 +1,8 @@
 """Named fault-injection points for the fault tests (SIGKILL, ENOSPC), inert unless the test sets the env var.
 
-``LYFTPREP_FAULT=<action>:<point>[:<n>]`` — at the n-th time (default 1st) the point is reached in a process,
-``kill`` sends SIGKILL to the whole build (its process group, Dask workers included) and ``enospc`` raises
-``OSError(ENOSPC)`` as a full disk would.
+``LYFTPREP_FAULT=<action>:<point>[:<n>]``, points being dotted names such as ``static.mid-write``: the n-th time
+(default the first) a process reaches the point, ``kill`` sends SIGKILL to the whole build (its process group,
+Dask workers included) and ``enospc`` raises ``OSError(ENOSPC)`` as a full disk would.
 """
 
 from __future__ import annotations

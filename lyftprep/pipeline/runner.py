@@ -426,7 +426,7 @@ def write_index(cfg: CatalogConfig, sp: SourcePlan) -> None:
     final = index_dir(cfg.cache, sp.name)
     tmp = staging_dir(final)
     s.write_parquet(os.path.join(tmp, "samples.parquet"), compression="zstd", statistics=True)
-    fault_point("index:mid-write")
+    fault_point("index.mid-write")
     a.write_parquet(os.path.join(tmp, "agents.parquet"), compression="zstd", statistics=True, row_group_size=64_000)
     with open(os.path.join(tmp, "shards.json"), "w") as fh:
         json.dump(

@@ -123,7 +123,7 @@ def build_tracks(job: ShardJob, scenes: list[Scene], setting: NoiseSetting, fing
         stats.append({"scene_index": scene.scene_index, **{k: _jsonable(v) for k, v in ident.stats.items()}})
     df = pl.concat(tables) if tables else pl.DataFrame(schema=polars_schema(TRACKS))
     _write_parquet(df, os.path.join(tmp, "tracks.parquet"))
-    fault_point("tracks:before-manifest")
+    fault_point("tracks.before-manifest")
     write_manifest(tmp, "tracks", fingerprint, {"tracks": df.height}, {"setting": setting.name, "stats": stats})
     publish(tmp, final)
 
@@ -145,7 +145,7 @@ def build_static(job: ShardJob, scenes: list[Scene]) -> int:
             return light_state_for_frame(encoder, scene, frame)
 
     samples, agents, plan = write_static_shard(tmp, scenes, job.params, job.split, job.shard, light_state)
-    fault_point("static:mid-write")
+    fault_point("static.mid-write")
     _write_parquet(samples, os.path.join(tmp, "samples.parquet"))
     _write_parquet(agents, os.path.join(tmp, "agents.parquet"))
     write_manifest(
@@ -155,7 +155,7 @@ def build_static(job: ShardJob, scenes: list[Scene]) -> int:
         {"samples": samples.height, "agents": agents.height},
         {"dims": plan.dims, "scenes": list(job.scenes)},
     )
-    fault_point("static:before-publish")
+    fault_point("static.before-publish")
     publish(tmp, final)
     return samples.height
 

@@ -1,0 +1,110 @@
+"""The build on real Dask clusters: an external scheduler with two workers on loopback, and the embedded one."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from lyftprep.pipeline.config import load_catalog
+from lyftprep.pipeline.runner import run_build
+from tests.pipeline.test_build import cache_digest
+
+BIN = Path(sys.executable).parent
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def external_cluster(tmp_path):
+    port = _free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    procs = [
+        subprocess.Popen(
+            [str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            env=env,
+            cwd=tmp_path,
+        )
+    ]
+    for i in range(2):
+        procs.append(
+            subprocess.Popen(
+                [
+                    str(BIN / "dask"),
+                    "worker",
+                    address,
+                    "--nthreads",
+                    "1",
+                    "--nworkers",
+                    "1",
+                    "--no-dashboard",
+                    "--name",
+                    f"w{i}",
+                    "--local-directory",
+                    str(tmp_path / f"w{i}"),
+                ],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                env=env,
+                cwd=tmp_path,
+            )
+        )
+    from distributed import Client
+
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            with Client(address, timeout="5s") as c:
+                if len(c.scheduler_info()["workers"]) == 2:
+                    break
+        except OSError:
+            pass
+        if time.monotonic() > deadline:
+            raise RuntimeError("the external Dask cluster did not come up")
+        time.sleep(0.5)
+    yield address
+    for p in procs[::-1]:
+        p.terminate()
+    for p in procs:
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
+@pytest.mark.slow
+def test_external_scheduler_gives_byte_identical_shards(small_catalog, tmp_path, external_cluster):
+    local = run_build(load_catalog(small_catalog), workers=0, progress=False, log=lambda *_: None)
+    assert local.failures == []
+    remote = run_build(
+        load_catalog(small_catalog, cache=str(tmp_path / "remote")),
+        scheduler=external_cluster,
+        progress=False,
+        log=lambda *_: None,
+    )
+    assert remote.failures == [] and remote.ran["static"] == 3
+    assert cache_digest(tmp_path / "remote") == cache_digest(Path(small_catalog).parent / "cache")
+
+
+@pytest.mark.slow
+def test_embedded_cluster_one_and_two_workers_agree(small_catalog, tmp_path):
+    one = run_build(
+        load_catalog(small_catalog, cache=str(tmp_path / "one")), workers=1, progress=False, log=lambda *_: None
+    )
+    two = run_build(
+        load_catalog(small_catalog, cache=str(tmp_path / "two")), workers=2, progress=False, log=lambda *_: None
+    )
+    assert one.failures == [] and two.failures == []
+    assert cache_digest(tmp_path / "one") == cache_digest(tmp_path / "two")
