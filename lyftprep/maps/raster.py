@@ -5,15 +5,18 @@ map is drawn once per (map file, world_to_ecef, raster parameters) at the crop's
 style (:mod:`lyftprep.maps.draw`), and a frame's image is **one affine warp** (bilinear) of the tiles under it.
 
 Traffic lights change per frame, so the base raster draws every lane line as ``LANE_NOTL`` and keeps two more
-layers: ``label`` (the light group of the controlled lane line drawn at a pixel, 0 = none) and ``coverage``
-(that line's anti-aliased alpha ×255, after crosswalks drawn on top). A frame's packed light state
-(:mod:`lyftprep.maps.lights`) gives each lit group a colour C and the crop becomes
-``base + coverage/255 · (C − LANE_NOTL)`` on the pixels of lit groups; the two extra layers are read and warped
-only when a lit group lies in the crop. The on-disk layout is in ``schemas/MAP.md``.
+layers: ``label`` (the light groups of the controlled lane lines drawn at a pixel, 0 = none) and ``coverage``
+(those lines' anti-aliased alpha ×255, after crosswalks drawn on top). A frame's packed light state
+(:mod:`lyftprep.maps.lights`) gives each lit group a colour C, and :class:`lyftprep.maps.crop.MapRaster`
+recolours ``base + coverage/255 · (C − LANE_NOTL)`` on the lit groups' pixels before the warp. The on-disk
+layout is in ``schemas/MAP.md``.
 
 Lanes drawn: all of them. l5kit draws the lanes whose bounds grown by half the raster diagonal (90.51 m)
 contain the raster centre; every lane that reaches into the crop passes that test (a point of the lane lies in
-its bounds and within half the diagonal of the centre), so the selection changes nothing the crop can show.
+its bounds and within half the diagonal of the centre), so the selection removes nothing the crop can show.
+Measured: drawing all lanes instead of l5kit's selection changes 0 pixels on map A's 20 reference frames and on
+208 frames along the dense map's route, once the colours are drawn in the order l5kit's selection gives (the
+crop reproduces that order per frame; it is the only thing the selection changes).
 """
 
 from __future__ import annotations
