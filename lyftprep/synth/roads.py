@@ -49,7 +49,7 @@ class RoadParams:
     green_major_s: tuple[float, float] = (22.0, 32.0)  # green of the wider road at a node
     green_minor_s: tuple[float, float] = (12.0, 18.0)
     wave_mps: float = 15.0  # signals along the wider roads are offset for a green wave at this speed
-    yellow_s: float = 3.0
+    yellow_s: float = 4.0
     all_red_s: float = 2.0
     parking_fraction: float = 0.6  # fraction of road lines with parking strips
     turn_lateral_mps2: float = 2.2  # lateral acceleration that sets the speed limit of turn lanes
@@ -269,6 +269,12 @@ def build_network(rng: np.random.Generator, params: RoadParams | None = None) ->
     ys = np.concatenate([[0.0], np.cumsum(rng.uniform(*p.block_m, size=ny - 1))])
     lanes_x = rng.choice(p.lanes_choices, size=ny)  # lanes per direction of the road along x at row j
     lanes_y = rng.choice(p.lanes_choices, size=nx)  # ... of the road along y at column i
+    # at least half the road lines of each axis are multi-lane arterials, so every map has signals
+    for lanes in (lanes_x, lanes_y):
+        need = (lanes.size + 1) // 2 - int((lanes >= 2).sum())
+        if need > 0:
+            narrow = np.flatnonzero(lanes < 2)
+            lanes[rng.choice(narrow, size=need, replace=False)] = 2
     width_x = rng.uniform(*p.lane_width_m, size=ny)
     width_y = rng.uniform(*p.lane_width_m, size=nx)
     speed_x = np.array([rng.choice(p.speed_limits_mps[min(n, 3) - 1]) for n in lanes_x])

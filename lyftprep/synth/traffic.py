@@ -207,6 +207,21 @@ class TrafficSim:
         li = np.maximum(lead, 0)
         gap = np.where(lead >= 0, offset + s[li] - half - half[li], BIG_GAP)
         lead_v = np.where(lead >= 0, v[li], 0.0)
+        # merges: on junction lanes that feed the same lane, the vehicle nearer the merge point leads
+        on_j = np.flatnonzero(net.lane_junction[lane])
+        if on_j.size > 1:
+            exit_lane = net.lane_succ[lane[on_j], 0]
+            to_merge = d0[on_j]
+            mo = np.lexsort((to_merge, exit_lane))
+            same_exit = exit_lane[mo][1:] == exit_lane[mo][:-1]
+            other_lane = lane[on_j][mo][1:] != lane[on_j][mo][:-1]
+            pair = np.flatnonzero(same_exit & other_lane)
+            if pair.size:
+                fol, ldr = on_j[mo[pair + 1]], on_j[mo[pair]]
+                g = d0[fol] - d0[ldr] - half[fol] - half[ldr]
+                closer = g < gap[fol]
+                gap[fol[closer]] = g[closer]
+                lead_v[fol[closer]] = v[ldr[closer]]
 
         # the first controlled stop line within the next three lanes: a light that is not green (if the vehicle
         # can still stop for it), or a stop sign (IDM halts about ``min_gap`` short of an obstacle, so the sign
@@ -222,7 +237,8 @@ class TrafficSim:
         d_stop = dist3[rows, j]
         light = light3[rows, j]
         sign = sign3[rows, j]
-        col = np.where(light >= 0, light_colors(net, t_s)[np.maximum(light, 0)], GREEN)
+        colors = light_colors(net, t_s) if net.light_node.size else np.full(1, GREEN)
+        col = np.where(light >= 0, colors[np.maximum(light, 0)], GREEN)
         need = v * v
         can_stop = np.where(col == YELLOW, d_stop > need / (2.0 * veh.b_comf), d_stop > need / (2.0 * p.max_brake_mps2))
         red = ctl & (light >= 0) & (col != GREEN) & can_stop & (d_stop > -0.5)
@@ -266,7 +282,8 @@ class TrafficSim:
             (rng.random(n) < p.lane_change_rate_hz * 0.1 * LANE_CHANGE_EVERY)
             & (veh.lc_t_s >= veh.lc_dur_s)
             & ~net.lane_junction[lane]
-            & (s > 3.0)
+            & (s > 12.0)
+            & (length[lane] - s > 12.0)  # neighbours on the pieces before and after are not checked
             & (room > v * veh.lc_dur_s + 15.0)
             & (veh.kind != CYCLIST)
         )

@@ -127,6 +127,7 @@ class WalkerSim:
         w.mode[to_walk] = WALK
         w.direction[to_walk & (u[:, 1] < 0.3)] *= -1.0
 
+        waiting = np.flatnonzero(w.mode == WAIT)  # before this step's arrivals at crosswalks
         moving = w.mode == WALK
         perim = net.loop_cum[w.loop, -1]
         old = w.arc_m
@@ -151,7 +152,6 @@ class WalkerSim:
             w.cw_from[idx] = station
             w.arc_m[idx] = net.station_arc_m[station]
 
-        waiting = np.flatnonzero(w.mode == WAIT)
         if waiting.size:
             ok = walk_allowed(net, t_s)[w.cw[waiting]]
             go = waiting[ok]
