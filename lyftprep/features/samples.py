@@ -228,27 +228,48 @@ def static_samples(scene: Scene, params: FeatureParams, frames: np.ndarray | Non
         )
 
 
+@dataclass(frozen=True)
+class SampleStructure:
+    """The identity-free skeleton of a sample that every noise setting's pass reuses: agents, pool, boxes."""
+
+    frame: int
+    rows: np.ndarray  # scene rows of the agents at t
+    pool_offsets: np.ndarray
+    boxes: SampleBoxes
+
+
+def sample_structures(scene: Scene, params: FeatureParams, frames: np.ndarray | None = None) -> list[SampleStructure]:
+    """Agents, pool offsets and boxes of every sample frame (cheap: selection only, no drawing)."""
+    geo = SceneGeometry.of(scene, params)
+    frames = sample_frames(scene.n_frames, params) if frames is None else np.asarray(frames, dtype=np.int64)
+    out = []
+    for t in frames.tolist():
+        rows = select_sample_agents(scene, t, params, geo.raster_from_world[t])
+        pool_offsets, _ = _pool(scene, t, params.history_steps)
+        out.append(SampleStructure(t, rows, pool_offsets, sample_boxes(scene, t, params)))
+    return out
+
+
 def identity_samples(
-    scene: Scene, track_id: np.ndarray, params: FeatureParams, frames: np.ndarray | None = None
+    scene: Scene,
+    track_id: np.ndarray,
+    params: FeatureParams,
+    frames: np.ndarray | None = None,
+    structures: list[SampleStructure] | None = None,
 ) -> Iterator[tuple[int, IdentitySample]]:
     """Yield (frame, identity part) of every sample frame for one set of identities (a noise setting's).
 
-    Recomputes the sample's agents, pool and boxes from the scene (cheap, no drawing), so it never needs the
-    identity-free shards.
+    Works from the samples' structure (recomputed from the scene unless given), never from the identity-free
+    shards, so a setting can be rebuilt alone.
     """
-    geo = SceneGeometry.of(scene, params)
-    frames = sample_frames(scene.n_frames, params) if frames is None else np.asarray(frames, dtype=np.int64)
+    structures = structures if structures is not None else sample_structures(scene, params, frames)
     track_id = np.asarray(track_id, dtype=np.int64)
     lookup = TrackLookup(track_id, scene.agent_frame, scene.n_frames)
-    p = params.history_steps
-    ks = np.arange(p)
-    for t in frames:
-        t = int(t)
-        rows = select_sample_agents(scene, t, params, geo.raster_from_world[t])
-        pool_offsets, _ = _pool(scene, t, p)
+    ks = np.arange(params.history_steps)
+    for st in structures:
+        t, rows, pool_offsets, boxes = st.frame, st.rows, st.pool_offsets, st.boxes
         hist_rows = lookup.rows(track_id[rows][:, None], t - ks[None, :])
         history_index = _pool_index(scene, pool_offsets, t, np.broadcast_to(ks, hist_rows.shape), hist_rows)
-        boxes: SampleBoxes = sample_boxes(scene, t, params)
         is_av = boxes.row < 0
         present = lookup.rows(np.where(is_av, -1, track_id[np.maximum(boxes.row, 0)]), np.full(boxes.row.shape, t))
         present = np.where(is_av, -1, present)

@@ -22,7 +22,13 @@ from lyftprep.pipeline.faults import fault_point
 from lyftprep.pipeline.publish import publish, staging_dir, write_manifest
 from lyftprep.scene import Scene
 from lyftprep.schemas.shards import TRACKS
-from lyftprep.shards.features import plan_shard, polars_schema, write_identity_shard, write_static_shard
+from lyftprep.shards.features import (
+    plan_shard,
+    polars_schema,
+    true_history_index,
+    write_identity_shard,
+    write_static_shard,
+)
 from lyftprep.tracking.settings import NoiseSetting, assign_identities
 
 
@@ -160,7 +166,8 @@ def build_static(job: ShardJob, scenes: list[Scene]) -> int:
     return samples.height
 
 
-def build_identity(job: ShardJob, scenes: list[Scene], setting: NoiseSetting, fingerprint: str) -> None:
+def build_identity(job: ShardJob, scenes: list[Scene], setting: NoiseSetting, fingerprint: str, shared: dict) -> None:
+    """One setting's identity group; ``shared`` carries the shard's plan and true history across settings."""
     final = identity_dir(job.source_dir, setting.name, job.shard)
     tracks = read_tracks(job.source_dir, setting.name, job.shard)
     ids = []
@@ -173,8 +180,11 @@ def build_identity(job: ShardJob, scenes: list[Scene], setting: NoiseSetting, fi
             )
         ids.append(track_id)
     tmp = staging_dir(final)
-    plan = plan_shard(scenes, job.params)
-    rows = write_identity_shard(tmp, scenes, ids, job.params, plan)
+    if "plan" not in shared:
+        shared["plan"] = plan_shard(scenes, job.params)
+        shared["truth"] = true_history_index(scenes, job.params, shared["plan"])
+    plan = shared["plan"]
+    rows = write_identity_shard(tmp, scenes, ids, job.params, plan, shared["truth"])
     _write_parquet(rows, os.path.join(tmp, "agents_noise.parquet"))
     write_manifest(tmp, "identity", fingerprint, {"agents": rows.height}, {"setting": setting.name, "dims": plan.dims})
     publish(tmp, final)
@@ -226,12 +236,13 @@ def run_shard(job: ShardJob) -> ShardResult:
             fail("static", exc)
         result.seconds["static"] = time.perf_counter() - t
         fault_point("between-stages")
+    shared: dict = {}
     for setting, _, fp in job.identity:
         if setting.name in tracks_failed:
             continue
         t = time.perf_counter()
         try:
-            build_identity(job, scenes, setting, fp)
+            build_identity(job, scenes, setting, fp, shared)
             result.ran.append(f"identity:{setting.name}")
         except Exception as exc:
             fail(f"identity:{setting.name}", exc)

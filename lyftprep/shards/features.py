@@ -14,12 +14,11 @@ import numpy as np
 import polars as pl
 
 from lyftprep.features.config import FeatureParams
-from lyftprep.features.rasters import sample_boxes
 from lyftprep.features.samples import (
-    SceneGeometry,
+    SampleStructure,
     StaticSample,
     identity_samples,
-    select_sample_agents,
+    sample_structures,
     static_samples,
 )
 from lyftprep.features.selection import in_l5kit_population, sample_frames
@@ -33,10 +32,11 @@ LightStateFn = Callable[[Scene, int], np.ndarray]
 
 @dataclass(frozen=True)
 class ShardPlan:
-    """Sample frames of each scene and the shard's padded dims."""
+    """Sample frames of each scene, the shard's padded dims, and each sample's structure (reused by settings)."""
 
     frames: tuple[np.ndarray, ...]
     dims: dict[str, int]
+    structures: tuple[list[SampleStructure], ...] = ()
 
     @property
     def n_samples(self) -> int:
@@ -46,22 +46,29 @@ class ShardPlan:
 def plan_shard(scenes: Sequence[Scene], params: FeatureParams) -> ShardPlan:
     """Count agents, pool rows, boxes and slots of every sample (cheap: selection only, no rasters)."""
     a_max = r_max = b_max = s_max = 1
-    frames = []
-    p = params.history_steps
+    frames, structures = [], []
     for scene in scenes:
-        geo = SceneGeometry.of(scene, params)
         fr = sample_frames(scene.n_frames, params)
         frames.append(fr)
-        for t in fr.tolist():
-            a_max = max(a_max, select_sample_agents(scene, t, params, geo.raster_from_world[t]).size)
-            lo = int(scene.agent_offsets[max(t - p + 1, 0)])
-            r_max = max(r_max, int(scene.agent_offsets[t + 1]) - lo)
-            boxes = sample_boxes(scene, t, params)
-            b_max = max(b_max, boxes.step.size)
-            s_max = max(s_max, boxes.n_slots)
+        st = sample_structures(scene, params, fr)
+        structures.append(st)
+        for s in st:
+            a_max = max(a_max, s.rows.size)
+            r_max = max(r_max, int(s.pool_offsets[-1]))
+            b_max = max(b_max, s.boxes.step.size)
+            s_max = max(s_max, s.boxes.n_slots)
     w, h = params.raster_size_px
+    p = params.history_steps
     dims = {"A": a_max, "R": r_max, "B": b_max, "S": s_max, "P": p, "F": params.future_steps, "H": h, "W": w}
-    return ShardPlan(tuple(frames), dims)
+    return ShardPlan(tuple(frames), dims, tuple(structures))
+
+
+def true_history_index(scenes: Sequence[Scene], params: FeatureParams, plan: ShardPlan) -> list[np.ndarray]:
+    """Per sample, the history indices under the dataset's identities (what "switched" is measured against)."""
+    out = []
+    for scene, st in zip(scenes, plan.structures):
+        out.extend(ident.history_index for _, ident in identity_samples(scene, scene.track_id, params, structures=st))
+    return out
 
 
 def _static_arrays(s: StaticSample) -> dict[str, np.ndarray]:
@@ -175,11 +182,9 @@ def write_static_shard(
             agents["l5kit_agent"].extend(in_l5kit_population(s.l5kit_mask).tolist())
             offset += 1
     writer.flush()
-    true_steps = []
-    for scene, frames in zip(scenes, plan.frames):
-        for _, ident in identity_samples(scene, scene.track_id, params, frames):
-            true_steps.extend((ident.history_index >= 0).sum(axis=1).tolist())
-    agents["history_steps_true"] = true_steps
+    agents["history_steps_true"] = [
+        int(v) for h in true_history_index(scenes, params, plan) for v in (h >= 0).sum(axis=1)
+    ]
     sample_schema = {k: v for k, v in _schema(SAMPLE_INDEX).items() if k != "sample_id"}
     agent_schema = {k: v for k, v in _schema(AGENT_INDEX).items() if k != "sample_id"}
     agent_schema["offset"] = pl.Int32
@@ -192,19 +197,23 @@ def write_identity_shard(
     track_ids: Sequence[np.ndarray],
     params: FeatureParams,
     plan: ShardPlan,
+    truth: list[np.ndarray] | None = None,
 ) -> pl.DataFrame:
-    """Write one noise setting's group to ``path/identity.zarr``; return its per-agent index rows."""
+    """Write one noise setting's group to ``path/identity.zarr``; return its per-agent index rows.
+
+    ``truth``: :func:`true_history_index` of the shard, computed once and shared by all settings.
+    """
+    truth = truth if truth is not None else true_history_index(scenes, params, plan)
     writer = ArrayGroupWriter(os.path.join(path, "identity.zarr"), IDENTITY, plan.n_samples, plan.dims)
     rows: dict[str, list] = {"offset": [], "agent_index": [], "history_steps": [], "history_switched": []}
     offset = 0
-    for scene, ids, frames in zip(scenes, track_ids, plan.frames):
-        truth = identity_samples(scene, scene.track_id, params, frames)
-        for (_, ident), (_, true_ident) in zip(identity_samples(scene, ids, params, frames), truth):
+    for scene, ids, structures in zip(scenes, track_ids, plan.structures):
+        for _, ident in identity_samples(scene, ids, params, structures=structures):
             writer.add({"history_index": ident.history_index, "box_link": ident.box_link})
             a = ident.history_index.shape[0]
             steps = (ident.history_index >= 0).sum(axis=1)
             # a different row (another track, or none) at any step than the dataset identities give
-            switched = (ident.history_index != true_ident.history_index).any(axis=1)
+            switched = (ident.history_index != truth[offset]).any(axis=1)
             rows["offset"].extend([offset] * a)
             rows["agent_index"].extend(range(a))
             rows["history_steps"].extend(steps.tolist())
