@@ -42,6 +42,9 @@ class SampleReader:
     ``compact=True`` (track-based only) returns the identity-free ``labels`` and per-slot ``box_vectors``
     instead of the dense displacement channels, for the model to compose on its device.
     ``with_map=False`` leaves the map channels white (255) — for sources without a map.
+    ``map_interpolation``: the crop's warp, ``"nearest"`` (default: ≥ 5× faster than l5kit's rasteriser on a
+    map of the real one's density, ≥ 96 % of pixels within 40 of l5kit's) or ``"linear"`` (closer to l5kit's
+    sub-pixel lines, ≥ 98 %, ~2× slower); see benchmarks/ and schemas/MAP.md.
     """
 
     def __init__(
@@ -53,6 +56,7 @@ class SampleReader:
         compact: bool = False,
         with_map: bool = True,
         sample_ids: np.ndarray | None = None,
+        map_interpolation: str = "nearest",
     ) -> None:
         if inputs not in INPUTS:
             raise CatalogError(f"inputs={inputs!r}", f"expected one of {', '.join(INPUTS)}")
@@ -96,6 +100,7 @@ class SampleReader:
             self._map_args = None
         self._readers: dict[str, ArrayGroupReader] = {}
         self._map = None
+        self._map_interpolation = map_interpolation
         self._raster_from_bev = self.params.raster_from_bev()
 
     def __len__(self) -> int:
@@ -125,7 +130,11 @@ class SampleReader:
 
             pb, meta, cache = self._map_args
             self._map = MapRaster.build_or_open(
-                pb, read_meta(meta), cache, RasterParams(pixel_size_m=self.params.pixel_size_m)
+                pb,
+                read_meta(meta),
+                cache,
+                RasterParams(pixel_size_m=self.params.pixel_size_m),
+                interpolation=self._map_interpolation,
             )
         return self._map
 
@@ -150,9 +159,9 @@ class SampleReader:
         if self._map_args is None:
             out.fill(255)
             return out
-        planes = cv2.split(self.map_image(i))
+        hwc = self.map_image(i)
         for c in range(3):
-            out[c] = planes[c]
+            cv2.extractChannel(hwc, c, dst=out[c])
         return out
 
     def __getitem__(self, i: int) -> dict:
