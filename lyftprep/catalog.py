@@ -136,16 +136,37 @@ class Catalog:
         return tracks_dir(source_dir(self.cache, source), noise, shard)
 
     # ---- tables -----------------------------------------------------------------------------------------
+    @staticmethod
+    def _scan(path: str) -> pl.LazyFrame:
+        """A lazy Parquet scan whose file is checked readable first (its footer), naming it when it is not."""
+        try:
+            pl.read_parquet_schema(path)
+        except Exception as exc:
+            raise CacheError(
+                f"cache file '{path}'", f"unreadable ({str(exc).splitlines()[0]}); rerun `lyftprep build`"
+            ) from None
+        return pl.scan_parquet(path)
+
+    @staticmethod
+    def collect(lf: pl.LazyFrame, what: str) -> pl.DataFrame:
+        """Collect, turning a damaged file found only now into a CacheError naming ``what``."""
+        try:
+            return lf.collect()
+        except (pl.exceptions.ComputeError, OSError) as exc:
+            raise CacheError(
+                what, f"unreadable cache file ({str(exc).splitlines()[0]}); rerun `lyftprep build`"
+            ) from None
+
     def scan_samples(self, source: str | None = None) -> pl.LazyFrame:
         idx = self.source_index(source)
-        return pl.scan_parquet(os.path.join(idx.folder, "samples.parquet"))
+        return self._scan(os.path.join(idx.folder, "samples.parquet"))
 
     def scan_agents(self, source: str | None = None, noise: str = "none") -> pl.LazyFrame:
         """Lazy agent index joined with the setting's per-agent columns (predicates are pushed down)."""
         idx = self.source_index(source)
         noise = self._noise_name(noise)
-        agents = pl.scan_parquet(os.path.join(idx.folder, "agents.parquet"))
-        extra = pl.scan_parquet(os.path.join(self._noise_folder(idx.name, noise), "agents_noise.parquet"))
+        agents = self._scan(os.path.join(idx.folder, "agents.parquet"))
+        extra = self._scan(os.path.join(self._noise_folder(idx.name, noise), "agents_noise.parquet"))
         return agents.join(extra, on=["sample_id", "agent_index"], how="left").with_columns(
             pl.lit(noise).alias("noise")
         )
@@ -153,15 +174,17 @@ class Catalog:
     def samples(self, source: str | None = None, noise: str = "none") -> pl.DataFrame:
         """One row per sample (frame) of ``source``; ``noise`` must be a built setting."""
         self._noise_folder(self._source_name(source), self._noise_name(noise))
-        return self.scan_samples(source).collect()
+        return self.collect(self.scan_samples(source), f"sample index of source '{self._source_name(source)}'")
 
     def agents(self, source: str | None = None, noise: str = "none") -> pl.DataFrame:
         """One row per (sample, agent)."""
-        return self.scan_agents(source, noise).collect()
+        return self.collect(self.scan_agents(source, noise), f"agent index of source '{self._source_name(source)}'")
 
     def query(self, expr: str, source: str | None = None, noise: str = "none") -> pl.DataFrame:
         """Agent rows matching a SQL ``WHERE`` expression, e.g. ``"speed_mps > 3 and nn_dist_m < 4"``."""
-        return self.query_lazy(expr, source, noise).collect()
+        return self.collect(
+            self.query_lazy(expr, source, noise), f"agent index of source '{self._source_name(source)}'"
+        )
 
     def query_lazy(self, expr: str, source: str | None = None, noise: str = "none") -> pl.LazyFrame:
         lf = self.scan_agents(source, noise)
@@ -187,7 +210,8 @@ class Catalog:
         with open(os.path.join(folder, "shards.json")) as fh:
             shards = json.load(fh)["shards"]
         files = [os.path.join(self.tracks_shard(idx.name, noise, s), "tracks.parquet") for s in sorted(shards)]
-        return pl.scan_parquet(files).sort("agent_row").collect()
+        frames = [self._scan(f) for f in files]
+        return self.collect(pl.concat(frames).sort("agent_row"), f"tracks of '{idx.name}' under '{noise}'")
 
     def status(self) -> list[dict]:
         """Per source and setting: built or not, with counts (``lyftprep catalog ls``)."""

@@ -30,6 +30,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         metavar="D",
         help="scales vehicles, parked cars and pedestrians (default 1.0; 2 gives clearly denser scenes)",
     )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="W",
+        help="processes simulating scenes in parallel (default: one per CPU, up to 8, for 4+ scenes); "
+        "the output is the same for any W",
+    )
     return p
 
 
@@ -44,8 +52,17 @@ def run(args: argparse.Namespace) -> int:
         raise BadInputError("option --density", f"must be positive (got {args.density})")
     if args.seed < 0:
         raise BadInputError("option --seed", f"must be non-negative (got {args.seed})")
+    if args.workers is not None and args.workers < 1:
+        raise BadInputError("option --workers", f"must be at least 1 (got {args.workers})")
     t0 = time.perf_counter()
-    paths = generate_dataset(args.out, n_scenes=args.scenes, seed=args.seed, n_frames=args.frames, density=args.density)
+    paths = generate_dataset(
+        args.out,
+        n_scenes=args.scenes,
+        seed=args.seed,
+        n_frames=args.frames,
+        density=args.density,
+        workers=args.workers,
+    )
     dt = time.perf_counter() - t0
     print(
         f"wrote {args.scenes} scenes x {args.frames} frames (seed {args.seed}, density {args.density:g}) in {dt:.1f} s"

@@ -23,4 +23,4 @@ def run(args: argparse.Namespace) -> int:
     for p in problems:
         print(f"FAULT {p.folder}: {p.problem}")
     print(f"checked {checked} folder(s): {len(problems)} fault(s)")
-    return 1 if problems else 0
+    return 2 if problems else 0  # a damaged cache is bad input to every reader (CONTRACT.md: exit code 2)

@@ -243,7 +243,7 @@ def _noise(path: str, base: Path, obj: Any) -> tuple[tuple[NoiseSetting, ...], i
         try:
             setting = NoiseSetting.parse(name, seed=s_seed, **overrides)
         except CatalogError as exc:
-            raise _fail(path, where, exc.problem) from None
+            raise _fail(path, where, f"{name!r}: {exc.problem}") from None
         if name in settings and settings[name] != setting:
             raise _fail(path, where, f"noise setting {name!r} is declared twice with different parameters")
         settings[name] = setting

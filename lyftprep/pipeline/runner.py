@@ -216,6 +216,7 @@ def plan_build(cfg: CatalogConfig, noise: list[str] | None = None, generate: boo
             scenes = scenes[: source.max_scenes]
         if not scenes:
             raise CatalogError(f"source '{name}'", f"no scenes to build in {inputs.store}")
+        check_scene_lengths(store, scenes, cfg.features, name)
         entries = []
         for i in range(0, len(scenes), per):
             group = tuple(scenes[i : i + per])
@@ -298,6 +299,24 @@ def plan_build(cfg: CatalogConfig, noise: list[str] | None = None, generate: boo
             if m is None or m["fingerprint"] != nfp:
                 plan.index_stale.append(f"{name}/{s.name}")
     return plan
+
+
+def check_scene_lengths(store, scenes: list[int], params, source: str) -> None:
+    """Every scene must hold at least one sample: past + present + future frames (a clear error otherwise)."""
+    from lyftprep.errors import StoreError, location
+
+    need = params.min_history_frames + 1 + params.min_future_frames
+    iv = store.scenes["frame_index_interval"]
+    for s in scenes:
+        n = int(iv[s, 1] - iv[s, 0])
+        if n <= 0:
+            raise StoreError(location(store=store.path, array="scenes", scene=s), "empty scene (no frames)")
+        if n < need:
+            raise StoreError(
+                location(store=store.path, array="scenes", scene=s),
+                f"scene has {n} frame(s), shorter than one sample needs ({params.min_history_frames} past + 1 + "
+                f"{params.min_future_frames} future); drop it with sources.{source}.exclude_scenes",
+            )
 
 
 def describe_plan(plan: BuildPlan) -> list[str]:

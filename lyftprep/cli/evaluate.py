@@ -1,0 +1,92 @@
+"""``lyftprep evaluate``: score a checkpoint (AT, CT, ADE, FDE) per noise setting and subset."""
+
+from __future__ import annotations
+
+import argparse
+
+from lyftprep.errors import BadInputError
+
+
+def _subset(text: str) -> tuple[str, str | None]:
+    name, sep, expr = text.partition("=")
+    if not name:
+        raise argparse.ArgumentTypeError(f"expected NAME or NAME=EXPR, got {text!r}")
+    return name, (expr if sep else None)
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "evaluate",
+        help="score a trained model per noise setting and subset (metrics table as CSV / Markdown)",
+        description="Score a checkpoint on a catalog source under noise settings; subsets are agent-index filters. "
+        "Default subsets, the study's: all, fast (speed_mps > 3), dense (fast and nn_dist_m < 4), non-dense "
+        "(fast and nn_dist_m > 10).",
+    )
+    p.add_argument("checkpoint", help="a run's last.pt (or its run folder)")
+    p.add_argument("--catalog", default=None, help="catalog file (default: the one the model was trained with)")
+    p.add_argument("--cache", default=None, help="cache root; overrides the catalog's")
+    p.add_argument("--source", default=None, help="catalog source to score on (default: the training source)")
+    p.add_argument("--noise", nargs="+", default=["none"], metavar="NAME", help="noise settings, or 'all'")
+    p.add_argument(
+        "--subset",
+        nargs="+",
+        type=_subset,
+        default=None,
+        metavar="NAME[=EXPR]",
+        help="subsets: a study name (all, fast, dense, non-dense) or NAME=EXPR (an agent-index filter)",
+    )
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--dense", action="store_true", help="track-based: load dense images instead of the compact form")
+    p.add_argument("--name", default=None, help="model name in the table (default: from the model kind)")
+    p.add_argument("--out", default=None, help="write the table as CSV (.csv) or Markdown (.md)")
+    p.add_argument("--per-agent", default=None, metavar="DIR", help="also write per-agent errors (Parquet) here")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    import os
+
+    from lyftprep.torch.evaluate import STUDY_SUBSETS, evaluate, markdown_table
+    from lyftprep.torch.train import CHECKPOINT, load_checkpoint, open_catalog
+
+    ckpt = os.path.join(args.checkpoint, CHECKPOINT) if os.path.isdir(args.checkpoint) else args.checkpoint
+    subsets = None
+    if args.subset:
+        subsets = {}
+        for name, expr in args.subset:
+            if expr is None and name not in STUDY_SUBSETS:
+                raise BadInputError(
+                    f"--subset {name}", f"not a study subset ({', '.join(STUDY_SUBSETS)}); give NAME=EXPR"
+                )
+            subsets[name] = STUDY_SUBSETS[name] if expr is None else expr
+    noise = args.noise
+    if noise == ["all"]:
+        state = load_checkpoint(ckpt)
+        noise = open_catalog(args.catalog or state["data"]["catalog"], args.cache).noise_settings
+    compact = False if args.dense else None
+    df = evaluate(
+        ckpt,
+        noise,
+        subsets,
+        catalog=args.catalog,
+        cache=args.cache,
+        source=args.source,
+        batch_size=args.batch_size,
+        workers=args.workers,
+        device=args.device,
+        compact=compact,
+        model_name=args.name,
+        per_agent_dir=args.per_agent,
+    )
+    table = markdown_table(df)
+    print(table)
+    if args.out:
+        if args.out.endswith(".md"):
+            with open(args.out, "w") as fh:
+                fh.write(table + "\n")
+        else:
+            df.write_csv(args.out)
+        print(f"wrote {args.out}")
+    return 0

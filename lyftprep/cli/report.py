@@ -1,0 +1,51 @@
+"""``lyftprep report``: the study's tables and figures (PNG) from ``lyftprep evaluate`` CSVs."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "report",
+        help="the study's tables (Markdown) and ADE-vs-noise plots (PNG) from evaluation CSVs",
+        description="Tables: noise-free comparison, subsets, identity-switch sweep, switch modes, real tracker. "
+        "Figures: ADE against the switch chance, by subset, by mode, by tracker.",
+    )
+    p.add_argument("results", nargs="+", help="CSV files written by `lyftprep evaluate --out X.csv`")
+    p.add_argument("--out-dir", default="docs/img", help="where the PNGs go (default: docs/img)")
+    p.add_argument("--prefix", default="study_", help="PNG name prefix (default: study_)")
+    p.add_argument("--markdown", default=None, metavar="FILE", help="also write the tables to this file")
+    p.add_argument("--title", default="Study results")
+    p.add_argument(
+        "--tracking-scores",
+        action="store_true",
+        help="also score each noise setting's identities (CLEAR-MOT, IDF1) from the catalog's tracks tables",
+    )
+    p.add_argument("--catalog", default="catalog.yaml", help="with --tracking-scores: the catalog")
+    p.add_argument("--cache", default=None)
+    p.add_argument("--source", default=None)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from lyftprep.torch.evaluate import markdown_table
+    from lyftprep.torch.report import load_results, tracking_scores, write_report
+
+    df = load_results(args.results)
+    text, pngs = write_report(df, args.out_dir, prefix=args.prefix, title=args.title)
+    if args.tracking_scores:
+        from lyftprep.catalog import Catalog
+
+        cat = Catalog.open(args.catalog, cache=args.cache)
+        settings = [n for n in df["noise"].unique().to_list() if n != "none"]
+        scores = tracking_scores(cat, args.source, settings)
+        cols = [c for c in ("noise", "num_objects", "num_switches", "num_fragmentations", "mota", "idf1")]
+        text += "\n## Tracking scores of the noise settings\n\n" + markdown_table(scores.select(cols)) + "\n"
+    print(text)
+    if args.markdown:
+        with open(args.markdown, "w") as fh:
+            fh.write(text + "\n")
+    for p in pngs:
+        print(f"wrote {p}")
+    return 0
