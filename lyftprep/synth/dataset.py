@@ -8,7 +8,9 @@ same whatever ``n_scenes`` is, and the whole folder is byte-identical for the sa
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +41,30 @@ def generate_scenes(
     ]
 
 
+_WORKER: dict = {}
+
+
+def _init_worker(seed: int, params: SceneParams) -> None:
+    _WORKER["net"] = network_for_seed(seed)
+    _WORKER["seed"], _WORKER["params"] = seed, params
+
+
+def _worker_scene(k: int):
+    return generate_scenes(_WORKER["net"], _WORKER["seed"], [k], _WORKER["params"])[0]
+
+
+def default_workers(n_scenes: int) -> int:
+    """Processes for ``n_scenes``: one per CPU (at most 8) for 4+ scenes, none inside a daemon process (a Dask
+    or multiprocessing worker cannot start children)."""
+    if n_scenes < 4 or multiprocessing.current_process().daemon:
+        return 1
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cpus = os.cpu_count() or 1
+    return max(1, min(cpus, n_scenes, 8))
+
+
 def generate_dataset(
     out_dir: str | os.PathLike[str],
     n_scenes: int = 8,
@@ -46,9 +72,15 @@ def generate_dataset(
     n_frames: int = 248,
     density: float = 1.0,
     params: SceneParams | None = None,
+    workers: int | None = 1,
 ) -> dict[str, Path]:
     """Write a synthetic dataset into ``out_dir`` (its three files are replaced); returns their paths under the
-    keys ``scenes``, ``map`` and ``meta``."""
+    keys ``scenes``, ``map`` and ``meta``.
+
+    ``workers`` processes simulate scenes in parallel (``None``: :func:`default_workers`); the output does not
+    depend on it, since every scene has its own seed sequence. The default is 1 because worker processes are
+    spawned, which re-imports the caller's main script: only ask for more from a guarded entry point (the CLI
+    does)."""
     if n_scenes < 1:
         raise ValueError(f"n_scenes must be >= 1 (got {n_scenes})")
     if n_frames < 2:
@@ -62,7 +94,16 @@ def generate_dataset(
     map_rng = np.random.default_rng(np.random.SeedSequence(seed))
     net = build_network(map_rng)
     vmap = to_vector_map(net, map_rng)
-    scenes = generate_scenes(net, seed, range(n_scenes), scene_params)
+    n_workers = default_workers(n_scenes) if workers is None else max(1, int(workers))
+    if n_workers > 1:
+        # spawn, not fork: the caller may have threads (Dask, zarr codecs) that fork would copy mid-flight
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(
+            n_workers, mp_context=ctx, initializer=_init_worker, initargs=(seed, scene_params)
+        ) as ex:
+            scenes = list(ex.map(_worker_scene, range(n_scenes)))
+    else:
+        scenes = generate_scenes(net, seed, range(n_scenes), scene_params)
     paths = {"scenes": out / SCENES_NAME, "map": out / MAP_NAME, "meta": out / META_NAME}
     write_store(paths["scenes"], scenes_to_arrays(scenes), overwrite=True)
     write_semantic_map(paths["map"], vmap, name=f"lyftprep-synth-{seed}")

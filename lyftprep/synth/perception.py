@@ -43,17 +43,18 @@ class PerceptionParams:
     smooth_frames: int = 8  # its correlation length
     white_m: tuple[float, ...] = (0.018, 0.015, 0.009, 0.012)  # white centroid jitter, per axis ...
     white_per_m: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)  # ... growing with distance (not in the sample)
+    white_spread: float = 0.8  # log-normal spread of the per-frame jitter scale
     # yaw: white jitter, a piecewise-constant offset redrawn now and then, π flips, and random headings
     yaw_white_rad: tuple[float, ...] = (0.003, 0.02, 0.05, 0.0)
     yaw_redraw_rate: tuple[float, ...] = (0.3, 0.3, 0.3, 0.35)
     yaw_redraw_rad: tuple[float, ...] = (0.015, 0.08, 0.15, 0.08)
-    yaw_flip_rate: tuple[float, ...] = (0.0035, 0.02, 0.01, 0.002)
-    yaw_random_rate: tuple[float, ...] = (0.001, 0.03, 0.2, 0.0)  # objects slower than 1 m/s
+    yaw_flip_rate: tuple[float, ...] = (0.003, 0.02, 0.02, 0.002)
+    yaw_random_rate: tuple[float, ...] = (0.002, 0.03, 0.25, 0.0)  # objects slower than 1 m/s
     partial_prob: tuple[float, ...] = (0.45, 0.35, 0.2, 0.15)  # chance a (re)drawn view is partial
     partial_change_rate: float = 0.05  # per frame
     extent_change_rate: float = 0.3  # per frame: the tracker's box is redrawn
     extent_sigma: float = 0.05  # relative, when redrawn
-    unknown_run_prob: tuple[float, ...] = (0.06, 0.2, 0.25, 1.0)  # whole runs reported as UNKNOWN
+    unknown_run_prob: tuple[float, ...] = (0.06, 0.2, 0.35, 1.0)  # whole runs reported as UNKNOWN
     unknown_far_prob: float = 0.1  # extra UNKNOWN chance for vehicle runs starting beyond 80 m
     mixed_prob: tuple[float, ...] = (0.0, 0.3, 0.02, 0.0)  # cyclist/pedestrian probability mixtures
     velocity_alpha: float = 0.35  # smoothing of the velocity estimate
@@ -212,12 +213,13 @@ def observe(
     dist_s = dist[:, seen]
     err = _smooth_noise(rng, n_f, n, 2, p.smooth_frames) * tab["smooth_sigma_m"][None, :, None]
     white = tab["white_m"][None, :] + tab["white_per_m"][None, :] * dist_s
+    white = white * np.exp(rng.normal(0.0, p.white_spread, (n_f, n)))  # heavy tails, as in the sample
     err += rng.standard_normal((n_f, n, 2)) * white[..., None]
 
     # partial views (length, width factors), piecewise constant
     ch_part = run_start | (rng.random((n_f, n)) < p.partial_change_rate)
     partial = rng.random((n_f, n)) < tab["partial_prob"][None, :]
-    f_len = np.where(partial, rng.uniform(0.12, 0.8, (n_f, n)), 1.0)
+    f_len = np.where(partial, rng.uniform(0.06, 0.8, (n_f, n)), 1.0)
     f_wid = np.where(partial & (rng.random((n_f, n)) < 0.6), rng.uniform(0.3, 0.95, (n_f, n)), 1.0)
     f_len, f_wid = _piecewise(ch_part, f_len), _piecewise(ch_part, f_wid)
     # extent jitter, redrawn now and then (the real boxes keep their size for several frames)

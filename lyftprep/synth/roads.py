@@ -36,7 +36,7 @@ class RoadParams:
 
     nx: int = 5  # nodes along x
     ny: int = 4  # nodes along y
-    block_m: tuple[float, float] = (150.0, 260.0)  # node spacing range
+    block_m: tuple[float, float] = (170.0, 280.0)  # node spacing range
     lane_width_m: tuple[float, float] = (3.3, 3.7)
     lanes_choices: tuple[int, ...] = (1, 1, 2, 2, 3)  # lanes per direction, drawn per road line
     # speed limit choices by lanes per direction (1, 2, 3): 25-30, 35-40, 40-45 mph

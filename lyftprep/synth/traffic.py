@@ -27,7 +27,7 @@ KIND_EXTENT = np.array(
     [
         [[4.55, 1.86, 1.55], [0.35, 0.08, 0.12]],
         [[5.30, 2.05, 2.20], [0.35, 0.08, 0.15]],
-        [[9.00, 2.50, 3.20], [2.00, 0.08, 0.30]],
+        [[10.0, 2.55, 3.30], [2.50, 0.10, 0.30]],
         [[12.0, 2.60, 3.20], [0.60, 0.05, 0.10]],
         [[1.75, 0.65, 1.70], [0.10, 0.08, 0.08]],
     ]
@@ -40,7 +40,7 @@ LANE_CHANGE_EVERY = 5  # steps between lane-change decisions
 class TrafficParams:
     """Driver and vehicle parameter ranges (drawn uniformly per vehicle)."""
 
-    kind_probs: tuple[float, ...] = (0.78, 0.09, 0.08, 0.05)  # car, van, truck, bus
+    kind_probs: tuple[float, ...] = (0.76, 0.09, 0.08, 0.07)  # car, van, truck, bus
     accel_mps2: tuple[float, float] = (1.5, 3.0)
     decel_mps2: tuple[float, float] = (2.0, 3.0)
     headway_s: tuple[float, float] = (1.0, 1.8)
@@ -50,7 +50,7 @@ class TrafficParams:
     max_brake_mps2: float = 7.0
     lane_change_rate_hz: float = 0.25  # how often a vehicle weighs a lane change
     lane_change_s: tuple[float, float] = (3.0, 5.0)
-    parked_gap_m: tuple[float, float] = (0.8, 3.5)
+    parked_gap_m: tuple[float, float] = (1.0, 4.0)
 
 
 @dataclass

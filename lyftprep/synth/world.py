@@ -36,9 +36,9 @@ class SceneParams:
 
     n_frames: int = 248
     density: float = 1.0
-    vehicles_per_km: float = 24.0  # moving vehicles per km of lane, at density 1
-    parked_per_km: float = 30.0  # per km of parking strip, at density 1
-    lot_prob: float = 0.2  # chance of a parking lot beside each side of a road segment, at density 1
+    vehicles_per_km: float = 30.0  # moving vehicles per km of lane, at density 1
+    parked_per_km: float = 18.0  # per km of parking strip, at density 1
+    lot_prob: float = 0.06  # chance of a parking lot beside each side of a road segment, at density 1
     pedestrians_per_km: float = 14.0  # per km of sidewalk, at density 1
     cyclists_per_km: float = 0.6  # per km of lane, at density 1
     clutter_per_ha: float = 850.0  # static unknown objects per hectare near roads (not scaled by density)

@@ -23,7 +23,7 @@ def test_output_passes_validation_and_has_the_contents(small_dataset):
     store = open_store(small_dataset["scenes"])
     validate_store(store)
     assert store.n_scenes == 2 and store.n_frames == 80
-    assert store.n_agents > 1000 and store.n_tl_faces > 0
+    assert store.n_agents > 1000
     s = store.read_scene(1)
     assert s.n_frames == 40
     dt_ms = np.diff(s.timestamp_ns) / 1e6

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from lyftprep.labels import LABEL_INDEX
+from lyftprep.synth import generate_scenes
 from lyftprep.synth.perception import (
     CLS_CLUTTER,
     CLS_VEHICLE,
@@ -16,7 +17,7 @@ from lyftprep.synth.perception import (
     observe,
 )
 from lyftprep.synth.roads import light_colors
-from lyftprep.synth.world import EPOCH_NS
+from lyftprep.synth.world import EPOCH_NS, SceneParams
 
 
 def test_tracks_are_contiguous_runs_numbered_by_first_appearance(short_scenes):
@@ -67,8 +68,13 @@ def test_ranges_by_class(short_scenes):
 
 def test_light_faces_match_the_map_and_the_cycle(net, short_scenes):
     slot_of = {fid: (t, k) for t, fids in enumerate(net.face_ids) for k, fid in enumerate(fids)}
-    for s in short_scenes:
-        assert s.tl_offsets[-1] > 0
+    lit = [s for s in short_scenes if s.tl_offsets[-1] > 0]
+    for k in range(2, 12):  # short scenes do not all pass a light: draw more until one does
+        if lit:
+            break
+        lit = [s for s in generate_scenes(net, 0, [k], SceneParams(n_frames=80)) if s.tl_offsets[-1] > 0]
+    assert lit
+    for s in lit:
         t_s = (s.timestamp_ns - EPOCH_NS) * 1e-9
         colors = light_colors(net, t_s)
         frames = np.repeat(np.arange(s.n_frames), np.diff(s.tl_offsets))
