@@ -59,7 +59,7 @@ class PerceptionParams:
     mixed_prob: tuple[float, ...] = (0.0, 0.3, 0.02, 0.0)  # cyclist/pedestrian probability mixtures
     velocity_alpha: float = 0.35  # smoothing of the velocity estimate
     unknown_zero_velocity: float = 0.93
-    tl_range_m: float = 110.0
+    tl_range_m: float = 125.0
     tl_copies: int = 2  # the real sample reports every face twice per frame
 
 
@@ -345,7 +345,7 @@ def observe_lights(
     lon = np.einsum("ftk,fk->ft", rel, fwd)
     visible = (dist < p.tl_range_m) & (lon > 3.0) & (lon > 0.35 * dist)
     facing = np.einsum("tk,fk->ft", light_dir, fwd) > 0.7
-    p_rec = np.where(facing, np.where(dist < 80.0, 0.85, 0.5), 0.45)
+    p_rec = np.where(facing, np.where(dist < 80.0, 0.9, 0.65), 0.55)
     u = rng.random((n_f, n_t))
     rec = np.zeros((n_f, n_t), dtype=bool)
     rec[0] = u[0] < p_rec[0]

@@ -15,13 +15,15 @@ from lyftprep.synth.roads import RoadNetwork, walk_allowed
 
 WALK, STAND, WAIT, CROSS = 0, 1, 2, 3
 PED_EXTENT = np.array([[0.45, 0.50, 1.65], [0.10, 0.10, 0.12]])  # mean, spread (length, width, height)
+BIKE_EXTENT = np.array([[1.75, 0.65, 1.70], [0.10, 0.08, 0.08]])
 
 
 @dataclass(frozen=True)
 class WalkerParams:
     speed_mps: tuple[float, float] = (0.9, 1.6)
     walk_mean_s: float = 40.0  # mean time walking before a stop
-    stand_mean_s: float = 40.0  # mean time standing
+    stand_mean_s: float = 70.0  # mean time standing
+    bike_share: float = 0.06  # people pushing or standing with a bicycle (reported as cyclists)
     cross_prob: float = 0.4  # chance of crossing at a crosswalk one passes
 
 
@@ -38,6 +40,7 @@ class Walkers:
     progress: np.ndarray  # crossing progress in [0, 1]
     heading: np.ndarray  # heading while standing
     extent_m: np.ndarray  # (Q, 3)
+    bike: np.ndarray  # (Q,) bool: with a bicycle
     cross_a: np.ndarray  # (Q, 2) where the current crossing starts
     cross_b: np.ndarray  # (Q, 2) ... and ends
 
@@ -52,6 +55,8 @@ def spawn_walkers(
     loop = rng.choice(perim.size, size=n, p=perim / perim.sum())
     frac_stand = p.stand_mean_s / (p.stand_mean_s + p.walk_mean_s)
     ext = PED_EXTENT[0] + PED_EXTENT[1] * np.clip(rng.standard_normal((n, 3)), -2.0, 2.0)
+    bike = rng.random(n) < p.bike_share
+    ext[bike] = BIKE_EXTENT[0] + BIKE_EXTENT[1] * np.clip(rng.standard_normal((int(bike.sum()), 3)), -2.0, 2.0)
     return Walkers(
         loop=loop,
         arc_m=rng.uniform(0.0, 1.0, size=n) * perim[loop],
@@ -64,6 +69,7 @@ def spawn_walkers(
         progress=np.zeros(n),
         heading=rng.uniform(-np.pi, np.pi, size=n),
         extent_m=ext,
+        bike=bike,
         cross_a=np.zeros((n, 2)),
         cross_b=np.zeros((n, 2)),
     )

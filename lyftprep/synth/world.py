@@ -40,7 +40,7 @@ class SceneParams:
     parked_per_km: float = 18.0  # per km of parking strip, at density 1
     lot_prob: float = 0.06  # chance of a parking lot beside each side of a road segment, at density 1
     pedestrians_per_km: float = 14.0  # per km of sidewalk, at density 1
-    cyclists_per_km: float = 0.6  # per km of lane, at density 1
+    cyclists_per_km: float = 0.4  # per km of lane, at density 1
     clutter_per_ha: float = 850.0  # static unknown objects per hectare near roads (not scaled by density)
     warmup_s: float = 25.0
     ego_min_speed_mps: float = 5.0  # the AV is drawn among cars at least this fast after the warm-up
@@ -70,7 +70,7 @@ def _clutter(net: RoadNetwork, rng: np.random.Generator, path_xy: np.ndarray, pe
     xy = xy[keep]
     m = xy.shape[0]
     kind = rng.choice(3, size=m, p=[0.55, 0.33, 0.12])  # small, medium, large (walls, hedges)
-    median = np.array([[0.4, 0.35, 1.1], [1.0, 0.9, 1.3], [2.5, 5.0, 1.6]])[kind]
+    median = np.array([[0.55, 0.5, 1.1], [1.3, 1.2, 1.3], [2.5, 5.5, 1.6]])[kind]
     ext = median * np.exp(rng.normal(0.0, 0.5, size=(m, 3)))
     yaw = rng.uniform(-np.pi, np.pi, size=m)
     return xy, yaw, ext
@@ -162,7 +162,7 @@ def simulate_scene(
                 np.full(n_v - 1, CLS_VEHICLE),
                 np.full(n_b, CLS_CYCLIST),
                 np.full(n_p, CLS_VEHICLE),
-                np.full(n_q, CLS_PEDESTRIAN),
+                np.where(walkers.w.bike, CLS_CYCLIST, CLS_PEDESTRIAN),
                 np.full(n_c, CLS_CLUTTER),
             ]
         ).astype(np.int64),
