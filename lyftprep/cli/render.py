@@ -13,18 +13,21 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "render",
         help="write a PNG of a sample in the study's figure-1 style",
         description=(
-            "Render one sample (scene I, frame T of an l5kit-format store) as a PNG: the semantic map crop "
-            "(when --map and --meta are given; white otherwise), the label-filtered agents as boxes with a fading "
-            "history (older steps fainter and darker) and the AV in its own colour, 512 x 512 at 0.25 m/px with "
-            "the AV at the centre heading right."
+            "Render one sample (scene I, frame T) as a PNG: the semantic map crop (white without a map), the "
+            "label-filtered agents as boxes with a fading history (older steps fainter and darker) and the AV in its "
+            "own colour, 512 x 512 at 0.25 m/px with the AV at the centre heading right. The scene comes from a "
+            "catalog source (default: ./catalog.yaml's only source, its map and the cache's map raster) or, with "
+            "--store, straight from an l5kit-format store (--map/--meta optional)."
         ),
     )
-    p.add_argument("--store", required=True, help="l5kit-format zarr store (path or fsspec URL)")
+    p.add_argument("--catalog", default="catalog.yaml", help="catalog file (default ./catalog.yaml)")
+    p.add_argument("--source", default=None, help="catalog source (default: the only one)")
+    p.add_argument("--store", default=None, help="an l5kit-format zarr store instead of a catalog source")
     p.add_argument("--scene", type=int, default=0, metavar="I", help="scene index in the store (default 0)")
     p.add_argument("--frame", type=int, default=0, metavar="T", help="scene-relative frame (default 0)")
     p.add_argument("--map", dest="map_pb", default=None, metavar="PB", help="semantic_map.pb (optional)")
     p.add_argument("--meta", default=None, metavar="JSON", help="meta.json with world_to_ecef (needed with --map)")
-    p.add_argument("--out", required=True, help="output PNG path")
+    p.add_argument("--out", default="render.png", help="output PNG path (default render.png)")
     p.add_argument("--cache", default=None, help="folder for the map raster cache (default: a temporary folder)")
     p.add_argument("--history", type=int, default=11, help="history steps drawn, present included (default 11)")
     return p
@@ -38,6 +41,15 @@ def run(args: argparse.Namespace) -> int:
 
     if args.history < 1:
         raise BadInputError("option --history", f"must be at least 1 (got {args.history})")
+    if args.store is None:
+        from lyftprep.catalog import Catalog
+        from lyftprep.pipeline.inputs import resolve_inputs
+
+        cat = Catalog.open(args.catalog, cache=args.cache)
+        source = cat.config.source(cat._source_name(args.source))
+        inputs = resolve_inputs(cat.cache, source)
+        args.store, args.map_pb, args.meta = inputs.store, inputs.map_pb, inputs.meta
+        args.cache = args.cache or f"{cat.cache}/maps"
     if args.map_pb and not args.meta:
         raise BadInputError("option --map", "needs --meta (the dataset's meta.json with world_to_ecef)")
     store = open_store(args.store)
