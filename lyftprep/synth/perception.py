@@ -8,9 +8,10 @@ Measured on the real sample (``single_scene.zarr``) and imitated here:
 - track ids are per scene, 1, 2, ... in order of first appearance, rows of a frame sorted by id;
 - labels are one-hot (CAR for every motor vehicle, CYCLIST, PEDESTRIAN, or UNKNOWN), with whole runs of real
   objects reported as UNKNOWN and a few cyclist/pedestrian mixtures; UNKNOWN rows are mostly roadside clutter;
-- centroids carry a smooth error (AR(1), ~0.1 m) plus a little white jitter; partial views shrink the box and
+- centroids carry a slowly varying error (~0.1 m, correlated over ~1 s) plus heavy-tailed white jitter of a
+  couple of centimetres (the sample's jitter does not grow with distance); partial views shrink the box and
   pull its centre towards the sensor; extents are piecewise constant with occasional jumps;
-- yaws jitter by a few milliradians and slow objects flip by π now and then;
+- yaws jitter by a few milliradians, boxes flip by π now and then, standing pedestrians' headings wander;
 - ``velocity`` is a tracker's smoothed estimate: zero on a track's first row and mostly zero for UNKNOWN rows.
 """
 
