@@ -21,7 +21,7 @@ demo: $(STAMP)
 	$(BIN)/lyftprep build
 
 lint: $(STAMP)
-	$(BIN)/ruff check .
+	$(BIN)/ruff check --no-cache .
 	$(BIN)/ruff format --check .
 
 test: lint

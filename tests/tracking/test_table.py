@@ -7,9 +7,9 @@ import dataclasses
 import numpy as np
 import polars as pl
 import pytest
-from lyftprep.schemas.shards import TRACKS
 
 from lyftprep.errors import CacheError
+from lyftprep.schemas.shards import TRACKS
 from lyftprep.tracking import NoiseSetting, assign_identities
 from lyftprep.tracking.table import identities_from_frame, tracks_frame
 from tests.tracking.conftest import mixed_scene
