@@ -11,8 +11,6 @@ from lyftprep.pipeline.config import SourceConfig, SyntheticSpec
 from lyftprep.pipeline.fingerprint import digest
 from lyftprep.pipeline.publish import publish, read_manifest, staging_dir, write_manifest
 
-SYNTH_VERSION = 1
-
 
 @dataclass(frozen=True)
 class SourceInputs:
@@ -21,8 +19,14 @@ class SourceInputs:
     meta: str | None
 
 
+def _synth_fingerprint(spec: SyntheticSpec) -> str:
+    from lyftprep.synth import GENERATOR_VERSION
+
+    return digest("synthetic", GENERATOR_VERSION, spec)
+
+
 def synthetic_dir(cache: str, spec: SyntheticSpec) -> str:
-    return os.path.join(cache, "inputs", f"synthetic-{digest('synthetic', SYNTH_VERSION, spec)}")
+    return os.path.join(cache, "inputs", f"synthetic-{_synth_fingerprint(spec)}")
 
 
 def ensure_synthetic(cache: str, spec: SyntheticSpec, log=print) -> str:
@@ -38,7 +42,7 @@ def ensure_synthetic(cache: str, spec: SyntheticSpec, log=print) -> str:
     if spec.density is not None:
         kwargs["density"] = spec.density
     generate_dataset(tmp, **kwargs)
-    write_manifest(tmp, "synthetic", digest("synthetic", SYNTH_VERSION, spec), {"scenes": spec.scenes})
+    write_manifest(tmp, "synthetic", _synth_fingerprint(spec), {"scenes": spec.scenes})
     publish(tmp, final)
     return final
 

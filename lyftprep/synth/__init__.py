@@ -9,4 +9,8 @@ network and its signals), :mod:`~lyftprep.synth.mapping` (network → vector map
 
 from lyftprep.synth.dataset import generate_dataset, generate_scenes, network_for_seed
 
-__all__ = ["generate_dataset", "generate_scenes", "network_for_seed"]
+# Bump whenever the generator's output changes for the same arguments: the embedded sample's cache key
+# (lyftprep.pipeline.inputs) includes it, so a build regenerates instead of reusing an older sample.
+GENERATOR_VERSION = 2
+
+__all__ = ["GENERATOR_VERSION", "generate_dataset", "generate_scenes", "network_for_seed"]
