@@ -1,0 +1,167 @@
+"""``ShardDataset``: the catalog's samples as torch tensors, and ``collate`` (agent padding with a mask).
+
+A thin wrapper over the torch-free :class:`~lyftprep.shards.samples.SampleReader`: all composition is done there;
+here arrays become tensors and an optional catalog query selects samples and marks agents.
+
+Query semantics (``query=``): an SQL ``WHERE`` over the agent index (``Catalog.query``). A sample is kept iff at
+least one of its agents matches; each kept sample carries ``agents_selected`` (A,) bool marking the matching
+agents, so a loss or metric can be restricted to them. ``subsets={name: expr}`` adds one (A,) bool mask
+``subset_<name>`` per expression without dropping samples (evaluation on several subsets in one pass).
+
+Worker safety: the dataset holds only the reader (which reopens its files lazily in each process) and plain
+numpy lookup tables, so it pickles into ``DataLoader`` workers (fork or spawn) with no shared global state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import polars as pl
+import torch
+
+from lyftprep.shards.samples import SampleReader
+
+# Per-agent keys (leading axis A): padded by ``collate``.
+AGENT_KEYS = (
+    "agents_xy",
+    "agents_yaw",
+    "agents_extent",
+    "agents_speed",
+    "agents_track_id",
+    "agents_label",
+    "agents_cell",
+    "agents_cell_rank",
+    "history",
+    "history_avail",
+    "targets",
+    "targets_yaw",
+    "targets_avail",
+    "states",
+    "states_avail",
+    "agents_selected",
+)
+SCALAR_KEYS = ("sample_id", "scene_index", "frame_index", "timestamp")
+
+
+def _agent_masks(lf: pl.LazyFrame) -> dict[int, np.ndarray]:
+    """sample_id → sorted agent indices of the matching agent rows."""
+    df = lf.select("sample_id", "agent_index").collect().sort("sample_id", "agent_index")
+    if df.height == 0:
+        return {}
+    sid = df["sample_id"].to_numpy()
+    aidx = df["agent_index"].to_numpy().astype(np.int64)
+    cuts = np.flatnonzero(np.diff(sid)) + 1
+    return {int(s[0]): a for s, a in zip(np.split(sid, cuts), np.split(aidx, cuts))}
+
+
+class ShardDataset(torch.utils.data.Dataset):
+    """Map-style dataset over one source and noise setting of a built catalog.
+
+    ``inputs``: ``trackfree`` | ``trackbased`` | ``hybrid`` (CONTRACT.md); ``compact=True`` (track-based) returns
+    ``map``, ``labels`` and ``box_vectors`` for :class:`lyftprep.torch.models.DisplacementComposer` instead of
+    the dense ``image``. ``sample_ids`` restricts to given samples (intersected with ``query``).
+    """
+
+    def __init__(
+        self,
+        catalog,
+        source: str | None = None,
+        noise: str = "none",
+        inputs: str = "trackfree",
+        query: str | None = None,
+        compact: bool = False,
+        subsets: Mapping[str, str] | None = None,
+        with_map: bool = True,
+        sample_ids: Sequence[int] | np.ndarray | None = None,
+    ) -> None:
+        self.query = query
+        self._selected: dict[int, np.ndarray] | None = None
+        keep = None if sample_ids is None else np.asarray(sample_ids, dtype=np.int64)
+        if query is not None:
+            self._selected = _agent_masks(catalog.query_lazy(query, source, noise))
+            chosen = np.fromiter(self._selected, dtype=np.int64, count=len(self._selected))
+            keep = chosen if keep is None else np.intersect1d(keep, chosen)
+        self._subsets = {
+            name: _agent_masks(catalog.query_lazy(expr, source, noise)) for name, expr in (subsets or {}).items()
+        }
+        self.reader = SampleReader(
+            catalog, source, noise, inputs=inputs, compact=compact, with_map=with_map, sample_ids=keep
+        )
+        self.source, self.noise, self.inputs, self.compact = self.reader.source, noise, inputs, compact
+        self.params = self.reader.params
+
+    def __len__(self) -> int:
+        return len(self.reader)
+
+    @property
+    def sample_ids(self) -> np.ndarray:
+        return self.reader.sample_ids
+
+    @property
+    def subset_names(self) -> list[str]:
+        return list(self._subsets)
+
+    def _mask(self, table: dict[int, np.ndarray], sample_id: int, n_agents: int) -> torch.Tensor:
+        m = np.zeros(n_agents, dtype=bool)
+        idx = table.get(sample_id)
+        if idx is not None:
+            m[idx[idx < n_agents]] = True
+        return torch.from_numpy(m)
+
+    def __getitem__(self, i: int) -> dict:
+        s = self.reader[i]
+        out: dict = {}
+        for k, v in s.items():
+            if k == "labels" and v.dtype == np.uint16:
+                v = v.astype(np.int32)  # torch's uint16 support is partial; int32 gathers everywhere
+            elif isinstance(v, np.ndarray) and not v.flags.writeable:
+                v = v.copy()  # views of a decode buffer; torch wants writable memory
+            out[k] = torch.from_numpy(v) if isinstance(v, np.ndarray) else torch.tensor(v)
+        n = int(s["agents_xy"].shape[0])
+        sid = int(s["sample_id"])
+        if self._selected is not None:
+            out["agents_selected"] = self._mask(self._selected, sid, n)
+        for name, table in self._subsets.items():
+            out[f"subset_{name}"] = self._mask(table, sid, n)
+        return out
+
+
+def _pad_agents(values: list[torch.Tensor], n: int) -> torch.Tensor:
+    first = values[0]
+    out = torch.zeros((len(values), n, *first.shape[1:]), dtype=first.dtype)
+    for b, v in enumerate(values):
+        out[b, : v.shape[0]] = v
+    return out
+
+
+def collate(batch: list[dict]) -> dict:
+    """Stack a list of samples: fixed-shape tensors stacked, agent-axis tensors zero-padded to the batch's
+    largest ``A`` with ``agents_mask`` (B, A) marking real agents; compact ``box_vectors`` padded on the slot axis
+    (slot numbers beyond a sample's own never occur in its labels, so the padding is never gathered)."""
+    if not batch:
+        raise ValueError("collate: empty batch")
+    n_agents = [int(s["agents_xy"].shape[0]) for s in batch]
+    a_max = max(n_agents)
+    out: dict = {}
+    agent_keys = set(AGENT_KEYS) | {k for k in batch[0] if k.startswith("subset_")}
+    for key in batch[0]:
+        values = [s[key] for s in batch]
+        if key in agent_keys:
+            out[key] = _pad_agents(values, a_max)
+        elif key == "box_vectors":
+            slots = max(v.shape[1] for v in values)
+            padded = torch.zeros((len(values), values[0].shape[0], slots, 2), dtype=values[0].dtype)
+            for b, v in enumerate(values):
+                padded[b, :, : v.shape[1]] = v
+            out[key] = padded
+        elif key == "labels":
+            dtypes = {v.dtype for v in values}
+            out[key] = torch.stack(values if len(dtypes) == 1 else [v.to(torch.int32) for v in values])
+        else:
+            out[key] = torch.stack(values)
+    mask = torch.zeros((len(batch), a_max), dtype=torch.bool)
+    for b, n in enumerate(n_agents):
+        mask[b, :n] = True
+    out["agents_mask"] = mask
+    return out

@@ -1,0 +1,312 @@
+"""The study's tables and figures from evaluation results (``lyftprep evaluate`` CSVs).
+
+Tables (Markdown): the noise-free comparison (the paper's Table 1), the subsets (its Fig. 4: ADE on fast, dense
+and non-dense agents with the change against all fast agents), the identity-switch sweep (its Fig. 5), the three
+switch modes at 1 % (its Fig. 6) and the real tracker (its Table 2 and Fig. 7). Figures (PNG, matplotlib's Agg
+backend): ADE against the switch probability, the subsets' ADE, the modes' ADE. Sections whose settings were not
+evaluated are left out.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+
+import polars as pl
+
+from lyftprep.torch.evaluate import markdown_table
+
+MODEL_ORDER = ("track-free CNN", "track-based CNN", "hybrid CNN-LSTM")
+
+
+def _parse(noise: str):
+    from lyftprep.tracking.settings import NoiseSetting
+
+    try:
+        return NoiseSetting.parse(noise)
+    except Exception:
+        return None
+
+
+def load_results(paths: Sequence[str]) -> pl.DataFrame:
+    """Concatenate evaluation CSVs (later files win on repeated (model, source, noise, subset) rows)."""
+    from lyftprep.errors import BadInputError
+
+    frames = []
+    need = {"model", "noise", "subset", "agents", "AT", "CT", "ADE", "FDE"}
+    for p in paths:
+        try:
+            df = pl.read_csv(p)
+        except (OSError, pl.exceptions.PolarsError) as exc:
+            raise BadInputError(f"results '{p}'", f"unreadable: {str(exc).splitlines()[0]}") from None
+        missing = sorted(need - set(df.columns))
+        if missing:
+            raise BadInputError(f"results '{p}'", f"missing column(s) {', '.join(missing)} (not an evaluate CSV?)")
+        frames.append(df.with_columns(pl.col("agents").cast(pl.Int64)))
+    if not frames:
+        raise BadInputError("report", "no results files given")
+    df = pl.concat(frames, how="diagonal_relaxed")
+    keys = [c for c in ("model", "source", "noise", "subset") if c in df.columns]
+    return df.unique(subset=keys, keep="last", maintain_order=True)
+
+
+def _models(df: pl.DataFrame) -> list[str]:
+    present = df["model"].unique().to_list()
+    return [m for m in MODEL_ORDER if m in present] + sorted(m for m in present if m not in MODEL_ORDER)
+
+
+def _value(df: pl.DataFrame, model: str, noise: str, subset: str, metric: str) -> float | None:
+    sel = df.filter((pl.col("model") == model) & (pl.col("noise") == noise) & (pl.col("subset") == subset))
+    return None if sel.height == 0 else float(sel[metric][0])
+
+
+def _pct(x: float | None, ref: float | None) -> str:
+    if x is None or ref is None or ref != ref or x != x or ref == 0:
+        return "–"
+    return f"{100.0 * (x - ref) / ref:+.1f} %"
+
+
+def noise_free_table(df: pl.DataFrame) -> pl.DataFrame | None:
+    sel = df.filter((pl.col("noise") == "none") & (pl.col("subset") == "all"))
+    if sel.height == 0:
+        return None
+    rows = [sel.filter(pl.col("model") == m).row(0, named=True) for m in _models(sel)]
+    return pl.DataFrame(rows).select("model", "agents", "AT", "CT", "ADE", "FDE")
+
+
+def subsets_table(df: pl.DataFrame, noise: str = "none") -> pl.DataFrame | None:
+    rows = []
+    for m in _models(df):
+        fast = _value(df, m, noise, "fast", "ADE")
+        if fast is None:
+            continue
+        dense = _value(df, m, noise, "dense", "ADE")
+        nondense = _value(df, m, noise, "non-dense", "ADE")
+        count = {s: _value(df, m, noise, s, "agents") for s in ("fast", "dense", "non-dense")}
+        rows.append(
+            {
+                "model": m,
+                "ADE fast": fast,
+                "ADE dense": dense,
+                "dense vs fast": _pct(dense, fast),
+                "ADE non-dense": nondense,
+                "non-dense vs fast": _pct(nondense, fast),
+                "agents (fast/dense/non-dense)": "/".join("–" if v is None else str(int(v)) for v in count.values()),
+            }
+        )
+    return pl.DataFrame(rows) if rows else None
+
+
+def sweep_points(df: pl.DataFrame, mode: str = "1") -> list[tuple[float, str]]:
+    """(p, setting name) of the evaluated identity-switch settings of ``mode``, by p (``none`` counts as p = 0
+    only when no ``idswitch-p0-<mode>`` was evaluated)."""
+    pts = {}
+    for name in df["noise"].unique().to_list():
+        s = _parse(name)
+        if s is not None and s.kind == "idswitch" and s.mode == mode:
+            pts[float(s.p)] = name
+    if 0.0 not in pts and "none" in df["noise"].to_list():
+        pts[0.0] = "none"
+    return sorted(pts.items())
+
+
+def sweep_table(df: pl.DataFrame, subset: str = "all") -> pl.DataFrame | None:
+    pts = sweep_points(df)
+    if len(pts) < 2:
+        return None
+    rows = []
+    for p, name in pts:
+        row = {"switch chance per track": f"{100 * p:g} %", "setting": name}
+        for m in _models(df):
+            row[f"ADE {m}"] = _value(df, m, name, subset, "ADE")
+        rows.append(row)
+    return pl.DataFrame(rows)
+
+
+def modes_table(df: pl.DataFrame, p: float = 0.01, subset: str = "all") -> pl.DataFrame | None:
+    from lyftprep.tracking.settings import idswitch_name
+
+    names = {mode: idswitch_name(p, mode) for mode in ("1", "2", "N")}
+    if not any(n in df["noise"].to_list() for n in names.values()):
+        return None
+    rows = []
+    for m in _models(df):
+        base = _value(df, m, "none", subset, "ADE")
+        row: dict = {"model": m, "ADE none": base}
+        for mode, name in names.items():
+            v = _value(df, m, name, subset, "ADE")
+            row[f"ADE mode {mode}"] = v
+            row[f"mode {mode} vs none"] = _pct(v, base)
+        rows.append(row)
+    return pl.DataFrame(rows)
+
+
+def tracker_table(df: pl.DataFrame) -> pl.DataFrame | None:
+    trackers = sorted(n for n in df["noise"].unique().to_list() if n.startswith("tracker-"))
+    if not trackers:
+        return None
+    rows = []
+    for name in ["none", *trackers]:
+        for m in _models(df):
+            sel = df.filter((pl.col("model") == m) & (pl.col("noise") == name) & (pl.col("subset") == "all"))
+            if sel.height == 0:
+                continue
+            r = sel.row(0, named=True)
+            rows.append(
+                {
+                    "noise": name,
+                    "model": m,
+                    "AT": r["AT"],
+                    "CT": r["CT"],
+                    "ADE": r["ADE"],
+                    "FDE": r["FDE"],
+                    "ADE dense": _value(df, m, name, "dense", "ADE"),
+                }
+            )
+    return pl.DataFrame(rows)
+
+
+# ---- figures -------------------------------------------------------------------------------------------
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_sweep(df: pl.DataFrame, path: str, subset: str = "all") -> bool:
+    pts = sweep_points(df)
+    if len(pts) < 2:
+        return False
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    xs = [100 * p for p, _ in pts]
+    for m in _models(df):
+        ys = [_value(df, m, name, subset, "ADE") for _, name in pts]
+        ax.plot(xs, [float("nan") if y is None else y for y in ys], marker="o", label=m)
+    ax.set_xscale("symlog", linthresh=1.0)
+    ax.set_xlabel("identity-switch chance per track (%)")
+    ax.set_ylabel(f"ADE (m), {subset} agents")
+    ax.set_title("ADE under synthetic identity switches (one switched timestamp)")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return True
+
+
+def _bars(df: pl.DataFrame, path: str, groups: list[tuple[str, str, str]], title: str) -> bool:
+    """Grouped bars: one group per model, one bar per (label, noise, subset)."""
+    models = _models(df)
+    vals = [[_value(df, m, n, s, "ADE") for (_, n, s) in groups] for m in models]
+    if not models or all(v is None for row in vals for v in row):
+        return False
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    width = 0.8 / len(groups)
+    for j, (label, _, _) in enumerate(groups):
+        xs = [i + (j - (len(groups) - 1) / 2) * width for i in range(len(models))]
+        ax.bar(xs, [float("nan") if row[j] is None else row[j] for row in vals], width, label=label)
+    ax.set_xticks(range(len(models)), models)
+    ax.set_ylabel("ADE (m)")
+    ax.set_title(title)
+    ax.grid(True, axis="y", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return True
+
+
+def plot_subsets(df: pl.DataFrame, path: str, noise: str = "none") -> bool:
+    groups = [
+        ("v > 3 m/s", noise, "fast"),
+        ("v > 3 m/s, r < 4 m", noise, "dense"),
+        ("v > 3 m/s, r > 10 m", noise, "non-dense"),
+    ]
+    return _bars(df, path, groups, f"ADE by subset ({noise})")
+
+
+def plot_modes(df: pl.DataFrame, path: str, p: float = 0.01) -> bool:
+    from lyftprep.tracking.settings import idswitch_name
+
+    groups = [("no noise", "none", "all")] + [
+        (f"{100 * p:g} %, mode {mode}", idswitch_name(p, mode), "all") for mode in ("1", "2", "N")
+    ]
+    if not any(n in df["noise"].to_list() for _, n, _ in groups[1:]):
+        return False
+    return _bars(df, path, groups, f"ADE at {100 * p:g} % identity-switch chance, by mode")
+
+
+def plot_trackers(df: pl.DataFrame, path: str) -> bool:
+    trackers = sorted(n for n in df["noise"].unique().to_list() if n.startswith("tracker-"))
+    if not trackers:
+        return False
+    groups = [("no noise", "none", "all")] + [(t, t, "all") for t in trackers]
+    return _bars(df, path, groups, "ADE with a real tracker's identities")
+
+
+def write_report(
+    df: pl.DataFrame, out_dir: str, prefix: str = "study_", title: str = "Study results"
+) -> tuple[str, list[str]]:
+    """The Markdown report text and the PNG paths written into ``out_dir``."""
+    os.makedirs(out_dir, exist_ok=True)
+    parts = [f"# {title}", ""]
+    sections = [
+        ("Noise-free comparison (metres; the paper's Table 1)", noise_free_table(df)),
+        ("Subsets, noise-free (ADE, metres; the paper's Fig. 4)", subsets_table(df)),
+        (
+            "Identity-switch sweep, one switched timestamp (ADE, metres, all agents; the paper's Fig. 5)",
+            sweep_table(df),
+        ),
+        ("Switch modes at 1 % (ADE, metres, all agents; the paper's Fig. 6)", modes_table(df)),
+        ("Real tracker (metres; the paper's Table 2 and Fig. 7)", tracker_table(df)),
+    ]
+    for heading, table in sections:
+        if table is not None:
+            parts += [f"## {heading}", "", markdown_table(table), ""]
+    pngs = []
+    for name, fn in (
+        ("noise_sweep", plot_sweep),
+        ("subsets", plot_subsets),
+        ("modes", plot_modes),
+        ("trackers", plot_trackers),
+    ):
+        path = os.path.join(out_dir, f"{prefix}{name}.png")
+        if fn(df, path):
+            pngs.append(path)
+    return "\n".join(parts), pngs
+
+
+def tracking_scores(cat, source: str | None, settings: Sequence[str]) -> pl.DataFrame:
+    """CLEAR-MOT / IDF1 of each setting's cached identities against the dataset's (``score_settings``)."""
+    import numpy as np
+
+    from lyftprep.io import open_store
+    from lyftprep.pipeline.inputs import resolve_inputs
+    from lyftprep.tracking.scoring import score_settings
+    from lyftprep.tracking.settings import Identities
+
+    name = cat._source_name(source)
+    inputs = resolve_inputs(cat.cache, cat.config.source(name), generate=False)
+    if inputs is None:
+        raise FileNotFoundError(f"source {name!r} has no generated inputs")
+    store = open_store(inputs.store)
+    src = cat.config.source(name)
+    scene_ids = [i for i in range(store.n_scenes) if i not in src.exclude_scenes][: src.max_scenes]
+    scenes = [store.read_scene(i) for i in scene_ids]
+    tables = {s: cat.tracks(name, s) for s in settings}
+
+    def identities(scene, setting):
+        t = tables[setting.name]
+        lo = scene.agent_row0
+        rows = t.filter((pl.col("agent_row") >= lo) & (pl.col("agent_row") < lo + scene.n_agents)).sort("agent_row")
+        if rows.height != scene.n_agents:
+            raise ValueError(f"tracks table of {setting.name!r} has {rows.height} rows for scene {scene.scene_index}")
+        return Identities(rows["track_id"].to_numpy(), np.asarray(rows["confirmed"].to_numpy(), dtype=bool), {})
+
+    objs = [cat.config.setting(s) for s in settings]
+    return score_settings(scenes, objs, identities=identities, per_scene=False).drop("scene_index")

@@ -1,0 +1,251 @@
+"""The whole study as one declared experiment (``pipelines/study.yaml``): build the noise settings, train the three
+models on dataset identities, evaluate each under every noise setting and subset, report.
+
+``lyftprep train --study pipelines/study.yaml [--small]``. Every step is resumable: a built shard is not rebuilt,
+a finished model is not retrained, an evaluation already written for a finished checkpoint is reused.
+``small:`` in the file holds overrides (merged into the rest) for a run that fits a laptop CPU in minutes.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import polars as pl
+import yaml
+
+from lyftprep.errors import BadInputError
+from lyftprep.torch.config import TrainConfig, config_from_mapping, read_yaml
+
+STUDY_VERSION = 1
+TOP_KEYS = {"version", "name", "catalog", "train", "evaluate", "models", "training", "build", "out", "report", "small"}
+
+
+def merge(base: Any, over: Any) -> Any:
+    """Deep merge of mappings (``over`` wins; lists and scalars are replaced)."""
+    if isinstance(base, dict) and isinstance(over, dict):
+        out = dict(base)
+        for k, v in over.items():
+            out[k] = merge(base.get(k), v) if k in base else v
+        return out
+    return over
+
+
+@dataclass(frozen=True)
+class Study:
+    path: str
+    name: str
+    catalog: str | dict
+    out: str
+    train_source: str | None
+    train_noise: str
+    eval_source: str | None
+    eval_noise: list[str] | str  # a list, or "all"
+    subsets: dict[str, str | None]
+    models: dict[str, dict]
+    training: dict
+    build_workers: int | None
+    report_dir: str
+    report_prefix: str
+    tracking_scores: bool
+    eval_batch_size: int
+    eval_workers: int
+
+
+def _where(path: str, key: str) -> str:
+    return f"study '{path}', key '{key}'"
+
+
+def _map(path: str, key: str, obj: Any) -> dict:
+    if obj is None:
+        return {}
+    if not isinstance(obj, dict):
+        raise BadInputError(_where(path, key), f"expected a mapping, got {type(obj).__name__}")
+    return obj
+
+
+def load_study(path: str | os.PathLike[str], small: bool = False) -> Study:
+    """Read and validate a study file; ``small`` merges its ``small:`` overrides. Relative paths are relative to
+    the file."""
+    path = str(path)
+    doc = _map(path, "(top level)", read_yaml(path))
+    unknown = sorted(set(doc) - TOP_KEYS)
+    if unknown:
+        raise BadInputError(_where(path, unknown[0]), f"unknown key; allowed: {', '.join(sorted(TOP_KEYS))}")
+    if doc.get("version", STUDY_VERSION) != STUDY_VERSION:
+        raise BadInputError(_where(path, "version"), f"this lyftprep reads study version {STUDY_VERSION}")
+    if small:
+        if "small" not in doc:
+            raise BadInputError(_where(path, "small"), "--small given but the study declares no 'small:' overrides")
+        doc = merge(doc, _map(path, "small", doc["small"]))
+    base = Path(path).resolve().parent
+
+    def rel(value: Any, key: str) -> str:
+        if not isinstance(value, str):
+            raise BadInputError(_where(path, key), f"expected a path, got {value!r}")
+        p = Path(os.path.expanduser(value))
+        return str(p if p.is_absolute() else (base / p).resolve())
+
+    catalog = doc.get("catalog")
+    if isinstance(catalog, str):
+        catalog = rel(catalog, "catalog")
+    elif not isinstance(catalog, dict):
+        raise BadInputError(_where(path, "catalog"), "expected a catalog file or an inline catalog mapping")
+    train = _map(path, "train", doc.get("train"))
+    ev = _map(path, "evaluate", doc.get("evaluate"))
+    models = _map(path, "models", doc.get("models"))
+    if not models:
+        raise BadInputError(_where(path, "models"), "declare at least one model")
+    for name, m in models.items():
+        m = _map(path, f"models.{name}", m)
+        config_from_mapping(m, _where(path, f"models.{name}"))  # validates the keys now
+    training = _map(path, "training", doc.get("training"))
+    config_from_mapping(training, _where(path, "training"))
+    noise = ev.get("noise", "all")
+    if noise != "all" and not (isinstance(noise, list) and all(isinstance(n, str) for n in noise)):
+        raise BadInputError(_where(path, "evaluate.noise"), "expected 'all' or a list of noise setting names")
+    subsets = _map(path, "evaluate.subsets", ev.get("subsets")) or None
+    if subsets is None:
+        from lyftprep.torch.evaluate import STUDY_SUBSETS
+
+        subsets = dict(STUDY_SUBSETS)
+    report = _map(path, "report", doc.get("report"))
+    build = _map(path, "build", doc.get("build"))
+    return Study(
+        path=str(Path(path).resolve()),
+        name=str(doc.get("name", Path(path).stem)),
+        catalog=catalog,
+        out=rel(doc.get("out", "runs/study"), "out"),
+        train_source=train.get("source"),
+        train_noise=str(train.get("noise", "none")),
+        eval_source=ev.get("source", train.get("source")),
+        eval_noise=noise,
+        subsets=dict(subsets),
+        models={k: dict(v or {}) for k, v in models.items()},
+        training=training,
+        build_workers=build.get("workers"),
+        report_dir=rel(report.get("dir", "docs/img"), "report.dir"),
+        report_prefix=str(report.get("prefix", "study_")),
+        tracking_scores=bool(report.get("tracking_scores", True)),
+        eval_batch_size=int(ev.get("batch_size", 8)),
+        eval_workers=int(ev.get("workers", 0)),
+    )
+
+
+def catalog_path(study: Study) -> str:
+    """The study's catalog file (an inline catalog is written into the run folder)."""
+    if isinstance(study.catalog, str):
+        return study.catalog
+    os.makedirs(study.out, exist_ok=True)
+    path = os.path.join(study.out, "catalog.yaml")
+    text = "# written by lyftprep from the study's inline catalog (" + study.path + ")\n"
+    text += yaml.safe_dump(study.catalog, sort_keys=False)
+    if not os.path.exists(path) or Path(path).read_text() != text:
+        Path(path).write_text(text)
+    return path
+
+
+def model_config(study: Study, name: str, catalog: str) -> TrainConfig:
+    where = _where(study.path, f"models.{name}")
+    cfg = config_from_mapping(study.training, _where(study.path, "training"))
+    cfg = config_from_mapping(study.models[name], where, base=cfg)
+    return cfg.replace(
+        catalog=catalog,
+        out=os.path.join(study.out, name),
+        source=study.train_source,
+        noise=study.train_noise,
+    )
+
+
+def run_study(study: Study, log=print) -> str:
+    """Run every step; returns the report's Markdown."""
+    from lyftprep.catalog import Catalog
+    from lyftprep.pipeline.config import load_catalog
+    from lyftprep.pipeline.runner import run_build
+    from lyftprep.torch.evaluate import evaluate
+    from lyftprep.torch.report import tracking_scores, write_report
+    from lyftprep.torch.train import CHECKPOINT, load_checkpoint, train
+
+    t_start = time.perf_counter()
+    os.makedirs(study.out, exist_ok=True)
+    cat_path = catalog_path(study)
+    cfg = load_catalog(cat_path)
+    noise = cfg.noise_names if study.eval_noise == "all" else list(study.eval_noise)
+    for n in [*noise, study.train_noise]:
+        cfg.setting(n)  # unknown names fail here, naming the catalog
+    needed = list(dict.fromkeys([study.train_noise, *noise]))
+    log(f"[study {study.name}] 1/4 build: {len(needed)} noise setting(s) from {cat_path}")
+    t = time.perf_counter()
+    report = run_build(cfg, noise=needed, workers=study.build_workers, progress=False, log=log)
+    if report.failures:
+        raise BadInputError(
+            f"catalog '{cat_path}'", f"{len(report.failures)} shard(s) failed to build (see the ledger)"
+        )
+    log(f"[study {study.name}] build done in {time.perf_counter() - t:.1f} s")
+
+    results = []
+    for i, name in enumerate(study.models, 1):
+        mcfg = model_config(study, name, cat_path)
+        log(f"[study {study.name}] 2/4 train {name} ({i}/{len(study.models)}): {mcfg.inputs}, {mcfg.backbone}")
+        t = time.perf_counter()
+        summary = train(mcfg, log=log)
+        log(
+            f"[study {study.name}] {name}: {summary.steps} iterations, loss {summary.first_loss:.3f} → "
+            f"{summary.last_loss:.3f} ({time.perf_counter() - t:.1f} s)"
+        )
+        ckpt = os.path.join(mcfg.out, CHECKPOINT)
+        eval_csv = os.path.join(mcfg.out, "eval.csv")
+        state = load_checkpoint(ckpt)
+        stamp = f"{state['step']}"
+        stamp_path = os.path.join(mcfg.out, "eval.stamp")
+        cached = None
+        if os.path.exists(eval_csv) and os.path.exists(stamp_path) and Path(stamp_path).read_text() == stamp:
+            cached = pl.read_csv(eval_csv)
+            if set(cached["noise"].unique().to_list()) >= set(noise):
+                log(f"[study {study.name}] 3/4 evaluate {name}: reusing {eval_csv}")
+            else:
+                cached = None
+        if cached is None:
+            log(f"[study {study.name}] 3/4 evaluate {name} on {len(noise)} noise setting(s)")
+            cached = evaluate(
+                ckpt,
+                noise,
+                study.subsets,
+                catalog=cat_path,
+                source=study.eval_source,
+                batch_size=study.eval_batch_size,
+                workers=study.eval_workers,
+                log=log,
+            )
+            cached.write_csv(eval_csv)
+            Path(stamp_path).write_text(stamp)
+        results.append(cached)
+    df = pl.concat(results, how="diagonal_relaxed")
+    results_csv = os.path.join(study.out, "results.csv")
+    df.write_csv(results_csv)
+    log(f"[study {study.name}] 4/4 report")
+    text, pngs = write_report(df, study.report_dir, prefix=study.report_prefix, title=f"Study: {study.name}")
+    if study.tracking_scores:
+        from lyftprep.torch.evaluate import markdown_table
+
+        cat = Catalog.open(cat_path)
+        try:
+            scores = tracking_scores(cat, study.eval_source, [n for n in noise if n != "none"])
+            keep = [
+                c
+                for c in ("noise", "num_objects", "num_switches", "num_fragmentations", "mota", "idf1")
+                if c in scores.columns
+            ]
+            table = scores.select(keep or scores.columns[:8])
+            text += "\n## Tracking scores of the noise settings (eval source)\n\n" + markdown_table(table) + "\n"
+        except Exception as exc:  # the tables above stand on their own; say why this one is missing
+            text += f"\n(tracking scores not computed: {exc})\n"
+    md = os.path.join(study.out, "report.md")
+    Path(md).write_text(text + "\n")
+    log(text)
+    log(f"[study {study.name}] wrote {results_csv}, {md} and {len(pngs)} figure(s): {', '.join(pngs)}")
+    log(f"[study {study.name}] total {time.perf_counter() - t_start:.1f} s")
+    return text

@@ -1,0 +1,141 @@
+"""ShardDataset: keys and tensors, query semantics, subset masks, collate, DataLoader workers, pickling."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import polars as pl
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from lyftprep.errors import CatalogError
+from lyftprep.shards.samples import SampleReader
+from lyftprep.torch import ShardDataset, collate
+from tests.torch.conftest import NOISY
+
+
+def same(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """Bit-equal tensors, NaN equal to NaN (agents without a past have speed NaN)."""
+    return a.dtype == b.dtype and a.shape == b.shape and bool(((a == b) | (a != a) & (b != b)).all())
+
+
+CONTRACT_KEYS = {
+    "scene_index",
+    "frame_index",
+    "timestamp",
+    "world_from_bev",
+    "raster_from_bev",
+    "image",
+    "agents_xy",
+    "agents_yaw",
+    "agents_extent",
+    "agents_track_id",
+    "agents_cell",
+    "history",
+    "history_avail",
+    "targets",
+    "targets_avail",
+}
+
+
+@pytest.mark.parametrize("inputs", ["trackfree", "trackbased", "hybrid"])
+def test_items_are_the_readers_arrays_as_tensors(small_catalog, inputs):
+    ds = ShardDataset(small_catalog, "syn", NOISY, inputs=inputs)
+    reader = SampleReader(small_catalog, "syn", NOISY, inputs=inputs)
+    assert len(ds) == len(reader) == small_catalog.samples("syn").height
+    p = small_catalog.config.features.history_steps
+    for i in (0, len(ds) // 2, len(ds) - 1):
+        item, ref = ds[i], reader[i]
+        assert CONTRACT_KEYS <= set(item)
+        assert ("states" in item) == (inputs == "hybrid")
+        for k, v in ref.items():
+            t = item[k]
+            assert isinstance(t, torch.Tensor)
+            np.testing.assert_array_equal(t.numpy(), np.asarray(v), err_msg=k)
+        channels = 3 + p if inputs != "trackbased" else 4 + 2 * (p - 1)
+        assert item["image"].shape == (channels, 128, 128)
+        assert item["image"].dtype == (torch.float32 if inputs == "trackbased" else torch.uint8)
+
+
+def test_query_keeps_samples_with_a_matching_agent_and_marks_them(small_catalog):
+    expr = "speed_mps > 3 and nn_dist_m < 6"
+    ds = ShardDataset(small_catalog, "syn", "none", query=expr)
+    rows = small_catalog.query(expr, "syn", "none")
+    expect = sorted(set(rows["sample_id"].to_list()))
+    assert 0 < len(ds) < small_catalog.samples("syn").height
+    assert ds.sample_ids.tolist() == expect
+    for i in range(len(ds)):
+        item = ds[i]
+        sid = int(item["sample_id"])
+        marked = set(torch.nonzero(item["agents_selected"]).flatten().tolist())
+        want = set(rows.filter(pl.col("sample_id") == sid)["agent_index"].to_list())
+        assert marked == want
+
+
+def test_subset_masks_do_not_drop_samples(small_catalog):
+    subsets = {"fast": "speed_mps > 3", "dense": "speed_mps > 3 and nn_dist_m < 4"}
+    ds = ShardDataset(small_catalog, "syn", "none", subsets=subsets)
+    assert len(ds) == small_catalog.samples("syn").height
+    agents = small_catalog.agents("syn", "none")
+    n_fast = sum(int(ds[i]["subset_fast"].sum()) for i in range(len(ds)))
+    n_dense = sum(int(ds[i]["subset_dense"].sum()) for i in range(len(ds)))
+    assert n_fast == agents.filter(pl.col("speed_mps") > 3).height
+    assert n_dense == agents.filter((pl.col("speed_mps") > 3) & (pl.col("nn_dist_m") < 4)).height
+    assert n_dense < n_fast
+
+
+def test_bad_query_names_the_column(small_catalog):
+    with pytest.raises(CatalogError, match="speed_kmh"):
+        ShardDataset(small_catalog, "syn", "none", query="speed_kmh > 3")
+
+
+def test_collate_pads_agents_and_masks(small_catalog):
+    ds = ShardDataset(small_catalog, "syn", "none", inputs="hybrid", subsets={"fast": "speed_mps > 3"})
+    items = [ds[i] for i in range(8)]
+    counts = [int(x["agents_xy"].shape[0]) for x in items]
+    assert len(set(counts)) > 1, "want samples with different agent counts"
+    b = collate(items)
+    assert b["agents_mask"].shape == (8, max(counts))
+    assert b["agents_mask"].sum(1).tolist() == counts
+    assert b["image"].shape[0] == 8 and b["history"].shape[:2] == (8, max(counts))
+    for j, x in enumerate(items):
+        n = counts[j]
+        assert torch.equal(b["targets"][j, :n], x["targets"])
+        assert torch.equal(b["states"][j, :n], x["states"])
+        assert torch.equal(b["subset_fast"][j, :n], x["subset_fast"])
+        assert not b["targets_avail"][j, n:].any() and not b["subset_fast"][j, n:].any()
+
+
+def test_collate_pads_compact_slots(small_catalog):
+    ds = ShardDataset(small_catalog, "syn", NOISY, inputs="trackbased", compact=True)
+    items = [ds[i] for i in range(0, 40, 5)]
+    slots = [x["box_vectors"].shape[1] for x in items]
+    b = collate(items)
+    assert b["box_vectors"].shape[2] == max(slots)
+    for j, x in enumerate(items):
+        assert torch.equal(b["box_vectors"][j, :, : slots[j]], x["box_vectors"])
+        assert not b["box_vectors"][j, :, slots[j] :].any()
+        assert int(x["labels"].max()) < slots[j]
+
+
+def test_pickles_without_handles(small_catalog):
+    ds = ShardDataset(small_catalog, "syn", NOISY, inputs="hybrid", query="speed_mps > 3")
+    first = ds[3]
+    clone = pickle.loads(pickle.dumps(ds))
+    again = clone[3]
+    assert set(again) == set(first)
+    for k in first:
+        assert same(again[k], first[k]), k
+
+
+def test_dataloader_workers_match_in_process(small_catalog):
+    ds = ShardDataset(small_catalog, "syn", NOISY, inputs="trackbased", compact=True)
+    ref = list(DataLoader(ds, batch_size=6, collate_fn=collate, num_workers=0))
+    got = list(DataLoader(ds, batch_size=6, collate_fn=collate, num_workers=2))
+    assert len(ref) == len(got)
+    for a, b in zip(ref, got):
+        assert set(a) == set(b)
+        for k in a:
+            assert same(a[k], b[k]), k
