@@ -2,7 +2,9 @@
 
 ``LYFTPREP_FAULT=<action>:<point>[:<n>]``, points being dotted names such as ``static.mid-write``: the n-th time
 (default the first) a process reaches the point, ``kill`` sends SIGKILL to the whole build (its process group,
-Dask workers included) and ``enospc`` raises ``OSError(ENOSPC)`` as a full disk would.
+Dask workers included), ``killworker`` sends SIGKILL to this process only (a Dask worker dying mid-task) once
+per build — it leaves the file ``LYFTPREP_FAULT_MARKER`` behind so the restarted worker does not die again —
+and ``enospc`` raises ``OSError(ENOSPC)`` as a full disk would.
 """
 
 from __future__ import annotations
@@ -25,6 +27,13 @@ def fault_point(point: str) -> None:
     _seen[point] += 1
     nth = int(parts[2]) if len(parts) > 2 else 1
     if _seen[point] != nth:
+        return
+    if parts[0] == "killworker":
+        marker = os.environ.get("LYFTPREP_FAULT_MARKER", "")
+        if marker and not os.path.exists(marker):
+            with open(marker, "w") as fh:
+                fh.write(str(os.getpid()))
+            os.kill(os.getpid(), signal.SIGKILL)
         return
     if parts[0] == "kill":
         try:

@@ -601,4 +601,5 @@ def run_build(
         if written:
             log(f"stage index: wrote {len(written)} index(es)")
         _record_state(cfg, plan)
+        clean_staging(cfg.cache)  # every task has ended: what is still staged belongs to one that died
         return BuildReport(plan, ran, failures, time.perf_counter() - t0, written)

@@ -137,3 +137,19 @@ def test_two_concurrent_builds_on_one_cache(small_catalog, tmp_path, clean_diges
     assert cache_digest(cache) == clean_digest
     problems, _ = verify_catalog(Catalog.open(small_catalog, cache=str(cache)))
     assert problems == []
+
+
+@pytest.mark.slow
+def test_a_dask_worker_killed_mid_task(small_catalog, tmp_path, clean_digest, monkeypatch):
+    """The worker running a shard dies during its write; Dask reruns the task elsewhere and the build completes."""
+    marker = tmp_path / "worker-killed"
+    monkeypatch.setenv("LYFTPREP_FAULT", "killworker:static.mid-write")
+    monkeypatch.setenv("LYFTPREP_FAULT_MARKER", str(marker))
+    cache = tmp_path / "workerkill"
+    report = run_build(load_catalog(small_catalog, cache=str(cache)), workers=2, progress=False, log=lambda *_: None)
+    assert marker.exists(), "the fault point was never reached"
+    assert report.failures == []
+    monkeypatch.delenv("LYFTPREP_FAULT")
+    assert cache_digest(cache) == clean_digest
+    problems, _ = verify_catalog(Catalog.open(small_catalog, cache=str(cache)))
+    assert problems == []
