@@ -272,6 +272,18 @@ def load_catalog(path: str | os.PathLike[str], cache: str | None = None) -> Cata
     cache_root = cache if cache is not None else doc.get("cache", DEFAULT_CACHE)
     if not isinstance(cache_root, str):
         raise _fail(path, "cache", f"expected a path or URL, got {cache_root!r}")
+    if cache_root.startswith("file://"):
+        cache_root = cache_root.removeprefix("file://")
+    elif "://" in cache_root:
+        # Shards are published by atomic folder renames and guarded by an fcntl lock, which object stores
+        # do not offer; a cluster builds into a shared filesystem (NFS, Lustre, …) instead. Stores (inputs)
+        # may be any fsspec URL.
+        raise _fail(
+            path,
+            "cache",
+            f"{cache_root!r}: only local or shared-filesystem caches (or file:// URLs) "
+            "are supported; inputs may be remote",
+        )
     shards = _mapping(path, "shards", doc.get("shards"))
     _check_keys(path, "shards", shards, {"scenes_per_shard"})
     noise, seed = _noise(path, base, doc.get("noise"))

@@ -149,3 +149,9 @@ def test_history_switches_change_only_identity_dependent_tensors(small_catalog):
     sa, sb = kinds["none", "hybrid"], kinds["idswitch-p0.5-N", "hybrid"]
     np.testing.assert_array_equal(sa["image"], sb["image"])
     assert not np.array_equal(sa["states"], sb["states"])
+
+
+def test_cache_roots(small_catalog, tmp_path):
+    assert load_catalog(small_catalog, cache=f"file://{tmp_path}/c").cache == f"{tmp_path}/c"
+    with pytest.raises(CatalogError, match="key 'cache'.*shared-filesystem"):
+        load_catalog(small_catalog, cache="s3://bucket/cache")
