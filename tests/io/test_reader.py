@@ -106,3 +106,24 @@ def test_scene_digest_ignores_location(real_zarr, tmp_path):
     copy = tmp_path / "moved.zarr"
     shutil.copytree(real_zarr, copy)
     assert open_store(copy).scene_digest(0) == open_store(real_zarr).scene_digest(0)
+
+
+def test_fsspec_url_store(real_store, real_zarr):
+    """A store behind an fsspec URL reads the same scene and has the same digest as the local one."""
+    import os
+
+    import fsspec
+
+    from lyftprep.io import open_store
+
+    fs = fsspec.filesystem("memory")
+    for dirpath, _, names in os.walk(real_zarr):
+        for n in names:
+            p = os.path.join(dirpath, n)
+            fs.pipe(f"/lyftprep-test/real.zarr/{os.path.relpath(p, real_zarr)}", open(p, "rb").read())
+    remote = open_store("memory://lyftprep-test/real.zarr")
+    assert remote.scene_digest(0) == real_store.scene_digest(0)
+    a, b = remote.read_scene(0), real_store.read_scene(0)
+    np.testing.assert_array_equal(a.centroid_m, b.centroid_m)
+    np.testing.assert_array_equal(a.track_id, b.track_id)
+    fs.rm("/lyftprep-test", recursive=True)
