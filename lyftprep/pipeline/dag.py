@@ -64,7 +64,7 @@ STAGES: tuple[Stage, ...] = (
 STAGE = {s.name: s for s in STAGES}
 
 
-def scenes_fingerprint(scene_digests: list[str], exclude: tuple[int, ...] = ()) -> str:
+def scenes_fingerprint(scene_digests: list[str]) -> str:
     return digest("scenes", STAGE["scenes"].version, scene_digests)
 
 

@@ -28,6 +28,7 @@ from lyftprep.pipeline.faults import fault_point
 from lyftprep.pipeline.fingerprint import digest
 from lyftprep.pipeline.inputs import SourceInputs, resolve_inputs
 from lyftprep.pipeline.publish import (
+    MANIFEST,
     clean_staging,
     publish,
     read_manifest,
@@ -164,9 +165,16 @@ def _write_json_atomic(path: str, obj: dict) -> None:
 
 
 def _current(folder: str, fp: str, recorded: str | None) -> bool:
-    """Current when BUILD.json recorded this fingerprint and the folder's manifest agrees (one small read)."""
+    """Is ``folder`` a complete output with fingerprint ``fp``?
+
+    When BUILD.json recorded ``fp`` for it, one ``stat`` of the manifest suffices (a no-op build of a large
+    cache then costs a stat per output); otherwise the manifest is read and compared. ``verify`` checks the
+    files themselves.
+    """
+    if recorded == fp:
+        return os.path.isfile(os.path.join(folder, MANIFEST))
     m = read_manifest(folder)
-    return m is not None and m.get("fingerprint") == fp and (recorded is None or recorded == fp)
+    return m is not None and m.get("fingerprint") == fp
 
 
 def map_fingerprint(inputs: SourceInputs | None) -> str | None:
@@ -511,21 +519,35 @@ def write_noise_index(cfg: CatalogConfig, sp: SourcePlan, setting: NoiseSetting)
 
 
 def _record_state(cfg: CatalogConfig, plan: BuildPlan) -> None:
+    """Record in BUILD.json the fingerprint of every output now complete (what was current at planning time,
+    plus what this build wrote, checked against its manifest), so the next plan needs a stat per output."""
     path = os.path.join(cfg.cache, BUILD_STATE)
     state = _read_json(path)
     sources = state.setdefault("sources", {})
+    stale: dict[tuple[str, str], set[str]] = {}
+    for job in plan.jobs:
+        ran = stale.setdefault((job.source, job.shard), set())
+        if job.static_fp is not None:
+            ran.add("static")
+        ran.update(f"tracks:{s.name}" for s, _ in job.tracks)
+        ran.update(f"identity:{s.name}" for s, _, _ in job.identity)
     for name, sp in plan.sources.items():
         rec = sources.setdefault(name, {}).setdefault("shards", {})
         sdir = source_dir(cfg.cache, name)
         for e in sp.shards:
             r = rec.setdefault(e.key, {"tracks": {}, "identity": {}})
-            if _current(static_dir(sdir, e.key), e.static_fp, None):
-                r["static"] = e.static_fp
+            ran = stale.get((name, e.key), set())
+            outputs = [("static", None, static_dir(sdir, e.key), e.static_fp)]
             for s in plan.settings:
-                if _current(tracks_dir(sdir, s.name, e.key), e.tracks_fp[s.name], None):
-                    r["tracks"][s.name] = e.tracks_fp[s.name]
-                if _current(identity_dir(sdir, s.name, e.key), e.identity_fp[s.name], None):
-                    r["identity"][s.name] = e.identity_fp[s.name]
+                outputs.append(("tracks", s.name, tracks_dir(sdir, s.name, e.key), e.tracks_fp[s.name]))
+                outputs.append(("identity", s.name, identity_dir(sdir, s.name, e.key), e.identity_fp[s.name]))
+            for stage, setting, folder, fp in outputs:
+                key = stage if setting is None else f"{stage}:{setting}"
+                complete = _current(folder, fp, None) if key in ran else True
+                if setting is None:
+                    r["static"] = fp if complete else None
+                else:
+                    r[stage][setting] = fp if complete else None
     state["catalog"] = cfg.path
     _write_json_atomic(path, state)
 
