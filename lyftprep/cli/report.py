@@ -17,6 +17,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--prefix", default="study_", help="PNG name prefix (default: study_)")
     p.add_argument("--markdown", default=None, metavar="FILE", help="also write the tables to this file")
     p.add_argument("--title", default="Study results")
+    p.add_argument("--modes-p", type=float, default=0.01, help="switch chance of the modes table (default: 0.01)")
     p.add_argument(
         "--tracking-scores",
         action="store_true",
@@ -33,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     from lyftprep.torch.report import load_results, tracking_scores, write_report
 
     df = load_results(args.results)
-    text, pngs = write_report(df, args.out_dir, prefix=args.prefix, title=args.title)
+    text, pngs = write_report(df, args.out_dir, prefix=args.prefix, title=args.title, modes_p=args.modes_p)
     if args.tracking_scores:
         from lyftprep.catalog import Catalog
 

@@ -250,7 +250,7 @@ def plot_trackers(df: pl.DataFrame, path: str) -> bool:
 
 
 def write_report(
-    df: pl.DataFrame, out_dir: str, prefix: str = "study_", title: str = "Study results"
+    df: pl.DataFrame, out_dir: str, prefix: str = "study_", title: str = "Study results", modes_p: float = 0.01
 ) -> tuple[str, list[str]]:
     """The Markdown report text and the PNG paths written into ``out_dir``."""
     os.makedirs(out_dir, exist_ok=True)
@@ -262,7 +262,10 @@ def write_report(
             "Identity-switch sweep, one switched timestamp (ADE, metres, all agents; the paper's Fig. 5)",
             sweep_table(df),
         ),
-        ("Switch modes at 1 % (ADE, metres, all agents; the paper's Fig. 6)", modes_table(df)),
+        (
+            f"Switch modes at {100 * modes_p:g} % (ADE, metres, all agents; the paper's Fig. 6, at 1 %)",
+            modes_table(df, modes_p),
+        ),
         ("Real tracker (metres; the paper's Table 2 and Fig. 7)", tracker_table(df)),
     ]
     for heading, table in sections:
@@ -272,7 +275,7 @@ def write_report(
     for name, fn in (
         ("noise_sweep", plot_sweep),
         ("subsets", plot_subsets),
-        ("modes", plot_modes),
+        ("modes", lambda d, path: plot_modes(d, path, modes_p)),
         ("trackers", plot_trackers),
     ):
         path = os.path.join(out_dir, f"{prefix}{name}.png")

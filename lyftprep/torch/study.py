@@ -50,6 +50,7 @@ class Study:
     build_workers: int | None
     report_dir: str
     report_prefix: str
+    modes_p: float
     tracking_scores: bool
     eval_batch_size: int
     eval_workers: int
@@ -129,6 +130,7 @@ def load_study(path: str | os.PathLike[str], small: bool = False) -> Study:
         build_workers=build.get("workers"),
         report_dir=rel(report.get("dir", "docs/img"), "report.dir"),
         report_prefix=str(report.get("prefix", "study_")),
+        modes_p=float(report.get("modes_p", 0.01)),
         tracking_scores=bool(report.get("tracking_scores", True)),
         eval_batch_size=int(ev.get("batch_size", 8)),
         eval_workers=int(ev.get("workers", 0)),
@@ -227,7 +229,9 @@ def run_study(study: Study, log=print) -> str:
     results_csv = os.path.join(study.out, "results.csv")
     df.write_csv(results_csv)
     log(f"[study {study.name}] 4/4 report")
-    text, pngs = write_report(df, study.report_dir, prefix=study.report_prefix, title=f"Study: {study.name}")
+    text, pngs = write_report(
+        df, study.report_dir, prefix=study.report_prefix, title=f"Study: {study.name}", modes_p=study.modes_p
+    )
     if study.tracking_scores:
         from lyftprep.torch.evaluate import markdown_table
 

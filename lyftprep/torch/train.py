@@ -127,7 +127,27 @@ def _worker_init(_: int) -> None:
     cv2.setNumThreads(1)  # one decode thread per loader worker: workers already use the cores
 
 
-def make_loader(ds, batch_size: int, sampler=None, workers: int = 0, pin: bool = False) -> DataLoader:
+def worker_context():
+    """Loader workers start from a forkserver: a clean single-threaded process, not a fork of this one.
+
+    Forking a process that already runs threads (Dask's, zarr's I/O loop, OpenCV's and OpenMP's pools, a previous
+    loader's queue feeders) can copy a held lock into the child, which then waits on it forever; it happened here
+    at an epoch's second loader after an in-process evaluation. The server preloads torch and lyftprep, so a
+    worker starts in ~0.1 s after the first. Where forkserver does not exist, spawn.
+    """
+    import multiprocessing as mp
+
+    if "forkserver" not in mp.get_all_start_methods():
+        return mp.get_context("spawn")
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(["numpy", "cv2", "torch", "lyftprep.torch.dataset"])
+    return ctx
+
+
+def make_loader(
+    ds, batch_size: int, sampler=None, workers: int = 0, pin: bool = False, persistent: bool = False
+) -> DataLoader:
+    """A collating loader; ``workers`` > 0 start from a forkserver (see :func:`worker_context`)."""
     return DataLoader(
         ds,
         batch_size=batch_size,
@@ -137,7 +157,8 @@ def make_loader(ds, batch_size: int, sampler=None, workers: int = 0, pin: bool =
         num_workers=workers,
         pin_memory=pin,
         worker_init_fn=_worker_init if workers else None,
-        persistent_workers=False,
+        multiprocessing_context=worker_context() if workers else None,
+        persistent_workers=persistent and workers > 0,
     )
 
 
@@ -217,10 +238,13 @@ def train(cfg: TrainConfig, log=print) -> TrainSummary:
     seen = 0
     window: list[float] = []
     model.train()
+    # One loader for the whole run (workers persist across epochs); each pass asks the sampler for its indices in
+    # this process, so set_epoch and a resumed position take effect at the next pass.
+    loader = make_loader(ds, cfg.batch_size, sampler, cfg.workers, pin=device.type == "cuda", persistent=True)
     try:
         while epoch < cfg.epochs and step < limit:
             # The sampler stands at (epoch, consumed): a loader pass yields exactly the rest of this epoch.
-            for batch in make_loader(ds, cfg.batch_size, sampler, cfg.workers, pin=device.type == "cuda"):
+            for batch in loader:
                 batch = to_device(batch, device)
                 pred = gather_agents(model(batch), batch["agents_cell"])
                 agents = eval_agents(batch) & batch["agents_selected"] if cfg.query is not None else None
@@ -262,6 +286,7 @@ def train(cfg: TrainConfig, log=print) -> TrainSummary:
             checkpoint(done=done)
     finally:
         log_fh.close()
+        del loader  # shuts its workers down
     seconds = time.perf_counter() - t0
     return TrainSummary(
         out=str(out),

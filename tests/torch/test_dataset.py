@@ -130,10 +130,17 @@ def test_pickles_without_handles(small_catalog):
         assert same(again[k], first[k]), k
 
 
-def test_dataloader_workers_match_in_process(small_catalog):
+@pytest.mark.parametrize("start", ["fork", "forkserver"])
+def test_dataloader_workers_match_in_process(small_catalog, start):
+    """Workers (forked, or from lyftprep's forkserver as the training loop starts them) give the same batches."""
+    from lyftprep.torch.train import make_loader
+
     ds = ShardDataset(small_catalog, "syn", NOISY, inputs="trackbased", compact=True)
     ref = list(DataLoader(ds, batch_size=6, collate_fn=collate, num_workers=0))
-    got = list(DataLoader(ds, batch_size=6, collate_fn=collate, num_workers=2))
+    if start == "fork":
+        got = list(DataLoader(ds, batch_size=6, collate_fn=collate, num_workers=2, multiprocessing_context="fork"))
+    else:
+        got = list(make_loader(ds, 6, None, workers=2))
     assert len(ref) == len(got)
     for a, b in zip(ref, got):
         assert set(a) == set(b)

@@ -128,3 +128,14 @@ def test_cli_bad_input_exits_2(small_catalog_path, tmp_path, capsys):
     bad_csv.write_text("a,b\n1,2\n")
     assert main(["report", str(bad_csv)]) == 2
     assert "missing column" in capsys.readouterr().err
+
+
+def test_loader_workers_train_the_same_model(small_catalog_path, tmp_path):
+    """Persistent forkserver workers across an epoch boundary give the in-process run's weights exactly."""
+    train(_cfg(small_catalog_path, str(tmp_path / "w0"), max_steps=21, workers=0), log=_quiet)
+    train(_cfg(small_catalog_path, str(tmp_path / "w1"), max_steps=21, workers=1), log=_quiet)
+    a = load_checkpoint(tmp_path / "w0" / "last.pt")
+    b = load_checkpoint(tmp_path / "w1" / "last.pt")
+    assert a["sampler"] == b["sampler"] and a["sampler"]["epoch"] == 1
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), k

@@ -1,0 +1,95 @@
+# The study (Trabelsi, Beveridge, Blanchard; ../../shared/docs/STUDY.md) as one declared experiment:
+#
+#   lyftprep train --study pipelines/study.yaml            # the full study: ResNet-50, 2 epochs (needs a GPU)
+#   lyftprep train --study pipelines/study.yaml --small    # minutes on a laptop CPU (synthetic data, tiny nets)
+#
+# Steps: build the catalog's noise settings → train the three models on the dataset's identities → evaluate each
+# under every noise setting and subset → report (Markdown tables, PNG figures). Every step resumes: built shards
+# are reused, a finished model is not retrained, a finished evaluation is reused. Paths are relative to this file.
+version: 1
+name: tracking-noise
+catalog: ../catalog.yaml          # the repo's catalog (the embedded synthetic sample); for the real dataset, a
+                                  # catalog from `lyftprep init` with a train and a validation source
+train: {source: sample, noise: none}   # models are trained on dataset identities (the study)
+evaluate:
+  source: sample                  # the study scores the validation split: name your validation source here
+  noise: all                      # every setting the catalog declares (none, trackers, the sweep, the modes)
+  subsets:                        # agent-index filters (the paper's §4.2)
+    all: null
+    fast: speed_mps > 3
+    dense: speed_mps > 3 and nn_dist_m < 4
+    non-dense: speed_mps > 3 and nn_dist_m > 10
+  batch_size: 8
+  workers: 2
+models:
+  trackfree: {inputs: trackfree}
+  trackbased: {inputs: trackbased, compact: true}   # compact shards, displacement composed on the device
+  hybrid: {inputs: hybrid}
+training:                         # the paper's §4: ResNet-50, batch 4, 2 epochs, Adam 1e-4 × 0.9 every 200 k
+  backbone: resnet50
+  batch_size: 4
+  epochs: 2
+  lr: 1.0e-4
+  lr_decay: 0.9
+  lr_decay_every: 200000
+  workers: 2
+  checkpoint_every: 2000
+  log_every: 200
+out: ../runs/study
+report: {dir: ../docs/img, prefix: study_, modes_p: 0.01, tracking_scores: true}
+
+# The small variant: the same experiment on a synthetic train/validation pair at 128² × 0.5 m/px (64 m square),
+# a 32² output grid, 3 s horizon, every other frame; tiny backbones, a few epochs. A few minutes on 2 CPU cores.
+# The synthetic validation set has few tracks (~100), so switches at ≤ 2 % chance are rare: the modes are shown
+# at 10 % and the sweep goes on to 50 and 100 %.
+small:
+  catalog:
+    version: 1
+    cache: cache                  # inside the run folder (the catalog is written there)
+    sources:
+      train:
+        synthetic: {scenes: 6, seed: 0, frames: 248}
+        split: train
+      val:
+        synthetic: {scenes: 2, seed: 1, frames: 248}
+        split: validation
+    features:
+      raster_size_px: [128, 128]
+      pixel_size_m: 0.5
+      output_grid: 32
+      history_steps: 11
+      future_steps: 30
+      frame_stride: 2
+    noise:
+      seed: 0
+      settings:
+        - none
+        - idswitch-p0-1
+        - idswitch-p0.01-1
+        - idswitch-p0.02-1
+        - idswitch-p0.05-1
+        - idswitch-p0.1-1
+        - idswitch-p0.2-1
+        - idswitch-p0.5-1       # beyond the paper's 20 %: the synthetic set's switches are sparse (see above)
+        - idswitch-p1-1
+        - idswitch-p0.1-2
+        - idswitch-p0.1-N
+        - tracker-lyft-10hz
+  train: {source: train, noise: none}
+  evaluate: {source: val, noise: all, workers: 0, batch_size: 16}
+  training:
+    backbone: tiny
+    width: 32
+    blocks: 3
+    head_channels: 128
+    batch_size: 8
+    epochs: 4
+    lr: 2.0e-3
+    lr_decay_every: 50
+    workers: 1
+    threads: 1
+    checkpoint_every: 100
+    log_every: 50
+  build: {workers: 2}
+  out: ../runs/study-small
+  report: {dir: ../docs/img, prefix: study_small_, modes_p: 0.1}

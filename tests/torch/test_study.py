@@ -1,0 +1,79 @@
+"""The declared study end to end on a tiny inline catalog (build, train three models, evaluate, report)."""
+
+from __future__ import annotations
+
+import os
+
+import polars as pl
+import pytest
+
+from lyftprep.errors import BadInputError
+from lyftprep.torch.study import load_study, run_study
+
+STUDY = """\
+version: 1
+name: tiny
+catalog: ../catalog.yaml
+models:
+  trackfree: {inputs: trackfree}
+  trackbased: {inputs: trackbased, compact: true}
+  hybrid: {inputs: hybrid}
+training: {backbone: resnet50}
+small:
+  catalog:
+    version: 1
+    cache: cache
+    sources:
+      tr: {synthetic: {scenes: 1, seed: 0, frames: 30}}
+      va: {synthetic: {scenes: 1, seed: 1, frames: 30}, split: validation}
+    features: {raster_size_px: [64, 64], pixel_size_m: 0.5, output_grid: 16, future_steps: 5}
+    noise: {settings: [none, idswitch-p0.5-N]}
+  train: {source: tr}
+  evaluate: {source: va, noise: all, workers: 0}
+  training: {backbone: tiny, width: 8, blocks: 1, head_channels: 16, lstm_hidden: 8, batch_size: 4, max_steps: 3,
+             log_every: 0, threads: 1, checkpoint_every: 0}
+  build: {workers: 0}
+  out: run
+  report: {dir: img, prefix: study_tiny_, tracking_scores: true}
+"""
+
+
+@pytest.mark.slow
+def test_small_study_end_to_end(tmp_path):
+    path = tmp_path / "study.yaml"
+    path.write_text(STUDY)
+    study = load_study(path, small=True)
+    assert study.training["backbone"] == "tiny" and study.train_source == "tr"
+    text = run_study(study, log=lambda *a: None)
+    results = pl.read_csv(tmp_path / "run" / "results.csv")
+    assert set(results["model"]) == {"track-free CNN", "track-based CNN", "hybrid CNN-LSTM"}
+    assert set(results["noise"]) == {"none", "idswitch-p0.5-N"}
+    assert set(results["subset"]) == {"all", "fast", "dense", "non-dense"}
+    assert "Noise-free comparison" in text and "Tracking scores" in text
+    assert os.path.exists(tmp_path / "img" / "study_tiny_subsets.png")
+    # a rerun reuses everything
+    again = run_study(load_study(path, small=True), log=lambda *a: None)
+    assert again.split("## Tracking")[0] == text.split("## Tracking")[0]
+
+
+def test_study_errors_name_the_key(tmp_path):
+    path = tmp_path / "study.yaml"
+    path.write_text("version: 1\ncatalog: c.yaml\nmodels: {a: {inputs: trackfree, lr: fast}}\n")
+    with pytest.raises(BadInputError, match=r"models\.a"):
+        load_study(path)
+    path.write_text("version: 1\ncatalog: c.yaml\nmodels: {a: {inputs: trackfree}}\n")
+    with pytest.raises(BadInputError, match="small"):
+        load_study(path, small=True)
+    path.write_text("version: 1\ncatalgo: c.yaml\n")
+    with pytest.raises(BadInputError, match="catalgo"):
+        load_study(path)
+
+
+def test_repo_study_file_parses():
+    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    full = load_study(os.path.join(repo, "pipelines", "study.yaml"))
+    small = load_study(os.path.join(repo, "pipelines", "study.yaml"), small=True)
+    assert full.training["backbone"] == "resnet50" and full.training["batch_size"] == 4
+    assert full.training["lr"] == 1e-4 and full.training["lr_decay_every"] == 200000
+    assert small.training["backbone"] == "tiny" and isinstance(small.catalog, dict)
+    assert set(full.models) == set(small.models) == {"trackfree", "trackbased", "hybrid"}
