@@ -1,6 +1,7 @@
 #!/usr/bin/env python
-"""``ShardDataset`` samples/s through a ``DataLoader`` (in-process, one worker, two workers) per input kind, side
-by side with l5kit 1.5.0's ``EgoDataset.__getitem__`` on the same frames of the real scene.
+"""``ShardDataset`` samples/s per input kind, in-process and with one and two workers (torch's ``DataLoader`` and
+lyftprep's ``ShardLoader``), side by side with l5kit 1.5.0's ``EgoDataset.__getitem__`` on the same frames of the
+real scene.
 
     .venv/bin/python benchmarks/bench_loader.py [--out result.json] [--cache DIR] [--workers 0 1 2]
         [--passes 3] [--batch-size 4] [--l5kit-python /root/l5kit-venv/bin/python] [--no-l5kit] [--profile]
@@ -74,39 +75,58 @@ def build_catalog(folder: Path, cache: Path, store: Path, map_pb: Path, meta: Pa
     return str(path)
 
 
-def time_loader(ds, workers: int, batch_size: int, passes: int) -> dict:
+def time_loader(ds, workers: int, batch_size: int, passes: int, kind: str) -> dict:
+    """Median samples/s of full passes (seeded random order), after one warm-up pass; workers persist."""
     import torch
     from torch.utils.data import DataLoader
 
     from lyftprep.torch import EpochSampler, collate
+    from lyftprep.torch.loader import ShardLoader
     from lyftprep.torch.train import _worker_init, worker_context
 
     sampler = EpochSampler(len(ds), batch_size=1, shuffle=True, seed=0)
-    loader = DataLoader(
-        ds,
-        batch_size=batch_size,
-        sampler=sampler,
-        collate_fn=collate,
-        num_workers=workers,
-        persistent_workers=workers > 0,
-        worker_init_fn=_worker_init if workers else None,
-        multiprocessing_context=worker_context() if workers else None,
-        prefetch_factor=4 if workers else None,
-    )
+    if kind == "shard":
+        loader = ShardLoader(ds, batch_size, sampler, workers=workers)
+    else:
+        loader = DataLoader(
+            ds,
+            batch_size=batch_size,
+            sampler=sampler,
+            collate_fn=collate,
+            num_workers=workers,
+            persistent_workers=workers > 0,
+            worker_init_fn=_worker_init if workers else None,
+            multiprocessing_context=worker_context() if workers else None,
+            prefetch_factor=4 if workers else None,
+        )
     rates, n = [], len(ds)
     for p in range(passes + 1):
         sampler.set_epoch(p)
         t0 = time.perf_counter()
         count = 0
         for batch in loader:
-            count += int(batch["image" if "image" in batch else "labels"].shape[0])
+            count += int(batch["agents_mask"].shape[0])
         dt = time.perf_counter() - t0
         assert count == n, (count, n)
         if p:  # pass 0 warms up (worker start, page cache, map tiles)
             rates.append(n / dt)
+    if kind == "shard":
+        loader.close()
     del loader
     torch.set_num_threads(1)
     return {"samples_per_s": statistics.median(rates), "passes": [round(r, 1) for r in rates], "samples": n}
+
+
+def columns(workers: list[int]) -> list[tuple[str, str, int]]:
+    """(column name, loader kind, workers): in-process once, then each worker count with both loaders."""
+    cols = []
+    for w in workers:
+        if w == 0:
+            cols.append(("in-process", "torch", 0))
+        else:
+            cols.append((f"DataLoader {w}w", "torch", w))
+            cols.append((f"ShardLoader {w}w", "shard", w))
+    return cols
 
 
 def frames_spec(frames: list[int]) -> str:
@@ -155,7 +175,7 @@ def main() -> int:
     ap.add_argument("--map", type=Path, default=SAMPLE / "maps" / "map_a.pb")
     ap.add_argument("--meta", type=Path, default=SAMPLE / "meta.json")
     ap.add_argument("--cache", type=Path, default=None, help="keep the built catalog here (default: a temp dir)")
-    ap.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2], help="DataLoader worker counts")
+    ap.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2], help="worker counts (0: in-process)")
     ap.add_argument("--kinds", nargs="+", default=list(KINDS), choices=list(KINDS))
     ap.add_argument("--passes", type=int, default=3)
     ap.add_argument("--batch-size", type=int, default=4)
@@ -188,10 +208,10 @@ def main() -> int:
             inputs, compact = KINDS[kind]
             ds = ShardDataset(cat, "real", "none", inputs=inputs, compact=compact)
             row = {}
-            for w in args.workers:
-                r = time_loader(ds, w, args.batch_size, args.passes)
-                row[f"workers={w}"] = r
-                print(f"{kind:20s} workers={w}: {r['samples_per_s']:7.1f} samples/s {r['passes']}", file=sys.stderr)
+            for col, loader_kind, w in columns(args.workers):
+                r = time_loader(ds, w, args.batch_size, args.passes, loader_kind)
+                row[col] = r
+                print(f"{kind:20s} {col:18s}: {r['samples_per_s']:7.1f} samples/s {r['passes']}", file=sys.stderr)
             result["rows"][kind] = row
             if args.profile:
                 print(f"--- SampleReader profile, {kind}\n{profile_reader(ds.reader)}", file=sys.stderr)
@@ -212,24 +232,25 @@ def main() -> int:
         sem = l5["results"].get("ego_getitem_semantic_debug")
         if sem:
             ref_sem = 1.0 / (1.0 / ref_box + 1.0 / sem["median_items_per_s"])  # box + semantic per sample
-    heads = ["input", *[f"workers={w} (samples/s)" for w in args.workers]]
+    cols = columns(args.workers)
+    heads = ["input (samples/s)", *[c for c, _, _ in cols]]
+    ref_cols = [c for c, _, w in cols if w]
     if ref_box:
-        heads += [f"× l5kit box ({w}w)" for w in args.workers if w]
+        heads += [f"{c} ÷ l5kit box" for c in ref_cols]
     if ref_sem:
-        heads += [f"× l5kit sem+box ({w}w)" for w in args.workers if w]
-    heads.append("target")
+        heads += [f"{c} ÷ l5kit sem+box" for c in ref_cols]
+    heads.append("target (÷ box)")
     lines = ["| " + " | ".join(heads) + " |", "|" + "|".join("---" for _ in heads) + "|"]
     ratios: dict = {}
     for kind, row in result["rows"].items():
-        cells = [kind] + [f"{row[f'workers={w}']['samples_per_s']:.1f}" for w in args.workers]
+        cells = [kind] + [f"{row[c]['samples_per_s']:.1f}" for c, _, _ in cols]
         for ref, label in ((ref_box, "box"), (ref_sem, "sem+box")):
             if not ref:
                 continue
-            for w in args.workers:
-                if w:
-                    x = row[f"workers={w}"]["samples_per_s"] / ref
-                    ratios[f"{kind} / l5kit {label} ({w} workers)"] = round(x, 2)
-                    cells.append(f"{x:.1f}×")
+            for c in ref_cols:
+                x = row[c]["samples_per_s"] / ref
+                ratios[f"{kind}, {c} / l5kit {label}"] = round(x, 2)
+                cells.append(f"{x:.1f}×")
         cells.append(f"≥ {TARGETS[kind]:g}×")
         lines.append("| " + " | ".join(cells) + " |")
     if l5 is not None:

@@ -44,6 +44,7 @@ class TrainConfig:
     beta_ct: float = 0.05
     seed: int = 0
     workers: int = 0
+    loader: str = "shard"  # with workers: shard (shared-memory slots) | torch (DataLoader)
     threads: int | None = None  # torch intra-op threads (None: torch's default)
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     checkpoint_every: int = 500

@@ -48,7 +48,8 @@ def agent_table(
     subset_cols = [f"subset_{n}" for n in ds.subset_names]
     for c in subset_cols:
         cols[c] = []
-    for batch in make_loader(ds, batch_size, None, workers):
+    loader = make_loader(ds, batch_size, None, workers)
+    for batch in loader:
         batch = to_device(batch, device)
         pred = gather_agents(model(batch), batch["agents_cell"])
         scored = eval_agents(batch)
@@ -63,6 +64,8 @@ def agent_table(
             cols[k].append(err[k].cpu().numpy())
         for c in subset_cols:
             cols[c].append(batch[c][bi, ai].cpu().numpy())
+    if hasattr(loader, "close"):
+        loader.close()
     data = {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in cols.items()}
     schema = {"sample_id": pl.Int64, "agent_index": pl.Int32, **{k: pl.Float64 for k in (*METRICS, "steps")}}
     schema.update({c: pl.Boolean for c in subset_cols})

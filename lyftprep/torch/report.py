@@ -187,11 +187,12 @@ def plot_sweep(df: pl.DataFrame, path: str, subset: str = "all") -> bool:
         ys = [_value(df, m, name, subset, "ADE") for _, name in pts]
         ax.plot(xs, [float("nan") if y is None else y for y in ys], marker="o", label=m)
     ax.set_xscale("symlog", linthresh=1.0)
+    ax.set_xticks(xs, [f"{x:g}" for x in xs], fontsize=8)
     ax.set_xlabel("identity-switch chance per track (%)")
     ax.set_ylabel(f"ADE (m), {subset} agents")
     ax.set_title("ADE under synthetic identity switches (one switched timestamp)")
     ax.grid(True, alpha=0.3)
-    ax.legend()
+    ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

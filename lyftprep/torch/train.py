@@ -27,7 +27,17 @@ from lyftprep.torch.sampler import EpochSampler
 CHECKPOINT_VERSION = 1
 CHECKPOINT = "last.pt"
 # Options that may change between a run and its resumption (they do not change what is learned).
-RESUMABLE_CHANGES = {"epochs", "max_steps", "workers", "threads", "device", "checkpoint_every", "log_every", "resume"}
+RESUMABLE_CHANGES = {
+    "epochs",
+    "max_steps",
+    "workers",
+    "loader",
+    "threads",
+    "device",
+    "checkpoint_every",
+    "log_every",
+    "resume",
+}
 
 
 @dataclass
@@ -145,9 +155,23 @@ def worker_context():
 
 
 def make_loader(
-    ds, batch_size: int, sampler=None, workers: int = 0, pin: bool = False, persistent: bool = False
-) -> DataLoader:
-    """A collating loader; ``workers`` > 0 start from a forkserver (see :func:`worker_context`)."""
+    ds,
+    batch_size: int,
+    sampler=None,
+    workers: int = 0,
+    pin: bool = False,
+    persistent: bool = False,
+    kind: str = "shard",
+):
+    """A collating loader. ``workers`` = 0: in this process (a DataLoader). Otherwise ``kind`` ``shard``: a
+    :class:`~lyftprep.torch.loader.ShardLoader` (shared-memory slots; ~2-4× the DataLoader's rate on big samples),
+    or ``torch``: a DataLoader whose workers start from a forkserver (see :func:`worker_context`)."""
+    if workers and kind == "shard":
+        from lyftprep.torch.loader import ShardLoader
+
+        return ShardLoader(ds, batch_size, sampler, workers=workers)
+    if kind not in ("shard", "torch"):
+        raise BadInputError("option 'loader'", f"expected 'shard' or 'torch', got {kind!r}")
     return DataLoader(
         ds,
         batch_size=batch_size,
@@ -240,7 +264,9 @@ def train(cfg: TrainConfig, log=print) -> TrainSummary:
     model.train()
     # One loader for the whole run (workers persist across epochs); each pass asks the sampler for its indices in
     # this process, so set_epoch and a resumed position take effect at the next pass.
-    loader = make_loader(ds, cfg.batch_size, sampler, cfg.workers, pin=device.type == "cuda", persistent=True)
+    loader = make_loader(
+        ds, cfg.batch_size, sampler, cfg.workers, pin=device.type == "cuda", persistent=True, kind=cfg.loader
+    )
     try:
         while epoch < cfg.epochs and step < limit:
             # The sampler stands at (epoch, consumed): a loader pass yields exactly the rest of this epoch.
@@ -286,7 +312,8 @@ def train(cfg: TrainConfig, log=print) -> TrainSummary:
             checkpoint(done=done)
     finally:
         log_fh.close()
-        del loader  # shuts its workers down
+        if hasattr(loader, "close"):
+            loader.close()  # stops the workers
     seconds = time.perf_counter() - t0
     return TrainSummary(
         out=str(out),

@@ -130,17 +130,18 @@ def test_pickles_without_handles(small_catalog):
         assert same(again[k], first[k]), k
 
 
-@pytest.mark.parametrize("start", ["fork", "forkserver"])
-def test_dataloader_workers_match_in_process(small_catalog, start):
-    """Workers (forked, or from lyftprep's forkserver as the training loop starts them) give the same batches."""
+@pytest.mark.parametrize("kind", ["torch", "shard"])
+def test_loader_workers_match_in_process(small_catalog, kind):
+    """Workers as the training loop starts them (a DataLoader from a forkserver, or a ShardLoader) give the
+    in-process batches. (Plain fork is not offered: forking this multi-threaded process can deadlock or crash.)"""
     from lyftprep.torch.train import make_loader
 
     ds = ShardDataset(small_catalog, "syn", NOISY, inputs="trackbased", compact=True)
     ref = list(DataLoader(ds, batch_size=6, collate_fn=collate, num_workers=0))
-    if start == "fork":
-        got = list(DataLoader(ds, batch_size=6, collate_fn=collate, num_workers=2, multiprocessing_context="fork"))
-    else:
-        got = list(make_loader(ds, 6, None, workers=2))
+    loader = make_loader(ds, 6, None, workers=2, kind=kind)
+    got = [{k: v.clone() for k, v in b.items()} for b in loader]
+    if hasattr(loader, "close"):
+        loader.close()
     assert len(ref) == len(got)
     for a, b in zip(ref, got):
         assert set(a) == set(b)

@@ -130,10 +130,11 @@ def test_cli_bad_input_exits_2(small_catalog_path, tmp_path, capsys):
     assert "missing column" in capsys.readouterr().err
 
 
-def test_loader_workers_train_the_same_model(small_catalog_path, tmp_path):
+@pytest.mark.parametrize("kind", ["shard", "torch"])
+def test_loader_workers_train_the_same_model(small_catalog_path, tmp_path, kind):
     """Persistent forkserver workers across an epoch boundary give the in-process run's weights exactly."""
     train(_cfg(small_catalog_path, str(tmp_path / "w0"), max_steps=21, workers=0), log=_quiet)
-    train(_cfg(small_catalog_path, str(tmp_path / "w1"), max_steps=21, workers=1), log=_quiet)
+    train(_cfg(small_catalog_path, str(tmp_path / "w1"), max_steps=21, workers=2, loader=kind), log=_quiet)
     a = load_checkpoint(tmp_path / "w0" / "last.pt")
     b = load_checkpoint(tmp_path / "w1" / "last.pt")
     assert a["sampler"] == b["sampler"] and a["sampler"]["epoch"] == 1
