@@ -1,0 +1,354 @@
+"""Run every benchmark and write ``BENCHMARKS.md``: the machine, one section per topic, every target met or not.
+
+    .venv/bin/python -m benchmarks.run [--quick] [--out BENCHMARKS.md] [--json-dir DIR] [--only build,map]
+    .venv/bin/python -m benchmarks.run --render DIR/run.json     # rewrite the document from a saved run
+
+Each script runs as its own subprocess, one after another (never two at once: they measure one core), with its
+``--out`` JSON; its stdout (Markdown) becomes its section, and the targets of issues 3, 4, 6 and 7 are read from
+the JSON. A script may list its own targets as ``"targets": [{"issue", "target", "value", "met"}]`` in its JSON;
+for ``bench_map.py`` and ``bench_loader.py`` they are derived here from their numbers. l5kit rows need the l5kit
+venv (``$L5KIT_VENV``, else ``/root/l5kit-venv``, else ``~/.cache/lyftprep/l5kit-venv``); without one they are
+skipped with a message, as is ``bench_loader.py`` while it does not exist.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import benchmarks
+from benchmarks import REPO
+
+
+@dataclass
+class Bench:
+    name: str
+    script: str
+    topic: str
+    args: list[str] = field(default_factory=list)
+    quick_args: list[str] = field(default_factory=list)
+
+
+BENCHES = (
+    Bench("build", "bench_build.py", "Build: per-frame cost, noise settings, bytes, scaling (issues 4, 6)", [],
+          ["--quick"]),
+    Bench("map", "bench_map.py", "Map crops vs l5kit's SemanticRasterizer (issue 3)", [],
+          ["--repeats", "1", "--dense-frames", "200"]),
+    Bench("loader", "bench_loader.py", "Loader: ShardDataset samples/s vs l5kit (issue 7)", [],
+          ["--passes", "1", "--l5kit-repeats", "1"]),
+    Bench("tracker", "bench_tracker.py", "Tracking and identity noise (speed, scores)", [], ["--repeats", "2"]),
+)  # fmt: skip
+MAP_TARGET_MS = 1.0
+MAP_TARGET_SPEEDUP = 5.0
+LOADER_TARGETS = {"trackfree": 15.0, "hybrid": 15.0, "trackbased": 6.0}
+TIMEOUT_S = 45 * 60
+
+
+def _env(l5py: Path | None) -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [env.get("PYTHONPATH")])])
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS"):
+        env[var] = "1"
+    if l5py is not None:  # bench_map.py reads $L5KIT_PYTHON; the others find the venv the same way we did
+        env["L5KIT_PYTHON"] = str(l5py)
+        env["L5KIT_VENV"] = str(l5py.parent.parent)
+    return env
+
+
+def run_bench(b: Bench, quick: bool, json_dir: Path, l5py: Path | None) -> dict:
+    path = REPO / "benchmarks" / b.script
+    if not path.is_file():
+        return {"name": b.name, "skipped": f"benchmarks/{b.script} does not exist yet"}
+    args = list(b.args)
+    if quick:  # only the options the script offers (another helper's script may change its flags)
+        helptext = subprocess.run([sys.executable, str(path), "--help"], capture_output=True, text=True,
+                                  env=_env(l5py), cwd=REPO).stdout  # fmt: skip
+        offered = set(re.findall(r"--[\w-]+", helptext))
+        i, qa = 0, b.quick_args
+        while i < len(qa):
+            takes_value = i + 1 < len(qa) and not qa[i + 1].startswith("--")
+            if qa[i] in offered:
+                args += qa[i : i + 1 + takes_value]
+            i += 1 + takes_value
+    out = json_dir / f"{b.name}.json"
+    cmd = [sys.executable, str(path), *args, "--out", str(out)]
+    print(f"== {b.script} {' '.join(args)}", file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    try:
+        res = subprocess.run(cmd, capture_output=True, text=True, env=_env(l5py), cwd=REPO, timeout=TIMEOUT_S)
+        rc, stdout, stderr = res.returncode, res.stdout, res.stderr
+    except subprocess.TimeoutExpired as exc:
+        rc, stdout, stderr = -1, exc.stdout or "", f"timed out after {TIMEOUT_S} s"
+        stdout = stdout.decode() if isinstance(stdout, bytes) else stdout
+    seconds = time.perf_counter() - t0
+    print(f"   {b.script}: rc {rc} in {seconds:.0f} s", file=sys.stderr, flush=True)
+    data = None
+    if out.is_file():
+        try:
+            data = json.loads(out.read_text())
+        except json.JSONDecodeError:
+            data = None
+    notes = [  # the scripts' own "(… skipped …)" messages, kept in the document
+        ln.strip()
+        for ln in stderr.splitlines()
+        if ln.strip().startswith("(") and re.search(r"skip|fail|not found|missing", ln, flags=re.I)
+    ]
+    return {
+        "name": b.name,
+        "script": b.script,
+        "args": args,
+        "rc": rc,
+        "seconds": seconds,
+        "markdown": stdout.strip(),
+        "notes": notes,
+        "stderr_tail": stderr.strip()[-1500:] if rc != 0 else "",
+        "data": data,
+    }
+
+
+# ------------------------------------------------------------------------------------------------ targets
+def _target(issue: int, target: str, value: str, met: bool | None) -> dict:
+    return {"issue": issue, "target": target, "value": value, "met": met}
+
+
+def map_targets(data: dict | None) -> list[dict]:
+    """Issue 3: ≤ 1 ms per frame whatever the density (the loader's default nearest crop), ≥ 5× on the dense map."""
+    if not data:
+        return [_target(3, "map crop ≤ 1 ms per frame, one core, whatever the density", "not measured", None),
+                _target(3, "map crop ≥ 5× faster than l5kit on the dense map", "not measured", None)]  # fmt: skip
+    rows = {("dense" if "dense" in r["case"] else "map_a"): r for r in data["rows"]}
+    out = []
+    cells, worst = [], 0.0
+    for key, label in (("map_a", "map A"), ("dense", "dense map")):
+        if key in rows:
+            ms = rows[key]["lyftprep_crop"]["nearest"]["median_ms_per_frame"]
+            lin = rows[key]["lyftprep_crop"]["linear"]["median_ms_per_frame"]
+            cells.append(f"{label} {ms:.2f} ms (linear {lin:.2f})")
+            worst = max(worst, ms)
+    out.append(
+        _target(3, "map crop ≤ 1 ms per frame, one core, whatever the density (consecutive frames, nearest = the "
+                "loader's default)", "; ".join(cells), worst <= MAP_TARGET_MS if cells else None)
+    )  # fmt: skip
+    whole = rows.get("dense", {}).get("lyftprep_crop_whole_route_every_10m")
+    if whole:
+        ms = whole["nearest"]["median_ms_per_frame"]
+        out.append(
+            _target(3, "same, dense map, frames 10 m apart along the whole ~20 km route (tile cache mostly cold)",
+                    f"{ms:.2f} ms (p95 {whole['nearest']['frame_p95_ms']:.2f}; linear "
+                    f"{whole['linear']['median_ms_per_frame']:.2f})", ms <= MAP_TARGET_MS)
+        )  # fmt: skip
+    dense = rows.get("dense")
+    sp = dense.get("speedup_nearest", {}).get("vs_rasterize") if dense else None
+    if sp is None:
+        out.append(_target(3, "map crop ≥ 5× faster than l5kit's `SemanticRasterizer.rasterize` on the dense map",
+                           "not measured (no l5kit)", None))  # fmt: skip
+    else:
+        l5 = dense["l5kit"]["rasterize"]["median_ms_per_frame"]
+        ms = dense["lyftprep_crop"]["nearest"]["median_ms_per_frame"]
+        lin = dense.get("speedup_linear", {}).get("vs_rasterize")
+        out.append(
+            _target(3, "map crop ≥ 5× faster than l5kit's `SemanticRasterizer.rasterize` on the dense map",
+                    f"{sp:.1f}× ({l5:.2f} vs {ms:.2f} ms; linear {lin:.1f}×)", sp >= MAP_TARGET_SPEEDUP)
+        )  # fmt: skip
+    return out
+
+
+def _find_ratios(obj, found: list[dict], ctx: dict | None = None) -> None:
+    """Collect every mapping that names an ``inputs`` kind and a speed-up/ratio number (loader JSON, any shape)."""
+    ctx = dict(ctx or {})
+    if isinstance(obj, dict):
+        for k in ("inputs", "workers", "num_workers"):
+            if k in obj and isinstance(obj[k], str | int):
+                ctx[k] = obj[k]
+        for k, v in obj.items():
+            kl = k.lower()
+            if isinstance(v, int | float) and not isinstance(v, bool) and ctx.get("inputs") in LOADER_TARGETS:
+                if "speedup" in kl or "ratio" in kl or "vs_l5kit" in kl:
+                    found.append({**ctx, "key": k, "value": float(v)})
+            elif k in LOADER_TARGETS and isinstance(v, dict | int | float) and not isinstance(v, bool):
+                if isinstance(v, int | float):
+                    found.append({**ctx, "inputs": k, "key": k, "value": float(v)})
+                else:
+                    _find_ratios(v, found, {**ctx, "inputs": k})
+            else:
+                _find_ratios(v, found, ctx)
+    elif isinstance(obj, list):
+        for v in obj:
+            _find_ratios(v, found, ctx)
+
+
+def loader_targets(result: dict) -> list[dict]:
+    data = result.get("data")
+    name = "`ShardDataset` samples/s ≥ {t:.0f}× l5kit's box-only `EgoDataset.__getitem__` ({kind}{extra})"
+    if not data:
+        why = result.get("skipped") or "no JSON"
+        return [_target(7, name.format(t=t, kind=k, extra=""), f"not measured ({why})", None)
+                for k, t in LOADER_TARGETS.items()]  # fmt: skip
+    if isinstance(data.get("targets"), list):
+        return [{**t, "issue": t.get("issue", 7)} for t in data["targets"]]
+    found: list[dict] = []
+    # Preferred: bench_loader.py's raw samples/s per input kind and loader configuration ("rows": {kind: {config:
+    # {"samples_per_s"}}}) over l5kit's box-only EgoDataset sample (the issue's reference), whatever the configs
+    # are called; else any mapping that names an inputs kind and a ratio.
+    ref = (data.get("l5kit_reference_samples_per_s") or {}).get("box_debug")
+    for kind, configs in (data.get("rows") or {}).items() if ref else ():
+        for config, row in (configs or {}).items():
+            sps = row.get("samples_per_s") if isinstance(row, dict) else None
+            if isinstance(sps, int | float):
+                found.append({"inputs": kind, "config": config, "value": sps / ref})
+    if not found:
+        _find_ratios(data, found)
+        for f in found:
+            f["config"] = f"{f.get('workers', f.get('num_workers', '?'))} worker(s)"
+    out = []
+    known = [k for k in dict.fromkeys(f["inputs"] for f in found) if k.split()[0] in LOADER_TARGETS]
+    for kind in known or list(LOADER_TARGETS):
+        t = LOADER_TARGETS[kind.split()[0]]
+        rows = [f for f in found if f["inputs"] == kind]
+        if not rows:
+            out.append(_target(7, name.format(t=t, kind=kind, extra=""), "not found in bench_loader.py's JSON", None))
+            continue
+        cells = ", ".join(f"{f['config']} {f['value']:.1f}×" for f in rows)
+        # the issue measures the loader with one and two workers; in-process figures are shown, not judged
+        judged = [f for f in rows if re.search(r"(?<![\d.])[12] ?w(orkers?)?\b|workers?=[12]\b", f["config"])] or rows
+        best = max(f["value"] for f in judged)
+        extra = f"; l5kit {ref:.1f} samples/s" if ref else ""
+        out.append(
+            _target(7, name.format(t=t, kind=kind, extra=extra), f"{cells} (best with 1–2 workers {best:.1f}×)",
+                    best >= t)
+        )  # fmt: skip
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ document
+def _shift_headings(md: str, top: int = 3) -> str:
+    """Demote a section's headings so its highest one is level ``top`` (the document owns levels 1-2)."""
+    levels = [len(m.group(1)) for m in re.finditer(r"^(#+) ", md, flags=re.M)]
+    if not levels:
+        return md
+    shift = max(0, top - min(levels))
+    return re.sub(r"^(#+) ", lambda m: "#" * (len(m.group(1)) + shift) + " ", md, flags=re.M)
+
+
+def _met_cell(met: bool | None) -> str:
+    return "not measured" if met is None else ("✅ met" if met else "❌ not met")
+
+
+def machine_section(machine: dict, l5_versions: dict | None, l5py: Path | None) -> list[str]:
+    ram = machine.get("ram_bytes")
+    pk = machine.get("packages", {})
+    lines = [
+        "## Machine",
+        "",
+        "| | |",
+        "|---|---|",
+        f"| date | {machine['date']} |",
+        f"| CPU | {machine.get('cpu_model')} ({machine.get('cpu_count')} logical cores, "
+        f"{machine.get('cores_usable')} usable) |",
+        f"| RAM | {ram / 2**30:.1f} GiB |" if ram else "| RAM | unknown |",
+        f"| OS | {machine.get('os')} |",
+        f"| Python | {machine.get('python')} |",
+        f"| load average at start | {', '.join(str(x) for x in machine.get('loadavg', []))} |",
+        "| lyftprep's packages | " + ", ".join(f"{k} {v}" for k, v in pk.items()) + " |",
+    ]
+    if l5_versions:
+        keep = ("l5kit", "numpy", "zarr", "opencv", "torch", "python", "protobuf")
+        lines.append(
+            f"| l5kit venv ({l5py}) | " + ", ".join(f"{k} {l5_versions[k]}" for k in keep if k in l5_versions) + " |"
+        )
+    else:
+        lines.append(f"| l5kit venv | {benchmarks.l5kit_missing_message()} |")
+    return lines
+
+
+def document(results: list[dict], machine: dict, quick: bool, total_s: float, l5py: Path | None) -> str:
+    by = {r["name"]: r for r in results}
+    build = (by.get("build") or {}).get("data") or {}
+    l5_versions = ((build.get("real") or {}).get("l5kit_versions")) or None
+    targets: list[dict] = []
+    targets += map_targets((by.get("map") or {}).get("data"))
+    targets += [t for t in build.get("targets", []) if t["issue"] == 4]
+    targets += loader_targets(by.get("loader") or {})
+    targets += [t for t in build.get("targets", []) if t["issue"] != 4]
+    cmd = "python -m benchmarks.run" + (" --quick" if quick else "")
+    lines = [
+        "# Benchmarks",
+        "",
+        f"Written by `{cmd}` (see `benchmarks/README.md`) in {total_s / 60:.0f} min. Everything is measured on one "
+        "core unless a row says otherwise (OpenCV, BLAS and zarr at one thread). The machine is shared with other "
+        "work and noisy (20–50 % run to run): lyftprep and l5kit run back to back in the same run, in alternating "
+        "rounds where a script allows it, every figure is a median of repeated passes after a warm-up, and the "
+        "ratios compare numbers taken minutes apart on the same machine. Treat the ratios as the result and the "
+        "milliseconds as this machine's.",
+        "",
+        *machine_section(machine, l5_versions, l5py),
+        "",
+        "## Targets",
+        "",
+        "| issue | target | measured | |",
+        "|---:|---|---|---|",
+    ]
+    for t in targets:
+        lines.append(f"| {t['issue']} | {t['target']} | {t['value']} | {_met_cell(t['met'])} |")
+    for b in BENCHES:
+        r = by.get(b.name)
+        if r is None:
+            continue
+        lines += ["", f"## {b.topic}", ""]
+        if r.get("skipped"):
+            lines.append(f"Skipped: {r['skipped']}.")
+            continue
+        lines.append(f"`{r['script']} {' '.join(r['args'])}`, {r['seconds']:.0f} s.")
+        for n in r["notes"]:
+            lines += ["", n]
+        if r["rc"] != 0:
+            lines += ["", f"**The script failed (exit {r['rc']})**:", "", "```", r["stderr_tail"], "```"]
+        if r["markdown"]:
+            lines += ["", _shift_headings(r["markdown"])]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="a shorter run of every script (fewer repeats and scales)")
+    ap.add_argument("--out", type=Path, default=REPO / "BENCHMARKS.md", help="the Markdown to write")
+    ap.add_argument("--json-dir", type=Path, help="keep each script's JSON here (default: a temporary folder)")
+    ap.add_argument("--only", help="comma-separated subset of: " + ",".join(b.name for b in BENCHES))
+    ap.add_argument("--render", type=Path, metavar="RUN_JSON", help="only rewrite --out from a saved run.json")
+    args = ap.parse_args(argv)
+    if args.render:  # re-render a previous run (e.g. after changing how targets are judged), measuring nothing
+        saved = json.loads(args.render.read_text())
+        l5 = Path(saved["l5kit_python"]) if saved.get("l5kit_python") else None
+        args.out.write_text(document(saved["results"], saved["machine"], saved["quick"], saved["total_s"], l5))
+        print(f"wrote {args.out} from {args.render}", file=sys.stderr)
+        return 0
+    only = set(args.only.split(",")) if args.only else None
+    machine = benchmarks.machine_info()
+    l5py = benchmarks.find_l5kit_python()
+    if l5py is None:
+        print(f"({benchmarks.l5kit_missing_message()})", file=sys.stderr)
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="lyftprep-bench-") as tmp:
+        json_dir = args.json_dir or Path(tmp)
+        json_dir.mkdir(parents=True, exist_ok=True)
+        results = [run_bench(b, args.quick, json_dir, l5py) for b in BENCHES if only is None or b.name in only]
+        total_s = time.perf_counter() - t0
+        saved = {"machine": machine, "quick": args.quick, "total_s": total_s, "results": results,
+                 "l5kit_python": str(l5py) if l5py else None}  # fmt: skip
+        (json_dir / "run.json").write_text(json.dumps(saved, indent=1, default=str))
+    text = document(results, machine, args.quick, total_s, l5py)
+    args.out.write_text(text)
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0 if all(r.get("rc", 0) == 0 for r in results) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
