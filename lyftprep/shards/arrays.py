@@ -174,24 +174,32 @@ class _FastArray:
             self._files[shard] = fh
         return self._files[shard], self._index[shard]
 
-    def read(self, sample: int) -> np.ndarray:
+    def read(self, sample: int, out: np.ndarray | None = None) -> np.ndarray:
+        """Sample ``sample``'s inner chunk, decoded into ``out`` (C-contiguous, right shape and dtype) or a new
+        writable array."""
         shard, local = divmod(int(sample), self.per_file)
         with self._lock:
             got = self._shard(shard)
+        if out is None:
+            out = np.empty(self.inner, dtype=self.dtype)
+        elif out.shape != self.inner or out.dtype != self.dtype or not out.flags.c_contiguous:
+            raise ValueError(f"out must be a C-contiguous {self.dtype} array of shape {self.inner}")
         if got is None:
-            return np.full(self.inner, self.fill, dtype=self.dtype)
+            out.fill(self.fill)
+            return out
         fh, index = got
         offset, nbytes = index[local]
         if offset == _MAX_U64:
-            return np.full(self.inner, self.fill, dtype=self.dtype)
+            out.fill(self.fill)
+            return out
         raw = os.pread(fh.fileno(), int(nbytes), int(offset))
         if len(raw) != int(nbytes):
             raise CacheError(f"shard file '{self.dir}' shard {shard}", f"truncated inner chunk {local}")
         try:
-            data = self._zstd.decode(raw)
+            self._zstd.decode(raw, out=out.reshape(-1).view(np.uint8))
         except Exception as exc:
             raise CacheError(f"shard file '{self.dir}' shard {shard}", f"undecodable chunk {local}: {exc}") from exc
-        return np.frombuffer(data, dtype=self.dtype).reshape(self.inner)
+        return out
 
     def close(self) -> None:
         for fh in self._files.values():
@@ -262,11 +270,19 @@ class ArrayGroupReader:
                 self._arrays[name] = zarr.open_array(array_dir, mode="r")
         return self._arrays[name]
 
-    def read(self, name: str, sample: int) -> np.ndarray:
+    def dtype(self, name: str) -> np.dtype:
+        return np.dtype(self._array(name).dtype)
+
+    def read(self, name: str, sample: int, out: np.ndarray | None = None) -> np.ndarray:
+        """One sample of array ``name`` (decoded into ``out`` when given)."""
         arr = self._array(name)
         if isinstance(arr, _FastArray):
-            return arr.read(sample)
-        return np.asarray(arr[int(sample)])
+            return arr.read(sample, out)
+        data = np.asarray(arr[int(sample)])
+        if out is None:
+            return data.copy()
+        out[...] = data
+        return out
 
     def close(self) -> None:
         for arr in self._arrays.values():

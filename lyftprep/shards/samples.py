@@ -154,6 +154,10 @@ class SampleReader:
             return out
         return img
 
+    def _labels_u8(self, reader: ArrayGroupReader) -> bool:
+        """Whether a shard stores uint8 labels (only shards with > 255 slots in a sample use uint16)."""
+        return reader.dtype("labels") == np.uint8
+
     def map_chw(self, i: int, out: np.ndarray) -> np.ndarray:
         """The map crop written channel-first into ``out`` (3, H, W) uint8."""
         if self._map_args is None:
@@ -164,10 +168,29 @@ class SampleReader:
             cv2.extractChannel(hwc, c, dst=out[c])
         return out
 
+    def image_shape(self) -> tuple[tuple[int, int, int], np.dtype]:
+        """Shape and dtype of ``sample["image"]`` for this reader's inputs (for preallocated buffers)."""
+        w, h = self.params.raster_size_px
+        p = self.params.history_steps
+        if self.inputs == "trackbased":
+            return (3 + 1 + 2 * (p - 1), h, w), np.dtype(np.float32)
+        return (3 + p, h, w), np.dtype(np.uint8)
+
     def __getitem__(self, i: int) -> dict:
+        return self.read(i)
+
+    def read(self, i: int, image_out: np.ndarray | None = None) -> dict:
+        """Sample ``i``; with ``image_out`` (see :meth:`image_shape`) the image is written there, not allocated
+        (a loader's shared-memory slot, say). Every array returned is writable and owned by the caller."""
         i = int(i)
         if not 0 <= i < len(self):
             raise IndexError(i)
+        if self.compact:
+            image_out = None
+        elif image_out is not None:
+            shape, dtype = self.image_shape()
+            if image_out.shape != shape or image_out.dtype != dtype or not image_out.flags.c_contiguous:
+                raise ValueError(f"image_out must be a C-contiguous {dtype} array of shape {shape}")
         c = {k: int(v[i]) for k, v in self._columns.items()}
         shard = self._shard[i]
         st = self._reader(self._static_dirs[shard])
@@ -175,7 +198,13 @@ class SampleReader:
         off = c["offset"]
         a, r, b, n_slots = c["n_agents"], c["n_pool"], c["n_boxes"], c["n_slots"]
         p = self.params.history_steps
-        labels = st.read("labels", off)
+        w, h = self.params.raster_size_px
+        fast_occupancy = self.inputs != "trackbased" and self._labels_u8(st)
+        if fast_occupancy:  # decode the labels straight into the image and threshold them in place
+            image = image_out if image_out is not None else np.empty((3 + p, h, w), dtype=np.uint8)
+            labels = st.read("labels", off, out=image[3:])
+        else:
+            labels = st.read("labels", off)
         agents = st.read("agents", off)[:a]
         ids = st.read("agent_ids", off)[:a]
         targets = st.read("targets", off)[:a]
@@ -207,11 +236,11 @@ class SampleReader:
             "targets_yaw": np.ascontiguousarray(targets[..., 2]),
             "targets_avail": st.read("targets_avail", off)[:a].copy(),
         }
-        w, h = self.params.raster_size_px
         if self.inputs in ("trackfree", "hybrid"):
-            image = np.empty((3 + p, h, w), dtype=np.uint8)
+            if not fast_occupancy:
+                image = image_out if image_out is not None else np.empty((3 + p, h, w), dtype=np.uint8)
             self.map_chw(i, image[:3])
-            occupancy_u8(labels, image[3:])
+            occupancy_u8(labels, image[3:])  # in place when the labels were decoded into the image
             sample["image"] = image
             if self.inputs == "hybrid":
                 states, states_avail = agent_states(history, history_avail, self.params.step_time_s)
@@ -221,10 +250,10 @@ class SampleReader:
         if self.compact:
             rgb = np.empty((3, h, w), dtype=np.uint8)
             sample["map"] = self.map_chw(i, rgb)
-            sample["labels"] = labels.copy()
+            sample["labels"] = labels
             sample["box_vectors"] = vectors
             return sample
-        image = np.empty((3 + 1 + 2 * (p - 1), h, w), dtype=np.float32)
+        image = image_out if image_out is not None else np.empty((3 + 1 + 2 * (p - 1), h, w), dtype=np.float32)
         rgb = np.empty((3, h, w), dtype=np.uint8)
         self.map_chw(i, rgb)
         np.multiply(rgb, np.float32(1 / 255), out=image[:3])

@@ -153,5 +153,5 @@ def test_history_switches_change_only_identity_dependent_tensors(small_catalog):
 
 def test_cache_roots(small_catalog, tmp_path):
     assert load_catalog(small_catalog, cache=f"file://{tmp_path}/c").cache == f"{tmp_path}/c"
-    with pytest.raises(CatalogError, match="key 'cache'.*shared-filesystem"):
+    with pytest.raises(CatalogError, match=r"key 'cache'.*shared-filesystem"):
         load_catalog(small_catalog, cache="s3://bucket/cache")

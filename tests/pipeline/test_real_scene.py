@@ -52,3 +52,19 @@ def test_real_samples_read_back_like_the_features(real_catalog, real_scene):
     np.testing.assert_array_equal(sample["image"][3:] > 0, expect.labels > 0)
     rgb = sample["image"][:3]
     assert rgb.dtype == np.uint8 and (rgb != 255).any()  # the map A crop is drawn
+
+
+def test_image_out_buffer_and_writable_arrays(real_catalog):
+    for inputs in ("trackfree", "hybrid", "trackbased"):
+        reader = SampleReader(real_catalog, source="real", noise="idswitch-p0.2-N", inputs=inputs)
+        expect = reader[50]
+        shape, dtype = reader.image_shape()
+        buf = np.full(shape, 7, dtype=dtype)
+        got = reader.read(50, image_out=buf)
+        assert got["image"] is buf
+        np.testing.assert_array_equal(buf, expect["image"])
+        for key, value in got.items():
+            if isinstance(value, np.ndarray):
+                assert value.flags.writeable, (inputs, key)
+    with pytest.raises(ValueError, match="image_out"):
+        reader.read(0, image_out=np.zeros((3, 8, 8), dtype=np.float32))
