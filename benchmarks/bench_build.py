@@ -63,10 +63,15 @@ SCALES = (1, 2, 4, 8, 16, 32, 64)
 QUICK_SCALES = (1, 2, 4, 8)
 # "Flat per-scene cost": the cost of one more scene does not grow with the number of scenes. Measured as the
 # marginal CPU seconds per scene (all processes of the run, from getrusage, which the machine's other load
-# disturbs less than wall time) over the last doubling of N (e.g. 32 -> 64), against the first doubling that
-# starts at N >= 4 (below that the start-up of the cluster and its workers dominates): flat when the ratio is at
-# most FLAT_MARGINAL_GROWTH. The same ratio for wall time is reported beside it.
+# disturbs less than wall time) over the last doubling of N (e.g. 32 -> 64), against the median marginal over the
+# earlier doublings that start at N >= 4 (below that the start-up of the cluster and its workers dominates; the
+# median, because a small-N marginal is a difference of two runs whose ~2-4 CPU-s of start-up varies by itself):
+# flat when the ratio is at most FLAT_MARGINAL_GROWTH. The same ratio for wall time is reported beside it.
 FLAT_MARGINAL_GROWTH = 1.3
+FLAT_CRITERION = (
+    f"the marginal CPU-s of one more scene over the last doubling of N is at most {FLAT_MARGINAL_GROWTH}× the median "
+    "marginal over the earlier doublings from N ≥ 4"
+)
 TARGET_BUILD_SPEEDUP = 4.0
 TARGET_NONE_BYTES = 45_000
 TARGET_EXTRA_BYTES = 2_000
@@ -536,29 +541,7 @@ def scaling(tmp: Path, scales: tuple[int, ...], worker_counts: tuple[int, ...]) 
                     "loadavg_1min_before": load,
                 }
             )
-    flat = {}
-    for w in worker_counts:
-        ok = {r["scenes"]: r for r in runs if r["workers"] == w and not r.get("failed")}
-        steps = list(zip(sorted(ok), sorted(ok)[1:]))
-        if len(steps) < 2:
-            continue  # one doubling: nothing to compare it with
-        last = steps[-1]
-        base = next((d for d in steps[:-1] if d[0] >= 4), steps[0])
-
-        def marginal(d, key, ok=ok):
-            return (ok[d[1]][key] - ok[d[0]][key]) / (d[1] - d[0])
-
-        cpu_base, cpu_last = marginal(base, "cpu_s"), marginal(last, "cpu_s")
-        wall_base, wall_last = marginal(base, "wall_s"), marginal(last, "wall_s")
-        flat[str(w)] = {
-            "base": list(base),
-            "last": list(last),
-            "cpu_marginal_s_per_scene": [cpu_base, cpu_last],
-            "wall_marginal_s_per_scene": [wall_base, wall_last],
-            "cpu_growth": ratio(cpu_last, cpu_base),
-            "wall_growth": ratio(wall_last, wall_base),
-            "flat": cpu_base > 0 and cpu_last <= FLAT_MARGINAL_GROWTH * cpu_base,
-        }
+    flat = flatness(runs, worker_counts)
     speedup = {}
     for n in scales:
         by_w = {r["workers"]: r for r in runs if r["scenes"] == n and not r.get("failed")}
@@ -571,9 +554,46 @@ def scaling(tmp: Path, scales: tuple[int, ...], worker_counts: tuple[int, ...]) 
         "runs": runs,
         "flat": flat,
         "speedup_2_vs_1": speedup,
-        "criterion": "marginal CPU-s per scene over the last doubling of N <= "
-        f"{FLAT_MARGINAL_GROWTH} x that over the first doubling from N >= 4",
+        "criterion": FLAT_CRITERION,
     }
+
+
+def flatness(runs: list[dict], worker_counts) -> dict:
+    """Per worker count: the marginal cost of one more scene over each doubling of N, and the flatness verdict."""
+    flat = {}
+    for w in worker_counts:
+        ok = {r["scenes"]: r for r in runs if r["workers"] == int(w) and not r.get("failed")}
+        steps = list(zip(sorted(ok), sorted(ok)[1:]))
+        if len(steps) < 2:
+            continue  # one doubling: nothing to compare it with
+
+        def marginal(d, key, ok=ok):
+            return (ok[d[1]][key] - ok[d[0]][key]) / (d[1] - d[0])
+
+        earlier = [d for d in steps[:-1] if d[0] >= 4] or steps[:-1]
+        cpu_ref = median(marginal(d, "cpu_s") for d in earlier)
+        wall_ref = median(marginal(d, "wall_s") for d in earlier)
+        cpu_last, wall_last = marginal(steps[-1], "cpu_s"), marginal(steps[-1], "wall_s")
+        flat[str(w)] = {
+            "doublings": [list(d) for d in steps],
+            "cpu_marginal_s_per_scene": [marginal(d, "cpu_s") for d in steps],
+            "wall_marginal_s_per_scene": [marginal(d, "wall_s") for d in steps],
+            "reference": [list(d) for d in earlier],
+            "cpu_growth": ratio(cpu_last, cpu_ref),
+            "wall_growth": ratio(wall_last, wall_ref),
+            "flat": cpu_ref > 0 and cpu_last <= FLAT_MARGINAL_GROWTH * cpu_ref,
+        }
+    return flat
+
+
+def refresh(res: dict) -> dict:
+    """Re-derive the verdicts of saved results with this code (``benchmarks.run --render``), measuring nothing."""
+    sc = res.get("scaling")
+    if sc and sc.get("runs"):
+        workers = sorted({r["workers"] for r in sc["runs"]})
+        sc["flat"], sc["criterion"] = flatness(sc["runs"], workers), FLAT_CRITERION
+    res["targets"] = targets(res)
+    return res
 
 
 # ---------------------------------------------------------------------------------------------------- report
@@ -764,13 +784,13 @@ def markdown(res: dict) -> str:
             ]
         out += ["", f"Flat per-scene cost ({sc['criterion']}):", ""]
         for w, f in sc["flat"].items():
-            (b0, b1), (l0, l1) = f["base"], f["last"]
-            cb, cl = f["cpu_marginal_s_per_scene"]
-            wb, wl = f["wall_marginal_s_per_scene"]
+            cells = ", ".join(
+                f"{a}→{b}: {c:.2f} ({wl:.2f})"
+                for (a, b), c, wl in zip(f["doublings"], f["cpu_marginal_s_per_scene"], f["wall_marginal_s_per_scene"])
+            )
             out.append(
-                f"- {w} worker(s): one more scene costs {cl:.2f} CPU-s from N = {l0} to {l1} vs {cb:.2f} from "
-                f"N = {b0} to {b1} ({_f(f['cpu_growth'])}×); wall {wl:.2f} vs {wb:.2f} s ({_f(f['wall_growth'])}×) "
-                f"→ {_met(f['flat'])}"
+                f"- {w} worker(s), one more scene costs CPU-s (wall s): {cells}; last ÷ median of the earlier: "
+                f"{_f(f['cpu_growth'])}× CPU ({_f(f['wall_growth'])}× wall) → {_met(f['flat'])}"
             )
         if sc["speedup_2_vs_1"]:
             sp = ", ".join(f"N = {n}: {v:.2f}×" for n, v in sc["speedup_2_vs_1"].items())
@@ -812,9 +832,9 @@ def targets(res: dict) -> list[dict]:
     sc = res.get("scaling")
     if sc and sc["flat"]:
         vals = "; ".join(
-            f"{w} worker(s): one more scene {f['cpu_marginal_s_per_scene'][1]:.2f} CPU-s at N = {f['last'][0]}→"
-            f"{f['last'][1]} vs {f['cpu_marginal_s_per_scene'][0]:.2f} at {f['base'][0]}→{f['base'][1]} "
-            f"({_f(f['cpu_growth'])}×; wall {_f(f['wall_growth'])}×)"
+            f"{w} worker(s): one more scene {f['cpu_marginal_s_per_scene'][-1]:.2f} CPU-s at N = "
+            f"{f['doublings'][-1][0]}→{f['doublings'][-1][1]}, {_f(f['cpu_growth'])}× the earlier doublings' median "
+            f"(wall {_f(f['wall_growth'])}×)"
             for w, f in sc["flat"].items()
         )
         out.append(

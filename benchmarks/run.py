@@ -269,7 +269,9 @@ def machine_section(machine: dict, l5_versions: dict | None, l5py: Path | None) 
     return lines
 
 
-def document(results: list[dict], machine: dict, quick: bool, total_s: float, l5py: Path | None) -> str:
+def document(
+    results: list[dict], machine: dict, quick: bool, total_s: float, l5py: Path | None, rendered: bool = False
+) -> str:
     by = {r["name"]: r for r in results}
     build = (by.get("build") or {}).get("data") or {}
     l5_versions = ((build.get("real") or {}).get("l5kit_versions")) or None
@@ -282,7 +284,9 @@ def document(results: list[dict], machine: dict, quick: bool, total_s: float, l5
     lines = [
         "# Benchmarks",
         "",
-        f"Written by `{cmd}` (see `benchmarks/README.md`) in {total_s / 60:.0f} min. Everything is measured on one "
+        f"Written by `{cmd}` (see `benchmarks/README.md`) in {total_s / 60:.0f} min"
+        + (" (verdicts re-derived from the same run's saved numbers with `--render`)" if rendered else "")
+        + ". Everything is measured on one "
         "core unless a row says otherwise (OpenCV, BLAS and zarr at one thread). The machine is shared with other "
         "work and noisy (20–50 % run to run): lyftprep and l5kit run back to back in the same run, in alternating "
         "rounds where a script allows it, every figure is a median of repeated passes after a warm-up, and the "
@@ -326,8 +330,15 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.render:  # re-render a previous run (e.g. after changing how targets are judged), measuring nothing
         saved = json.loads(args.render.read_text())
+        for r in saved["results"]:  # bench_build's verdicts and tables, re-derived from its numbers by this code
+            if r.get("name") == "build" and r.get("data"):
+                from benchmarks import bench_build
+
+                r["data"] = bench_build.refresh(r["data"])
+                r["markdown"] = bench_build.markdown(r["data"])
         l5 = Path(saved["l5kit_python"]) if saved.get("l5kit_python") else None
-        args.out.write_text(document(saved["results"], saved["machine"], saved["quick"], saved["total_s"], l5))
+        text = document(saved["results"], saved["machine"], saved["quick"], saved["total_s"], l5, rendered=True)
+        args.out.write_text(text)
         print(f"wrote {args.out} from {args.render}", file=sys.stderr)
         return 0
     only = set(args.only.split(",")) if args.only else None
