@@ -110,7 +110,16 @@ class ShardDataset(torch.utils.data.Dataset):
         return torch.from_numpy(m)
 
     def __getitem__(self, i: int) -> dict:
-        s = self.reader[i]
+        return self.get(i)
+
+    def image_layout(self) -> tuple[tuple[int, ...], np.dtype] | None:
+        """(shape, dtype) of ``image`` when the samples have one (not in the compact form)."""
+        return None if self.reader.compact else self.reader.image_shape()
+
+    def get(self, i: int, image_out: np.ndarray | None = None) -> dict:
+        """Sample ``i`` as tensors; ``image_out`` (see :meth:`image_layout`) receives the image instead of a fresh
+        allocation (a loader's preallocated slot: no page faults, no copy)."""
+        s = self.reader.read(i, image_out=image_out)
         out: dict = {}
         for k, v in s.items():
             if k == "labels" and v.dtype == np.uint16:

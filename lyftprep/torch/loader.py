@@ -67,9 +67,25 @@ def _worker_main(dataset, shm_name, layout, batch_size, slots, tasks, results, w
                 break
             batch_no, slot, indices = task
             try:
-                samples = [dataset[i] for i in indices]
+                # the image is decoded straight into its slot (no fresh allocation to fault in, no copy)
+                # (a ShardDataset; any other map-style dataset goes through dataset[i] and a copy)
+                layout_of = getattr(dataset, "image_layout", None)
+                direct = (
+                    "image" in views
+                    and layout_of is not None
+                    and layout_of() == (tuple(views["image"].shape[2:]), views["image"].dtype)
+                )
+                samples = [
+                    dataset.get(i, image_out=views["image"][slot, j]) if direct else dataset[i]
+                    for j, i in enumerate(indices)
+                ]
                 in_slot = []
                 for key, (_off, shape, dt) in layout.items():
+                    if key == "image" and direct:
+                        for s in samples:
+                            s.pop(key)
+                        in_slot.append(key)
+                        continue
                     if all(
                         key in s and tuple(s[key].shape) == shape and s[key].numpy().dtype.str == dt for s in samples
                     ):
