@@ -19,8 +19,8 @@ import polars as pl
 
 from lyftprep.errors import CacheError, CatalogError
 from lyftprep.pipeline.config import CatalogConfig, load_catalog
+from lyftprep.pipeline.index import index_dir, noise_index_dir, source_dir
 from lyftprep.pipeline.publish import read_manifest
-from lyftprep.pipeline.runner import index_dir, noise_index_dir, source_dir
 from lyftprep.pipeline.stages import identity_dir, static_dir, tracks_dir
 
 DEFAULT_CATALOG = "catalog.yaml"

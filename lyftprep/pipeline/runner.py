@@ -17,24 +17,19 @@ from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import polars as pl
-
 from lyftprep.errors import BuildError, CatalogError
 from lyftprep.features.selection import sample_frames
 from lyftprep.io import open_store
 from lyftprep.pipeline import dag
 from lyftprep.pipeline.config import CatalogConfig
-from lyftprep.pipeline.faults import fault_point
 from lyftprep.pipeline.fingerprint import digest
+from lyftprep.pipeline.index import index_dir, noise_index_dir, source_dir, write_index, write_noise_index
 from lyftprep.pipeline.inputs import SourceInputs, resolve_inputs
 from lyftprep.pipeline.publish import (
     MANIFEST,
     clean_staging,
-    publish,
     read_manifest,
     sha256_file,
-    staging_dir,
-    write_manifest,
 )
 from lyftprep.pipeline.stages import ShardJob, ShardResult, identity_dir, run_shard, static_dir, tracks_dir
 from lyftprep.tracking.settings import NoiseSetting
@@ -50,18 +45,6 @@ EST_IDENTITY_BYTES = 700
 EST_STATIC_S = 0.0035
 EST_IDENTITY_S = 0.0008
 EST_TRACKER_S_PER_ROW = 2e-5
-
-
-def source_dir(cache: str, source: str) -> str:
-    return os.path.join(cache, "sources", source)
-
-
-def index_dir(cache: str, source: str) -> str:
-    return os.path.join(source_dir(cache, source), "index")
-
-
-def noise_index_dir(cache: str, source: str, setting: str) -> str:
-    return os.path.join(source_dir(cache, source), "noise_index", setting)
 
 
 def shard_key(scenes: tuple[int, ...]) -> str:
@@ -421,101 +404,6 @@ def _run_jobs(jobs: list[ShardJob], scheduler: str | None, workers: int | None, 
             bar.update(1)
         bar.close()
     return results
-
-
-def write_index(cfg: CatalogConfig, sp: SourcePlan) -> None:
-    """Merge the source's static shard tables into its sample and agent index (sample_id = row order)."""
-    sdir = source_dir(cfg.cache, sp.name)
-    samples, agents, shards = [], [], {}
-    for e in sp.shards:
-        folder = static_dir(sdir, e.key)
-        m = read_manifest(folder)
-        if m is None or m["fingerprint"] != e.static_fp:
-            raise BuildError(f"index of source {sp.name!r}: shard {e.key} is not complete")
-        samples.append(pl.read_parquet(os.path.join(folder, "samples.parquet")))
-        agents.append(
-            pl.read_parquet(os.path.join(folder, "agents.parquet")).with_columns(pl.lit(e.key).alias("shard"))
-        )
-        shards[e.key] = {
-            "fingerprint": e.static_fp,
-            "scenes": list(e.scenes),
-            "dims": m.get("dims"),
-            "bytes": m["bytes"],
-        }
-    s = pl.concat(samples).sort("scene_index", "frame_index")
-    s = s.with_row_index("sample_id").with_columns(pl.col("sample_id").cast(pl.Int64))
-    key = s.select("shard", "offset", "sample_id")
-    a = pl.concat(agents).join(key, on=["shard", "offset"], how="left") if agents else pl.DataFrame()
-    from lyftprep.schemas.shards import AGENT_INDEX, SAMPLE_INDEX
-
-    a = a.select(["shard", "offset", *AGENT_INDEX.names]).sort("sample_id", "agent_index")
-    s = s.select([*SAMPLE_INDEX.names])
-    final = index_dir(cfg.cache, sp.name)
-    tmp = staging_dir(final)
-    s.write_parquet(os.path.join(tmp, "samples.parquet"), compression="zstd", statistics=True)
-    fault_point("index.mid-write")
-    a.write_parquet(os.path.join(tmp, "agents.parquet"), compression="zstd", statistics=True, row_group_size=64_000)
-    with open(os.path.join(tmp, "shards.json"), "w") as fh:
-        json.dump(
-            {
-                "source": sp.name,
-                "split": sp.split,
-                "store": sp.inputs.store if sp.inputs else None,
-                "map": sp.inputs.map_pb if sp.inputs else None,
-                "meta": sp.inputs.meta if sp.inputs else None,
-                "params": cfg.features.to_dict(),
-                "params_fingerprint": cfg.features.fingerprint(),
-                "shards": shards,
-            },
-            fh,
-            indent=1,
-            sort_keys=True,
-        )
-    write_manifest(
-        tmp,
-        "index",
-        dag.index_fingerprint([e.static_fp for e in sp.shards]),
-        {"samples": s.height, "agents": a.height},
-    )
-    publish(tmp, final)
-
-
-def write_noise_index(cfg: CatalogConfig, sp: SourcePlan, setting: NoiseSetting) -> None:
-    sdir = source_dir(cfg.cache, sp.name)
-    index = pl.read_parquet(
-        os.path.join(index_dir(cfg.cache, sp.name), "samples.parquet"), columns=["sample_id", "shard"]
-    )
-    offsets = index.with_columns(pl.col("sample_id").rank("ordinal").over("shard").cast(pl.Int32).alias("offset") - 1)
-    frames, shards = [], {}
-    for e in sp.shards:
-        folder = identity_dir(sdir, setting.name, e.key)
-        m = read_manifest(folder)
-        if m is None or m["fingerprint"] != e.identity_fp[setting.name]:
-            raise BuildError(f"noise index {sp.name}/{setting.name}: shard {e.key} is not complete")
-        df = pl.read_parquet(os.path.join(folder, "agents_noise.parquet")).with_columns(pl.lit(e.key).alias("shard"))
-        frames.append(df)
-        shards[e.key] = {"fingerprint": e.identity_fp[setting.name], "tracks_fingerprint": e.tracks_fp[setting.name]}
-    df = pl.concat(frames).join(offsets, on=["shard", "offset"], how="left")
-    from lyftprep.schemas.shards import AGENT_NOISE_INDEX
-
-    df = df.select(AGENT_NOISE_INDEX.names).sort("sample_id", "agent_index")
-    final = noise_index_dir(cfg.cache, sp.name, setting.name)
-    tmp = staging_dir(final)
-    df.write_parquet(os.path.join(tmp, "agents_noise.parquet"), compression="zstd", statistics=True)
-    with open(os.path.join(tmp, "shards.json"), "w") as fh:
-        json.dump(
-            {"setting": setting.name, "fingerprint": setting.fingerprint(), "shards": shards},
-            fh,
-            indent=1,
-            sort_keys=True,
-        )
-    write_manifest(
-        tmp,
-        "noise_index",
-        dag.noise_index_fingerprint([e.identity_fp[setting.name] for e in sp.shards]),
-        {"agents": df.height},
-    )
-    publish(tmp, final)
 
 
 def _record_state(cfg: CatalogConfig, plan: BuildPlan) -> None:
