@@ -226,12 +226,15 @@ def main() -> int:
     if l5 is None:
         print(f"l5kit row: {result['l5kit']}", file=sys.stderr)
 
-    ref_box = ref_sem = None
+    ref_box = ref_sem = ref_py = None
     if l5 is not None:
         ref_box = l5["results"]["ego_getitem_box_debug"]["median_items_per_s"]
         sem = l5["results"].get("ego_getitem_semantic_debug")
         if sem:
             ref_sem = 1.0 / (1.0 / ref_box + 1.0 / sem["median_items_per_s"])  # box + semantic per sample
+        py = l5["results"].get("ego_getitem_py_semantic")
+        if py:  # boxes and map in one l5kit sample: the same content as lyftprep's track-free image
+            ref_py = py["median_items_per_s"]
     cols = columns(args.workers)
     heads = ["input (samples/s)", *[c for c, _, _ in cols]]
     ref_cols = [c for c, _, w in cols if w]
@@ -239,12 +242,14 @@ def main() -> int:
         heads += [f"{c} ÷ l5kit box" for c in ref_cols]
     if ref_sem:
         heads += [f"{c} ÷ l5kit sem+box" for c in ref_cols]
-    heads.append("target (÷ box)")
+    if ref_py:
+        heads += [f"{c} ÷ l5kit py_semantic" for c in ref_cols]
+    heads.append("target")
     lines = ["| " + " | ".join(heads) + " |", "|" + "|".join("---" for _ in heads) + "|"]
     ratios: dict = {}
     for kind, row in result["rows"].items():
         cells = [kind] + [f"{row[c]['samples_per_s']:.1f}" for c, _, _ in cols]
-        for ref, label in ((ref_box, "box"), (ref_sem, "sem+box")):
+        for ref, label in ((ref_box, "box"), (ref_sem, "sem+box"), (ref_py, "py_semantic")):
             if not ref:
                 continue
             for c in ref_cols:
@@ -259,11 +264,19 @@ def main() -> int:
         if ref_sem:
             sem_rate = l5["results"]["ego_getitem_semantic_debug"]["median_items_per_s"]
             lines.append(f"| EgoDataset.__getitem__, semantic_debug | {sem_rate:.1f} |")
-            lines.append(f"| box + semantic (the study's input, per sample) | {ref_sem:.1f} |")
+            lines.append(f"| box + semantic, the two timings added (per sample) | {ref_sem:.1f} |")
+        if ref_py:
+            lines.append(
+                f"| EgoDataset.__getitem__, py_semantic (boxes + map in one sample: the study's input) | {ref_py:.1f} |"
+            )
     else:
         lines += ["", f"l5kit: {result['l5kit']}"]
     result["ratios"] = ratios
-    result["l5kit_reference_samples_per_s"] = {"box_debug": ref_box, "semantic_plus_box": ref_sem}
+    result["l5kit_reference_samples_per_s"] = {
+        "box_debug": ref_box,
+        "semantic_plus_box": ref_sem,
+        "py_semantic": ref_py,
+    }
     table = "\n".join(lines)
     result["table"] = table
     print(table)

@@ -15,8 +15,8 @@ It prints one JSON object on stdout (l5kit's own prints go to stderr). Timed, ea
 - ``ego_getitem_box_debug``: ``EgoDataset.__getitem__`` (zarr-backed, l5kit's default LRU cache), box_debug;
 - ``box_rasterize``: ``BoxRasterizer.rasterize`` alone, on contexts pre-sliced with l5kit's ``get_agent_context``;
 - ``agent_getitem_box_debug``: ``AgentDataset.__getitem__`` over all (or ``--max-agent-items``, evenly spaced) samples;
-- with ``--map``: ``semantic_rasterize`` (``SemanticRasterizer.rasterize``, semantic_debug) and
-  ``ego_getitem_semantic_debug``.
+- with ``--map``: ``semantic_rasterize`` (``SemanticRasterizer.rasterize``, semantic_debug),
+  ``ego_getitem_semantic_debug`` and ``ego_getitem_py_semantic`` (boxes + semantic map: the study's input).
 
 The store is only read. ``AgentDataset`` needs ``agents_mask/<threshold>`` inside the store and l5kit writes it
 there when missing, so in that case the store is first copied to a temporary folder (the mask computation, which
@@ -256,6 +256,13 @@ def main() -> int:
             res["ego_getitem_semantic_debug"] = bench(
                 f"EgoDataset.__getitem__, semantic_debug, zarr-backed, warm caches",
                 ego_sem.__getitem__, frames, args.repeats, args.warmup)
+            # py_semantic: the box channels and the semantic map in one sample, the study's input (what
+            # lyftprep's track-free image holds)
+            cfg_py = make_cfg("py_semantic", args.threshold, args.history, args.future, args.raster, args.pixel)
+            ego_py = EgoDataset(cfg_py, ds, build_rasterizer(cfg_py, dm))
+            res["ego_getitem_py_semantic"] = bench(
+                "EgoDataset.__getitem__, py_semantic (boxes + semantic map), zarr-backed, warm caches",
+                ego_py.__getitem__, frames, args.repeats, args.warmup)
             result["map"] = {"file": str(args.map.resolve()), "bytes": args.map.stat().st_size,
                              "meta": str(meta.resolve())}
 

@@ -186,45 +186,40 @@ def _find_ratios(obj, found: list[dict], ctx: dict | None = None) -> None:
 
 
 def loader_targets(result: dict) -> list[dict]:
+    """Loader targets against two l5kit references: its box-only sample (the conservative one: l5kit draws no
+    map there, lyftprep's image holds one) and its py_semantic sample (boxes + map, the same content as the
+    track-free image and the study's input). Both verdicts are shown."""
     data = result.get("data")
-    name = "`ShardDataset` samples/s ≥ {t:.0f}× l5kit's box-only `EgoDataset.__getitem__` ({kind}{extra})"
+    name = "`ShardDataset` samples/s ≥ {t:.0f}× l5kit's `EgoDataset.__getitem__`, {ref} ({kind}{extra})"
+    refs_named = (("box_debug", "box-only"), ("py_semantic", "py_semantic = boxes + map"))
     if not data:
         why = result.get("skipped") or "no JSON"
-        return [_target(7, name.format(t=t, kind=k, extra=""), f"not measured ({why})", None)
+        return [_target(7, name.format(t=t, ref="", kind=k, extra=""), f"not measured ({why})", None)
                 for k, t in LOADER_TARGETS.items()]  # fmt: skip
     if isinstance(data.get("targets"), list):
         return [{**t, "issue": t.get("issue", 7)} for t in data["targets"]]
-    found: list[dict] = []
-    # Preferred: bench_loader.py's raw samples/s per input kind and loader configuration ("rows": {kind: {config:
-    # {"samples_per_s"}}}) over l5kit's box-only EgoDataset sample (the issue's reference), whatever the configs
-    # are called; else any mapping that names an inputs kind and a ratio.
-    ref = (data.get("l5kit_reference_samples_per_s") or {}).get("box_debug")
-    for kind, configs in (data.get("rows") or {}).items() if ref else ():
-        for config, row in (configs or {}).items():
-            sps = row.get("samples_per_s") if isinstance(row, dict) else None
-            if isinstance(sps, int | float):
-                found.append({"inputs": kind, "config": config, "value": sps / ref})
-    if not found:
-        _find_ratios(data, found)
-        for f in found:
-            f["config"] = f"{f.get('workers', f.get('num_workers', '?'))} worker(s)"
+    refs = data.get("l5kit_reference_samples_per_s") or {}
     out = []
-    known = [k for k in dict.fromkeys(f["inputs"] for f in found) if k.split()[0] in LOADER_TARGETS]
-    for kind in known or list(LOADER_TARGETS):
-        t = LOADER_TARGETS[kind.split()[0]]
-        rows = [f for f in found if f["inputs"] == kind]
-        if not rows:
-            out.append(_target(7, name.format(t=t, kind=kind, extra=""), "not found in bench_loader.py's JSON", None))
+    for ref_key, ref_label in refs_named:
+        ref = refs.get(ref_key)
+        if not ref:
             continue
-        cells = ", ".join(f"{f['config']} {f['value']:.1f}×" for f in rows)
-        # the issue measures the loader with one and two workers; in-process figures are shown, not judged
-        judged = [f for f in rows if re.search(r"(?<![\d.])[12] ?w(orkers?)?\b|workers?=[12]\b", f["config"])] or rows
-        best = max(f["value"] for f in judged)
-        extra = f"; l5kit {ref:.1f} samples/s" if ref else ""
-        out.append(
-            _target(7, name.format(t=t, kind=kind, extra=extra), f"{cells} (best with 1–2 workers {best:.1f}×)",
-                    best >= t)
-        )  # fmt: skip
+        for kind, configs in (data.get("rows") or {}).items():
+            if kind.split()[0] not in LOADER_TARGETS:
+                continue
+            t = LOADER_TARGETS[kind.split()[0]]
+            rows = [(c, r["samples_per_s"] / ref) for c, r in (configs or {}).items()
+                    if isinstance(r, dict) and isinstance(r.get("samples_per_s"), int | float)]  # fmt: skip
+            cells = ", ".join(f"{c} {v:.1f}×" for c, v in rows)
+            # the issue measures the loader with one and two workers; in-process figures are shown, not judged
+            judged = [v for c, v in rows if re.search(r"(?<![\d.])[12] ?w(orkers?)?\b|workers?=[12]\b", c)]
+            best = max(judged or [v for _, v in rows])
+            extra = f"; l5kit {ref:.1f} samples/s"
+            out.append(_target(7, name.format(t=t, ref=ref_label, kind=kind, extra=extra),
+                               f"{cells} (best with 1–2 workers {best:.1f}×)", best >= t))  # fmt: skip
+    if not out:
+        out = [_target(7, name.format(t=t, ref="", kind=k, extra=""), "no l5kit reference in bench_loader.py's JSON",
+                       None) for k, t in LOADER_TARGETS.items()]  # fmt: skip
     return out
 
 
