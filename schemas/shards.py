@@ -60,6 +60,17 @@ class Table:
     def names(self) -> list[str]:
         return [c.name for c in self.columns]
 
+    def polars_schema(self) -> dict:
+        """{column: polars dtype} as declared (what writers cast to and readers expect)."""
+        import polars as pl
+
+        simple = {
+            "Int64": pl.Int64, "Int32": pl.Int32, "Int16": pl.Int16, "Int8": pl.Int8, "UInt32": pl.UInt32,
+            "Float64": pl.Float64, "Float32": pl.Float32, "Boolean": pl.Boolean, "String": pl.String,
+            "List(Int32)": pl.List(pl.Int32), "List(Float64)": pl.List(pl.Float64),
+        }  # fmt: skip
+        return {c.name: simple[c.dtype] for c in self.columns}
+
 
 AGENT_FLOAT_COLUMNS = ("x_m", "y_m", "yaw_rad", "length_m", "width_m", "speed_mps", "nn_dist_m")
 AGENT_INT_COLUMNS = ("agent_row", "track_id", "label", "cell_row", "cell_col", "cell_rank")

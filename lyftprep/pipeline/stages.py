@@ -24,12 +24,12 @@ from lyftprep.scene import Scene
 from lyftprep.schemas.shards import TRACKS
 from lyftprep.shards.features import (
     plan_shard,
-    polars_schema,
     true_history_index,
     write_identity_shard,
     write_static_shard,
 )
 from lyftprep.tracking.settings import NoiseSetting, assign_identities
+from lyftprep.tracking.table import tracks_frame
 
 
 @dataclass(frozen=True)
@@ -100,21 +100,6 @@ def read_scenes(store_path: str, scenes: tuple[int, ...]) -> list[Scene]:
     return [store.read_scene(s, validate=True) for s in scenes]
 
 
-def tracks_table(scene: Scene, track_id: np.ndarray, confirmed: np.ndarray) -> pl.DataFrame:
-    n = scene.n_agents
-    return pl.DataFrame(
-        {
-            "scene_index": np.full(n, scene.scene_index, dtype=np.int32),
-            "frame_index": scene.agent_frame.astype(np.int32),
-            "agent_row": scene.agent_row0 + np.arange(n, dtype=np.int64),
-            "track_id_true": scene.track_id,
-            "track_id": np.asarray(track_id, dtype=np.int64),
-            "confirmed": np.asarray(confirmed, dtype=bool),
-        },
-        schema=polars_schema(TRACKS),
-    )
-
-
 def _write_parquet(df: pl.DataFrame, path: str) -> None:
     df.write_parquet(path, compression="zstd", compression_level=3, statistics=True)
 
@@ -125,9 +110,9 @@ def build_tracks(job: ShardJob, scenes: list[Scene], setting: NoiseSetting, fing
     tables, stats = [], []
     for scene in scenes:
         ident = assign_identities(scene, setting)
-        tables.append(tracks_table(scene, ident.track_id, ident.confirmed))
+        tables.append(tracks_frame(scene, ident))
         stats.append({"scene_index": scene.scene_index, **{k: _jsonable(v) for k, v in ident.stats.items()}})
-    df = pl.concat(tables) if tables else pl.DataFrame(schema=polars_schema(TRACKS))
+    df = pl.concat(tables) if tables else pl.DataFrame(schema=TRACKS.polars_schema())
     _write_parquet(df, os.path.join(tmp, "tracks.parquet"))
     fault_point("tracks.before-manifest")
     write_manifest(tmp, "tracks", fingerprint, {"tracks": df.height}, {"setting": setting.name, "stats": stats})

@@ -91,28 +91,6 @@ def _static_arrays(s: StaticSample) -> dict[str, np.ndarray]:
     }
 
 
-def _schema(table) -> dict[str, pl.DataType]:
-    names = {
-        "Int64": pl.Int64,
-        "Int32": pl.Int32,
-        "Int16": pl.Int16,
-        "Int8": pl.Int8,
-        "UInt32": pl.UInt32,
-        "Float64": pl.Float64,
-        "Float32": pl.Float32,
-        "Boolean": pl.Boolean,
-        "String": pl.String,
-        "List(Int32)": pl.List(pl.Int32),
-        "List(Float64)": pl.List(pl.Float64),
-    }
-    return {c.name: names[c.dtype] for c in table.columns}
-
-
-def polars_schema(table) -> dict[str, pl.DataType]:
-    """The polars schema a :class:`~lyftprep.schemas.shards.Table` declares."""
-    return _schema(table)
-
-
 def write_static_shard(
     path: str,
     scenes: Sequence[Scene],
@@ -185,8 +163,8 @@ def write_static_shard(
     agents["history_steps_true"] = [
         int(v) for h in true_history_index(scenes, params, plan) for v in (h >= 0).sum(axis=1)
     ]
-    sample_schema = {k: v for k, v in _schema(SAMPLE_INDEX).items() if k != "sample_id"}
-    agent_schema = {k: v for k, v in _schema(AGENT_INDEX).items() if k != "sample_id"}
+    sample_schema = {k: v for k, v in SAMPLE_INDEX.polars_schema().items() if k != "sample_id"}
+    agent_schema = {k: v for k, v in AGENT_INDEX.polars_schema().items() if k != "sample_id"}
     agent_schema["offset"] = pl.Int32
     return pl.DataFrame(samples, schema=sample_schema), pl.DataFrame(agents, schema=agent_schema), plan
 
@@ -220,6 +198,6 @@ def write_identity_shard(
             rows["history_switched"].extend(switched.tolist())
             offset += 1
     writer.flush()
-    schema = {k: v for k, v in _schema(AGENT_NOISE_INDEX).items() if k != "sample_id"}
+    schema = {k: v for k, v in AGENT_NOISE_INDEX.polars_schema().items() if k != "sample_id"}
     schema["offset"] = pl.Int32
     return pl.DataFrame(rows, schema=schema)

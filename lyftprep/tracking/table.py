@@ -11,16 +11,10 @@ import polars as pl
 
 from lyftprep.errors import CacheError, location
 from lyftprep.scene import Scene
+from lyftprep.schemas.shards import TRACKS
 from lyftprep.tracking.settings import Identities
 
-TRACKS_SCHEMA = {
-    "scene_index": pl.Int32,
-    "frame_index": pl.Int32,
-    "agent_row": pl.Int64,
-    "track_id_true": pl.Int64,
-    "track_id": pl.Int64,
-    "confirmed": pl.Boolean,
-}
+TRACKS_SCHEMA = TRACKS.polars_schema()
 
 
 def tracks_frame(scene: Scene, identities: Identities) -> pl.DataFrame:
