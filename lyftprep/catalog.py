@@ -67,7 +67,8 @@ class Catalog:
         return self.config.noise_names
 
     # ---- locating ---------------------------------------------------------------------------------------
-    def _source_name(self, source: str | None) -> str:
+    def source_name(self, source: str | None) -> str:
+        """``source``, or the catalog's only source when None (an error naming the choices otherwise)."""
         if source is None:
             if len(self.config.sources) != 1:
                 raise CatalogError(
@@ -86,7 +87,7 @@ class Catalog:
         return {}
 
     def source_index(self, source: str | None = None) -> SourceIndex:
-        name = self._source_name(source)
+        name = self.source_name(source)
         if name in self._indices:
             return self._indices[name]
         folder = index_dir(self.cache, name)
@@ -109,7 +110,8 @@ class Catalog:
         self._indices[name] = idx
         return idx
 
-    def _noise_folder(self, source: str, noise: str) -> str:
+    def noise_folder(self, source: str, noise: str) -> str:
+        """The built noise index folder of (source, setting); a CacheError when missing or stale."""
         folder = noise_index_dir(self.cache, source, noise)
         m = read_manifest(folder)
         if m is None:
@@ -166,25 +168,23 @@ class Catalog:
         idx = self.source_index(source)
         noise = self._noise_name(noise)
         agents = self._scan(os.path.join(idx.folder, "agents.parquet"))
-        extra = self._scan(os.path.join(self._noise_folder(idx.name, noise), "agents_noise.parquet"))
+        extra = self._scan(os.path.join(self.noise_folder(idx.name, noise), "agents_noise.parquet"))
         return agents.join(extra, on=["sample_id", "agent_index"], how="left").with_columns(
             pl.lit(noise).alias("noise")
         )
 
     def samples(self, source: str | None = None, noise: str = "none") -> pl.DataFrame:
         """One row per sample (frame) of ``source``; ``noise`` must be a built setting."""
-        self._noise_folder(self._source_name(source), self._noise_name(noise))
-        return self.collect(self.scan_samples(source), f"sample index of source '{self._source_name(source)}'")
+        self.noise_folder(self.source_name(source), self._noise_name(noise))
+        return self.collect(self.scan_samples(source), f"sample index of source '{self.source_name(source)}'")
 
     def agents(self, source: str | None = None, noise: str = "none") -> pl.DataFrame:
         """One row per (sample, agent)."""
-        return self.collect(self.scan_agents(source, noise), f"agent index of source '{self._source_name(source)}'")
+        return self.collect(self.scan_agents(source, noise), f"agent index of source '{self.source_name(source)}'")
 
     def query(self, expr: str, source: str | None = None, noise: str = "none") -> pl.DataFrame:
         """Agent rows matching a SQL ``WHERE`` expression, e.g. ``"speed_mps > 3 and nn_dist_m < 4"``."""
-        return self.collect(
-            self.query_lazy(expr, source, noise), f"agent index of source '{self._source_name(source)}'"
-        )
+        return self.collect(self.query_lazy(expr, source, noise), f"agent index of source '{self.source_name(source)}'")
 
     def query_lazy(self, expr: str, source: str | None = None, noise: str = "none") -> pl.LazyFrame:
         lf = self.scan_agents(source, noise)
@@ -206,7 +206,7 @@ class Catalog:
         """One row per agent row of the source's scenes: dataset and setting identities, confirmed flag."""
         idx = self.source_index(source)
         noise = self._noise_name(noise)
-        folder = self._noise_folder(idx.name, noise)
+        folder = self.noise_folder(idx.name, noise)
         with open(os.path.join(folder, "shards.json")) as fh:
             shards = json.load(fh)["shards"]
         files = [os.path.join(self.tracks_shard(idx.name, noise, s), "tracks.parquet") for s in sorted(shards)]
@@ -233,7 +233,7 @@ class Catalog:
                 continue
             for noise in self.noise_settings:
                 try:
-                    self._noise_folder(name, noise)
+                    self.noise_folder(name, noise)
                     rows.append({**base, "noise": noise})
                 except CacheError as exc:
                     rows.append({**base, "noise": noise, "built": False, "problem": exc.problem})

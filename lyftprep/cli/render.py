@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         from lyftprep.pipeline.inputs import resolve_inputs
 
         cat = Catalog.open(args.catalog, cache=args.cache)
-        source = cat.config.source(cat._source_name(args.source))
+        source = cat.config.source(cat.source_name(args.source))
         inputs = resolve_inputs(cat.cache, source)
         args.store, args.map_pb, args.meta = inputs.store, inputs.map_pb, inputs.meta
         args.cache = args.cache or f"{cat.cache}/maps"

@@ -31,7 +31,7 @@ def verify_catalog(cat, deep: bool = True) -> tuple[list[VerifyProblem], int]:
                 problems.append(VerifyProblem(folder, "fingerprint differs from the index's"))
         for noise in cat.noise_settings:
             try:
-                nfolder = cat._noise_folder(source, noise)
+                nfolder = cat.noise_folder(source, noise)
             except CacheError as exc:
                 problems.append(VerifyProblem(f"source {source}, noise {noise}", exc.problem))
                 continue

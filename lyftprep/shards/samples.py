@@ -63,7 +63,7 @@ class SampleReader:
         if compact and inputs != "trackbased":
             raise CatalogError("compact=True", "the compact form exists for inputs='trackbased' only")
         idx = catalog.source_index(source)
-        catalog._noise_folder(idx.name, noise)
+        catalog.noise_folder(idx.name, noise)
         self.source, self.noise, self.inputs, self.compact = idx.name, noise, inputs, compact
         self.params = catalog.config.features
         samples = catalog.scan_samples(idx.name).collect()

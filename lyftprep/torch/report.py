@@ -294,7 +294,7 @@ def tracking_scores(cat, source: str | None, settings: Sequence[str]) -> pl.Data
     from lyftprep.tracking.scoring import score_settings
     from lyftprep.tracking.settings import Identities
 
-    name = cat._source_name(source)
+    name = cat.source_name(source)
     inputs = resolve_inputs(cat.cache, cat.config.source(name), generate=False)
     if inputs is None:
         raise FileNotFoundError(f"source {name!r} has no generated inputs")
