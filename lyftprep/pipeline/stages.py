@@ -123,7 +123,15 @@ def read_tracks(source_dir: str, setting: str, shard: str) -> pl.DataFrame:
     return pl.read_parquet(os.path.join(tracks_dir(source_dir, setting, shard), "tracks.parquet"))
 
 
-def build_static(job: ShardJob, scenes: list[Scene]) -> int:
+def _shard_structure(job: ShardJob, scenes: list[Scene], shared: dict) -> tuple:
+    """The shard's plan and true history, computed once per task and shared by the static and identity stages."""
+    if "plan" not in shared:
+        shared["plan"] = plan_shard(scenes, job.params)
+        shared["truth"] = true_history_index(scenes, job.params, shared["plan"])
+    return shared["plan"], shared["truth"]
+
+
+def build_static(job: ShardJob, scenes: list[Scene], shared: dict) -> int:
     final = static_dir(job.source_dir, job.shard)
     tmp = staging_dir(final)
     light_state = None
@@ -135,7 +143,10 @@ def build_static(job: ShardJob, scenes: list[Scene]) -> int:
         def light_state(scene: Scene, frame: int) -> np.ndarray:
             return light_state_for_frame(encoder, scene, frame)
 
-    samples, agents, plan = write_static_shard(tmp, scenes, job.params, job.split, job.shard, light_state)
+    plan, truth = _shard_structure(job, scenes, shared)
+    samples, agents, plan = write_static_shard(
+        tmp, scenes, job.params, job.split, job.shard, light_state, plan=plan, truth=truth
+    )
     fault_point("static.mid-write")
     _write_parquet(samples, os.path.join(tmp, "samples.parquet"))
     _write_parquet(agents, os.path.join(tmp, "agents.parquet"))
@@ -165,11 +176,8 @@ def build_identity(job: ShardJob, scenes: list[Scene], setting: NoiseSetting, fi
             )
         ids.append(track_id)
     tmp = staging_dir(final)
-    if "plan" not in shared:
-        shared["plan"] = plan_shard(scenes, job.params)
-        shared["truth"] = true_history_index(scenes, job.params, shared["plan"])
-    plan = shared["plan"]
-    rows = write_identity_shard(tmp, scenes, ids, job.params, plan, shared["truth"])
+    plan, truth = _shard_structure(job, scenes, shared)
+    rows = write_identity_shard(tmp, scenes, ids, job.params, plan, truth)
     _write_parquet(rows, os.path.join(tmp, "agents_noise.parquet"))
     write_manifest(tmp, "identity", fingerprint, {"agents": rows.height}, {"setting": setting.name, "dims": plan.dims})
     publish(tmp, final)
@@ -202,6 +210,7 @@ def run_shard(job: ShardJob) -> ShardResult:
         return result
     result.seconds["scenes"] = time.perf_counter() - t0
     tracks_failed: set[str] = set()
+    shared: dict = {}  # the shard's sample structure, computed once for every stage of the task
     for setting, fp in job.tracks:
         t = time.perf_counter()
         try:
@@ -215,13 +224,12 @@ def run_shard(job: ShardJob) -> ShardResult:
     if job.static_fp is not None:
         t = time.perf_counter()
         try:
-            result.samples = build_static(job, scenes)
+            result.samples = build_static(job, scenes, shared)
             result.ran.append("static")
         except Exception as exc:
             fail("static", exc)
         result.seconds["static"] = time.perf_counter() - t
         fault_point("between-stages")
-    shared: dict = {}
     for setting, _, fp in job.identity:
         if setting.name in tracks_failed:
             continue

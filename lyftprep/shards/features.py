@@ -99,8 +99,12 @@ def write_static_shard(
     shard: str,
     light_state: LightStateFn | None = None,
     plan: ShardPlan | None = None,
+    truth: list[np.ndarray] | None = None,
 ) -> tuple[pl.DataFrame, pl.DataFrame, ShardPlan]:
-    """Write the identity-free group to ``path/static.zarr``; return (sample rows, agent rows, plan)."""
+    """Write the identity-free group to ``path/static.zarr``; return (sample rows, agent rows, plan).
+
+    ``plan`` and ``truth`` (:func:`true_history_index`) are computed when not given.
+    """
     plan = plan or plan_shard(scenes, params)
     writer = ArrayGroupWriter(os.path.join(path, "static.zarr"), STATIC, plan.n_samples, plan.dims)
     samples: dict[str, list] = {c: [] for c in SAMPLE_INDEX.names if c != "sample_id"}
@@ -161,7 +165,9 @@ def write_static_shard(
             offset += 1
     writer.flush()
     agents["history_steps_true"] = [
-        int(v) for h in true_history_index(scenes, params, plan) for v in (h >= 0).sum(axis=1)
+        int(v)
+        for h in (truth if truth is not None else true_history_index(scenes, params, plan))
+        for v in (h >= 0).sum(axis=1)
     ]
     sample_schema = {k: v for k, v in SAMPLE_INDEX.polars_schema().items() if k != "sample_id"}
     agent_schema = {k: v for k, v in AGENT_INDEX.polars_schema().items() if k != "sample_id"}
