@@ -92,7 +92,6 @@ class SampleReader:
         self._identity_dirs = {
             s: os.path.join(catalog.identity_shard(idx.name, noise, s), "identity.zarr") for s in shards
         }
-        self._map_path = None
         info = idx.info
         if with_map and info.get("map") and info.get("meta"):
             self._map_args = (info["map"], info["meta"], os.path.join(catalog.cache, "maps"))
