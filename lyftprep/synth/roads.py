@@ -160,17 +160,24 @@ class RoadNetwork:
         return xy, h0 + dh * w[..., 0]
 
 
+def _signal_phase(net: RoadNetwork, node: np.ndarray, group: np.ndarray, t_s) -> tuple:
+    """Where each signal's direction is in its junction's cycle: time since its green began (negative before it),
+    its green length and the cycle length (0 at an unsignalised junction)."""
+    cyc = net.node_cycle[node]
+    offset, gx, gy, cycle = cyc[:, 0], cyc[:, 1], cyc[:, 2], cyc[:, 3]
+    y, r = net.params.yellow_s, net.params.all_red_s
+    tau = np.mod(t_s + offset, np.where(cycle > 0, cycle, 1.0))
+    start = np.where(group == 0, 0.0, gx + y + r)
+    green = np.where(group == 0, gx, gy)
+    return tau - start, green, cycle
+
+
 def light_colors(net: RoadNetwork, t_s: np.ndarray | float) -> np.ndarray:
     """Colour (RED/YELLOW/GREEN) of every light at absolute times ``t_s``: shape ``t_s.shape + (T,)``."""
     t = np.asarray(t_s, dtype=np.float64)[..., None]
-    cyc = net.node_cycle[net.light_node]
-    offset, gx, gy, cycle = cyc[:, 0], cyc[:, 1], cyc[:, 2], cyc[:, 3]
-    y, r = net.params.yellow_s, net.params.all_red_s
-    tau = np.mod(t + offset, np.where(cycle > 0, cycle, 1.0))
-    start = np.where(net.light_group == 0, 0.0, gx + y + r)
-    green = np.where(net.light_group == 0, gx, gy)
-    rel = tau - start
-    out = np.full(np.broadcast_shapes(t.shape, offset.shape), RED, dtype=np.int8)
+    rel, green, _ = _signal_phase(net, net.light_node, net.light_group, t)
+    out = np.full(rel.shape, RED, dtype=np.int8)
+    y = net.params.yellow_s
     out[(rel >= 0) & (rel < green + y)] = YELLOW
     out[(rel >= 0) & (rel < green)] = GREEN
     return out
@@ -179,13 +186,7 @@ def light_colors(net: RoadNetwork, t_s: np.ndarray | float) -> np.ndarray:
 def walk_allowed(net: RoadNetwork, t_s: float) -> np.ndarray:
     """(C,) bool: pedestrians may start crossing (their parallel traffic is green, with 5 s to spare; always
     at unsignalised junctions)."""
-    cyc = net.node_cycle[net.crosswalk_node]
-    offset, gx, gy, cycle = cyc[:, 0], cyc[:, 1], cyc[:, 2], cyc[:, 3]
-    y, r = net.params.yellow_s, net.params.all_red_s
-    tau = np.mod(t_s + offset, np.where(cycle > 0, cycle, 1.0))
-    start = np.where(net.crosswalk_group == 0, 0.0, gx + y + r)
-    green = np.where(net.crosswalk_group == 0, gx, gy)
-    rel = tau - start
+    rel, green, cycle = _signal_phase(net, net.crosswalk_node, net.crosswalk_group, t_s)
     return (cycle <= 0) | ((rel >= 0) & (rel < green - 5.0))
 
 
