@@ -6,13 +6,19 @@
 # Steps: build the catalog's noise settings → train the three models on the dataset's identities → evaluate each
 # under every noise setting and subset → report (Markdown tables, PNG figures). Every step resumes: built shards
 # are reused, a finished model is not retrained, a finished evaluation is reused. Paths are relative to this file.
+# The evaluation protocol and every choice the paper leaves open: pipelines/PROTOCOL.md.
 version: 1
 name: tracking-noise
-catalog: ../catalog.yaml          # the repo's catalog (the embedded synthetic sample); for the real dataset, a
-                                  # catalog from `lyftprep init` with a train and a validation source
-train: {source: sample, noise: none}   # models are trained on dataset identities (the study)
+catalog: ../lyft.yaml             # the real dataset's catalog, written next to the repo's catalog.yaml by
+                                  #   lyftprep init /data/lyft --out lyft.yaml
+                                  # (one source per store, named after it: train.zarr → train, validate.zarr →
+                                  # validate; see README, "The study, end to end")
+train: {source: train, noise: none}   # models are trained on the train split's dataset identities (the study)
 evaluate:
-  source: sample                  # the study scores the validation split: name your validation source here
+  source: validate                # the paper reports "on the validation dataset"; scoring the training source is
+  allow_train_source: false       # refused unless this is true
+  protocol: paper                 # paper: agents with all H = 50 future steps, FDE at step H (5 s);
+                                  # available: lyftprep's earlier rule (any future step, FDE at the last one)
   noise: all                      # every setting the catalog declares (none, trackers, the sweep, the modes)
   subsets:                        # agent-index filters (the paper's §4.2)
     all: null
@@ -27,6 +33,10 @@ models:
   hybrid: {inputs: hybrid}
 training:                         # the paper's §4: ResNet-50, batch 4, 2 epochs, Adam 1e-4 × 0.9 every 200 k
   backbone: resnet50
+  alpha_at: 0.3                   # the ground-truth Laplace diversity b = α t + β (m/s, m; t in seconds) per
+  beta_at: 0.05                   # direction: the paper's hyper-parameters, values not given there; these give
+  alpha_ct: 0.1                   # b_AT = 1.55 m and b_CT = 0.55 m at 5 s (PROTOCOL.md, "Loss")
+  beta_ct: 0.05
   batch_size: 4
   epochs: 2
   lr: 1.0e-4
@@ -38,8 +48,9 @@ training:                         # the paper's §4: ResNet-50, batch 4, 2 epoch
 out: ../runs/study
 report: {dir: ../docs/img, prefix: study_, modes_p: 0.01, tracking_scores: true}
 
-# The small variant: the same experiment on a synthetic train/validation pair at 128² × 0.5 m/px (64 m square),
-# a 32² output grid, 3 s horizon, every other frame; tiny backbones, a few epochs. A few minutes on 2 CPU cores.
+# The small variant: the same experiment on a synthetic train/validation pair (two synthetic sources, seeds 0 and 1)
+# at 128² × 0.5 m/px (64 m square), a 32² output grid (2 m cells), 3 s horizon, every other frame; tiny backbones,
+# a few epochs; the paper's protocol (agents with all 30 future steps). A few minutes on 2 CPU cores.
 # The synthetic validation set has few tracks (~100), so switches at ≤ 2 % chance are rare: the modes are shown
 # at 10 % and the sweep goes on to 50 and 100 %.
 small:

@@ -20,12 +20,25 @@ def add_parser(sub) -> argparse.ArgumentParser:
         help="score a trained model per noise setting and subset (metrics table as CSV / Markdown)",
         description="Score a checkpoint on a catalog source under noise settings; subsets are agent-index filters. "
         "Default subsets, the study's: all, fast (speed_mps > 3), dense (fast and nn_dist_m < 4), non-dense "
-        "(fast and nn_dist_m > 10).",
+        "(fast and nn_dist_m > 10). Default protocol, the paper's: agents with all H future steps, FDE at step H "
+        "(pipelines/PROTOCOL.md). A model is not scored on the source it was trained on unless "
+        "--allow-train-source is given.",
     )
     p.add_argument("checkpoint", help="a run's last.pt (or its run folder)")
     p.add_argument("--catalog", default=None, help="catalog file (default: the one the model was trained with)")
     p.add_argument("--cache", default=None, help="cache root; overrides the catalog's")
-    p.add_argument("--source", default=None, help="catalog source to score on (default: the training source)")
+    p.add_argument(
+        "--source", default=None, help="catalog source to score on (default: the catalog's only validation source)"
+    )
+    p.add_argument(
+        "--protocol",
+        default="paper",
+        help="paper (default): agents with all H future steps, FDE at step H; available: any future step, "
+        "means over the available steps, FDE at the last one",
+    )
+    p.add_argument(
+        "--allow-train-source", action="store_true", help="score the model on its training source all the same"
+    )
     p.add_argument("--noise", nargs="+", default=["none"], metavar="NAME", help="noise settings, or 'all'")
     p.add_argument(
         "--subset",
@@ -40,7 +53,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto")
     p.add_argument("--dense", action="store_true", help="track-based: load dense images instead of the compact form")
     p.add_argument("--name", default=None, help="model name in the table (default: from the model kind)")
-    p.add_argument("--out", default=None, help="write the table as CSV (.csv) or Markdown (.md)")
+    p.add_argument("--out", default=None, help="write the table as CSV (.csv), JSON (.json) or Markdown (.md)")
     p.add_argument("--per-agent", default=None, metavar="DIR", help="also write per-agent errors (Parquet) here")
     return p
 
@@ -49,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
     import os
 
     from lyftprep.torch.evaluate import STUDY_SUBSETS, evaluate, markdown_table
+    from lyftprep.torch.report import write_results
     from lyftprep.torch.train import CHECKPOINT, load_checkpoint, open_catalog
 
     ckpt = os.path.join(args.checkpoint, CHECKPOINT) if os.path.isdir(args.checkpoint) else args.checkpoint
@@ -79,14 +93,12 @@ def run(args: argparse.Namespace) -> int:
         compact=compact,
         model_name=args.name,
         per_agent_dir=args.per_agent,
+        protocol=args.protocol,
+        allow_train_source=args.allow_train_source,
     )
     table = markdown_table(df)
     print(table)
     if args.out:
-        if args.out.endswith(".md"):
-            with open(args.out, "w") as fh:
-                fh.write(table + "\n")
-        else:
-            df.write_csv(args.out)
+        write_results(df, args.out)
         print(f"wrote {args.out}")
     return 0

@@ -10,12 +10,14 @@ def add_parser(sub) -> argparse.ArgumentParser:
         "report",
         help="the study's tables (Markdown) and ADE-vs-noise plots (PNG) from evaluation CSVs",
         description="Tables: noise-free comparison, subsets, identity-switch sweep, switch modes, real tracker. "
-        "Figures: ADE against the switch chance, by subset, by mode, by tracker.",
+        "Figures: ADE against the switch chance, by subset, by mode, by tracker. The report states the evaluation "
+        "protocol and, per row, the agents scored and dropped (shared cell, short future); one report, one protocol.",
     )
     p.add_argument("results", nargs="+", help="CSV files written by `lyftprep evaluate --out X.csv`")
     p.add_argument("--out-dir", default="docs/img", help="where the PNGs go (default: docs/img)")
     p.add_argument("--prefix", default="study_", help="PNG name prefix (default: study_)")
     p.add_argument("--markdown", default=None, metavar="FILE", help="also write the tables to this file")
+    p.add_argument("--json", default=None, metavar="FILE", help="also write the results (with the protocol) as JSON")
     p.add_argument("--title", default="Study results")
     p.add_argument("--modes-p", type=float, default=0.01, help="switch chance of the modes table (default: 0.01)")
     p.add_argument(
@@ -31,7 +33,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from lyftprep.torch.evaluate import markdown_table
-    from lyftprep.torch.report import load_results, tracking_scores, write_report
+    from lyftprep.torch.report import load_results, tracking_scores, write_json, write_report
 
     df = load_results(args.results)
     text, pngs = write_report(df, args.out_dir, prefix=args.prefix, title=args.title, modes_p=args.modes_p)
@@ -44,6 +46,8 @@ def run(args: argparse.Namespace) -> int:
         cols = [c for c in ("noise", "num_objects", "num_switches", "num_fragmentations", "mota", "idf1")]
         text += "\n## Tracking scores of the noise settings\n\n" + markdown_table(scores.select(cols)) + "\n"
     print(text)
+    if args.json:
+        write_json(df, args.json)
     if args.markdown:
         with open(args.markdown, "w") as fh:
             fh.write(text + "\n")

@@ -1,15 +1,19 @@
 """Evaluation: a trained model on any source, noise setting and subset → AT, CT, ADE, FDE (metres).
 
-Scored agents: those that own their output cell (``cell_rank == 0``: the grid holds one prediction per cell) and
-have at least one available future step. Metrics are per agent over its available steps, then averaged over the
-agents of a subset. The study's subsets (STUDY.md §2; the paper's §4.2) are agent-index queries:
-``fast`` speed > 3 m/s; ``dense`` fast and nearest neighbour closer than 4 m; ``non-dense`` fast and nearest
-neighbour farther than 10 m (speed and nearest-neighbour distance are from dataset identities, so a subset
-holds the same agents under every noise setting).
+Which agents are scored and over which steps is the protocol's (:mod:`lyftprep.torch.protocol`,
+pipelines/PROTOCOL.md): by default the paper's (agents with all H future steps, FDE at step H); ``available``
+keeps lyftprep's earlier rule (any future step, FDE at the last available one). Every real agent is accounted
+for: each row counts the scored agents and those dropped for a shared output cell or a short future. A model is
+not scored on the source it was trained on unless that is asked for (``allow_train_source``). Metrics are per
+agent, then averaged over the agents of a subset. The study's subsets (STUDY.md §2; the paper's §4.2) are
+agent-index queries: ``fast`` speed > 3 m/s; ``dense`` fast and nearest neighbour closer than 4 m; ``non-dense``
+fast and nearest neighbour farther than 10 m (speed and nearest-neighbour distance are from dataset identities, so
+a subset holds the same agents under every noise setting).
 """
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Mapping, Sequence
 
@@ -18,8 +22,17 @@ import polars as pl
 import torch
 
 from lyftprep.torch.dataset import ShardDataset
-from lyftprep.torch.loss import agent_errors, eval_agents
+from lyftprep.torch.loss import agent_errors
 from lyftprep.torch.models import gather_agents, to_device
+from lyftprep.torch.protocol import (
+    DEFAULT_PROTOCOL,
+    PADDING,
+    SCORED,
+    STATUS_NAMES,
+    agent_status,
+    check_protocol,
+    scoring_source,
+)
 
 # name → agent-index WHERE expression (None: every scored agent)
 STUDY_SUBSETS: dict[str, str | None] = {
@@ -32,57 +45,97 @@ MODEL_NAMES = {"trackfree": "track-free CNN", "trackbased": "track-based CNN", "
 METRICS = ("at", "ct", "ade", "fde")
 
 
+def score_batch(pred_xy: torch.Tensor, batch: dict, protocol: str = DEFAULT_PROTOCOL) -> dict[str, torch.Tensor]:
+    """Every real agent of a collated batch under ``protocol``: (N,) ``batch_index``, ``agent_index``, ``status``,
+    ``future_steps`` (available), ``steps`` (scored) and ``at``, ``ct``, ``ade``, ``fde`` (NaN unless scored).
+
+    ``pred_xy`` (B, A, H, 2): each agent's predicted offsets (``gather_agents(...)[..., :2]``)."""
+    status = agent_status(batch, protocol)
+    bi, ai = torch.nonzero(status != PADDING, as_tuple=True)
+    st = status[bi, ai]
+    avail = batch["targets_avail"][bi, ai]
+    scored_steps = avail & (st == SCORED)[:, None]
+    err = agent_errors(pred_xy[bi, ai], batch["targets"][bi, ai], batch["targets_yaw"][bi, ai], scored_steps)
+    return {"batch_index": bi, "agent_index": ai, "status": st, "future_steps": avail.sum(-1), **err}
+
+
+def _agent_frame(cols: dict[str, list[np.ndarray]], subset_cols: list[str]) -> pl.DataFrame:
+    data = {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in cols.items()}
+    schema = {"sample_id": pl.Int64, "agent_index": pl.Int32, "status": pl.Int8, "future_steps": pl.Int32}
+    schema.update({k: pl.Float64 for k in (*METRICS, "steps")})
+    schema.update({c: pl.Boolean for c in subset_cols})
+    df = pl.DataFrame({k: data[k] for k in schema}, schema=schema)
+    names = pl.col("status").replace_strict(STATUS_NAMES, return_dtype=pl.String)
+    return df.with_columns(names, *(pl.col(k).fill_nan(None) for k in METRICS))
+
+
 @torch.no_grad()
 def agent_table(
     model,
     ds: ShardDataset,
+    protocol: str = DEFAULT_PROTOCOL,
     batch_size: int = 8,
     workers: int = 0,
     device: torch.device | str = "cpu",
 ) -> pl.DataFrame:
-    """One row per scored agent: sample_id, agent_index, at, ct, ade, fde, steps, and one bool per subset."""
+    """One row per real agent: sample_id, agent_index, status (scored | shared_cell | short_future),
+    future_steps, steps, at, ct, ade, fde (null unless scored), and one bool per subset."""
     from lyftprep.torch.train import make_loader
 
     model.eval()
-    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("sample_id", "agent_index", *METRICS, "steps")}
     subset_cols = [f"subset_{n}" for n in ds.subset_names]
-    for c in subset_cols:
-        cols[c] = []
+    keys = ("sample_id", "agent_index", "status", "future_steps", *METRICS, "steps", *subset_cols)
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     loader = make_loader(ds, batch_size, None, workers)
     for batch in loader:
         batch = to_device(batch, device)
         pred = gather_agents(model(batch), batch["agents_cell"])
-        scored = eval_agents(batch)
-        bi, ai = torch.nonzero(scored, as_tuple=True)
-        if bi.numel() == 0:
-            continue
-        err = agent_errors(pred[bi, ai][..., :2], batch["targets"][bi, ai], batch["targets_yaw"][bi, ai],
-                           batch["targets_avail"][bi, ai])  # fmt: skip
+        rows = score_batch(pred[..., :2], batch, protocol)
+        bi, ai = rows.pop("batch_index"), rows.pop("agent_index")
         cols["sample_id"].append(batch["sample_id"][bi].cpu().numpy())
         cols["agent_index"].append(ai.cpu().numpy())
-        for k in (*METRICS, "steps"):
-            cols[k].append(err[k].cpu().numpy())
+        for k, v in rows.items():
+            cols[k].append(v.cpu().numpy())
         for c in subset_cols:
             cols[c].append(batch[c][bi, ai].cpu().numpy())
     if hasattr(loader, "close"):
         loader.close()
-    data = {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in cols.items()}
-    schema = {"sample_id": pl.Int64, "agent_index": pl.Int32, **{k: pl.Float64 for k in (*METRICS, "steps")}}
-    schema.update({c: pl.Boolean for c in subset_cols})
-    return pl.DataFrame({k: data[k] for k in schema}, schema=schema)
+    return _agent_frame(cols, subset_cols)
 
 
 def summarise(agents: pl.DataFrame, subsets: Sequence[str]) -> list[dict]:
-    """Per subset: the number of scored agents and the mean of each metric over them."""
+    """Per subset: the scored agents (``agents``), those dropped for a shared cell or a short future, and the
+    mean of each metric over the scored ones."""
     rows = []
     for name in subsets:
         col = f"subset_{name}"
         sel = agents if col not in agents.columns else agents.filter(pl.col(col))
-        row = {"subset": name, "agents": sel.height}
+        scored = sel.filter(pl.col("status") == "scored")
+        row = {"subset": name, "agents": scored.height}
+        for status in ("shared_cell", "short_future"):
+            row[f"dropped_{status}"] = sel.filter(pl.col("status") == status).height
         for k in METRICS:
-            row[k.upper()] = float(sel[k].mean()) if sel.height else float("nan")
+            row[k.upper()] = float(scored[k].mean()) if scored.height else float("nan")
         rows.append(row)
     return rows
+
+
+def _check_features(cat, spec, checkpoint: str) -> None:
+    """The catalog's samples must have the shapes the model was trained on."""
+    from lyftprep.errors import BadInputError
+
+    params = cat.config.features
+    for key in ("history_steps", "future_steps", "output_grid"):
+        if getattr(params, key) != getattr(spec, key):
+            raise BadInputError(
+                f"catalog '{cat.path}', key 'features.{key}'",
+                f"{getattr(params, key)} but checkpoint '{checkpoint}' was trained with {getattr(spec, key)}",
+            )
+
+
+def trained_on(data: dict) -> tuple[str, str, str | None]:
+    """(catalog, source, origin) a checkpoint's model was trained on (origin None in older checkpoints)."""
+    return data["catalog"], data["source"], data.get("origin")
 
 
 def evaluate(
@@ -98,53 +151,64 @@ def evaluate(
     compact: bool | None = None,
     model_name: str | None = None,
     per_agent_dir: str | None = None,
+    protocol: str = DEFAULT_PROTOCOL,
+    allow_train_source: bool = False,
     log=print,
 ) -> pl.DataFrame:
-    """Score ``checkpoint`` under each noise setting: one row per (noise, subset).
+    """Score ``checkpoint`` under each noise setting: one row per (noise, subset), with the protocol, the horizon
+    and the agent counts (scored, dropped for a shared cell, dropped for a short future).
 
-    ``catalog`` defaults to the one the model was trained with; ``source`` to the training source.
-    ``per_agent_dir``: also write each setting's per-agent errors there (Parquet) for other breakdowns.
+    ``catalog`` defaults to the one the model was trained with; ``source`` to its only validation-split source.
+    The training source is refused unless ``allow_train_source``. ``per_agent_dir``: also write each setting's
+    per-agent table (every real agent with its status) there (Parquet) for other breakdowns.
     """
-    from lyftprep.errors import BadInputError
     from lyftprep.torch.train import load_checkpoint, model_from_checkpoint, open_catalog, select_device
 
+    check_protocol(protocol, "option 'protocol'")
     dev = select_device(device)
     state = load_checkpoint(checkpoint)
     model = model_from_checkpoint(state, dev)
-    spec = model.spec
-    data = state["data"]
+    spec, data = model.spec, state["data"]
     if cache is None and catalog is None:
         cache = state["config"].get("cache")  # the training run's catalog and cache
     cat = open_catalog(catalog or data["catalog"], cache)
+    _check_features(cat, spec, checkpoint)
+    source = scoring_source(cat.config, trained_on(data), source, allow_train_source)
     params = cat.config.features
-    for key in ("history_steps", "future_steps", "output_grid"):
-        if getattr(params, key) != getattr(spec, key):
-            raise BadInputError(
-                f"catalog '{cat.path}', key 'features.{key}'",
-                f"{getattr(params, key)} but checkpoint '{checkpoint}' was trained with {getattr(spec, key)}",
-            )
+    fixed = {
+        "model": model_name or MODEL_NAMES[spec.inputs],
+        "inputs": spec.inputs,
+        "source": source,
+        "split": cat.config.source(source).split,
+        "protocol": protocol,
+        "horizon_steps": params.future_steps,
+        "horizon_s": round(params.future_steps * params.step_time_s, 6),
+    }
     subsets = dict(STUDY_SUBSETS if subsets is None else subsets)
     queries = {k: v for k, v in subsets.items() if v}
     compact = (spec.inputs == "trackbased") if compact is None else compact
-    name = model_name or MODEL_NAMES[spec.inputs]
     rows = []
     for setting in noise:
         t0 = time.perf_counter()
-        ds = ShardDataset(cat, source or data["source"], setting, inputs=spec.inputs, compact=compact, subsets=queries)
-        agents = agent_table(model, ds, batch_size, workers, dev)
+        ds = ShardDataset(cat, source, setting, inputs=spec.inputs, compact=compact, subsets=queries)
+        agents = agent_table(model, ds, protocol, batch_size, workers, dev)
         if per_agent_dir:
-            import os
-
             os.makedirs(per_agent_dir, exist_ok=True)
             agents.write_parquet(os.path.join(per_agent_dir, f"{setting}.parquet"))
-        for row in summarise(agents, list(subsets)):
-            rows.append({"model": name, "inputs": spec.inputs, "source": ds.source, "noise": setting, **row})
-        all_row = rows[-len(subsets)]
+        summary = summarise(agents, list(subsets))
+        rows += [{**fixed, "noise": setting, **row} for row in summary]
         log(
-            f"  {name} on {ds.source}/{setting}: {len(ds)} samples, {all_row['agents']} agents, "
-            f"ADE {all_row['ADE']:.3f} m ({time.perf_counter() - t0:.1f} s)"
+            f"  {fixed['model']} on {source}/{setting} ({protocol} protocol): {len(ds)} samples, "
+            f"{_counts_text(summary[0])}, ADE {summary[0]['ADE']:.3f} m ({time.perf_counter() - t0:.1f} s)"
         )
     return pl.DataFrame(rows)
+
+
+def _counts_text(row: dict) -> str:
+    return (
+        f"{row['agents']} agents scored ({row['dropped_shared_cell']} dropped for a shared cell, "
+        f"{row['dropped_short_future']} for a short future)"
+    )
 
 
 def markdown_table(df: pl.DataFrame, floats: int = 3) -> str:

@@ -7,9 +7,11 @@ predicts Laplace(ê, b̂). Loss per direction (closed form, checked against a nu
 
     KL(Laplace(0, b) ‖ Laplace(ê, b̂)) = log(b̂ / b) + (b exp(−|ê| / b) + |ê|) / b̂ − 1
 
-summed over AT and CT, averaged over the available (agent, step) pairs of the agents that own their cell.
-Metrics (per agent, over its available future steps, then averaged over agents): AT and CT the mean absolute
-projected errors, ADE the mean Euclidean error, FDE the Euclidean error at the last available step.
+summed over AT and CT, averaged over the available (agent, step) pairs of the agents that own their cell (training
+uses every available step, whatever the evaluation protocol). Metrics (per agent, over the steps it is scored on,
+then averaged over agents): AT and CT the mean absolute projected errors, ADE the mean Euclidean error, FDE the
+Euclidean error at the last scored step. Which agents and steps are scored is the evaluation protocol's
+(:mod:`lyftprep.torch.protocol`: by default all H steps, so FDE is at step H).
 """
 
 from __future__ import annotations
@@ -58,8 +60,8 @@ def project_errors(err_xy: torch.Tensor, yaw_rad: torch.Tensor) -> tuple[torch.T
 
 
 def eval_agents(batch: dict) -> torch.Tensor:
-    """(B, A) agents that are scored: real (not padding), owning their cell (the grid has one prediction per cell)
-    and with at least one available future step."""
+    """(B, A) agents the loss is taken over: real (not padding), owning their cell (the grid has one prediction per
+    cell) and with at least one available future step (the ``available`` protocol's scored agents)."""
     return batch["agents_mask"] & (batch["agents_cell_rank"] == 0) & batch["targets_avail"].any(-1)
 
 
@@ -84,8 +86,9 @@ def prediction_loss(
 
 
 def agent_errors(pred_xy: torch.Tensor, targets_xy: torch.Tensor, yaw_rad: torch.Tensor, avail: torch.Tensor) -> dict:
-    """Per-agent metrics over the available steps: (N, F, 2), (N, F, 2), (N, F), (N, F) → dict of (N,) tensors
-    ``at``, ``ct``, ``ade``, ``fde`` (metres) and ``steps`` (available steps). Agents with none: NaN."""
+    """Per-agent metrics over the steps marked in ``avail``: (N, F, 2), (N, F, 2), (N, F), (N, F) → dict of (N,)
+    tensors ``at``, ``ct``, ``ade``, ``fde`` (metres; FDE at the last marked step) and ``steps`` (marked steps).
+    Agents with none: NaN."""
     err = pred_xy - targets_xy
     e_at, e_ct = project_errors(err, yaw_rad)
     dist = torch.linalg.vector_norm(err, dim=-1)

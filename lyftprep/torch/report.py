@@ -4,7 +4,9 @@ Tables (Markdown): the noise-free comparison (the paper's Table 1), the subsets 
 and non-dense agents with the change against all fast agents), the identity-switch sweep (its Fig. 5), the three
 switch modes at 1 % (its Fig. 6) and the real tracker (its Table 2 and Fig. 7). Figures (PNG, matplotlib's Agg
 backend): ADE against the switch probability, the subsets' ADE, the modes' ADE. Sections whose settings were not
-evaluated are left out.
+evaluated are left out. The report opens with the evaluation protocol (pipelines/PROTOCOL.md); every table row
+and every figure says how many agents it counts: scored, dropped for a shared output cell, dropped for a short
+future. One report holds one protocol (mixing them would compare different agents and horizons).
 """
 
 from __future__ import annotations
@@ -17,6 +19,13 @@ import polars as pl
 from lyftprep.torch.evaluate import markdown_table
 
 MODEL_ORDER = ("track-free CNN", "track-based CNN", "hybrid CNN-LSTM")
+# result column → table heading: the agents a row counts
+COUNTS = {
+    "agents": "scored",
+    "dropped_shared_cell": "dropped: shared cell",
+    "dropped_short_future": "dropped: short future",
+}
+LEGACY_PROTOCOL = "available"  # results written before protocols existed scored every available step
 
 
 def _parse(noise: str):
@@ -42,12 +51,62 @@ def load_results(paths: Sequence[str]) -> pl.DataFrame:
         missing = sorted(need - set(df.columns))
         if missing:
             raise BadInputError(f"results '{p}'", f"missing column(s) {', '.join(missing)} (not an evaluate CSV?)")
-        frames.append(df.with_columns(pl.col("agents").cast(pl.Int64)))
+        frames.append(_with_protocol(df.with_columns(pl.col("agents").cast(pl.Int64))))
     if not frames:
         raise BadInputError("report", "no results files given")
     df = pl.concat(frames, how="diagonal_relaxed")
-    keys = [c for c in ("model", "source", "noise", "subset") if c in df.columns]
+    keys = [c for c in ("model", "source", "protocol", "noise", "subset") if c in df.columns]
     return df.unique(subset=keys, keep="last", maintain_order=True)
+
+
+def _with_protocol(df: pl.DataFrame) -> pl.DataFrame:
+    """Results from before protocols existed: the ``available`` protocol, the dropped counts unknown (null)."""
+    if "protocol" not in df.columns:
+        df = df.with_columns(pl.lit(LEGACY_PROTOCOL).alias("protocol"))
+    missing = [c for c in COUNTS if c not in df.columns]
+    return df.with_columns(pl.lit(None, dtype=pl.Int64).alias(c) for c in missing)
+
+
+def protocol_of(df: pl.DataFrame) -> tuple[str, int | None, float | None]:
+    """(protocol, H steps, H seconds) of a results frame; refuses a frame that mixes protocols or horizons."""
+    from lyftprep.errors import BadInputError
+
+    df = _with_protocol(df)
+    keys = [c for c in ("protocol", "horizon_steps", "horizon_s") if c in df.columns]
+    found = df.select(keys).unique().rows()
+    if len(found) != 1:
+        raise BadInputError("report", f"results of several protocols or horizons {sorted(found)}: report each apart")
+    protocol, *horizon = found[0]
+    return protocol, *(horizon or [None, None])
+
+
+def protocol_text(df: pl.DataFrame) -> str:
+    """The report's opening paragraph: protocol, horizon, the scored source."""
+    from lyftprep.torch.protocol import describe
+
+    protocol, steps, seconds = protocol_of(df)
+    if steps:
+        text = describe(protocol, steps, seconds / steps)
+    else:
+        text = f"Protocol `{protocol}` (horizon not recorded: results written before protocols existed)."
+    if "source" in df.columns:
+        splits = df.select([c for c in ("source", "split") if c in df.columns]).unique().rows()
+        text += " Scored on: " + ", ".join(" / ".join(str(v) for v in r) for r in sorted(splits)) + "."
+    return text + " Counts: agents scored, dropped for a shared cell, dropped for a short future."
+
+
+def _counts(df: pl.DataFrame, subset: str, models=None, noises=None) -> dict[str, str]:
+    """The count columns of the matching rows: one number where they agree, else their range (lo–hi)."""
+    sel = df.filter(pl.col("subset") == subset)
+    if models is not None:
+        sel = sel.filter(pl.col("model").is_in(list(models)))
+    if noises is not None:
+        sel = sel.filter(pl.col("noise").is_in(list(noises)))
+    out = {}
+    for col, head in COUNTS.items():
+        vals = sorted(set(sel[col].drop_nulls().to_list())) if col in sel.columns else []
+        out[head] = "–" if not vals else str(vals[0]) if len(vals) == 1 else f"{vals[0]}–{vals[-1]}"
+    return out
 
 
 def _models(df: pl.DataFrame) -> list[str]:
@@ -70,30 +129,26 @@ def noise_free_table(df: pl.DataFrame) -> pl.DataFrame | None:
     sel = df.filter((pl.col("noise") == "none") & (pl.col("subset") == "all"))
     if sel.height == 0:
         return None
-    rows = [sel.filter(pl.col("model") == m).row(0, named=True) for m in _models(sel)]
-    return pl.DataFrame(rows).select("model", "agents", "AT", "CT", "ADE", "FDE")
+    rows = []
+    for m in _models(sel):
+        r = sel.filter(pl.col("model") == m).row(0, named=True)
+        metrics = {k: r[k] for k in ("AT", "CT", "ADE", "FDE")}
+        rows.append({"model": m, **metrics, **_counts(sel, "all", [m])})
+    return pl.DataFrame(rows)
 
 
 def subsets_table(df: pl.DataFrame, noise: str = "none") -> pl.DataFrame | None:
+    """Per model and subset: ADE, its change against all fast agents, and the agents it counts."""
     rows = []
+    subsets = df["subset"].unique(maintain_order=True).to_list()
     for m in _models(df):
         fast = _value(df, m, noise, "fast", "ADE")
         if fast is None:
             continue
-        dense = _value(df, m, noise, "dense", "ADE")
-        nondense = _value(df, m, noise, "non-dense", "ADE")
-        count = {s: _value(df, m, noise, s, "agents") for s in ("fast", "dense", "non-dense")}
-        rows.append(
-            {
-                "model": m,
-                "ADE fast": fast,
-                "ADE dense": dense,
-                "dense vs fast": _pct(dense, fast),
-                "ADE non-dense": nondense,
-                "non-dense vs fast": _pct(nondense, fast),
-                "agents (fast/dense/non-dense)": "/".join("–" if v is None else str(int(v)) for v in count.values()),
-            }
-        )
+        for sub in subsets:
+            ade = _value(df, m, noise, sub, "ADE")
+            change = "–" if sub == "fast" else _pct(ade, fast)
+            rows.append({"model": m, "subset": sub, "ADE": ade, "vs fast": change, **_counts(df, sub, [m], [noise])})
     return pl.DataFrame(rows) if rows else None
 
 
@@ -119,7 +174,7 @@ def sweep_table(df: pl.DataFrame, subset: str = "all") -> pl.DataFrame | None:
         row = {"switch chance per track": f"{100 * p:g} %", "setting": name}
         for m in _models(df):
             row[f"ADE {m}"] = _value(df, m, name, subset, "ADE")
-        rows.append(row)
+        rows.append({**row, **_counts(df, subset, noises=[name])})
     return pl.DataFrame(rows)
 
 
@@ -137,7 +192,7 @@ def modes_table(df: pl.DataFrame, p: float = 0.01, subset: str = "all") -> pl.Da
             v = _value(df, m, name, subset, "ADE")
             row[f"ADE mode {mode}"] = v
             row[f"mode {mode} vs none"] = _pct(v, base)
-        rows.append(row)
+        rows.append({**row, **_counts(df, subset, [m], ["none", *names.values()])})
     return pl.DataFrame(rows)
 
 
@@ -161,6 +216,7 @@ def tracker_table(df: pl.DataFrame) -> pl.DataFrame | None:
                     "ADE": r["ADE"],
                     "FDE": r["FDE"],
                     "ADE dense": _value(df, m, name, "dense", "ADE"),
+                    **_counts(df, "all", [m], [name]),
                 }
             )
     return pl.DataFrame(rows)
@@ -174,6 +230,16 @@ def _pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def _protocol_line(df: pl.DataFrame) -> str:
+    protocol, steps, _ = protocol_of(df)
+    return f"{protocol} protocol" + (f", H = {steps} steps" if steps else "")
+
+
+def caption(df: pl.DataFrame, subset: str = "all", noises=None) -> str:
+    """A figure's second title line: the protocol, the horizon and the agents each point counts."""
+    return f"{_protocol_line(df)}; {_counts(df, subset, noises=noises)['scored']} {subset} agents scored"
 
 
 def plot_sweep(df: pl.DataFrame, path: str, subset: str = "all") -> bool:
@@ -190,7 +256,8 @@ def plot_sweep(df: pl.DataFrame, path: str, subset: str = "all") -> bool:
     ax.set_xticks(xs, [f"{x:g}" for x in xs], fontsize=8)
     ax.set_xlabel("identity-switch chance per track (%)")
     ax.set_ylabel(f"ADE (m), {subset} agents")
-    ax.set_title("ADE under synthetic identity switches (one switched timestamp)")
+    names = [name for _, name in pts]
+    ax.set_title(f"ADE under synthetic identity switches (one switched timestamp)\n{caption(df, subset, names)}")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
@@ -200,7 +267,7 @@ def plot_sweep(df: pl.DataFrame, path: str, subset: str = "all") -> bool:
 
 
 def _bars(df: pl.DataFrame, path: str, groups: list[tuple[str, str, str]], title: str) -> bool:
-    """Grouped bars: one group per model, one bar per (label, noise, subset)."""
+    """Grouped bars: one group per model, one bar per (label, noise, subset); each label says its agent count."""
     models = _models(df)
     vals = [[_value(df, m, n, s, "ADE") for (_, n, s) in groups] for m in models]
     if not models or all(v is None for row in vals for v in row):
@@ -208,14 +275,15 @@ def _bars(df: pl.DataFrame, path: str, groups: list[tuple[str, str, str]], title
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
     width = 0.8 / len(groups)
-    for j, (label, _, _) in enumerate(groups):
+    for j, (label, noise, subset) in enumerate(groups):
         xs = [i + (j - (len(groups) - 1) / 2) * width for i in range(len(models))]
-        ax.bar(xs, [float("nan") if row[j] is None else row[j] for row in vals], width, label=label)
+        n = _counts(df, subset, noises=[noise])["scored"]
+        ax.bar(xs, [float("nan") if row[j] is None else row[j] for row in vals], width, label=f"{label} (n = {n})")
     ax.set_xticks(range(len(models)), models)
     ax.set_ylabel("ADE (m)")
-    ax.set_title(title)
+    ax.set_title(f"{title}\n{_protocol_line(df)}; n: agents scored")
     ax.grid(True, axis="y", alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -255,7 +323,7 @@ def write_report(
 ) -> tuple[str, list[str]]:
     """The Markdown report text and the PNG paths written into ``out_dir``."""
     os.makedirs(out_dir, exist_ok=True)
-    parts = [f"# {title}", ""]
+    parts = [f"# {title}", "", protocol_text(df), ""]
     sections = [
         ("Noise-free comparison (metres; the paper's Table 1)", noise_free_table(df)),
         ("Subsets, noise-free (ADE, metres; the paper's Fig. 4)", subsets_table(df)),
@@ -283,6 +351,33 @@ def write_report(
         if fn(df, path):
             pngs.append(path)
     return "\n".join(parts), pngs
+
+
+def results_json(df: pl.DataFrame) -> dict:
+    """The results as one JSON document: the protocol (name, horizon, the sentence of the report) and every row
+    (each with its agent counts)."""
+    protocol, steps, seconds = protocol_of(df)
+    head = {"protocol": protocol, "horizon_steps": steps, "horizon_s": seconds, "description": protocol_text(df)}
+    return {**head, "rows": df.with_columns(pl.col(pl.Float64).fill_nan(None)).to_dicts()}
+
+
+def write_json(df: pl.DataFrame, path: str) -> None:
+    import json
+
+    with open(path, "w") as fh:
+        json.dump(results_json(df), fh, indent=1, allow_nan=False, default=str)
+        fh.write("\n")
+
+
+def write_results(df: pl.DataFrame, path: str) -> None:
+    """An evaluation table as CSV, JSON (``.json``) or Markdown (``.md``, opening with the protocol)."""
+    if path.endswith(".json"):
+        write_json(df, path)
+    elif path.endswith(".md"):
+        with open(path, "w") as fh:
+            fh.write(protocol_text(df) + "\n\n" + markdown_table(df) + "\n")
+    else:
+        df.write_csv(path)
 
 
 def tracking_scores(cat, source: str | None, settings: Sequence[str]) -> pl.DataFrame:

@@ -19,6 +19,7 @@ import yaml
 
 from lyftprep.errors import BadInputError
 from lyftprep.torch.config import TrainConfig, config_from_mapping, read_yaml
+from lyftprep.torch.protocol import DEFAULT_PROTOCOL, check_protocol, scoring_source, source_origin
 
 STUDY_VERSION = 1
 TOP_KEYS = {"version", "name", "catalog", "train", "evaluate", "models", "training", "build", "out", "report", "small"}
@@ -42,8 +43,10 @@ class Study:
     out: str
     train_source: str | None
     train_noise: str
-    eval_source: str | None
+    eval_source: str | None  # None: the catalog's only validation-split source
     eval_noise: list[str] | str  # a list, or "all"
+    protocol: str  # paper | available (lyftprep.torch.protocol)
+    allow_train_source: bool  # score on the training source all the same
     subsets: dict[str, str | None]
     models: dict[str, dict]
     training: dict
@@ -113,6 +116,10 @@ def load_study(path: str | os.PathLike[str], small: bool = False) -> Study:
         from lyftprep.torch.evaluate import STUDY_SUBSETS
 
         subsets = dict(STUDY_SUBSETS)
+    protocol = check_protocol(str(ev.get("protocol", DEFAULT_PROTOCOL)), _where(path, "evaluate.protocol"))
+    allow = ev.get("allow_train_source", False)
+    if not isinstance(allow, bool):
+        raise BadInputError(_where(path, "evaluate.allow_train_source"), f"expected true or false, got {allow!r}")
     report = _map(path, "report", doc.get("report"))
     build = _map(path, "build", doc.get("build"))
     return Study(
@@ -122,8 +129,10 @@ def load_study(path: str | os.PathLike[str], small: bool = False) -> Study:
         out=rel(doc.get("out", "runs/study"), "out"),
         train_source=train.get("source"),
         train_noise=str(train.get("noise", "none")),
-        eval_source=ev.get("source", train.get("source")),
+        eval_source=ev.get("source"),
         eval_noise=noise,
+        protocol=protocol,
+        allow_train_source=allow,
         subsets=dict(subsets),
         models={k: dict(v or {}) for k, v in models.items()},
         training=training,
@@ -162,23 +171,85 @@ def model_config(study: Study, name: str, catalog: str) -> TrainConfig:
     )
 
 
+def study_sources(study: Study, cfg) -> tuple[str, str]:
+    """(train, eval) source names of the study's catalog ``cfg``; the eval source is never the training one
+    unless ``evaluate.allow_train_source`` (checked before anything is built or trained)."""
+    train = study.train_source
+    if train is None:
+        if len(cfg.sources) != 1:
+            raise BadInputError(_where(study.path, "train.source"), f"name one of {', '.join(cfg.sources)}")
+        train = next(iter(cfg.sources))
+    trained = (cfg.path, train, source_origin(cfg.source(train)))
+    return train, scoring_source(cfg, trained, study.eval_source, study.allow_train_source)
+
+
+def _evaluate_model(study: Study, name: str, out: str, noise: list[str], cat_path: str, source: str, log):
+    """The model's evaluation table, reused when its checkpoint, source and protocol are those of the last run."""
+    from lyftprep.torch.evaluate import evaluate
+    from lyftprep.torch.train import CHECKPOINT, load_checkpoint
+
+    ckpt = os.path.join(out, CHECKPOINT)
+    eval_csv, stamp_path = os.path.join(out, "eval.csv"), os.path.join(out, "eval.stamp")
+    stamp = f"step {load_checkpoint(ckpt)['step']}, source {source}, protocol {study.protocol}"
+    if os.path.exists(eval_csv) and os.path.exists(stamp_path) and Path(stamp_path).read_text() == stamp:
+        cached = pl.read_csv(eval_csv)
+        if set(cached["noise"].unique().to_list()) >= set(noise):
+            log(f"[study {study.name}] 3/4 evaluate {name}: reusing {eval_csv}")
+            return cached
+    log(f"[study {study.name}] 3/4 evaluate {name} on {source}: {len(noise)} noise setting(s), {study.protocol}")
+    df = evaluate(
+        ckpt,
+        noise,
+        study.subsets,
+        catalog=cat_path,
+        source=source,
+        batch_size=study.eval_batch_size,
+        workers=study.eval_workers,
+        protocol=study.protocol,
+        allow_train_source=study.allow_train_source,
+        log=log,
+    )
+    df.write_csv(eval_csv)
+    Path(stamp_path).write_text(stamp)
+    return df
+
+
+def _tracking_section(cat_path: str, source: str, noise: list[str]) -> str:
+    """The tracking scores of the evaluated noise settings (or why they are missing)."""
+    from lyftprep.catalog import Catalog
+    from lyftprep.torch.evaluate import markdown_table
+    from lyftprep.torch.report import tracking_scores
+
+    try:
+        scores = tracking_scores(Catalog.open(cat_path), source, [n for n in noise if n != "none"])
+    except Exception as exc:  # the tables above stand on their own; say why this one is missing
+        return f"\n(tracking scores not computed: {exc})\n"
+    cols = ("noise", "num_objects", "num_switches", "num_fragmentations", "mota", "idf1")
+    keep = [c for c in cols if c in scores.columns]
+    table = scores.select(keep or scores.columns[:8])
+    return "\n## Tracking scores of the noise settings (eval source)\n\n" + markdown_table(table) + "\n"
+
+
 def run_study(study: Study, log=print) -> str:
     """Run every step; returns the report's Markdown."""
-    from lyftprep.catalog import Catalog
     from lyftprep.pipeline.config import load_catalog
     from lyftprep.pipeline.runner import run_build
-    from lyftprep.torch.evaluate import evaluate
-    from lyftprep.torch.report import tracking_scores, write_report
-    from lyftprep.torch.train import CHECKPOINT, load_checkpoint, train
+    from lyftprep.torch.report import write_json, write_report
+    from lyftprep.torch.train import train
 
     t_start = time.perf_counter()
     os.makedirs(study.out, exist_ok=True)
     cat_path = catalog_path(study)
     cfg = load_catalog(cat_path)
+    train_source, eval_source = study_sources(study, cfg)
     noise = cfg.noise_names if study.eval_noise == "all" else list(study.eval_noise)
     for n in [*noise, study.train_noise]:
         cfg.setting(n)  # unknown names fail here, naming the catalog
     needed = list(dict.fromkeys([study.train_noise, *noise]))
+    log(
+        f"[study {study.name}] train on '{train_source}' ({cfg.source(train_source).split} split), evaluate on "
+        f"'{eval_source}' ({cfg.source(eval_source).split} split), {study.protocol} protocol"
+    )
     log(f"[study {study.name}] 1/4 build: {len(needed)} noise setting(s) from {cat_path}")
     t = time.perf_counter()
     report = run_build(cfg, noise=needed, workers=study.build_workers, progress=False, log=log)
@@ -190,7 +261,7 @@ def run_study(study: Study, log=print) -> str:
 
     results = []
     for i, name in enumerate(study.models, 1):
-        mcfg = model_config(study, name, cat_path)
+        mcfg = model_config(study, name, cat_path).replace(source=train_source)
         log(f"[study {study.name}] 2/4 train {name} ({i}/{len(study.models)}): {mcfg.inputs}, {mcfg.backbone}")
         t = time.perf_counter()
         summary = train(mcfg, log=log)
@@ -198,58 +269,20 @@ def run_study(study: Study, log=print) -> str:
             f"[study {study.name}] {name}: {summary.steps} iterations, loss {summary.first_loss:.3f} → "
             f"{summary.last_loss:.3f} ({time.perf_counter() - t:.1f} s)"
         )
-        ckpt = os.path.join(mcfg.out, CHECKPOINT)
-        eval_csv = os.path.join(mcfg.out, "eval.csv")
-        state = load_checkpoint(ckpt)
-        stamp = f"{state['step']}"
-        stamp_path = os.path.join(mcfg.out, "eval.stamp")
-        cached = None
-        if os.path.exists(eval_csv) and os.path.exists(stamp_path) and Path(stamp_path).read_text() == stamp:
-            cached = pl.read_csv(eval_csv)
-            if set(cached["noise"].unique().to_list()) >= set(noise):
-                log(f"[study {study.name}] 3/4 evaluate {name}: reusing {eval_csv}")
-            else:
-                cached = None
-        if cached is None:
-            log(f"[study {study.name}] 3/4 evaluate {name} on {len(noise)} noise setting(s)")
-            cached = evaluate(
-                ckpt,
-                noise,
-                study.subsets,
-                catalog=cat_path,
-                source=study.eval_source,
-                batch_size=study.eval_batch_size,
-                workers=study.eval_workers,
-                log=log,
-            )
-            cached.write_csv(eval_csv)
-            Path(stamp_path).write_text(stamp)
-        results.append(cached)
+        results.append(_evaluate_model(study, name, mcfg.out, noise, cat_path, eval_source, log))
     df = pl.concat(results, how="diagonal_relaxed")
     results_csv = os.path.join(study.out, "results.csv")
     df.write_csv(results_csv)
+    write_json(df, os.path.join(study.out, "results.json"))
     log(f"[study {study.name}] 4/4 report")
     text, pngs = write_report(
         df, study.report_dir, prefix=study.report_prefix, title=f"Study: {study.name}", modes_p=study.modes_p
     )
     if study.tracking_scores:
-        from lyftprep.torch.evaluate import markdown_table
-
-        cat = Catalog.open(cat_path)
-        try:
-            scores = tracking_scores(cat, study.eval_source, [n for n in noise if n != "none"])
-            keep = [
-                c
-                for c in ("noise", "num_objects", "num_switches", "num_fragmentations", "mota", "idf1")
-                if c in scores.columns
-            ]
-            table = scores.select(keep or scores.columns[:8])
-            text += "\n## Tracking scores of the noise settings (eval source)\n\n" + markdown_table(table) + "\n"
-        except Exception as exc:  # the tables above stand on their own; say why this one is missing
-            text += f"\n(tracking scores not computed: {exc})\n"
+        text += _tracking_section(cat_path, eval_source, noise)
     md = os.path.join(study.out, "report.md")
     Path(md).write_text(text + "\n")
     log(text)
-    log(f"[study {study.name}] wrote {results_csv}, {md} and {len(pngs)} figure(s): {', '.join(pngs)}")
+    log(f"[study {study.name}] wrote {results_csv}, results.json, {md} and {len(pngs)} figure(s): {', '.join(pngs)}")
     log(f"[study {study.name}] total {time.perf_counter() - t_start:.1f} s")
     return text

@@ -22,6 +22,7 @@ from lyftprep.torch.config import TrainConfig
 from lyftprep.torch.dataset import ShardDataset, collate
 from lyftprep.torch.loss import LaplaceTargets, eval_agents, prediction_loss
 from lyftprep.torch.models import ModelSpec, MotionModel, build_model, gather_agents, to_device
+from lyftprep.torch.protocol import source_origin
 from lyftprep.torch.sampler import EpochSampler
 
 CHECKPOINT_VERSION = 1
@@ -249,6 +250,7 @@ def train(cfg: TrainConfig, log=print) -> TrainSummary:
                 "data": {
                     "catalog": cat.path,
                     "source": ds.source,
+                    "origin": source_origin(cat.config.source(ds.source)),  # refuses scoring on the same data
                     "noise": cfg.noise,
                     "features": params.to_dict(),
                     "samples": len(ds),

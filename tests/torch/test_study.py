@@ -49,11 +49,26 @@ def test_small_study_end_to_end(tmp_path):
     assert set(results["model"]) == {"track-free CNN", "track-based CNN", "hybrid CNN-LSTM"}
     assert set(results["noise"]) == {"none", "idswitch-p0.5-N"}
     assert set(results["subset"]) == {"all", "fast", "dense", "non-dense"}
+    assert set(results["source"]) == {"va"} and set(results["protocol"]) == {"paper"}  # the validation source
+    assert (results["agents"] > 0).any() and results["dropped_short_future"].null_count() == 0
     assert "Noise-free comparison" in text and "Tracking scores" in text
+    assert "Protocol `paper`" in text and "dropped: short future" in text
+    assert (tmp_path / "run" / "results.json").exists()
     assert os.path.exists(tmp_path / "img" / "study_tiny_subsets.png")
     # a rerun reuses everything
     again = run_study(load_study(path, small=True), log=lambda *a: None)
     assert again.split("## Tracking")[0] == text.split("## Tracking")[0]
+
+
+def test_study_refuses_to_score_its_training_source_before_building(tmp_path):
+    path = tmp_path / "study.yaml"
+    path.write_text(STUDY.replace("evaluate: {source: va,", "evaluate: {source: tr,"))
+    with pytest.raises(BadInputError, match=r"'tr'.*--allow-train-source.*allow_train_source"):
+        run_study(load_study(path, small=True), log=lambda *a: None)
+    assert not (tmp_path / "run" / "cache").exists()  # refused before anything was built
+    path.write_text(STUDY.replace("evaluate: {source: va,", "evaluate: {protocol: best,"))
+    with pytest.raises(BadInputError, match=r"evaluate\.protocol"):
+        load_study(path, small=True)
 
 
 def test_study_errors_name_the_key(tmp_path):
@@ -77,3 +92,14 @@ def test_repo_study_file_parses():
     assert full.training["lr"] == 1e-4 and full.training["lr_decay_every"] == 200000
     assert small.training["backbone"] == "tiny" and isinstance(small.catalog, dict)
     assert set(full.models) == set(small.models) == {"trackfree", "trackbased", "hybrid"}
+    # the full study trains on the train split and scores the validation split (`lyftprep init`'s source names)
+    assert (full.train_source, full.eval_source, full.protocol) == ("train", "validate", "paper")
+    assert not full.allow_train_source and full.catalog.endswith("lyft.yaml")
+    assert {k: full.training[k] for k in ("alpha_at", "beta_at", "alpha_ct", "beta_ct")} == {
+        "alpha_at": 0.3, "beta_at": 0.05, "alpha_ct": 0.1, "beta_ct": 0.05
+    }  # fmt: skip
+    # the small one: a synthetic pair, two seeds, splits train and validation, the paper's protocol
+    sources = small.catalog["sources"]
+    train, val = sources[small.train_source], sources[small.eval_source]
+    assert (train["split"], val["split"], small.protocol) == ("train", "validation", "paper")
+    assert train["synthetic"]["seed"] != val["synthetic"]["seed"]

@@ -96,25 +96,34 @@ def test_cli_train_evaluate_report(small_catalog_path, tmp_path, capsys):
     assert main(["train", "--config", str(cfg), "--out", str(out)]) == 0
     assert "3 iterations" in capsys.readouterr().out
     csv = tmp_path / "eval.csv"
-    rc = main(["evaluate", str(out), "--noise", "none", NOISY, "--out", str(csv), "--per-agent", str(tmp_path / "pa")])
-    assert rc == 0
+    # the test catalog has one source: scoring the training data must be asked for
+    own = ["--allow-train-source"]
+    pa = str(tmp_path / "pa")
+    assert main(["evaluate", str(out), "--noise", "none", NOISY, "--out", str(csv), "--per-agent", pa, *own]) == 0
     df = pl.read_csv(csv)
     assert df.height == 2 * 4 and set(df["subset"]) == {"all", "fast", "dense", "non-dense"}
+    assert set(df["protocol"]) == {"paper"}
     allrow = df.filter((pl.col("noise") == "none") & (pl.col("subset") == "all")).row(0, named=True)
-    per_agent = pl.read_parquet(tmp_path / "pa" / "none.parquet")
-    assert allrow["agents"] == per_agent.height > 0
-    assert allrow["ADE"] == pytest.approx(per_agent["ade"].mean())
+    per_agent = pl.read_parquet(tmp_path / "pa" / "none.parquet")  # every agent, with its status
+    counts = dict(per_agent["status"].value_counts().iter_rows())
+    assert allrow["agents"] == counts["scored"] > 0
+    assert allrow["dropped_shared_cell"] == counts.get("shared_cell", 0)
+    assert allrow["dropped_short_future"] == counts.get("short_future", 0)
+    scored = per_agent.filter(pl.col("status") == "scored")
+    assert allrow["ADE"] == pytest.approx(scored["ade"].mean())
+    assert scored["steps"].min() == scored["future_steps"].min() == 10  # the paper's protocol: all H steps
     fast = df.filter((pl.col("noise") == "none") & (pl.col("subset") == "fast")).row(0, named=True)
-    assert fast["agents"] == per_agent["subset_fast"].sum()
+    assert fast["agents"] == scored["subset_fast"].sum()
     # the same model on dense images scores the same (compact and dense inputs are equal)
     csv2 = tmp_path / "eval_dense.csv"
-    assert main(["evaluate", str(out / "last.pt"), "--dense", "--subset", "all", "--out", str(csv2)]) == 0
+    assert main(["evaluate", str(out / "last.pt"), "--dense", "--subset", "all", "--out", str(csv2), *own]) == 0
     assert pl.read_csv(csv2)["ADE"][0] == pytest.approx(allrow["ADE"], rel=1e-6)
     capsys.readouterr()
     img = tmp_path / "img"
     assert main(["report", str(csv), "--out-dir", str(img), "--markdown", str(tmp_path / "r.md")]) == 0
     text = (tmp_path / "r.md").read_text()
     assert "Noise-free comparison" in text and "track-based CNN" in text
+    assert "Protocol `paper`" in text and "dropped: shared cell" in text
     assert os.path.exists(img / "study_subsets.png")
 
 

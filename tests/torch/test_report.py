@@ -1,0 +1,61 @@
+"""The report states its protocol and, per row, the agents it counts; it never mixes protocols."""
+
+from __future__ import annotations
+
+import json
+
+import polars as pl
+import pytest
+
+from lyftprep.errors import BadInputError
+from lyftprep.torch.report import load_results, noise_free_table, results_json, subsets_table, write_report
+
+
+def _results(protocol: str = "paper") -> pl.DataFrame:
+    rows = []
+    for model, ade in (("track-free CNN", 2.0), ("hybrid CNN-LSTM", 1.5)):
+        for subset, n in (("all", 40), ("fast", 20), ("dense", 5), ("non-dense", 8)):
+            rows.append(
+                {"model": model, "source": "val", "split": "validation", "protocol": protocol, "horizon_steps": 30,
+                 "horizon_s": 3.0, "noise": "none", "subset": subset, "agents": n, "dropped_shared_cell": n // 10,
+                 "dropped_short_future": n // 4, "AT": 1.0, "CT": 0.5, "ADE": ade, "FDE": 2 * ade}
+            )  # fmt: skip
+    return pl.DataFrame(rows)
+
+
+def test_tables_count_the_agents_of_every_row():
+    df = _results()
+    table = noise_free_table(df)
+    assert table["scored"].to_list() == ["40", "40"]
+    assert table["dropped: shared cell"].to_list() == ["4", "4"] and table["dropped: short future"][0] == "10"
+    subsets = subsets_table(df).filter(pl.col("model") == "hybrid CNN-LSTM")
+    assert subsets["subset"].to_list() == ["all", "fast", "dense", "non-dense"]
+    assert subsets["scored"].to_list() == ["40", "20", "5", "8"]
+    assert subsets["dropped: short future"].to_list() == ["10", "5", "1", "2"]
+
+
+def test_report_states_the_protocol(tmp_path):
+    text, pngs = write_report(_results(), str(tmp_path), prefix="t_")
+    assert "Protocol `paper`: agents with all H = 30 future steps (3 s)" in text and "FDE at step H" in text
+    assert "Scored on: val / validation" in text
+    assert pngs == [str(tmp_path / "t_subsets.png")]
+    doc = json.loads(json.dumps(results_json(_results())))
+    assert doc["protocol"] == "paper" and doc["horizon_steps"] == 30
+    assert all("dropped_shared_cell" in r for r in doc["rows"])
+
+
+def test_one_report_one_protocol(tmp_path):
+    mixed = pl.concat([_results("paper"), _results("available")])
+    with pytest.raises(BadInputError, match="several protocols"):
+        write_report(mixed, str(tmp_path))
+
+
+def test_results_from_before_protocols_read_as_available(tmp_path):
+    old = _results().drop("protocol", "horizon_steps", "horizon_s", "dropped_shared_cell", "dropped_short_future")
+    path = tmp_path / "old.csv"
+    old.write_csv(path)
+    df = load_results([str(path)])
+    assert set(df["protocol"]) == {"available"} and df["dropped_shared_cell"].null_count() == df.height
+    text, _ = write_report(df, str(tmp_path))
+    assert "Protocol `available` (horizon not recorded" in text
+    assert noise_free_table(df)["dropped: shared cell"].to_list() == ["–", "–"]
