@@ -34,7 +34,7 @@ models:
 training:                         # the paper's §4: ResNet-50, batch 4, 2 epochs, Adam 1e-4 × 0.9 every 200 k
   backbone: resnet50
   alpha_at: 0.3                   # the ground-truth Laplace diversity b = α t + β (m/s, m; t in seconds) per
-  beta_at: 0.05                   # direction: the paper's hyper-parameters, values not given there; these give
+  beta_at: 0.05                   # direction: hyper-parameters the paper does not give; these (lyftprep's) give
   alpha_ct: 0.1                   # b_AT = 1.55 m and b_CT = 0.55 m at 5 s (PROTOCOL.md, "Loss")
   beta_ct: 0.05
   batch_size: 4

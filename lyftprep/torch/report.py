@@ -238,8 +238,10 @@ def _protocol_line(df: pl.DataFrame) -> str:
 
 
 def caption(df: pl.DataFrame, subset: str = "all", noises=None) -> str:
-    """A figure's second title line: the protocol, the horizon and the agents each point counts."""
-    return f"{_protocol_line(df)}; {_counts(df, subset, noises=noises)['scored']} {subset} agents scored"
+    """A figure's title lines under its title: the protocol, the horizon and the agents each point counts."""
+    n = _counts(df, subset, noises=noises)
+    dropped = f"{n['dropped: shared cell']} for a shared cell, {n['dropped: short future']} for a short future"
+    return f"{_protocol_line(df)}\n{subset} agents: {n['scored']} scored; dropped {dropped}"
 
 
 def plot_sweep(df: pl.DataFrame, path: str, subset: str = "all") -> bool:
@@ -257,7 +259,9 @@ def plot_sweep(df: pl.DataFrame, path: str, subset: str = "all") -> bool:
     ax.set_xlabel("identity-switch chance per track (%)")
     ax.set_ylabel(f"ADE (m), {subset} agents")
     names = [name for _, name in pts]
-    ax.set_title(f"ADE under synthetic identity switches (one switched timestamp)\n{caption(df, subset, names)}")
+    ax.set_title(
+        f"ADE under synthetic identity switches (one switched timestamp)\n{caption(df, subset, names)}", fontsize=9
+    )
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
@@ -281,7 +285,7 @@ def _bars(df: pl.DataFrame, path: str, groups: list[tuple[str, str, str]], title
         ax.bar(xs, [float("nan") if row[j] is None else row[j] for row in vals], width, label=f"{label} (n = {n})")
     ax.set_xticks(range(len(models)), models)
     ax.set_ylabel("ADE (m)")
-    ax.set_title(f"{title}\n{_protocol_line(df)}; n: agents scored")
+    ax.set_title(f"{title}\n{_protocol_line(df)}; n: agents scored", fontsize=10)
     ax.grid(True, axis="y", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()

@@ -1,5 +1,9 @@
-"""The whole study as one declared experiment (``pipelines/study.yaml``): build the noise settings, train the three
-models on dataset identities, evaluate each under every noise setting and subset, report.
+"""The whole study as one declared experiment (``pipelines/study.yaml``): build the noise settings of its two
+sources, train the three models on the train source's dataset identities, evaluate each on the validation source
+under every noise setting and subset with the declared protocol (pipelines/PROTOCOL.md), report.
+
+The evaluation source is never the training one unless ``evaluate.allow_train_source: true``; this is checked
+before anything is built.
 
 ``lyftprep train --study pipelines/study.yaml [--small]``. Every step is resumable: a built shard is not rebuilt,
 a finished model is not retrained, an evaluation already written for a finished checkpoint is reused.
@@ -8,6 +12,7 @@ a finished model is not retrained, an evaluation already written for a finished 
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from dataclasses import dataclass
@@ -250,9 +255,10 @@ def run_study(study: Study, log=print) -> str:
         f"[study {study.name}] train on '{train_source}' ({cfg.source(train_source).split} split), evaluate on "
         f"'{eval_source}' ({cfg.source(eval_source).split} split), {study.protocol} protocol"
     )
-    log(f"[study {study.name}] 1/4 build: {len(needed)} noise setting(s) from {cat_path}")
+    log(f"[study {study.name}] 1/4 build: {len(needed)} noise setting(s) of '{train_source}', '{eval_source}'")
     t = time.perf_counter()
-    report = run_build(cfg, noise=needed, workers=study.build_workers, progress=False, log=log)
+    used = dataclasses.replace(cfg, sources={n: cfg.sources[n] for n in dict.fromkeys([train_source, eval_source])})
+    report = run_build(used, noise=needed, workers=study.build_workers, progress=False, log=log)  # not the others
     if report.failures:
         raise BadInputError(
             f"catalog '{cat_path}'", f"{len(report.failures)} shard(s) failed to build (see the ledger)"
