@@ -54,7 +54,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--dense", action="store_true", help="track-based: load dense images instead of the compact form")
     p.add_argument("--name", default=None, help="model name in the table (default: from the model kind)")
     p.add_argument("--out", default=None, help="write the table as CSV (.csv), JSON (.json) or Markdown (.md)")
-    p.add_argument("--per-agent", default=None, metavar="DIR", help="also write per-agent errors (Parquet) here")
+    p.add_argument(
+        "--per-agent",
+        default=None,
+        metavar="DIR",
+        help="also write every agent (status scored | shared_cell | short_future, errors) as Parquet here",
+    )
     return p
 
 

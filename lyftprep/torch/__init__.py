@@ -1,7 +1,8 @@
 """lyftprep.torch: the consumer side (the only part of lyftprep that imports torch).
 
 ``ShardDataset`` / ``collate`` / ``EpochSampler`` feed the study's three models (``models``), trained with the
-Laplace KL loss and scored with AT, CT, ADE, FDE (``loss``) by ``train`` / ``evaluate``; ``report`` makes the
+Laplace KL loss and scored with AT, CT, ADE, FDE (``loss``) by ``train`` / ``evaluate`` under an evaluation
+protocol (``protocol``: which agents and steps are scored; pipelines/PROTOCOL.md); ``report`` makes the
 study's tables and plots, ``study`` runs the whole declared experiment (``pipelines/study.yaml``).
 """
 
