@@ -24,6 +24,7 @@ from lyftprep.pipeline.publish import read_manifest
 from lyftprep.pipeline.stages import identity_dir, static_dir, tracks_dir
 
 DEFAULT_CATALOG = "catalog.yaml"
+AGENT_KEY = ["sample_id", "agent_index"]  # one agent row; also the order of every agent table
 
 
 @dataclass(frozen=True)
@@ -164,14 +165,17 @@ class Catalog:
         return self._scan(os.path.join(idx.folder, "samples.parquet"))
 
     def scan_agents(self, source: str | None = None, noise: str = "none") -> pl.LazyFrame:
-        """Lazy agent index joined with the setting's per-agent columns (predicates are pushed down)."""
+        """Lazy agent index joined with the setting's per-agent columns, ordered by (sample_id, agent_index).
+
+        polars' join does not keep either side's order (its strategy, and so the order, varies between calls);
+        the explicit sort makes every call, CSV export and cache comparison deterministic. Filters applied to
+        the result are still pushed below the sort and the join into the Parquet scans.
+        """
         idx = self.source_index(source)
         noise = self._noise_name(noise)
         agents = self._scan(os.path.join(idx.folder, "agents.parquet"))
         extra = self._scan(os.path.join(self.noise_folder(idx.name, noise), "agents_noise.parquet"))
-        return agents.join(extra, on=["sample_id", "agent_index"], how="left").with_columns(
-            pl.lit(noise).alias("noise")
-        )
+        return agents.join(extra, on=AGENT_KEY, how="left").sort(AGENT_KEY).with_columns(pl.lit(noise).alias("noise"))
 
     def samples(self, source: str | None = None, noise: str = "none") -> pl.DataFrame:
         """One row per sample (frame) of ``source``; ``noise`` must be a built setting."""
@@ -179,11 +183,12 @@ class Catalog:
         return self.collect(self.scan_samples(source), f"sample index of source '{self.source_name(source)}'")
 
     def agents(self, source: str | None = None, noise: str = "none") -> pl.DataFrame:
-        """One row per (sample, agent)."""
+        """One row per (sample, agent), ordered by (sample_id, agent_index)."""
         return self.collect(self.scan_agents(source, noise), f"agent index of source '{self.source_name(source)}'")
 
     def query(self, expr: str, source: str | None = None, noise: str = "none") -> pl.DataFrame:
-        """Agent rows matching a SQL ``WHERE`` expression, e.g. ``"speed_mps > 3 and nn_dist_m < 4"``."""
+        """Agent rows matching a SQL ``WHERE`` expression, e.g. ``"speed_mps > 3 and nn_dist_m < 4"``, in
+        (sample_id, agent_index) order."""
         return self.collect(self.query_lazy(expr, source, noise), f"agent index of source '{self.source_name(source)}'")
 
     def query_lazy(self, expr: str, source: str | None = None, noise: str = "none") -> pl.LazyFrame:
