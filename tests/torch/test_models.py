@@ -3,8 +3,6 @@ the ResNet-50 backbone's geometry, and tiny-backbone models overfitting a handfu
 
 from __future__ import annotations
 
-import time
-
 import pytest
 import torch
 
@@ -113,7 +111,6 @@ def test_tiny_models_overfit_a_few_samples(small_catalog, inputs):
     model = build_model(_spec(small_catalog, inputs, width=16, blocks=1, head_channels=64, lstm_hidden=16))
     opt = torch.optim.Adam(model.parameters(), lr=1e-2)
     targets = LaplaceTargets()
-    t0 = time.perf_counter()
     first = best = None
     for _ in range(200):
         loss = prediction_loss(gather_agents(model(b), b["agents_cell"]), b, targets)
@@ -126,4 +123,3 @@ def test_tiny_models_overfit_a_few_samples(small_catalog, inputs):
         if best <= first / 10:
             break
     assert best <= first / 10, f"loss {first:.3f} → {best:.3f} only"
-    assert time.perf_counter() - t0 < 60

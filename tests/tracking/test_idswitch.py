@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -259,10 +257,14 @@ def test_a_switched_identity_moves_the_history_linkage():
     np.testing.assert_allclose(scene.centroid_m[own[0]], [0.0, 0.0])
 
 
-def test_speed_a_few_thousand_tracks():
+def test_a_few_thousand_tracks():
+    """Scale without a clock (timings live in benchmarks/bench_tracker.py): every mode keeps one row per identity
+    per frame, hits about p of the tracks and is reproducible for a seed."""
     scene = make_scene(n_frames=100, n_tracks=3000, seed=0, spread_m=300.0, drop_prob=0.0)
-    t0 = time.perf_counter()
     for mode in "12N":
-        apply_idswitch(scene, 0.2, mode, seed=0)
-    per_call = (time.perf_counter() - t0) / 3
-    assert per_call < 0.5  # ~20-60 ms measured; generous for a loaded CI machine
+        ids, stats = apply_idswitch(scene, 0.2, mode, seed=0)
+        assert ids.shape == scene.track_id.shape
+        key = scene.agent_frame.astype(np.int64) * (int(ids.max()) + 1) + ids
+        assert np.unique(key).shape[0] == key.shape[0], mode  # no identity twice in a frame
+        assert 0.15 * 3000 < stats["hit"] < 0.25 * 3000 and stats["rows_changed"] > 0
+        np.testing.assert_array_equal(apply_idswitch(scene, 0.2, mode, seed=0)[0], ids)
