@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import math
 import os
+import pickle
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -92,8 +93,31 @@ def loss_targets(cfg: TrainConfig, params) -> LaplaceTargets:
     return LaplaceTargets(cfg.alpha_at, cfg.beta_at, cfg.alpha_ct, cfg.beta_ct, params.step_time_s)
 
 
+# What a checkpoint may hold: state dicts and plain metadata, i.e. what ``torch.load(weights_only=True)`` reads back
+# without running any code from the file.
+_PLAIN = (str, int, float, bool, type(None), torch.Tensor)
+
+
+def check_plain(value: object, key: str = "checkpoint") -> None:
+    """Refuse anything but dicts, lists, tuples, str, int, float, bool, None and tensors (``key`` names where)."""
+    if isinstance(value, dict):
+        for k, v in value.items():
+            if not isinstance(k, (str, int)):
+                raise TypeError(f"{key}: key {k!r} is a {type(k).__name__}, not str or int")
+            check_plain(v, f"{key}[{k!r}]")
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            check_plain(v, f"{key}[{i}]")
+    elif not isinstance(value, _PLAIN):
+        raise TypeError(f"{key} is a {type(value).__name__}: a checkpoint holds only state dicts and plain data")
+
+
 def save_checkpoint(path: str | Path, state: dict) -> None:
-    """Write atomically (temp file + rename): an interrupted save never leaves a broken ``last.pt``."""
+    """Write atomically (temp file + rename): an interrupted save never leaves a broken ``last.pt``.
+
+    Only plain data is saved, so that :func:`load_checkpoint` can read it with ``weights_only=True``.
+    """
+    check_plain(state)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
@@ -102,10 +126,19 @@ def save_checkpoint(path: str | Path, state: dict) -> None:
 
 
 def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
+    """A checkpoint's state, read with ``weights_only=True``: a file from elsewhere cannot run code on load."""
     try:
-        state = torch.load(path, map_location=map_location, weights_only=False)
+        state = torch.load(path, map_location=map_location, weights_only=True)
     except FileNotFoundError:
         raise BadInputError(f"checkpoint '{path}'", "no such file") from None
+    except pickle.UnpicklingError as exc:
+        found = next((line for line in str(exc).splitlines() if "GLOBAL" in line), "").strip()
+        raise BadInputError(
+            f"checkpoint '{path}'",
+            "refused: it holds pickled objects, not only tensors and plain data, and loading it could run code"
+            + (f" ({found})" if found else "")
+            + "; lyftprep writes no such checkpoints: train again with `lyftprep train`",
+        ) from None
     except Exception as exc:
         raise BadInputError(f"checkpoint '{path}'", f"unreadable: {str(exc).splitlines()[0]}") from None
     if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION or "model" not in state:

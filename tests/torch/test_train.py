@@ -140,3 +140,36 @@ def test_loader_workers_train_the_same_model(small_catalog_path, tmp_path, kind)
     assert a["sampler"] == b["sampler"] and a["sampler"]["epoch"] == 1
     for k, v in a["model"].items():
         assert torch.equal(v, b["model"][k]), k
+
+
+class _RunsCode:
+    """A pickled object whose loading would create ``marker`` (what a malicious checkpoint does)."""
+
+    def __init__(self, marker: str) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_a_checkpoint_holding_a_pickled_object_is_refused_unrun(small_catalog_path, tmp_path, capsys):
+    train(_cfg(small_catalog_path, str(tmp_path / "ok"), max_steps=1), log=_quiet)
+    state = load_checkpoint(tmp_path / "ok" / "last.pt")  # a normal checkpoint loads (weights_only=True)
+    marker = tmp_path / "code-ran"
+    state["extra"] = _RunsCode(str(marker))
+    evil = tmp_path / "evil.pt"
+    torch.save(state, evil)
+    with pytest.raises(BadInputError, match="refused: it holds pickled objects") as exc:
+        load_checkpoint(evil)
+    assert str(evil) in str(exc.value) and not marker.exists()
+    assert main(["evaluate", str(evil)]) == 2
+    err = capsys.readouterr().err
+    assert "evil.pt" in err and "could run code" in err and not marker.exists()
+
+
+def test_only_plain_data_is_saved(tmp_path):
+    from lyftprep.torch.train import save_checkpoint
+
+    with pytest.raises(TypeError, match=r"checkpoint\['config'\]\['out'\] is a PosixPath"):
+        save_checkpoint(tmp_path / "x.pt", {"version": 1, "model": {}, "config": {"out": tmp_path}})
+    assert not (tmp_path / "x.pt").exists()
