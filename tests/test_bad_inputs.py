@@ -86,6 +86,33 @@ def test_nan_centroid(tmp_path, capsys):
     _nothing_complete_for(tmp_path / "cache", shard="s000001-000001")
 
 
+def _refused_by_inspect_and_build(tmp_path, capsys, arrays, shard: str, *fragments: str) -> None:
+    """``inspect`` and ``build`` both exit 2 naming every fragment; the bad shard is not marked complete."""
+    store = _store(tmp_path, arrays)
+    for code, out in (_run(capsys, "inspect", str(store)), _build(capsys, _catalog(tmp_path, store))):
+        assert code == 2 and all(f in out for f in fragments), out
+    _nothing_complete_for(tmp_path / "cache", shard=shard)
+
+
+def test_box_with_a_zero_extent(tmp_path, capsys):
+    arrays = _arrays()
+    f = int(arrays.scenes["frame_index_interval"][2, 0]) + 4
+    row = int(arrays.frames["agent_index_interval"][f, 0]) + 1
+    arrays.agents["extent"][row, 1] = 0.0
+    _refused_by_inspect_and_build(
+        tmp_path, capsys, arrays, "s000002-000002", "scene 2", f"frame {f}", f"row {row}", "is not positive"
+    )
+
+
+def test_time_going_backwards_in_a_scene(tmp_path, capsys):
+    arrays = _arrays()
+    f = int(arrays.scenes["frame_index_interval"][1, 0]) + 7
+    arrays.frames["timestamp"][f] = arrays.frames["timestamp"][f - 2]
+    _refused_by_inspect_and_build(
+        tmp_path, capsys, arrays, "s000001-000001", "scene 1", f"frame {f}", "is not after the previous frame's"
+    )
+
+
 def test_broken_intervals(tmp_path, capsys):
     arrays = _arrays()
     arrays.frames["agent_index_interval"][40, 1] -= 2

@@ -62,7 +62,8 @@ def check_intervals(
 
 
 def check_scene(scene: Scene, store: str) -> None:
-    """Values of one scene: finite poses, centroids and yaws; at most one row per track id per frame."""
+    """Values of one scene: time moving forward; finite poses, centroids and yaws; positive extents; at most one
+    row per track id per frame."""
     s = scene.scene_index
     if scene.n_frames == 0:
         raise StoreError(location(store=store, array="scenes", scene=s), "empty scene (no frames)")
@@ -77,6 +78,7 @@ def check_scene(scene: Scene, store: str) -> None:
         raise StoreError(
             location(store=store, array="frames", scene=s, frame=int(global_frame[f])), "non-finite ego pose"
         )
+    _check_time_moves_forward(scene, store, global_frame)
     for name, values in (("centroid", scene.centroid_m), ("yaw", scene.yaw_rad), ("extent", scene.extent_m)):
         v = values.reshape(values.shape[0], -1)
         ok = np.isfinite(v).all(axis=1)
@@ -86,6 +88,7 @@ def check_scene(scene: Scene, store: str) -> None:
                 location(store=store, array="agents", scene=s, frame=frame_of_row(row), row=scene.agent_row0 + row),
                 f"non-finite {name} {values[row].tolist()}",
             )
+    _check_extents(scene, store, frame_of_row)
     probs_ok = np.isfinite(scene.label_probabilities).all(axis=1)
     if not probs_ok.all():
         row = int(np.flatnonzero(~probs_ok)[0])
@@ -103,6 +106,39 @@ def check_scene(scene: Scene, store: str) -> None:
                 location(store=store, array="agents", scene=s, frame=frame_of_row(row), row=scene.agent_row0 + row),
                 f"track_id {int(scene.track_id[row])} appears more than once in the frame",
             )
+
+
+def _check_time_moves_forward(scene: Scene, store: str, global_frame: np.ndarray) -> None:
+    """Each frame's timestamp is greater than the previous frame's (histories and speeds divide by it)."""
+    ts = np.asarray(scene.timestamp_ns, dtype=np.int64)
+    bad = np.flatnonzero(np.diff(ts) <= 0)
+    if bad.size:
+        f = int(bad[0]) + 1
+        raise StoreError(
+            location(store=store, array="frames", scene=scene.scene_index, frame=int(global_frame[f])),
+            f"timestamp {ts[f]} ns is not after the previous frame's ({ts[f - 1]} ns): time must move forward",
+        )
+
+
+def _check_extents(scene: Scene, store: str, frame_of_row) -> None:
+    """Every box has a positive length, width and height (a box no sensor reports otherwise).
+
+    All three dimensions are checked: every row of the real Lyft sample has them > 0 (its smallest height is
+    4.7 mm), so real data never trips this.
+    """
+    ok = (scene.extent_m > 0).all(axis=1)
+    if not ok.all():
+        row = int(np.flatnonzero(~ok)[0])
+        raise StoreError(
+            location(
+                store=store,
+                array="agents",
+                scene=scene.scene_index,
+                frame=frame_of_row(row),
+                row=scene.agent_row0 + row,
+            ),
+            f"extent {scene.extent_m[row].tolist()} is not positive (length, width and height must be > 0 m)",
+        )
 
 
 def validate_store(store: L5KitStore, deep: bool = True) -> None:

@@ -150,6 +150,32 @@ def test_non_finite_values(tmp_path, arrays, field, value):
     _expect(path, "array 'agents'", "scene 1", f"frame {f0}", f"row {row}", f"non-finite {field}")
 
 
+@pytest.mark.parametrize("dim", [0, 1, 2])
+@pytest.mark.parametrize("value", [0.0, -1.5])
+def test_extent_not_positive(tmp_path, arrays, dim, value):
+    f0 = arrays.scenes["frame_index_interval"][1, 0] + 3  # scene 1, its 4th frame
+    row = arrays.frames["agent_index_interval"][f0, 0] + 2
+    arrays.agents["extent"][row, dim] = value
+    path = write_store(tmp_path / "s.zarr", arrays)
+    _expect(path, "array 'agents'", "scene 1", f"frame {f0}", f"row {row}", "is not positive")
+
+
+@pytest.mark.parametrize("delta_ns", [0, -50_000_000])
+def test_time_not_moving_forward(tmp_path, arrays, delta_ns):
+    f = int(arrays.scenes["frame_index_interval"][1, 0]) + 9  # scene 1, its 10th frame
+    arrays.frames["timestamp"][f] = arrays.frames["timestamp"][f - 1] + delta_ns
+    path = write_store(tmp_path / "s.zarr", arrays)
+    _expect(path, "array 'frames'", "scene 1", f"frame {f}", "is not after the previous frame's")
+
+
+def test_the_real_sample_passes_the_value_checks(real_zarr):
+    """Every real box has a positive length, width and height, and real time moves forward in every scene."""
+    store = open_store(real_zarr)
+    validate_store(store, deep=True)
+    scene = store.read_scene(0)
+    assert (scene.extent_m > 0).all() and (np.diff(scene.timestamp_ns) > 0).all()
+
+
 def test_non_finite_ego_pose(tmp_path, arrays):
     arrays.frames["ego_translation"][12, 0] = np.nan
     path = write_store(tmp_path / "s.zarr", arrays)
