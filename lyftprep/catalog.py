@@ -14,6 +14,7 @@ import json
 import os
 from dataclasses import dataclass
 from functools import cached_property
+from pathlib import Path
 
 import polars as pl
 
@@ -94,18 +95,12 @@ class Catalog:
         folder = index_dir(self.cache, name)
         m = read_manifest(folder)
         if m is None:
-            raise CacheError(
-                f"source '{name}' (cache '{self.cache}')", "not built yet: run `lyftprep build` with this catalog"
-            )
-        try:
-            with open(os.path.join(folder, "shards.json")) as fh:
-                info = json.load(fh)
-        except (OSError, json.JSONDecodeError) as exc:
-            raise CacheError(f"index '{folder}'", f"unreadable shards.json: {exc}") from None
+            raise CacheError(f"source '{name}' (cache '{self.cache}')", f"not built yet: run {self.config.command()}")
+        info = self._shards_json(folder)
         if info.get("params_fingerprint") != self.config.features.fingerprint():
             raise CacheError(
                 f"source '{name}' (cache '{self.cache}')",
-                "stale: built with other feature parameters than the catalog declares; run `lyftprep build`",
+                f"stale: built with other feature parameters than the catalog declares; run {self.config.command()}",
             )
         idx = SourceIndex(name, folder, info["shards"], info)
         self._indices[name] = idx
@@ -118,16 +113,40 @@ class Catalog:
         if m is None:
             raise CacheError(
                 f"source '{source}', noise setting '{noise}'",
-                f"not built yet: run `lyftprep build --noise {noise}`",
+                f"not built yet: run {self.config.command(noise=[noise])}",
             )
-        with open(os.path.join(folder, "shards.json")) as fh:
-            info = json.load(fh)
+        info = self._shards_json(folder)
         if info.get("fingerprint") != self.config.setting(noise).fingerprint():
             raise CacheError(
                 f"source '{source}', noise setting '{noise}'",
-                "stale: built with other parameters than the catalog declares; run `lyftprep build`",
+                "stale: built with other parameters than the catalog declares; "
+                f"run {self.config.command(noise=[noise])}",
             )
         return folder
+
+    def repair_hint(self, folder: str) -> str:
+        """What to run about a damaged cache folder: the build trusts a folder with a manifest, so it goes first."""
+        return f"remove '{folder}' and run {self.config.command()}"
+
+    def _shards_json(self, folder: str) -> dict:
+        try:
+            with open(os.path.join(folder, "shards.json")) as fh:
+                return json.load(fh)
+        except (OSError, json.JSONDecodeError) as exc:
+            raise CacheError(
+                f"index file '{os.path.join(folder, 'shards.json')}'", f"unreadable ({exc}); {self.repair_hint(folder)}"
+            ) from None
+
+    def map_raster_path(self, source: str | None = None) -> Path | None:
+        """The map raster a built source's readers crop from (None: the source has no map)."""
+        from lyftprep.maps.raster import RasterParams, cached_raster_path
+        from lyftprep.maps.reader import read_meta
+
+        info = self.source_index(source).info
+        if not info.get("map"):
+            return None
+        params = RasterParams(pixel_size_m=info["params"]["pixel_size_m"])
+        return cached_raster_path(info["map"], read_meta(info["meta"]), os.path.join(self.cache, "maps"), params)
 
     def static_shard(self, source: str, shard: str) -> str:
         return static_dir(source_dir(self.cache, source), shard)
@@ -139,25 +158,26 @@ class Catalog:
         return tracks_dir(source_dir(self.cache, source), noise, shard)
 
     # ---- tables -----------------------------------------------------------------------------------------
-    @staticmethod
-    def _scan(path: str) -> pl.LazyFrame:
+    def _scan(self, path: str) -> pl.LazyFrame:
         """A lazy Parquet scan whose file is checked readable first (its footer), naming it when it is not."""
         try:
             pl.read_parquet_schema(path)
         except Exception as exc:
             raise CacheError(
-                f"cache file '{path}'", f"unreadable ({str(exc).splitlines()[0]}); rerun `lyftprep build`"
+                f"cache file '{path}'",
+                f"unreadable ({str(exc).splitlines()[0]}); {self.repair_hint(os.path.dirname(path))}",
             ) from None
         return pl.scan_parquet(path)
 
-    @staticmethod
-    def collect(lf: pl.LazyFrame, what: str) -> pl.DataFrame:
+    def collect(self, lf: pl.LazyFrame, what: str) -> pl.DataFrame:
         """Collect, turning a damaged file found only now into a CacheError naming ``what``."""
         try:
             return lf.collect()
         except (pl.exceptions.ComputeError, OSError) as exc:
             raise CacheError(
-                what, f"unreadable cache file ({str(exc).splitlines()[0]}); rerun `lyftprep build`"
+                what,
+                f"unreadable cache file ({str(exc).splitlines()[0]}); run {self.config.command('verify')} "
+                "to find the damaged folder",
             ) from None
 
     def scan_samples(self, source: str | None = None) -> pl.LazyFrame:

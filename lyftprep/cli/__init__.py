@@ -13,6 +13,7 @@ import sys
 from collections.abc import Sequence
 
 from lyftprep import __version__
+from lyftprep.cli.common import add_top_level_options, apply_shared_defaults
 from lyftprep.errors import LyftprepError
 
 # (command, module) in the order `--help` lists them.
@@ -37,6 +38,7 @@ class _Parser(argparse.ArgumentParser):
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="lyftprep", description="Convert Lyft-style zarr scenes into compact, queryable shards.")
     parser.add_argument("--version", action="version", version=f"lyftprep {__version__}")
+    add_top_level_options(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for _name, module_name in COMMANDS:
         try:
@@ -56,6 +58,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2
+    apply_shared_defaults(parser, args)
     try:
         return int(args._run(args) or 0)
     except LyftprepError as exc:

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import argparse
 
-from lyftprep.cli.common import add_catalog_options
+from lyftprep.cli.common import add_catalog_options, add_noise_option, noise_list
 from lyftprep.errors import BadInputError, BuildError, StoreError
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("build", help="build the catalog's shards (resumable; rebuilds only what changed)")
     add_catalog_options(p)
-    p.add_argument("--noise", nargs="+", metavar="NAME", help="only these noise settings (plus what they need)")
+    add_noise_option(p, many=True, help="only these noise settings (plus what they need); repeatable")
     p.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://10.0.0.5:8786")
     p.add_argument("--workers", type=int, default=None, help="embedded cluster size (default: one per core)")
     p.add_argument("--dry-run", action="store_true", help="show the stages that would run and estimates; build nothing")
@@ -24,16 +24,15 @@ def run(args: argparse.Namespace) -> int:
     from lyftprep.pipeline.runner import describe_plan, run_build
 
     cfg = load_catalog(args.catalog, cache=args.cache)
+    noise = noise_list(args.noise)
     if args.dry_run:
-        report = run_build(cfg, noise=args.noise, dry_run=True)
+        report = run_build(cfg, noise=noise, dry_run=True)
         print(f"dry run of {cfg.path} (cache {cfg.cache}):")
         for line in describe_plan(report.plan):
             print(line)
         return 0
     print(f"building {cfg.path} into {cfg.cache}")
-    report = run_build(
-        cfg, noise=args.noise, scheduler=args.scheduler, workers=args.workers, progress=not args.no_progress
-    )
+    report = run_build(cfg, noise=noise, scheduler=args.scheduler, workers=args.workers, progress=not args.no_progress)
     if report.failures:
         for f in report.failures:
             print(

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from lyftprep.cli.common import add_catalog_options
+from lyftprep.cli.common import add_catalog_options, add_noise_option
 from lyftprep.errors import CatalogError
 
 
@@ -13,14 +13,16 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("catalog", help="what is built; queries over the sample and agent index")
     add_catalog_options(p)
     csub = p.add_subparsers(dest="catalog_command", metavar="ls|describe|query", required=True)
-    csub.add_parser("ls", help="sources and noise settings, built or not, with counts")
+    ls = csub.add_parser("ls", help="sources and noise settings, built or not, with counts")
     d = csub.add_parser("describe", help="a source's index: columns, counts, label mix, subsets")
     d.add_argument("--source", default=None)
-    d.add_argument("--noise", default="none")
+    add_noise_option(d, many=False, default="none", help="the noise setting (one; default: none)")
     q = csub.add_parser("query", help="agent rows matching a SQL WHERE expression")
     q.add_argument("expr", help='e.g. "speed_mps > 3 and nn_dist_m < 4"')
     q.add_argument("--source", default=None)
-    q.add_argument("--noise", default="none")
+    add_noise_option(q, many=False, default="none", help="the noise setting (one; default: none)")
+    for sp in (ls, d, q):
+        add_catalog_options(sp, nested=True)
     q.add_argument("--columns", default=None, help="comma-separated columns to output")
     q.add_argument("--format", choices=("table", "csv", "parquet"), default="table")
     q.add_argument("--out", default=None, help="output file (required for parquet)")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from lyftprep.cli.common import add_noise_option, add_shared_option, noise_list
 from lyftprep.errors import BadInputError
 
 
@@ -23,10 +24,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
         "(fast and nn_dist_m > 10).",
     )
     p.add_argument("checkpoint", help="a run's last.pt (or its run folder)")
-    p.add_argument("--catalog", default=None, help="catalog file (default: the one the model was trained with)")
-    p.add_argument("--cache", default=None, help="cache root; overrides the catalog's")
+    add_shared_option(p, "catalog", None, "catalog file (default: the one the model was trained with)")
+    add_shared_option(p, "cache", None)
     p.add_argument("--source", default=None, help="catalog source to score on (default: the training source)")
-    p.add_argument("--noise", nargs="+", default=["none"], metavar="NAME", help="noise settings, or 'all'")
+    add_noise_option(p, many=True, help="noise settings, or 'all' (default: none); repeatable")
     p.add_argument(
         "--subset",
         nargs="+",
@@ -61,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
                     f"--subset {name}", f"not a study subset ({', '.join(STUDY_SUBSETS)}); give NAME=EXPR"
                 )
             subsets[name] = STUDY_SUBSETS[name] if expr is None else expr
-    noise = args.noise
+    noise = noise_list(args.noise, default=["none"])
     if noise == ["all"]:
         state = load_checkpoint(ckpt)
         noise = open_catalog(args.catalog or state["data"]["catalog"], args.cache).noise_settings

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from lyftprep.cli.common import add_shared_option
+
 
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("init", help="write a catalog for a folder of l5kit-style data (zarr stores, map, meta)")
@@ -12,7 +14,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--meta", default=None, help="meta.json (default: found in DATASET_DIR)")
     p.add_argument("--name", default=None, help="source name when the folder holds one store")
     p.add_argument("--out", default="catalog.yaml", help="catalog file to write (default: ./catalog.yaml)")
-    p.add_argument("--cache", default=".lyftprep/cache", help="cache root to record in the catalog")
+    add_shared_option(p, "cache", ".lyftprep/cache", "cache root to record in the catalog (default: .lyftprep/cache)")
     p.add_argument("--force", action="store_true", help="replace --out if it exists")
     return p
 

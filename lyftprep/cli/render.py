@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from lyftprep.cli.common import add_shared_option
 from lyftprep.errors import BadInputError, location
 
 
@@ -20,7 +21,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
             "--store, straight from an l5kit-format store (--map/--meta optional)."
         ),
     )
-    p.add_argument("--catalog", default="catalog.yaml", help="catalog file (default ./catalog.yaml)")
+    add_shared_option(p, "catalog", "catalog.yaml")
     p.add_argument("--source", default=None, help="catalog source (default: the only one)")
     p.add_argument("--store", default=None, help="an l5kit-format zarr store instead of a catalog source")
     p.add_argument("--scene", type=int, default=0, metavar="I", help="scene index in the store (default 0)")
@@ -28,7 +29,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--map", dest="map_pb", default=None, metavar="PB", help="semantic_map.pb (optional)")
     p.add_argument("--meta", default=None, metavar="JSON", help="meta.json with world_to_ecef (needed with --map)")
     p.add_argument("--out", default="render.png", help="output PNG path (default render.png)")
-    p.add_argument("--cache", default=None, help="folder for the map raster cache (default: a temporary folder)")
+    add_shared_option(
+        p,
+        "cache",
+        None,
+        "the catalog's cache root (overrides it); with --store: the map raster folder (default: temporary)",
+    )
     p.add_argument("--history", type=int, default=11, help="history steps drawn, present included (default 11)")
     return p
 
@@ -49,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
         source = cat.config.source(cat.source_name(args.source))
         inputs = resolve_inputs(cat.cache, source)
         args.store, args.map_pb, args.meta = inputs.store, inputs.map_pb, inputs.meta
-        args.cache = args.cache or f"{cat.cache}/maps"
+        args.cache = f"{cat.cache}/maps"  # where `lyftprep build` put the raster (under --cache when given)
     if args.map_pb and not args.meta:
         raise BadInputError("option --map", "needs --meta (the dataset's meta.json with world_to_ecef)")
     store = open_store(args.store)

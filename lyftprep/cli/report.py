@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from lyftprep.cli.common import add_shared_option
+
 
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser(
@@ -23,8 +25,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
         action="store_true",
         help="also score each noise setting's identities (CLEAR-MOT, IDF1) from the catalog's tracks tables",
     )
-    p.add_argument("--catalog", default="catalog.yaml", help="with --tracking-scores: the catalog")
-    p.add_argument("--cache", default=None)
+    add_shared_option(p, "catalog", "catalog.yaml", "with --tracking-scores: the catalog (default: ./catalog.yaml)")
+    add_shared_option(p, "cache", None)
     p.add_argument("--source", default=None)
     return p
 

@@ -7,12 +7,12 @@ from __future__ import annotations
 
 import argparse
 
+from lyftprep.cli.common import SHARED, add_noise_option, add_shared_option
 from lyftprep.errors import BadInputError
 
-# flag → TrainConfig field (flags left out keep the config file's value, or the default)
+# flag → TrainConfig field (flags left out keep the config file's value, or the default); --catalog and --cache
+# (TrainConfig's catalog and cache) are the shared options, accepted before or after `train` too.
 _FLAGS = (
-    ("--catalog", "catalog", str, "catalog file (default: ./catalog.yaml)"),
-    ("--cache", "cache", str, "cache root; overrides the catalog's"),
     ("--source", "source", str, "catalog source to train on (default: the only one)"),
     ("--noise", "noise", str, "noise setting of the training identities (default: none, as the study)"),
     ("--model", "inputs", str, "trackfree | trackbased | hybrid"),
@@ -48,16 +48,28 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--config", metavar="FILE", help="YAML training options (a mapping, or under 'train:'); flags win")
     p.add_argument("--study", metavar="FILE", help="run the declared study (e.g. pipelines/study.yaml)")
     p.add_argument("--small", action="store_true", help="with --study: its small variant (minutes on a CPU)")
+    add_shared_option(p, "catalog", None, "catalog file (default: ./catalog.yaml)")
+    add_shared_option(p, "cache", None)
     for flag, dest, kind, text in _FLAGS:
-        p.add_argument(flag, dest=f"opt_{dest}", metavar=dest.upper(), type=kind, default=None, help=text)
+        if flag == "--noise":
+            add_noise_option(p, many=False, dest=f"opt_{dest}", help=text)
+        else:
+            p.add_argument(flag, dest=f"opt_{dest}", metavar=dest.upper(), type=kind, default=None, help=text)
     p.add_argument("--compact", action="store_true", default=None, help="track-based: load the compact form")
     p.add_argument("--no-resume", action="store_true", help="start afresh even if the run folder has a checkpoint")
     return p
 
 
+def _options(args: argparse.Namespace) -> dict:
+    """The TrainConfig fields the command line gives (flags left out are absent)."""
+    given = {d: getattr(args, f"opt_{d}") for _, d, _, _ in _FLAGS}
+    given.update({name: getattr(args, name) for name in SHARED})
+    return {k: v for k, v in given.items() if v is not None}
+
+
 def run(args: argparse.Namespace) -> int:
     if args.study:
-        given = [f for f, d, _, _ in _FLAGS if getattr(args, f"opt_{d}") is not None]
+        given = _options(args)
         if args.config or given:
             raise BadInputError("lyftprep train --study", "takes no other training options (they live in the study)")
         from lyftprep.torch.study import load_study, run_study
@@ -70,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
     from lyftprep.torch.train import train
 
     cfg = load_train_config(args.config) if args.config else TrainConfig()
-    updates = {d: getattr(args, f"opt_{d}") for _, d, _, _ in _FLAGS if getattr(args, f"opt_{d}") is not None}
+    updates = _options(args)
     if args.compact:
         updates["compact"] = True
     if args.no_resume:

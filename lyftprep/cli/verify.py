@@ -1,16 +1,36 @@
-"""``lyftprep verify``: every shard of every built source and setting against its manifest."""
+"""``lyftprep verify``: everything a reader trusts (indices, shards, tracks, map raster) against its manifest."""
 
 from __future__ import annotations
 
 import argparse
 
-from lyftprep.cli.common import add_catalog_options
+from lyftprep.cli.common import add_catalog_options, add_noise_option, noise_list
+
+EXIT_OK, EXIT_FAULT, EXIT_NOT_BUILT = 0, 2, 3
+
+EPILOG = """\
+exit codes:
+  0  everything checked is intact (settings never built are listed as NOT BUILT but are not faults)
+  2  a fault: a file corrupt, missing although a manifest lists it, not listed, or a folder an index names
+     missing; the output names each file and what to run
+  3  nothing was damaged, but something asked for is not built: a setting named with --noise (or its source),
+     or, without --noise, the whole cache; the output says which `lyftprep build` builds it
+"""
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
-    p = sub.add_parser("verify", help="check every shard against its manifest (counts, sizes, hashes)")
+    p = sub.add_parser(
+        "verify",
+        help="check everything a reader trusts against its manifest (counts, sizes, hashes)",
+        description="Check every built source's index, static shards, map raster and (for each noise setting, or "
+        "only those named with --noise) its index, identity and tracks shards against their manifests. A setting "
+        "never built is reported apart (NOT BUILT), not as a fault.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     add_catalog_options(p)
     p.add_argument("--quick", action="store_true", help="sizes only, no hashes")
+    add_noise_option(p, many=True, help="check only these noise settings (and what they read); repeatable")
     return p
 
 
@@ -19,8 +39,20 @@ def run(args: argparse.Namespace) -> int:
     from lyftprep.pipeline.verify import verify_catalog
 
     cat = Catalog.open(args.catalog, cache=args.cache)
-    problems, checked = verify_catalog(cat, deep=not args.quick)
-    for p in problems:
+    noise = noise_list(args.noise)
+    report = verify_catalog(cat, noise, deep=not args.quick)
+    for p in report.faults:
         print(f"FAULT {p.folder}: {p.problem}")
-    print(f"checked {checked} folder(s): {len(problems)} fault(s)")
-    return 2 if problems else 0  # a damaged cache is bad input to every reader (CONTRACT.md: exit code 2)
+    for nb in report.not_built:
+        print(f"NOT BUILT {nb}")
+    print(f"checked {report.checked} folder(s): {len(report.faults)} fault(s), {len(report.not_built)} not built")
+    if report.faults:
+        if report.damaged:
+            print("to repair: remove the damaged folder(s), then rebuild (the build trusts a folder with a manifest):")
+            print("  rm -r " + " ".join(f"'{d}'" for d in report.damaged))
+        print(f"  {cat.config.command()}")
+        return EXIT_FAULT  # a damaged cache is bad input to every reader (CONTRACT.md: exit code 2)
+    if report.not_built and (noise or report.checked == 0):
+        print("not built: " + "; ".join(str(nb) for nb in report.not_built))
+        return EXIT_NOT_BUILT
+    return EXIT_OK

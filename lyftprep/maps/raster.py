@@ -24,7 +24,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import shutil
 import time
 from dataclasses import asdict, dataclass
@@ -279,25 +278,34 @@ def cached_raster_path(
 def build_or_reuse(
     pb_path: str | Path, world_to_ecef: np.ndarray, cache_dir: str | Path, params: RasterParams | None = None
 ) -> Path:
-    """The cached raster's path, built first when absent (into a temporary folder, then renamed: atomic)."""
+    """The cached raster's path, built first when absent or incomplete.
+
+    Built like every stage output: into a staging folder, ``MANIFEST.json`` (every file's size and sha256)
+    written last, then renamed into place, so ``lyftprep verify`` can check every tile. A raster without a
+    current manifest (a killed build's, or one written before rasters had manifests) is rebuilt.
+    """
     from lyftprep.maps.reader import read_semantic_map
+    from lyftprep.pipeline.publish import is_current, publish, staging_dir, write_manifest
 
     params = params or RasterParams()
     path = cached_raster_path(pb_path, world_to_ecef, cache_dir, params)
-    if path.is_dir():
+    fingerprint = path.stem.removeprefix("map_raster_")
+    if is_current(path, fingerprint):
         return path
     vmap = read_semantic_map(pb_path, world_to_ecef)
     geom = MapGeometry.from_vector_map(vmap, params.interpolation_points)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.parent.mkdir(parents=True, exist_ok=True)
-    build_map_raster(
-        geom, params, tmp, {"fingerprint": path.stem.removeprefix("map_raster_"), "map_file": Path(pb_path).name}
+    tmp = staging_dir(path)
+    stats = build_map_raster(geom, params, tmp, {"fingerprint": fingerprint, "map_file": Path(pb_path).name})
+    write_manifest(
+        tmp, "map_raster", fingerprint, {"tiles_rgb": stats["tiles_rgb"], "tiles_light": stats["tiles_light"]}
     )
     try:
-        os.rename(tmp, path)
-    except OSError:  # another process finished the same build first
+        if is_current(path, fingerprint):  # another process finished the same build first
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            publish(tmp, path)
+    except OSError:
         shutil.rmtree(tmp, ignore_errors=True)
-        if not path.is_dir():
+        if not is_current(path, fingerprint):
             raise
     return path

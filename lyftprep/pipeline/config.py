@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -61,10 +62,21 @@ class CatalogConfig:
     noise: tuple[NoiseSetting, ...]
     shards: ShardConfig = field(default_factory=ShardConfig)
     noise_seed: int = 0
+    cache_given: bool = False  # the cache root came from --cache / cache=, not from the file
 
     @property
     def noise_names(self) -> list[str]:
         return [s.name for s in self.noise]
+
+    def command(self, name: str = "build", noise: Sequence[str] = ()) -> str:
+        """```lyftprep NAME --catalog X [--cache Y] [--noise ...]``` for this catalog: what messages tell users to
+        run (``build`` builds what is missing, only ``noise`` when given)."""
+        parts = [f"lyftprep {name}", f"--catalog {_shown(self.path)}"]
+        if self.cache_given:
+            parts.append(f"--cache {_shown(self.cache)}")
+        if noise:
+            parts.append("--noise " + " ".join(noise))
+        return "`" + " ".join(parts) + "`"
 
     def setting(self, name: str) -> NoiseSetting:
         for s in self.noise:
@@ -80,6 +92,12 @@ class CatalogConfig:
                 f"catalog '{self.path}'", f"unknown source {name!r}; declared: {', '.join(self.sources)}"
             )
         return self.sources[name]
+
+
+def _shown(path: str) -> str:
+    """``path`` relative to the working directory when it lies below it (shorter in messages), else as is."""
+    rel = os.path.relpath(path) if os.path.isabs(path) else path
+    return path if rel.startswith("..") else rel
 
 
 def _fail(path: str, key: str, problem: str) -> CatalogError:
@@ -297,4 +315,5 @@ def load_catalog(path: str | os.PathLike[str], cache: str | None = None) -> Cata
             scenes_per_shard=_int(path, "shards.scenes_per_shard", shards.get("scenes_per_shard", 1), 1)
         ),
         noise_seed=seed,
+        cache_given=cache is not None,
     )

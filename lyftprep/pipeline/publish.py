@@ -107,6 +107,8 @@ class VerifyProblem:
 def verify_folder(folder: str | os.PathLike[str], deep: bool = True) -> list[VerifyProblem]:
     """Files against the manifest: every listed file present with its size (and hash when ``deep``), no extras."""
     folder = Path(folder)
+    if not folder.is_dir():
+        return [VerifyProblem(str(folder), "missing folder")]
     manifest = read_manifest(folder)
     if manifest is None:
         return [VerifyProblem(str(folder), f"missing or unreadable {MANIFEST}")]

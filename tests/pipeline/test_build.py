@@ -40,8 +40,8 @@ def test_build_then_nothing_to_do(small_catalog):
     r2 = build(small_catalog)
     assert r2.nothing_to_do and sum(r2.ran.values()) == 0
     cat = Catalog.open(small_catalog)
-    problems, checked = verify_catalog(cat)
-    assert problems == [] and checked > 10
+    report = verify_catalog(cat)
+    assert report.faults == [] and report.not_built == [] and report.checked > 10
     samples = cat.samples(noise="none")
     assert samples.height == 3 * 28  # frames 1..28 of 30
     assert samples["sample_id"].to_list() == list(range(samples.height))

@@ -63,8 +63,8 @@ def _assert_recovered(small_catalog, cache: Path, clean_digest) -> None:
     rc, out = _cli_build(small_catalog, cache)
     assert rc == 0, out
     assert cache_digest(cache) == clean_digest
-    problems, _ = verify_catalog(Catalog.open(small_catalog, cache=str(cache)))
-    assert problems == []
+    report = verify_catalog(Catalog.open(small_catalog, cache=str(cache)))
+    assert report.faults == [] and report.not_built == []
     rc, out = _cli_build(small_catalog, cache)
     assert rc == 0 and "nothing to do" in out, out
 
@@ -135,8 +135,8 @@ def test_two_concurrent_builds_on_one_cache(small_catalog, tmp_path, clean_diges
     assert a.returncode == 0 and b.returncode == 0, (out_a, out_b)
     assert "waiting for the cache lock" in out_a + out_b
     assert cache_digest(cache) == clean_digest
-    problems, _ = verify_catalog(Catalog.open(small_catalog, cache=str(cache)))
-    assert problems == []
+    report = verify_catalog(Catalog.open(small_catalog, cache=str(cache)))
+    assert report.faults == [] and report.not_built == []
 
 
 @pytest.mark.slow
@@ -151,5 +151,5 @@ def test_a_dask_worker_killed_mid_task(small_catalog, tmp_path, clean_digest, mo
     assert report.failures == []
     monkeypatch.delenv("LYFTPREP_FAULT")
     assert cache_digest(cache) == clean_digest
-    problems, _ = verify_catalog(Catalog.open(small_catalog, cache=str(cache)))
-    assert problems == []
+    report = verify_catalog(Catalog.open(small_catalog, cache=str(cache)))
+    assert report.faults == [] and report.not_built == []
