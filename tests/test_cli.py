@@ -6,6 +6,7 @@ import shutil
 from pathlib import Path
 
 import polars as pl
+import pytest
 import yaml
 
 from lyftprep.cli import COMMANDS, build_parser, main
@@ -16,6 +17,14 @@ def _run(capsys, *argv):
     code = main(list(argv))
     out = capsys.readouterr()
     return code, out.out + out.err
+
+
+def _run_exit(capsys, argv) -> tuple[int, str]:
+    """(exit code, output) of a command line argparse itself refuses."""
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    out = capsys.readouterr()
+    return exc.value.code, out.out + out.err
 
 
 def test_every_contract_command_exists_with_help(capsys):
@@ -140,3 +149,69 @@ def test_dry_run_build_catalog_and_verify(tmp_path, capsys):
         capsys, "render", "--catalog", str(out), "--source", "train", "--frame", "10", "--out", str(tmp_path / "r.png")
     )
     assert code == 0 and (tmp_path / "r.png").stat().st_size > 1000
+
+
+# ---- options placement and repeated options (CONTRACT.md: before or after a subcommand; --noise accumulates) ----
+CATALOG_COMMANDS = (
+    ["build"],
+    ["catalog", "ls"],
+    ["catalog", "describe"],
+    ["catalog", "query", "speed_mps > 3"],
+    ["verify"],
+    ["render"],
+    ["train"],
+    ["evaluate", "run/last.pt"],
+    ["report", "results.csv"],
+)
+
+
+def test_catalog_and_cache_before_or_after_every_subcommand():
+    from lyftprep.cli import parse_args
+
+    opts = ["--catalog", "lyft.yaml", "--cache", "/data/cache"]
+    for argv in CATALOG_COMMANDS:
+        before, after = parse_args([*opts, *argv]), parse_args([*argv, *opts])
+        for args in (before, after):
+            assert (args.catalog, args.cache) == ("lyft.yaml", "/data/cache"), argv
+        mixed = parse_args(["--catalog", "lyft.yaml", *argv, "--cache", "/data/cache"])
+        assert (mixed.catalog, mixed.cache) == ("lyft.yaml", "/data/cache"), argv
+    assert parse_args(["--cache", "c", "init", "data"]).cache == "c"
+    assert parse_args(["init", "data", "--cache", "c"]).cache == "c"
+
+
+def test_each_command_keeps_its_own_defaults():
+    from lyftprep.cli import parse_args
+
+    assert (parse_args(["build"]).catalog, parse_args(["build"]).cache) == ("catalog.yaml", None)
+    assert parse_args(["catalog", "query", "x > 1"]).catalog == "catalog.yaml"
+    assert parse_args(["evaluate", "run"]).catalog is None  # the checkpoint's catalog
+    assert parse_args(["train"]).catalog is None  # the config file's
+    assert parse_args(["init", "data"]).cache == ".lyftprep/cache"
+
+
+def test_shared_options_a_command_does_not_take_are_refused(capsys):
+    for argv in (["--catalog", "x.yaml", "inspect", "s.zarr"], ["--cache", "c", "synth", "--out", "d"]):
+        code, text = _run_exit(capsys, argv)
+        assert code == 2 and "does not apply to `lyftprep" in text
+
+
+def test_repeated_noise_accumulates_where_several_are_taken():
+    from lyftprep.cli import parse_args
+    from lyftprep.cli.common import noise_list
+
+    for argv in (["build"], ["verify"], ["evaluate", "run"]):
+        assert noise_list(parse_args([*argv, "--noise", "a", "--noise", "b"]).noise) == ["a", "b"], argv
+        assert noise_list(parse_args([*argv, "--noise", "a", "b", "--noise", "c"]).noise) == ["a", "b", "c"]
+        assert noise_list(parse_args([*argv, "--noise", "a", "--noise", "a"]).noise) == ["a"]
+    assert noise_list(parse_args(["build"]).noise) is None  # every setting
+    assert noise_list(parse_args(["evaluate", "run"]).noise, default=["none"]) == ["none"]
+
+
+def test_repeated_noise_is_refused_where_one_is_taken(capsys):
+    from lyftprep.cli import parse_args
+
+    for argv in (["catalog", "query", "x > 1"], ["catalog", "describe"], ["train"]):
+        code, text = _run_exit(capsys, [*argv, "--noise", "none", "--noise", "idswitch-p0.02-N"])
+        assert code == 2 and "--noise given twice (none and idswitch-p0.02-N)" in text, argv
+    assert parse_args(["catalog", "query", "x > 1", "--noise", "n1"]).noise == "n1"
+    assert parse_args(["train", "--noise", "n1"]).opt_noise == "n1"

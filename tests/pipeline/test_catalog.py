@@ -57,9 +57,19 @@ def test_query_csv_is_byte_identical_between_runs(built, tmp_path, capsys):
     for i in range(6):
         out = tmp_path / f"q{i}.csv"
         code = main(
-            ["catalog", "--catalog", str(built), "query", "speed_mps > 1", "--format", "csv", "--out", str(out)]
+            ["catalog", "query", "speed_mps > 1", "--catalog", str(built), "--format", "csv", "--out", str(out)]
         )
         assert code == 0
         outs.append(out.read_bytes())
     capsys.readouterr()
     assert len(set(outs)) == 1
+
+
+def test_options_after_the_subcommand_and_repeated_noise_end_to_end(built, capsys):
+    assert main(["catalog", "query", "speed_mps > 3", "--catalog", str(built), "--noise", NOISY]) == 0
+    assert "rows" in capsys.readouterr().out
+    assert main(["--catalog", str(built), "build", "--workers", "0", "--no-progress"]) == 0
+    assert "nothing to do" in capsys.readouterr().out
+    assert main(["build", "--dry-run", "--catalog", str(built), "--noise", "none", "--noise", NOISY]) == 0
+    plan = capsys.readouterr().out
+    assert "identity:none" in plan and f"identity:{NOISY}" in plan
