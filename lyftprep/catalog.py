@@ -26,6 +26,18 @@ from lyftprep.pipeline.stages import identity_dir, static_dir, tracks_dir
 
 DEFAULT_CATALOG = "catalog.yaml"
 AGENT_KEY = ["sample_id", "agent_index"]  # one agent row; also the order of every agent table
+# The columns of :meth:`Catalog.status` (``lyftprep catalog ls --format csv``), in order.
+STATUS_SCHEMA = {
+    "source": pl.String,
+    "split": pl.String,
+    "noise": pl.String,
+    "built": pl.Boolean,
+    "samples": pl.Int64,
+    "agents": pl.Int64,
+    "shards": pl.Int64,
+    "source_bytes": pl.Int64,
+    "problem": pl.String,
+}
 
 
 @dataclass(frozen=True)
@@ -239,30 +251,34 @@ class Catalog:
         return self.collect(pl.concat(frames).sort("agent_row"), f"tracks of '{idx.name}' under '{noise}'")
 
     def status(self) -> list[dict]:
-        """Per source and setting: built or not, with counts (``lyftprep catalog ls``)."""
+        """One row per (source, noise setting), every key of :data:`STATUS_SCHEMA` in every row (``lyftprep catalog
+        ls``): built or not (``problem`` says why not and what to run), the source's counts and its size on disk
+        (static shards and index, shared by every setting)."""
         rows = []
         for name in self.sources:
+            base = {"source": name, "split": self.config.sources[name].split}
             try:
                 idx = self.source_index(name)
-                m = read_manifest(idx.folder) or {}
-                base = {
-                    "source": name,
-                    "split": self.config.sources[name].split,
-                    "built": True,
-                    "samples": m.get("rows", {}).get("samples"),
-                    "agents": m.get("rows", {}).get("agents"),
-                    "shards": len(idx.shards),
-                }
             except CacheError as exc:
-                rows.append({"source": name, "noise": "*", "built": False, "problem": exc.problem})
+                blank = dict.fromkeys(("samples", "agents", "shards", "source_bytes"))
+                rows += [
+                    {**base, "noise": n, "built": False, **blank, "problem": exc.problem} for n in self.noise_settings
+                ]
                 continue
+            m = read_manifest(idx.folder) or {}
+            base.update(
+                samples=m.get("rows", {}).get("samples"),
+                agents=m.get("rows", {}).get("agents"),
+                shards=len(idx.shards),
+                source_bytes=m.get("bytes", 0) + sum(s.get("bytes") or 0 for s in idx.shards.values()),
+            )
             for noise in self.noise_settings:
                 try:
                     self.noise_folder(name, noise)
-                    rows.append({**base, "noise": noise})
+                    rows.append({**base, "noise": noise, "built": True, "problem": None})
                 except CacheError as exc:
                     rows.append({**base, "noise": noise, "built": False, "problem": exc.problem})
-        return rows
+        return [{k: row[k] for k in STATUS_SCHEMA} for row in rows]
 
 
 _SQL_WORDS = {"and", "or", "not", "in", "is", "null", "true", "false", "like", "between", "abs", "sqrt"}

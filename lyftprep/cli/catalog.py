@@ -3,17 +3,25 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
 from lyftprep.cli.common import add_catalog_options, add_noise_option
+from lyftprep.cli.table import FORMATS, format_table, human_bytes, write_frame
 from lyftprep.errors import CatalogError
+
+QUERY_ROWS, QUERY_COLUMNS = 50, 12  # what a terminal shows of a query (--format csv gives everything)
+
+
+def _add_output_options(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--format", choices=FORMATS, default="table", help=f"{what} as a table (default), CSV or Parquet")
+    p.add_argument("--out", default=None, help="output file (required for parquet)")
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("catalog", help="what is built; queries over the sample and agent index")
     add_catalog_options(p)
     csub = p.add_subparsers(dest="catalog_command", metavar="ls|describe|query", required=True)
-    ls = csub.add_parser("ls", help="sources and noise settings, built or not, with counts")
+    ls = csub.add_parser("ls", help="sources and noise settings, built or not, with counts and sizes")
+    _add_output_options(ls, "one row per (source, noise setting)")
     d = csub.add_parser("describe", help="a source's index: columns, counts, label mix, subsets")
     d.add_argument("--source", default=None)
     add_noise_option(d, many=False, default="none", help="the noise setting (one; default: none)")
@@ -24,62 +32,87 @@ def add_parser(sub) -> argparse.ArgumentParser:
     for sp in (ls, d, q):
         add_catalog_options(sp, nested=True)
     q.add_argument("--columns", default=None, help="comma-separated columns to output")
-    q.add_argument("--format", choices=("table", "csv", "parquet"), default="table")
-    q.add_argument("--out", default=None, help="output file (required for parquet)")
+    _add_output_options(q, "the rows")
     q.add_argument("--limit", type=int, default=None, help="at most this many rows")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
-    import polars as pl
-
     from lyftprep.catalog import Catalog
 
     cat = Catalog.open(args.catalog, cache=args.cache)
     if args.catalog_command == "ls":
-        rows = cat.status()
-        with pl.Config(tbl_rows=200, tbl_cols=20, tbl_width_chars=160):
-            print(pl.DataFrame(rows))
-        return 0
+        return _ls(cat, args)
     if args.catalog_command == "describe":
-        agents = cat.agents(args.source, args.noise)
-        samples = cat.samples(args.source, args.noise)
-        print(
-            f"source {args.source or cat.sources[0]}, noise {args.noise}: {samples.height} samples, "
-            f"{agents.height} agents"
-        )
-        print("columns:", ", ".join(agents.columns))
-        with pl.Config(tbl_rows=40):
-            print(agents.group_by("label").len().sort("len", descending=True))
-            fast = agents.filter(pl.col("speed_mps") > 3)
-            print(
-                f"fast (speed_mps > 3): {fast.height}; dense among fast (nn_dist_m < 4): "
-                f"{fast.filter(pl.col('nn_dist_m') < 4).height}; non-dense (nn_dist_m > 10): "
-                f"{fast.filter(pl.col('nn_dist_m') > 10).height}"
-            )
-        return 0
+        return _describe(cat, args)
+    return _query(cat, args)
+
+
+def _ls(cat, args: argparse.Namespace) -> int:
+    import polars as pl
+
+    from lyftprep.catalog import STATUS_SCHEMA
+
+    df = pl.DataFrame(cat.status(), schema=STATUS_SCHEMA)
+    write_frame(df, args.format, args.out, table=ls_table(df) if args.format == "table" else None)
+    return 0
+
+
+def ls_table(status) -> str:
+    """Two plain tables: the sources (counts, size on disk), then each source's noise settings."""
+    import polars as pl
+
+    sources = status.unique("source", keep="first", maintain_order=True).select(
+        "source", "split", pl.col("samples").is_not_null().alias("built"), "samples", "agents", "shards",
+        pl.col("source_bytes").map_elements(human_bytes, return_dtype=pl.String).alias("size"),
+    )  # fmt: skip
+    settings = status.select("source", "noise", "built", pl.col("problem").fill_null(""))
+    return format_table(sources) + "\n\n" + format_table(settings)
+
+
+def _describe(cat, args: argparse.Namespace) -> int:
+    import polars as pl
+
+    agents = cat.agents(args.source, args.noise)
+    samples = cat.samples(args.source, args.noise)
+    print(
+        f"source {cat.source_name(args.source)}, noise {args.noise}: {samples.height} samples, {agents.height} agents"
+    )
+    print("columns:", ", ".join(agents.columns))
+    print()
+    labels = agents.group_by("label").len("agents").sort(["agents", "label"], descending=[True, False])
+    print(format_table(labels.with_columns((pl.col("agents") / agents.height * 100).round(1).alias("percent"))))
+    print()
+    fast = agents.filter(pl.col("speed_mps") > 3)
+    subsets = pl.DataFrame(
+        {
+            "subset": ["fast", "dense", "non-dense"],
+            "filter": ["speed_mps > 3", "fast and nn_dist_m < 4", "fast and nn_dist_m > 10"],
+            "agents": [
+                fast.height,
+                fast.filter(pl.col("nn_dist_m") < 4).height,
+                fast.filter(pl.col("nn_dist_m") > 10).height,
+            ],
+        }
+    )
+    print(format_table(subsets))
+    return 0
+
+
+def _query(cat, args: argparse.Namespace) -> int:
     df = cat.query(args.expr, args.source, args.noise)
     if args.columns:
         cols = [c.strip() for c in args.columns.split(",")]
         missing = [c for c in cols if c not in df.columns]
         if missing:
-            raise CatalogError(f"--columns {args.columns!r}", f"unknown column(s) {missing}")
+            raise CatalogError(
+                f"option --columns {args.columns!r}", f"unknown column(s) {missing}; columns: {', '.join(df.columns)}"
+            )
         df = df.select(cols)
     if args.limit is not None:
         df = df.head(args.limit)
-    if args.format == "parquet":
-        if not args.out:
-            raise CatalogError("--format parquet", "needs --out FILE")
-        df.write_parquet(args.out)
-        print(f"{df.height} rows → {args.out}")
-    elif args.format == "csv":
-        if args.out:
-            df.write_csv(args.out)
-            print(f"{df.height} rows → {args.out}")
-        else:
-            sys.stdout.write(df.write_csv())
-    else:
-        with pl.Config(tbl_rows=min(df.height, 50), tbl_cols=12, tbl_width_chars=160):
-            print(df)
-        print(f"{df.height} rows")
+    table = None
+    if args.format == "table":
+        table = format_table(df, max_rows=QUERY_ROWS, max_cols=QUERY_COLUMNS) + f"\n{df.height} rows"
+    write_frame(df, args.format, args.out, table=table)
     return 0

@@ -73,3 +73,44 @@ def test_options_after_the_subcommand_and_repeated_noise_end_to_end(built, capsy
     assert main(["build", "--dry-run", "--catalog", str(built), "--noise", "none", "--noise", NOISY]) == 0
     plan = capsys.readouterr().out
     assert "identity:none" in plan and f"identity:{NOISY}" in plan
+
+
+POLARS_REPR = ("shape:", "│", "┆", "╞", "---", " i64", " str", " f32")
+
+
+def _out(capsys, *argv: str) -> str:
+    assert main(list(argv)) == 0
+    return capsys.readouterr().out
+
+
+def _aligned(lines: list[str]) -> bool:
+    """Columns line up: where the header starts a column after its two-space gap, every row has that gap too."""
+    header = lines[0]
+    starts = [i for i in range(2, len(header)) if header[i - 2 : i] == "  " and header[i] != " "]
+    return len(starts) > 0 and all(line[s - 2 : s] in ("  ", " ", "") for line in lines for s in starts)
+
+
+def test_ls_is_a_plain_table_with_human_sizes(built, capsys):
+    text = _out(capsys, "catalog", "ls", "--catalog", str(built))
+    assert not any(mark in text for mark in POLARS_REPR), text
+    sources, settings = text.strip().split("\n\n")
+    assert sources.splitlines()[0].split() == ["source", "split", "built", "samples", "agents", "shards", "size"]
+    row = sources.splitlines()[1].split()
+    assert row[:3] == ["toy", "train", "yes"] and row[-1] in ("kB", "MB")
+    assert settings.splitlines()[0].split() == ["source", "noise", "built", "problem"]
+    assert _aligned(settings.splitlines()[:3]) and f"toy     {NOISY}" in settings
+    csv = pl.read_csv(_out(capsys, "catalog", "ls", "--catalog", str(built), "--format", "csv").encode())
+    assert csv.columns[:4] == ["source", "split", "noise", "built"] and csv["source_bytes"][0] > 100_000
+
+
+def test_query_and_describe_are_plain_tables(built, capsys):
+    text = _out(
+        capsys, "catalog", "query", "speed_mps > 1", "--catalog", str(built), "--columns", "sample_id,label,speed_mps"
+    )
+    lines = text.splitlines()
+    assert not any(mark in text for mark in POLARS_REPR), text
+    assert lines[0].split() == ["sample_id", "label", "speed_mps"] and _aligned(lines[:51])
+    assert lines[-2].startswith("(") and "more row(s)" in lines[-2] and lines[-1].endswith(" rows")
+    text = _out(capsys, "catalog", "describe", "--catalog", str(built))
+    assert not any(mark in text for mark in POLARS_REPR), text
+    assert "label  agents  percent" in text and "subset     filter" in text
