@@ -86,7 +86,8 @@ class Catalog:
         if source is None:
             if len(self.config.sources) != 1:
                 raise CatalogError(
-                    f"catalog '{self.path}'", f"several sources ({', '.join(self.sources)}): pass source="
+                    f"catalog '{self.path}'",
+                    f"several sources ({', '.join(self.sources)}): choose one with --source NAME (source= in Python)",
                 )
             return self.sources[0]
         self.config.source(source)

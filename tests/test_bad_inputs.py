@@ -258,8 +258,77 @@ def test_unreadable_index_file(built, capsys):
     index.write_bytes(b"PAR1 not really")
     code, out = _run(capsys, "catalog", "--catalog", str(built), "query", "speed_mps > 3")
     assert code == 2 and "agents.parquet" in out
+    assert f"remove '{index.parent}' and run `lyftprep build --catalog {built}`" in out
     code, out = _run(capsys, "verify", "--catalog", str(built))
     assert code == 2 and "agents.parquet" in out and "FAULT" in out
+    assert f"rm -r '{index.parent}'" in out and f"`lyftprep build --catalog {built}`" in out
+
+
+def test_a_damaged_page_found_only_when_read_names_verify(built, capsys):
+    index = built.parent / "cache" / "sources" / "toy" / "index" / "agents.parquet"
+    data = bytearray(index.read_bytes())
+    data[100:2000] = bytes(b ^ 0xFF for b in data[100:2000])  # the footer stays readable
+    index.write_bytes(bytes(data))
+    code, out = _run(capsys, "catalog", "query", "speed_mps > 3", "--catalog", str(built))
+    assert code == 2 and "agent index of source 'toy'" in out
+    assert f"run `lyftprep verify --catalog {built}` to find the damaged folder" in out
+
+
+def test_not_built_names_the_build_command(tmp_path, capsys):
+    cat = _catalog(tmp_path, _store(tmp_path, _arrays()))
+    code, out = _run(capsys, "catalog", "query", "speed_mps > 3", "--catalog", str(cat))
+    assert code == 2 and f"source 'toy' (cache '{tmp_path / 'cache'}'): not built yet" in out
+    assert f"run `lyftprep build --catalog {cat}`" in out
+    other = tmp_path / "elsewhere"
+    code, out = _run(capsys, "catalog", "describe", "--catalog", str(cat), "--cache", str(other))
+    assert code == 2 and f"run `lyftprep build --catalog {cat} --cache {other}`" in out
+
+
+def test_a_setting_not_built_names_the_build_command(built, capsys):
+    doc = yaml.safe_load(built.read_text())
+    doc["noise"]["settings"].append("idswitch-p0.1-1")
+    built.write_text(yaml.safe_dump(doc))
+    code, out = _run(capsys, "catalog", "query", "speed_mps > 3", "--noise", "idswitch-p0.1-1", "--catalog", str(built))
+    assert code == 2 and "source 'toy', noise setting 'idswitch-p0.1-1': not built yet" in out
+    assert f"run `lyftprep build --catalog {built} --noise idswitch-p0.1-1`" in out
+
+
+def test_stale_indices_name_the_build_command(built, capsys):
+    doc = yaml.safe_load(built.read_text())
+    doc["noise"]["seed"] = 7
+    built.write_text(yaml.safe_dump(doc))
+    code, out = _run(capsys, "catalog", "query", "speed_mps > 3", "--noise", "idswitch-p0.2-N", "--catalog", str(built))
+    assert code == 2 and "noise setting 'idswitch-p0.2-N': stale" in out
+    assert f"run `lyftprep build --catalog {built} --noise idswitch-p0.2-N`" in out
+    doc["features"]["history_steps"] = 5
+    built.write_text(yaml.safe_dump(doc))
+    code, out = _run(capsys, "catalog", "ls", "--catalog", str(built))
+    assert code == 0 and "stale: built with other feature parameters" in out
+    code, out = _run(capsys, "catalog", "describe", "--catalog", str(built))
+    assert code == 2 and f"than the catalog declares; run `lyftprep build --catalog {built}`" in out
+
+
+def test_unreadable_shards_json_names_the_folder_and_the_fix(built, capsys):
+    folder = built.parent / "cache" / "sources" / "toy" / "noise_index" / "idswitch-p0.2-N"
+    (folder / "shards.json").write_text("{not json")
+    code, out = _run(capsys, "catalog", "query", "speed_mps > 3", "--noise", "idswitch-p0.2-N", "--catalog", str(built))
+    assert code == 2 and f"index file '{folder / 'shards.json'}': unreadable" in out
+    assert f"remove '{folder}' and run `lyftprep build --catalog {built}`" in out
+
+
+def test_query_output_options_name_the_fix(built, capsys):
+    code, out = _run(capsys, "catalog", "query", "speed_mps > 3", "--catalog", str(built), "--columns", "speed,label")
+    assert code == 2 and "option --columns 'speed,label'" in out and "unknown column(s) ['speed']" in out
+    assert "columns: shard, offset, sample_id" in out
+    code, out = _run(capsys, "catalog", "query", "speed_mps > 3", "--catalog", str(built), "--format", "parquet")
+    assert code == 2 and "option --format parquet: needs --out FILE" in out
+
+
+def test_several_sources_need_source(tmp_path, capsys):
+    store = _store(tmp_path, _arrays())
+    cat = write_catalog(tmp_path / "two.yaml", {"a": {"store": str(store)}, "b": {"store": str(store)}}, ["none"])
+    code, out = _run(capsys, "catalog", "describe", "--catalog", str(cat))
+    assert code == 2 and "several sources (a, b): choose one with --source NAME" in out
 
 
 def test_unreadable_shard_file(built, capsys):

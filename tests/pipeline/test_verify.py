@@ -140,3 +140,13 @@ def test_help_documents_the_exit_codes(capsys):
 
 def test_verify_folder_names_a_missing_folder(tmp_path):
     assert [p.problem for p in verify_folder(tmp_path / "nope")] == ["missing folder"]
+
+
+def test_a_map_file_gone_is_named(tmp_path, capsys):
+    catalog = write_catalog(tmp_path / "catalog.yaml", SOURCES, ["none"])  # a fresh build: its index names this pb
+    run_build(load_catalog(catalog), workers=0, progress=False, log=lambda *_: None)
+    pb = next((tmp_path / "cache" / "inputs").iterdir()) / "semantic_map.pb"
+    pb.unlink()
+    code, out = _verify(capsys, catalog)
+    assert code == 2 and f"FAULT {pb}: listed in the manifest but missing" in out
+    assert f"FAULT map file '{pb}': cannot locate the map raster: cannot read" in out
