@@ -14,6 +14,7 @@ import json
 import os
 from dataclasses import dataclass
 from functools import cached_property
+from pathlib import Path
 
 import polars as pl
 
@@ -24,6 +25,19 @@ from lyftprep.pipeline.publish import read_manifest
 from lyftprep.pipeline.stages import identity_dir, static_dir, tracks_dir
 
 DEFAULT_CATALOG = "catalog.yaml"
+AGENT_KEY = ["sample_id", "agent_index"]  # one agent row; also the order of every agent table
+# The columns of :meth:`Catalog.status` (``lyftprep catalog ls --format csv``), in order.
+STATUS_SCHEMA = {
+    "source": pl.String,
+    "split": pl.String,
+    "noise": pl.String,
+    "built": pl.Boolean,
+    "samples": pl.Int64,
+    "agents": pl.Int64,
+    "shards": pl.Int64,
+    "source_bytes": pl.Int64,
+    "problem": pl.String,
+}
 
 
 @dataclass(frozen=True)
@@ -72,7 +86,8 @@ class Catalog:
         if source is None:
             if len(self.config.sources) != 1:
                 raise CatalogError(
-                    f"catalog '{self.path}'", f"several sources ({', '.join(self.sources)}): pass source="
+                    f"catalog '{self.path}'",
+                    f"several sources ({', '.join(self.sources)}): choose one with --source NAME (source= in Python)",
                 )
             return self.sources[0]
         self.config.source(source)
@@ -93,18 +108,12 @@ class Catalog:
         folder = index_dir(self.cache, name)
         m = read_manifest(folder)
         if m is None:
-            raise CacheError(
-                f"source '{name}' (cache '{self.cache}')", "not built yet: run `lyftprep build` with this catalog"
-            )
-        try:
-            with open(os.path.join(folder, "shards.json")) as fh:
-                info = json.load(fh)
-        except (OSError, json.JSONDecodeError) as exc:
-            raise CacheError(f"index '{folder}'", f"unreadable shards.json: {exc}") from None
+            raise CacheError(f"source '{name}' (cache '{self.cache}')", f"not built yet: run {self.config.command()}")
+        info = self._shards_json(folder)
         if info.get("params_fingerprint") != self.config.features.fingerprint():
             raise CacheError(
                 f"source '{name}' (cache '{self.cache}')",
-                "stale: built with other feature parameters than the catalog declares; run `lyftprep build`",
+                f"stale: built with other feature parameters than the catalog declares; run {self.config.command()}",
             )
         idx = SourceIndex(name, folder, info["shards"], info)
         self._indices[name] = idx
@@ -117,16 +126,40 @@ class Catalog:
         if m is None:
             raise CacheError(
                 f"source '{source}', noise setting '{noise}'",
-                f"not built yet: run `lyftprep build --noise {noise}`",
+                f"not built yet: run {self.config.command(noise=[noise])}",
             )
-        with open(os.path.join(folder, "shards.json")) as fh:
-            info = json.load(fh)
+        info = self._shards_json(folder)
         if info.get("fingerprint") != self.config.setting(noise).fingerprint():
             raise CacheError(
                 f"source '{source}', noise setting '{noise}'",
-                "stale: built with other parameters than the catalog declares; run `lyftprep build`",
+                "stale: built with other parameters than the catalog declares; "
+                f"run {self.config.command(noise=[noise])}",
             )
         return folder
+
+    def repair_hint(self, folder: str) -> str:
+        """What to run about a damaged cache folder: the build trusts a folder with a manifest, so it goes first."""
+        return f"remove '{folder}' and run {self.config.command()}"
+
+    def _shards_json(self, folder: str) -> dict:
+        try:
+            with open(os.path.join(folder, "shards.json")) as fh:
+                return json.load(fh)
+        except (OSError, json.JSONDecodeError) as exc:
+            raise CacheError(
+                f"index file '{os.path.join(folder, 'shards.json')}'", f"unreadable ({exc}); {self.repair_hint(folder)}"
+            ) from None
+
+    def map_raster_path(self, source: str | None = None) -> Path | None:
+        """The map raster a built source's readers crop from (None: the source has no map)."""
+        from lyftprep.maps.raster import RasterParams, cached_raster_path
+        from lyftprep.maps.reader import read_meta
+
+        info = self.source_index(source).info
+        if not info.get("map"):
+            return None
+        params = RasterParams(pixel_size_m=info["params"]["pixel_size_m"])
+        return cached_raster_path(info["map"], read_meta(info["meta"]), os.path.join(self.cache, "maps"), params)
 
     def static_shard(self, source: str, shard: str) -> str:
         return static_dir(source_dir(self.cache, source), shard)
@@ -138,25 +171,26 @@ class Catalog:
         return tracks_dir(source_dir(self.cache, source), noise, shard)
 
     # ---- tables -----------------------------------------------------------------------------------------
-    @staticmethod
-    def _scan(path: str) -> pl.LazyFrame:
+    def _scan(self, path: str) -> pl.LazyFrame:
         """A lazy Parquet scan whose file is checked readable first (its footer), naming it when it is not."""
         try:
             pl.read_parquet_schema(path)
         except Exception as exc:
             raise CacheError(
-                f"cache file '{path}'", f"unreadable ({str(exc).splitlines()[0]}); rerun `lyftprep build`"
+                f"cache file '{path}'",
+                f"unreadable ({str(exc).splitlines()[0]}); {self.repair_hint(os.path.dirname(path))}",
             ) from None
         return pl.scan_parquet(path)
 
-    @staticmethod
-    def collect(lf: pl.LazyFrame, what: str) -> pl.DataFrame:
+    def collect(self, lf: pl.LazyFrame, what: str) -> pl.DataFrame:
         """Collect, turning a damaged file found only now into a CacheError naming ``what``."""
         try:
             return lf.collect()
         except (pl.exceptions.ComputeError, OSError) as exc:
             raise CacheError(
-                what, f"unreadable cache file ({str(exc).splitlines()[0]}); rerun `lyftprep build`"
+                what,
+                f"unreadable cache file ({str(exc).splitlines()[0]}); run {self.config.command('verify')} "
+                "to find the damaged folder",
             ) from None
 
     def scan_samples(self, source: str | None = None) -> pl.LazyFrame:
@@ -164,14 +198,17 @@ class Catalog:
         return self._scan(os.path.join(idx.folder, "samples.parquet"))
 
     def scan_agents(self, source: str | None = None, noise: str = "none") -> pl.LazyFrame:
-        """Lazy agent index joined with the setting's per-agent columns (predicates are pushed down)."""
+        """Lazy agent index joined with the setting's per-agent columns, ordered by (sample_id, agent_index).
+
+        polars' join does not keep either side's order (its strategy, and so the order, varies between calls);
+        the explicit sort makes every call, CSV export and cache comparison deterministic. Filters applied to
+        the result are still pushed below the sort and the join into the Parquet scans.
+        """
         idx = self.source_index(source)
         noise = self._noise_name(noise)
         agents = self._scan(os.path.join(idx.folder, "agents.parquet"))
         extra = self._scan(os.path.join(self.noise_folder(idx.name, noise), "agents_noise.parquet"))
-        return agents.join(extra, on=["sample_id", "agent_index"], how="left").with_columns(
-            pl.lit(noise).alias("noise")
-        )
+        return agents.join(extra, on=AGENT_KEY, how="left").sort(AGENT_KEY).with_columns(pl.lit(noise).alias("noise"))
 
     def samples(self, source: str | None = None, noise: str = "none") -> pl.DataFrame:
         """One row per sample (frame) of ``source``; ``noise`` must be a built setting."""
@@ -179,11 +216,12 @@ class Catalog:
         return self.collect(self.scan_samples(source), f"sample index of source '{self.source_name(source)}'")
 
     def agents(self, source: str | None = None, noise: str = "none") -> pl.DataFrame:
-        """One row per (sample, agent)."""
+        """One row per (sample, agent), ordered by (sample_id, agent_index)."""
         return self.collect(self.scan_agents(source, noise), f"agent index of source '{self.source_name(source)}'")
 
     def query(self, expr: str, source: str | None = None, noise: str = "none") -> pl.DataFrame:
-        """Agent rows matching a SQL ``WHERE`` expression, e.g. ``"speed_mps > 3 and nn_dist_m < 4"``."""
+        """Agent rows matching a SQL ``WHERE`` expression, e.g. ``"speed_mps > 3 and nn_dist_m < 4"``, in
+        (sample_id, agent_index) order."""
         return self.collect(self.query_lazy(expr, source, noise), f"agent index of source '{self.source_name(source)}'")
 
     def query_lazy(self, expr: str, source: str | None = None, noise: str = "none") -> pl.LazyFrame:
@@ -214,30 +252,34 @@ class Catalog:
         return self.collect(pl.concat(frames).sort("agent_row"), f"tracks of '{idx.name}' under '{noise}'")
 
     def status(self) -> list[dict]:
-        """Per source and setting: built or not, with counts (``lyftprep catalog ls``)."""
+        """One row per (source, noise setting), every key of :data:`STATUS_SCHEMA` in every row (``lyftprep catalog
+        ls``): built or not (``problem`` says why not and what to run), the source's counts and its size on disk
+        (static shards and index, shared by every setting)."""
         rows = []
         for name in self.sources:
+            base = {"source": name, "split": self.config.sources[name].split}
             try:
                 idx = self.source_index(name)
-                m = read_manifest(idx.folder) or {}
-                base = {
-                    "source": name,
-                    "split": self.config.sources[name].split,
-                    "built": True,
-                    "samples": m.get("rows", {}).get("samples"),
-                    "agents": m.get("rows", {}).get("agents"),
-                    "shards": len(idx.shards),
-                }
             except CacheError as exc:
-                rows.append({"source": name, "noise": "*", "built": False, "problem": exc.problem})
+                blank = dict.fromkeys(("samples", "agents", "shards", "source_bytes"))
+                rows += [
+                    {**base, "noise": n, "built": False, **blank, "problem": exc.problem} for n in self.noise_settings
+                ]
                 continue
+            m = read_manifest(idx.folder) or {}
+            base.update(
+                samples=m.get("rows", {}).get("samples"),
+                agents=m.get("rows", {}).get("agents"),
+                shards=len(idx.shards),
+                source_bytes=m.get("bytes", 0) + sum(s.get("bytes") or 0 for s in idx.shards.values()),
+            )
             for noise in self.noise_settings:
                 try:
                     self.noise_folder(name, noise)
-                    rows.append({**base, "noise": noise})
+                    rows.append({**base, "noise": noise, "built": True, "problem": None})
                 except CacheError as exc:
                     rows.append({**base, "noise": noise, "built": False, "problem": exc.problem})
-        return rows
+        return [{k: row[k] for k in STATUS_SCHEMA} for row in rows]
 
 
 _SQL_WORDS = {"and", "or", "not", "in", "is", "null", "true", "false", "like", "between", "abs", "sqrt"}
