@@ -25,5 +25,5 @@ noise:
     - tracker-nuscenes-verbatim
     - tracker-lyft-10hz
     - include: pipelines/noise_sweep.yaml
-shards:
-  scenes_per_shard: 1
+shards:                          # the default, 2048 samples a shard, suits real datasets; the 8-scene sample
+  samples_per_shard: 512         # is cut into 4 shards so that every core of a small machine works on it

@@ -1,8 +1,8 @@
 """The catalog: what is built, and queries over the sample and agent indices (polars).
 
-Everything is found from ``catalog.yaml``: the cache root, then each source's index folder and its
-``shards.json``, never by listing directories. An index built with other feature parameters than the
-catalog now declares is refused as stale rather than served.
+Everything is found from ``catalog.yaml``: the cache root, then each source's ``index/index.json`` (the index's
+manifest and shard table) and each noise setting's, never by listing directories. An index built with other
+feature parameters than the catalog now declares is refused as stale rather than served.
 
     cat = Catalog.open("catalog.yaml")
     cat.query("speed_mps > 3 and nn_dist_m < 4", source="sample", noise="idswitch-p0.02-N")
@@ -10,7 +10,6 @@ catalog now declares is refused as stale rather than served.
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from functools import cached_property
@@ -18,11 +17,12 @@ from pathlib import Path
 
 import polars as pl
 
+from lyftprep.cache import layout
+from lyftprep.cache.fs import open_cache_fs
 from lyftprep.errors import CacheError, CatalogError
 from lyftprep.pipeline.config import CatalogConfig, load_catalog
-from lyftprep.pipeline.index import index_dir, noise_index_dir, source_dir
-from lyftprep.pipeline.publish import read_manifest
-from lyftprep.pipeline.stages import identity_dir, static_dir, tracks_dir
+
+INDEX_VERSION = 2  # the index.json layout these readers understand (lyftprep.pipeline.index writes it)
 
 DEFAULT_CATALOG = "catalog.yaml"
 AGENT_KEY = ["sample_id", "agent_index"]  # one agent row; also the order of every agent table
@@ -42,15 +42,20 @@ STATUS_SCHEMA = {
 
 @dataclass(frozen=True)
 class SourceIndex:
-    """A built source: its index folder and the shard table recorded with it."""
+    """A built source: its index folder (a cache key) and its ``index.json`` (shard table, files, parameters)."""
 
     name: str
-    folder: str
-    shards: dict[str, dict]
+    prefix: str
     info: dict
 
-    def shard_static(self, cache: str, shard: str) -> str:
-        return static_dir(source_dir(cache, self.name), shard)
+    @property
+    def shards(self) -> list[dict]:
+        """The shard table, in sample order (``shard_index`` is the position here)."""
+        return self.info["shards"]
+
+    def part(self, name: str) -> str:
+        """The key of one of the index's own files (``samples.parquet``, ``agents.parquet``, ``readers.npy``)."""
+        return f"{self.prefix}/{layout.part_name('index', self.info['fingerprint'], name)}"
 
 
 class Catalog:
@@ -58,6 +63,7 @@ class Catalog:
 
     def __init__(self, config: CatalogConfig) -> None:
         self.config = config
+        self.fs = open_cache_fs(config.cache)
 
     @classmethod
     def open(cls, path: str | os.PathLike[str] = DEFAULT_CATALOG, cache: str | None = None) -> Catalog:
@@ -105,50 +111,45 @@ class Catalog:
         name = self.source_name(source)
         if name in self._indices:
             return self._indices[name]
-        folder = index_dir(self.cache, name)
-        m = read_manifest(folder)
-        if m is None:
-            raise CacheError(f"source '{name}' (cache '{self.cache}')", f"not built yet: run {self.config.command()}")
-        info = self._shards_json(folder)
+        prefix = layout.index_prefix(name)
+        info = self._index_json(prefix, f"source '{name}' (cache '{self.cache}')", self.config.command())
         if info.get("params_fingerprint") != self.config.features.fingerprint():
             raise CacheError(
                 f"source '{name}' (cache '{self.cache}')",
                 f"stale: built with other feature parameters than the catalog declares; run {self.config.command()}",
             )
-        idx = SourceIndex(name, folder, info["shards"], info)
+        idx = SourceIndex(name, prefix, info)
         self._indices[name] = idx
         return idx
 
-    def noise_folder(self, source: str, noise: str) -> str:
-        """The built noise index folder of (source, setting); a CacheError when missing or stale."""
-        folder = noise_index_dir(self.cache, source, noise)
-        m = read_manifest(folder)
-        if m is None:
-            raise CacheError(
-                f"source '{source}', noise setting '{noise}'",
-                f"not built yet: run {self.config.command(noise=[noise])}",
-            )
-        info = self._shards_json(folder)
-        if info.get("fingerprint") != self.config.setting(noise).fingerprint():
-            raise CacheError(
-                f"source '{source}', noise setting '{noise}'",
-                "stale: built with other parameters than the catalog declares; "
-                f"run {self.config.command(noise=[noise])}",
-            )
-        return folder
+    def noise_index(self, source: str, noise: str) -> dict:
+        """The built noise index (``index.json``) of (source, setting); a CacheError when missing or stale."""
+        what = f"source '{source}', noise setting '{noise}'"
+        fix = self.config.command(noise=[noise])
+        info = self._index_json(layout.noise_index_prefix(source, noise), what, fix)
+        if info.get("setting_fingerprint") != self.config.setting(noise).fingerprint():
+            raise CacheError(what, f"stale: built with other parameters than the catalog declares; run {fix}")
+        return info
 
-    def repair_hint(self, folder: str) -> str:
-        """What to run about a damaged cache folder: the build trusts a folder with a manifest, so it goes first."""
-        return f"remove '{folder}' and run {self.config.command()}"
+    def _index_json(self, prefix: str, what: str, fix: str) -> dict:
+        key = f"{prefix}/{layout.INDEX_MANIFEST}"
+        raw = self.fs.read_bytes(key)
+        if raw is None:
+            raise CacheError(what, f"not built yet: run {fix}")
+        info = self.fs.read_json(key)
+        if info is None or "fingerprint" not in info or not isinstance(info.get("shards"), list):
+            raise CacheError(f"index file '{self.fs.path(key)}'", f"unreadable; {self.repair_hint(key)}")
+        if info.get("index_version") != INDEX_VERSION:
+            raise CacheError(what, f"built by another lyftprep version (index layout); run {fix}")
+        return info
 
-    def _shards_json(self, folder: str) -> dict:
-        try:
-            with open(os.path.join(folder, "shards.json")) as fh:
-                return json.load(fh)
-        except (OSError, json.JSONDecodeError) as exc:
-            raise CacheError(
-                f"index file '{os.path.join(folder, 'shards.json')}'", f"unreadable ({exc}); {self.repair_hint(folder)}"
-            ) from None
+    def repair_hint(self, key: str) -> str:
+        """What to run about a damaged cache file: remove the manifest that vouches for it, then rebuild."""
+        return f"remove '{self.fs.path(key)}' and run {self.config.command()}"
+
+    @property
+    def maps_dir(self) -> str:
+        return self.fs.path(layout.MAPS)
 
     def map_raster_path(self, source: str | None = None) -> Path | None:
         """The map raster a built source's readers crop from (None: the source has no map)."""
@@ -159,26 +160,43 @@ class Catalog:
         if not info.get("map"):
             return None
         params = RasterParams(pixel_size_m=info["params"]["pixel_size_m"])
-        return cached_raster_path(info["map"], read_meta(info["meta"]), os.path.join(self.cache, "maps"), params)
+        return cached_raster_path(info["map"], read_meta(info["meta"]), self.maps_dir, params)
 
-    def static_shard(self, source: str, shard: str) -> str:
-        return static_dir(source_dir(self.cache, source), shard)
+    def shard_paths(self, source: str, noise: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+        """Local paths of every shard's feature files, by ``shard_index``: (identity-free, the setting's)."""
+        idx = self.source_index(source)
+        nidx = self.noise_index(idx.name, noise)
+        by_key = {s["key"]: s for s in nidx["shards"]}
+        static, identity = [], []
+        for shard in idx.shards:
+            n = by_key.get(shard["key"])
+            if n is None:
+                raise CacheError(
+                    f"source '{idx.name}', noise setting '{noise}'",
+                    f"its index lacks shard {shard['key']} (built for other scenes); run "
+                    f"{self.config.command(noise=[noise])}",
+                )
+            static.append(self._part("static", None, shard["key"], shard["fingerprint"], "features.zarr.zip", idx))
+            identity.append(self._part("identity", noise, shard["key"], n["fingerprint"], "identity.zarr.zip", idx))
+        return tuple(static), tuple(identity)
 
-    def identity_shard(self, source: str, noise: str, shard: str) -> str:
-        return identity_dir(source_dir(self.cache, source), noise, shard)
+    def _part(self, stage: str, setting: str | None, shard: str, fp: str, part: str, idx: SourceIndex) -> str:
+        return self.fs.path(layout.part_key(idx.name, stage, setting, shard, fp, part))
 
-    def tracks_shard(self, source: str, noise: str, shard: str) -> str:
-        return tracks_dir(source_dir(self.cache, source), noise, shard)
+    def reader_records_path(self, source: str | None = None) -> str:
+        """The memory-mappable per-sample records of a source (``readers.npy``)."""
+        return self.fs.path(self.source_index(source).part("readers.npy"))
 
     # ---- tables -----------------------------------------------------------------------------------------
-    def _scan(self, path: str) -> pl.LazyFrame:
-        """A lazy Parquet scan whose file is checked readable first (its footer), naming it when it is not."""
+    def _scan(self, key: str, manifest: str) -> pl.LazyFrame:
+        """A lazy Parquet scan whose file is checked readable first (its footer), naming it when it is not;
+        ``manifest`` is the key of the manifest that vouches for it (what a repair removes)."""
+        path = self.fs.path(key)
         try:
             pl.read_parquet_schema(path)
         except Exception as exc:
             raise CacheError(
-                f"cache file '{path}'",
-                f"unreadable ({str(exc).splitlines()[0]}); {self.repair_hint(os.path.dirname(path))}",
+                f"cache file '{path}'", f"unreadable ({str(exc).splitlines()[0]}); {self.repair_hint(manifest)}"
             ) from None
         return pl.scan_parquet(path)
 
@@ -195,7 +213,7 @@ class Catalog:
 
     def scan_samples(self, source: str | None = None) -> pl.LazyFrame:
         idx = self.source_index(source)
-        return self._scan(os.path.join(idx.folder, "samples.parquet"))
+        return self._scan(idx.part("samples.parquet"), f"{idx.prefix}/{layout.INDEX_MANIFEST}")
 
     def scan_agents(self, source: str | None = None, noise: str = "none") -> pl.LazyFrame:
         """Lazy agent index joined with the setting's per-agent columns, ordered by (sample_id, agent_index).
@@ -206,13 +224,18 @@ class Catalog:
         """
         idx = self.source_index(source)
         noise = self._noise_name(noise)
-        agents = self._scan(os.path.join(idx.folder, "agents.parquet"))
-        extra = self._scan(os.path.join(self.noise_folder(idx.name, noise), "agents_noise.parquet"))
+        nidx = self.noise_index(idx.name, noise)
+        nprefix = layout.noise_index_prefix(idx.name, noise)
+        agents = self._scan(idx.part("agents.parquet"), f"{idx.prefix}/{layout.INDEX_MANIFEST}")
+        extra = self._scan(
+            f"{nprefix}/{layout.part_name('index', nidx['fingerprint'], 'agents_noise.parquet')}",
+            f"{nprefix}/{layout.INDEX_MANIFEST}",
+        )
         return agents.join(extra, on=AGENT_KEY, how="left").sort(AGENT_KEY).with_columns(pl.lit(noise).alias("noise"))
 
     def samples(self, source: str | None = None, noise: str = "none") -> pl.DataFrame:
         """One row per sample (frame) of ``source``; ``noise`` must be a built setting."""
-        self.noise_folder(self.source_name(source), self._noise_name(noise))
+        self.noise_index(self.source_name(source), self._noise_name(noise))
         return self.collect(self.scan_samples(source), f"sample index of source '{self.source_name(source)}'")
 
     def agents(self, source: str | None = None, noise: str = "none") -> pl.DataFrame:
@@ -244,12 +267,13 @@ class Catalog:
         """One row per agent row of the source's scenes: dataset and setting identities, confirmed flag."""
         idx = self.source_index(source)
         noise = self._noise_name(noise)
-        folder = self.noise_folder(idx.name, noise)
-        with open(os.path.join(folder, "shards.json")) as fh:
-            shards = json.load(fh)["shards"]
-        files = [os.path.join(self.tracks_shard(idx.name, noise, s), "tracks.parquet") for s in sorted(shards)]
-        frames = [self._scan(f) for f in files]
-        return self.collect(pl.concat(frames).sort("agent_row"), f"tracks of '{idx.name}' under '{noise}'")
+        frames = []
+        for s in self.noise_index(idx.name, noise)["shards"]:
+            key = layout.part_key(idx.name, "tracks", noise, s["key"], s["tracks_fingerprint"], "tracks.parquet")
+            frames.append(self._scan(key, layout.manifest_key(idx.name, "tracks", noise, s["key"])))
+        return self.collect(
+            pl.concat(frames).sort("store_index", "agent_row"), f"tracks of '{idx.name}' under '{noise}'"
+        )
 
     def status(self) -> list[dict]:
         """One row per (source, noise setting), every key of :data:`STATUS_SCHEMA` in every row (``lyftprep catalog
@@ -266,16 +290,16 @@ class Catalog:
                     {**base, "noise": n, "built": False, **blank, "problem": exc.problem} for n in self.noise_settings
                 ]
                 continue
-            m = read_manifest(idx.folder) or {}
+            m = idx.info
             base.update(
                 samples=m.get("rows", {}).get("samples"),
                 agents=m.get("rows", {}).get("agents"),
                 shards=len(idx.shards),
-                source_bytes=m.get("bytes", 0) + sum(s.get("bytes") or 0 for s in idx.shards.values()),
+                source_bytes=m.get("bytes", 0) + sum(s.get("bytes") or 0 for s in idx.shards),
             )
             for noise in self.noise_settings:
                 try:
-                    self.noise_folder(name, noise)
+                    self.noise_index(name, noise)
                     rows.append({**base, "noise": noise, "built": True, "problem": None})
                 except CacheError as exc:
                     rows.append({**base, "noise": noise, "built": False, "problem": exc.problem})

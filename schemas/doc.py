@@ -11,6 +11,8 @@ from pathlib import Path
 
 from lyftprep.schemas.shards import ARRAY_GROUPS, TABLES
 
+GROUP_FILES = {"static": "<shard>.<fp>.features.zarr.zip", "identity": "<shard>.<fp>.identity.zarr.zip"}
+
 BEGIN = "<!-- BEGIN GENERATED FIELD TABLES (python -m lyftprep.schemas.doc --write) -->"
 END = "<!-- END GENERATED FIELD TABLES -->"
 
@@ -19,9 +21,10 @@ def generated_section() -> str:
     out = [BEGIN, ""]
     for g in ARRAY_GROUPS.values():
         out += [
-            f"### `{g.name}.zarr` — version {g.version}: {g.doc}",
+            f"### `{g.name}` group (`{GROUP_FILES[g.name]}`) — version {g.version}: {g.doc}",
             "",
-            f"Shape per array: `(n_samples, *dims)`; {g.samples_per_file} samples per shard file.",
+            "Shape per array: `(n_samples, *dims)`: one zstd chunk per sample, one zarr shard per array, the whole "
+            "group in one zip.",
             "",
             "| array | dtype | dims per sample | columns | meaning |",
             "|---|---|---|---|---|",

@@ -1,9 +1,11 @@
 """Declarations of every shard lyftprep writes: one place that writers, readers and the pipeline share.
 
-A per-sample tensor is a zarr 3 array of shape ``(n_samples, *inner)``: one inner chunk per sample (zstd), the
-chunks of several samples grouped into one shard file (zarr's sharding codec) so a scene is a handful of files,
-and a sample is one ranged read. Ragged dimensions (agents ``A``, pool rows ``R``, boxes ``B``, slots ``S``) are
-padded to the shard's maximum; the true counts are columns of the sample index. Tables are Parquet (zstd).
+A per-sample tensor is a zarr 3 array of shape ``(n_samples, *inner)``: one inner chunk per sample (zstd), all
+the chunks of a shard's samples in one zarr shard (the sharding codec), and all the arrays of a group in one
+uncompressed zip file (a zarr 3 group that ``zarr.storage.ZipStore`` opens), so a shard of thousands of samples
+is one file per group and a sample is one ranged read per array. Ragged dimensions (agents ``A``, pool rows
+``R``, boxes ``B``, slots ``S``, lit light groups ``T``) are padded to the shard's maximum; the true counts are
+columns of the sample index. Tables are Parquet (zstd).
 See ``README.md`` here for the layout in words; bump a group's ``version`` whenever its bytes change meaning.
 """
 
@@ -39,7 +41,6 @@ class ArrayGroup:
     version: int
     arrays: tuple[ArrayField, ...]
     doc: str
-    samples_per_file: int = 32  # inner chunks per shard file
 
     def field(self, name: str) -> ArrayField:
         for f in self.arrays:
@@ -81,7 +82,7 @@ EGO_COLUMNS = ("x_m", "y_m", "avail")
 # Identity-free tensors of every sample of a shard (written once per source, whatever the noise settings).
 STATIC = ArrayGroup(
     name="static",
-    version=1,
+    version=2,
     doc="identity-free per-sample tensors",
     arrays=(
         ArrayField(
@@ -133,6 +134,13 @@ STATIC = ArrayGroup(
         ArrayField(
             "ego", "float32", ("P", len(EGO_COLUMNS)), "the AV's BEV position at t-k and its availability", EGO_COLUMNS
         ),
+        ArrayField(
+            "tl_state",
+            "int32",
+            ("T",),
+            "traffic-light state for the map crop: group * 4 + colour code of every lit group, sorted, 0-padded "
+            "(schemas/MAP.md)",
+        ),
     ),
 )
 
@@ -159,38 +167,41 @@ IDENTITY = ArrayGroup(
 
 SAMPLE_INDEX = Table(
     name="samples",
-    version=1,
+    version=2,
     doc="one row per sample (frame): keys, transforms, counts, and where its tensors are",
     sort_by=("scene_index", "frame_index"),
     columns=(
-        ColumnField("sample_id", "Int64", "position in the source's sample order (scene, frame)"),
-        ColumnField("scene_index", "Int32", "scene in the source store"),
+        ColumnField("sample_id", "Int64", "position in the source's sample order (store, scene, frame)"),
+        ColumnField("store_index", "Int16", "the source's store (position in its `store` list; 0 for one store)"),
+        ColumnField("scene_index", "Int32", "scene in its store"),
         ColumnField("frame_index", "Int32", "scene-relative frame t"),
         ColumnField("timestamp", "Int64", "frame timestamp, ns"),
         ColumnField("split", "String", "the source's split (train, validation, …)"),
-        ColumnField("shard", "String", "shard key (folder under the stage's directory)"),
+        ColumnField("shard", "String", "shard key (the stages' files are named after it)"),
+        ColumnField("shard_index", "Int32", "position of the shard in the index's shard table"),
         ColumnField("offset", "Int32", "position of the sample inside the shard"),
         ColumnField("n_agents", "Int32", "agents A"),
         ColumnField("n_pool", "Int32", "pool rows R"),
         ColumnField("n_boxes", "Int32", "boxes B"),
         ColumnField("n_slots", "Int32", "highest slot number in labels"),
+        ColumnField("n_lights", "Int32", "lit light groups T (entries of tl_state)"),
         ColumnField("pool_offsets", "List(Int32)", "P + 1 offsets of each history step's rows in pool_xy"),
         ColumnField("world_from_bev", "List(Float64)", "3 × 3, row-major"),
         ColumnField("ego_x_m", "Float64", "AV world position"),
         ColumnField("ego_y_m", "Float64", "AV world position"),
         ColumnField("ego_yaw_rad", "Float64", "AV world heading"),
         ColumnField("ego_speed_mps", "Float32", "AV speed over the last step", nullable=True),
-        ColumnField("tl_state", "List(Int32)", "traffic-light state for the map crop (schemas/MAP.md)"),
     ),
 )
 
 AGENT_INDEX = Table(
     name="agents",
-    version=1,
+    version=2,
     doc="one row per (sample, agent): the columns catalog queries filter on",
     sort_by=("scene_index", "frame_index", "agent_index"),
     columns=(
         ColumnField("sample_id", "Int64", "the sample's row in the sample index"),
+        ColumnField("store_index", "Int16", "the source's store"),
         ColumnField("scene_index", "Int32", "scene"),
         ColumnField("frame_index", "Int32", "scene-relative frame t"),
         ColumnField("timestamp", "Int64", "ns"),
@@ -233,10 +244,11 @@ AGENT_NOISE_INDEX = Table(
 
 TRACKS = Table(
     name="tracks",
-    version=1,
+    version=2,
     doc="one row per agent row of the scenes: the identity a noise setting gives it",
-    sort_by=("scene_index", "agent_row"),
+    sort_by=("store_index", "scene_index", "agent_row"),
     columns=(
+        ColumnField("store_index", "Int16", "the source's store"),
         ColumnField("scene_index", "Int32", "scene"),
         ColumnField("frame_index", "Int32", "scene-relative frame"),
         ColumnField("agent_row", "Int64", "global row in agents"),
@@ -245,6 +257,28 @@ TRACKS = Table(
         ColumnField("confirmed", "Boolean", "the tracker reports it (always true for synthetic settings)"),
     ),
 )
+
+# What a sample reader keeps in memory per sample: a flat record (no Python object per sample), written beside
+# the sample index by the index stage and memory-mapped by readers, so DataLoader workers share its pages.
+# world_from_bev is rebuilt from the ego pose (the same function built it); the rest locates the sample's chunks.
+READER_RECORD = (
+    ("scene_index", "<i4"),
+    ("frame_index", "<i4"),
+    ("timestamp", "<i8"),
+    ("shard_index", "<i4"),
+    ("offset", "<i4"),
+    ("n_agents", "<i4"),
+    ("n_pool", "<i4"),
+    ("n_boxes", "<i4"),
+    ("n_slots", "<i4"),
+    ("n_lights", "<i4"),
+    ("store_index", "<i2"),
+    ("_pad", "<i2"),
+    ("ego_x_m", "<f8"),
+    ("ego_y_m", "<f8"),
+    ("ego_yaw_rad", "<f8"),
+)
+READER_VERSION = 1
 
 ARRAY_GROUPS = {g.name: g for g in (STATIC, IDENTITY)}
 TABLES = {t.name: t for t in (SAMPLE_INDEX, AGENT_INDEX, AGENT_NOISE_INDEX, TRACKS)}

@@ -45,8 +45,8 @@ def _build(capsys, catalog: Path, *extra) -> tuple[int, str]:
 def _nothing_complete_for(cache: Path, shard: str | None = None) -> None:
     """No index; and no manifest for the bad shard (or for any shard when ``shard`` is None)."""
     src = cache / "sources" / "toy"
-    assert not (src / "index" / "MANIFEST.json").exists()
-    for m in src.rglob("MANIFEST.json") if src.exists() else []:
+    assert not (src / "index" / "index.json").exists()
+    for m in src.rglob("*.json") if src.exists() else []:
         assert shard is not None and shard not in str(m), m
 
 
@@ -253,19 +253,24 @@ def test_query_with_unknown_column(built, capsys):
     assert code == 0 and "rows" in out
 
 
+def _agent_index(built: Path) -> Path:
+    (path,) = (built.parent / "cache" / "sources" / "toy" / "index").glob("*.agents.parquet")
+    return path
+
+
 def test_unreadable_index_file(built, capsys):
-    index = built.parent / "cache" / "sources" / "toy" / "index" / "agents.parquet"
+    index = _agent_index(built)
     index.write_bytes(b"PAR1 not really")
     code, out = _run(capsys, "catalog", "--catalog", str(built), "query", "speed_mps > 3")
     assert code == 2 and "agents.parquet" in out
-    assert f"remove '{index.parent}' and run `lyftprep build --catalog {built}`" in out
+    assert f"remove '{index.parent / 'index.json'}' and run `lyftprep build --catalog {built}`" in out
     code, out = _run(capsys, "verify", "--catalog", str(built))
     assert code == 2 and "agents.parquet" in out and "FAULT" in out
-    assert f"rm -r '{index.parent}'" in out and f"`lyftprep build --catalog {built}`" in out
+    assert f"rm -r '{index.parent / 'index.json'}'" in out and f"`lyftprep build --catalog {built}`" in out
 
 
 def test_a_damaged_page_found_only_when_read_names_verify(built, capsys):
-    index = built.parent / "cache" / "sources" / "toy" / "index" / "agents.parquet"
+    index = _agent_index(built)
     data = bytearray(index.read_bytes())
     data[100:2000] = bytes(b ^ 0xFF for b in data[100:2000])  # the footer stays readable
     index.write_bytes(bytes(data))
@@ -308,18 +313,18 @@ def test_stale_indices_name_the_build_command(built, capsys):
     assert code == 2 and f"than the catalog declares; run `lyftprep build --catalog {built}`" in out
 
 
-def test_unreadable_shards_json_names_the_folder_and_the_fix(built, capsys):
+def test_unreadable_index_json_names_the_file_and_the_fix(built, capsys):
     folder = built.parent / "cache" / "sources" / "toy" / "noise_index" / "idswitch-p0.2-N"
-    (folder / "shards.json").write_text("{not json")
+    (folder / "index.json").write_text("{not json")
     code, out = _run(capsys, "catalog", "query", "speed_mps > 3", "--noise", "idswitch-p0.2-N", "--catalog", str(built))
-    assert code == 2 and f"index file '{folder / 'shards.json'}': unreadable" in out
-    assert f"remove '{folder}' and run `lyftprep build --catalog {built}`" in out
+    assert code == 2 and f"index file '{folder / 'index.json'}': unreadable" in out
+    assert f"remove '{folder / 'index.json'}' and run `lyftprep build --catalog {built}`" in out
 
 
 def test_query_output_options_name_the_fix(built, capsys):
     code, out = _run(capsys, "catalog", "query", "speed_mps > 3", "--catalog", str(built), "--columns", "speed,label")
     assert code == 2 and "option --columns 'speed,label'" in out and "unknown column(s) ['speed']" in out
-    assert "columns: shard, offset, sample_id" in out
+    assert "columns: sample_id, store_index, scene_index" in out
     code, out = _run(capsys, "catalog", "query", "speed_mps > 3", "--catalog", str(built), "--format", "parquet")
     assert code == 2 and "option --format parquet: needs --out FILE" in out
 
@@ -336,13 +341,12 @@ def test_unreadable_shard_file(built, capsys):
     from lyftprep.errors import CacheError
     from lyftprep.shards.samples import SampleReader
 
-    shard = built.parent / "cache" / "sources" / "toy" / "static" / "s000000-000000" / "static.zarr" / "labels"
-    first = sorted(p for p in shard.rglob("*") if p.is_file() and p.name != "zarr.json")[0]
-    first.write_bytes(first.read_bytes()[:7])
+    (first,) = (built.parent / "cache" / "sources" / "toy" / "static").glob("*.s000000-*.features.zarr.zip")
+    first.write_bytes(first.read_bytes()[:-7])
     code, out = _run(capsys, "verify", "--catalog", str(built))
-    assert code == 2 and str(first.relative_to(built.parent / "cache" / "sources")).split("/")[-1] in out
+    assert code == 2 and f"FAULT {first}: size" in out
     reader = SampleReader(Catalog.open(built), with_map=False)
-    with pytest.raises(CacheError, match="truncated"):
+    with pytest.raises(CacheError, match=r"features\.zarr\.zip.*truncated"):
         reader[0]
 
 

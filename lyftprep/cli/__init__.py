@@ -24,6 +24,7 @@ COMMANDS: tuple[tuple[str, str], ...] = (
     ("build", "lyftprep.cli.build"),
     ("catalog", "lyftprep.cli.catalog"),
     ("verify", "lyftprep.cli.verify"),
+    ("gc", "lyftprep.cli.gc"),
     ("render", "lyftprep.cli.render"),
     ("train", "lyftprep.cli.train"),
     ("evaluate", "lyftprep.cli.evaluate"),

@@ -42,13 +42,13 @@ def run(args: argparse.Namespace) -> int:
     noise = noise_list(args.noise)
     report = verify_catalog(cat, noise, deep=not args.quick)
     for p in report.faults:
-        print(f"FAULT {p.folder}: {p.problem}")
+        print(f"FAULT {p.where}: {p.problem}")
     for nb in report.not_built:
         print(f"NOT BUILT {nb}")
-    print(f"checked {report.checked} folder(s): {len(report.faults)} fault(s), {len(report.not_built)} not built")
+    print(f"checked {report.checked} output(s): {len(report.faults)} fault(s), {len(report.not_built)} not built")
     if report.faults:
         if report.damaged:
-            print("to repair: remove the damaged folder(s), then rebuild (the build trusts a folder with a manifest):")
+            print("to repair: remove what vouches for the damaged files (their manifest, or the folder), then rebuild:")
             print("  rm -r " + " ".join(f"'{d}'" for d in report.damaged))
         print(f"  {cat.config.command()}")
         return EXIT_FAULT  # a damaged cache is bad input to every reader (CONTRACT.md: exit code 2)

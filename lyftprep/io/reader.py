@@ -242,46 +242,62 @@ class L5KitStore:
     # ---- fingerprints ------------------------------------------------------------------------------------
     def metadata_digest(self) -> str:
         """sha256 of the arrays' ``.zarray`` documents and the root attrs (not the path: moving a store keeps it)."""
+        if "_metadata_digest" in self.__dict__:
+            return self.__dict__["_metadata_digest"]
         h = hashlib.sha256()
         for name in sorted(ARRAY_DTYPES):
             h.update(name.encode())
             h.update(self._store.raw_meta.get(f"{name}/.zarray", b""))
         h.update(json.dumps(self.attrs, sort_keys=True, default=str).encode())
-        return h.hexdigest()
+        self.__dict__["_metadata_digest"] = h.hexdigest()
+        return self.__dict__["_metadata_digest"]
 
     def chunk_sizes(self, name: str) -> dict[int, int]:
-        """{chunk index: byte size} of array ``name``'s chunk files."""
+        """{chunk index: byte size} of array ``name``'s chunk files (one directory listing for local stores)."""
         cache = self.__dict__.setdefault("_chunk_sizes", {})
         if name not in cache:
-            keys = sorted(
-                k for k in _sync(self._store._store.list_prefix(f"{name}/")) if k.rsplit("/", 1)[-1].isdigit()
-            )
+            local = None if _is_url(self.path) else os.path.join(self.path.removeprefix("file://"), name)
             sizes = {}
-            for key in keys:
-                sizes[int(key.rsplit("/", 1)[-1])] = int(_sync(self._store._store.getsize(key)))
+            if local is not None:
+                with os.scandir(local) as it:
+                    for entry in it:
+                        if entry.name.isdigit() and entry.is_file():
+                            sizes[int(entry.name)] = entry.stat().st_size
+            else:
+                keys = [k for k in _sync(self._store._store.list_prefix(f"{name}/")) if k.rsplit("/", 1)[-1].isdigit()]
+                for key in sorted(keys):
+                    sizes[int(key.rsplit("/", 1)[-1])] = int(_sync(self._store._store.getsize(key)))
             cache[name] = sizes
         return cache[name]
 
-    def scene_digest(self, scene_index: int) -> str:
-        """Fingerprint of one scene's input: store metadata, the scene's row ranges, the sizes of its chunks.
+    def scene_row_ranges(self) -> dict[str, np.ndarray]:
+        """Per scene, its ``[start, stop)`` rows of ``frames``, ``agents`` and ``traffic_light_faces``, (n, 2) int64.
 
-        Changing a chunk that holds the scene's rows (a re-export, a repaired file) changes it; changing
-        other scenes' chunks, or moving the store, does not.
+        One pass over ``frames`` chunk by chunk (memory: one chunk), reading only each scene's first and last
+        frame: what planning a build of 134,622 scenes needs, without reading any scene.
         """
-        f0, f1 = self.scene_frame_range(scene_index)
-        frames = self.read_frames(f0, f1) if f1 > f0 else None
-        ranges = {"frames": (f0, f1)}
-        if frames is not None:
-            ranges["agents"] = (
-                int(frames["agent_index_interval"][0, 0]),
-                int(frames["agent_index_interval"][-1, 1]),
-            )
-            ranges["traffic_light_faces"] = (
-                int(frames["traffic_light_faces_index_interval"][0, 0]),
-                int(frames["traffic_light_faces_index_interval"][-1, 1]),
-            )
+        frames = np.asarray(self.scenes["frame_index_interval"], dtype=np.int64).reshape(-1, 2)
+        n = frames.shape[0]
+        agents = np.zeros((n, 2), dtype=np.int64)
+        faces = np.zeros((n, 2), dtype=np.int64)
+        valid = (frames[:, 1] > frames[:, 0]) & (frames[:, 0] >= 0) & (frames[:, 1] <= self.n_frames)
+        first, last = frames[:, 0], frames[:, 1] - 1
+        for start, block in self.iter_frames():
+            stop = start + block.shape[0]
+            for rows, col in ((first, 0), (last, 1)):
+                hit = valid & (rows >= start) & (rows < stop)
+                if hit.any():
+                    at = rows[hit] - start
+                    agents[hit, col] = block["agent_index_interval"][at, col]
+                    faces[hit, col] = block["traffic_light_faces_index_interval"][at, col]
+        return {"frames": frames, "agents": agents, "traffic_light_faces": faces}
+
+    def rows_digest(self, ranges: dict[str, tuple[int, int]], scenes: range | list[int]) -> str:
+        """Fingerprint of a block of scenes' input: store metadata, their ``scenes`` rows, the row ranges they
+        use and the byte sizes of the chunks holding those rows (a re-export or repaired chunk changes it;
+        other scenes' chunks, or moving the store, do not)."""
         h = hashlib.sha256(self.metadata_digest().encode())
-        h.update(repr(self.scenes[scene_index].tobytes()).encode())
+        h.update(self.scenes[list(scenes)].tobytes())
         for name, (r0, r1) in sorted(ranges.items()):
             chunk = self.chunk_rows(name)
             sizes = self.chunk_sizes(name)
@@ -289,6 +305,19 @@ class L5KitStore:
             h.update(f"{name}:{r0}:{r1}:".encode())
             h.update(",".join(f"{c}={sizes.get(c, -1)}" for c in chunks).encode())
         return h.hexdigest()[:32]
+
+    def scene_digest(self, scene_index: int) -> str:
+        """:meth:`rows_digest` of one scene (planning digests whole blocks of scenes at once)."""
+        f0, f1 = self.scene_frame_range(scene_index)
+        ranges = {"frames": (f0, f1)}
+        if f1 > f0:
+            frames = self.read_frames(f0, f1)
+            for name, field in (
+                ("agents", "agent_index_interval"),
+                ("traffic_light_faces", "traffic_light_faces_index_interval"),
+            ):
+                ranges[name] = (int(frames[field][0, 0]), int(frames[field][-1, 1]))
+        return self.rows_digest(ranges, [scene_index])
 
 
 def _describe(dtype: np.dtype) -> str:

@@ -91,41 +91,86 @@ def scenes_to_arrays(scenes: Sequence[Scene]) -> StoreArrays:
     return StoreArrays(sc, fr, ag, tl)
 
 
-def write_store(path: str | os.PathLike[str], arrays: StoreArrays, overwrite: bool = False) -> str:
-    """Write ``arrays`` as an l5kit-format zarr v2 store at ``path`` (atomically); returns the path."""
-    path = os.fspath(path)
-    if os.path.exists(path) and not overwrite:
-        raise FileExistsError(f"{path} exists (pass overwrite=True to replace it)")
-    parent = os.path.dirname(os.path.abspath(path)) or "."
-    os.makedirs(parent, exist_ok=True)
-    tmp = os.path.join(parent, f".{os.path.basename(path)}.tmp-{uuid.uuid4().hex[:8]}")
-    try:
-        root = zarr.open_group(LocalStore(tmp), mode="w", zarr_format=2)
-        root.attrs.update(arrays.attrs)
+class StoreWriter:
+    """Write a new l5kit-format store array by array, in appended row blocks (memory: one block per array).
+
+    The total row count of every array is given up front; rows are buffered until a whole zarr chunk is ready,
+    so every chunk is written once (no read-modify-write). :meth:`close` patches the ``.zarray`` documents and
+    renames the folder into place, so a crash never leaves a half-written store under the final name.
+    """
+
+    def __init__(
+        self, path: str | os.PathLike[str], rows: dict[str, int], attrs: dict | None = None, overwrite: bool = False
+    ) -> None:
+        self.path = os.fspath(path)
+        if os.path.exists(self.path) and not overwrite:
+            raise FileExistsError(f"{self.path} exists (pass overwrite=True to replace it)")
+        parent = os.path.dirname(os.path.abspath(self.path)) or "."
+        os.makedirs(parent, exist_ok=True)
+        self._tmp = os.path.join(parent, f".{os.path.basename(self.path)}.tmp-{uuid.uuid4().hex[:8]}")
+        root = zarr.open_group(LocalStore(self._tmp), mode="w", zarr_format=2)
+        root.attrs.update(dict(ROOT_ATTRS) if attrs is None else attrs)
         compressor = numcodecs.get_codec(dict(COMPRESSOR_CONFIG))
-        for name, data in arrays.as_dict().items():
-            dtype = ARRAY_DTYPES[name]
-            data = np.ascontiguousarray(data, dtype=dtype)
-            void = f"|V{dtype.itemsize}"
-            arr = root.create_array(
+        self._arrays: dict = {}
+        self._written = dict.fromkeys(ARRAY_DTYPES, 0)
+        self._pending: dict[str, list[np.ndarray]] = {name: [] for name in ARRAY_DTYPES}
+        self._rows = {name: int(rows[name]) for name in ARRAY_DTYPES}
+        for name, dtype in ARRAY_DTYPES.items():
+            self._arrays[name] = root.create_array(
                 name,
-                shape=data.shape,
+                shape=(self._rows[name],),
                 chunks=(ARRAY_CHUNKS[name],),
-                dtype=void,
+                dtype=f"|V{dtype.itemsize}",
                 compressors=compressor,
                 fill_value=None,
                 order="C",
             )
-            if data.shape[0]:
-                arr[:] = data.view(void)
-            _patch_zarray(os.path.join(tmp, name, ".zarray"), dtype)
-        if os.path.exists(path):
-            shutil.rmtree(path)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            shutil.rmtree(tmp, ignore_errors=True)
-    return path
+
+    def append(self, name: str, rows: np.ndarray) -> None:
+        """Append ``rows`` (the array's structured dtype) after what was appended before."""
+        self._pending[name].append(np.ascontiguousarray(rows, dtype=ARRAY_DTYPES[name]))
+        self._flush(name, final=False)
+
+    def _flush(self, name: str, final: bool) -> None:
+        pending = self._pending[name]
+        n = sum(p.shape[0] for p in pending)
+        chunk = ARRAY_CHUNKS[name]
+        take = n if final else (n // chunk) * chunk
+        if take == 0:
+            return
+        data = np.concatenate(pending) if len(pending) > 1 else pending[0]
+        start = self._written[name]
+        if start + take > self._rows[name]:
+            raise ValueError(f"array '{name}': more than the declared {self._rows[name]} rows")
+        void = f"|V{ARRAY_DTYPES[name].itemsize}"
+        self._arrays[name][start : start + take] = data[:take].view(void)
+        self._written[name] = start + take
+        self._pending[name] = [data[take:]] if take < n else []
+
+    def close(self) -> str:
+        """Flush, check every array got its declared rows, patch metadata, move into place; returns the path."""
+        try:
+            for name in ARRAY_DTYPES:
+                self._flush(name, final=True)
+                if self._written[name] != self._rows[name]:
+                    raise ValueError(f"array '{name}': {self._written[name]} rows written, {self._rows[name]} declared")
+                _patch_zarray(os.path.join(self._tmp, name, ".zarray"), ARRAY_DTYPES[name])
+            if os.path.exists(self.path):
+                shutil.rmtree(self.path)
+            os.replace(self._tmp, self.path)
+        finally:
+            if os.path.exists(self._tmp):
+                shutil.rmtree(self._tmp, ignore_errors=True)
+        return self.path
+
+
+def write_store(path: str | os.PathLike[str], arrays: StoreArrays, overwrite: bool = False) -> str:
+    """Write ``arrays`` as an l5kit-format zarr v2 store at ``path`` (atomically); returns the path."""
+    data = arrays.as_dict()
+    writer = StoreWriter(path, {name: v.shape[0] for name, v in data.items()}, arrays.attrs, overwrite=overwrite)
+    for name, values in data.items():
+        writer.append(name, values)
+    return writer.close()
 
 
 def _patch_zarray(zarray_path: str, dtype: np.dtype) -> None:

@@ -36,21 +36,45 @@ class SyntheticSpec:
 
 @dataclass(frozen=True)
 class SourceConfig:
-    """One l5kit-format store (or an embedded synthetic one) with its map and split."""
+    """One or more l5kit-format stores (or an embedded synthetic one) with their map and split.
+
+    A source of several stores (``store: [a.zarr, b.zarr]``) is one sample order, store after store; adding a
+    store at the end builds only its shards.
+    """
 
     name: str
     split: str = "train"
-    store: str | None = None
+    stores: tuple[str, ...] = ()
     map: str | None = None
     meta: str | None = None
     synthetic: SyntheticSpec | None = None
-    exclude_scenes: tuple[int, ...] = ()
+    exclude_scenes: tuple[tuple[int, ...], ...] = ()  # per store
     max_scenes: int | None = None  # build only the first N scenes (quick looks at a big store)
+
+    @property
+    def store(self) -> str | None:
+        """The source's store when it has exactly one (most do)."""
+        return self.stores[0] if len(self.stores) == 1 else None
+
+
+# Shard size, chosen by measurement (BENCHMARKS.md, "Shard size"): ~2,000 full samples is ~50 MB of identity-free
+# features (MDS shards are 64 MiB), ≤ 10 files per scene at 14 settings, and per-task fixed costs ≤ 5 %.
+DEFAULT_SAMPLES_PER_SHARD = 2048
+# Bound on a shard task's memory: its scenes are held in memory together (~150 B per agent row).
+DEFAULT_MAX_AGENT_ROWS_PER_SHARD = 2_000_000
 
 
 @dataclass(frozen=True)
 class ShardConfig:
-    scenes_per_shard: int = 1
+    """How scenes are grouped into shards: a block of consecutive scenes of one store per shard.
+
+    ``scenes_per_shard`` fixes the block; otherwise it is ``samples_per_shard`` divided by the store's median
+    samples per scene, at most ``max_agent_rows_per_shard`` agent rows (whole scenes are read and tracked).
+    """
+
+    scenes_per_shard: int | None = None
+    samples_per_shard: int = DEFAULT_SAMPLES_PER_SHARD
+    max_agent_rows_per_shard: int = DEFAULT_MAX_AGENT_ROWS_PER_SHARD
 
 
 @dataclass(frozen=True)
@@ -200,25 +224,57 @@ def _sources(path: str, base: Path, obj: Any) -> dict[str, SourceConfig]:
         split = spec.get("split", "train")
         if split not in SPLITS:
             raise _fail(path, f"{key}.split", f"expected one of {', '.join(SPLITS)}, got {split!r}")
-        for k in ("store", "map", "meta"):
+        stores = _stores(path, base, f"{key}.store", spec["store"]) if has_store else ()
+        for k in ("map", "meta"):
             if k in spec and not isinstance(spec[k], str):
                 raise _fail(path, f"{key}.{k}", f"expected a path, got {spec[k]!r}")
         if "map" in spec and "meta" not in spec:
             raise _fail(path, f"{key}.meta", "a map needs its meta.json (world_to_ecef)")
-        exclude = spec.get("exclude_scenes", [])
-        if not isinstance(exclude, list):
-            raise _fail(path, f"{key}.exclude_scenes", "expected a list of scene indices")
         out[name] = SourceConfig(
             name=name,
             split=split,
-            store=_resolve(base, spec["store"]) if has_store else None,
+            stores=stores,
             map=_resolve(base, spec["map"]) if "map" in spec else None,
             meta=_resolve(base, spec["meta"]) if "meta" in spec else None,
             synthetic=_synthetic(path, f"{key}.synthetic", spec["synthetic"]) if has_synth else None,
-            exclude_scenes=tuple(_int(path, f"{key}.exclude_scenes", v, 0) for v in exclude),
+            exclude_scenes=_exclude(path, f"{key}.exclude_scenes", spec.get("exclude_scenes", []), stores),
             max_scenes=_int(path, f"{key}.max_scenes", spec["max_scenes"], 1) if "max_scenes" in spec else None,
         )
     return out
+
+
+def store_tag(store: str) -> str:
+    """A store's name in shard keys: its file stem (``train_full`` for ``…/train_full.zarr``)."""
+    name = store.rstrip("/").rsplit("/", 1)[-1]
+    return name.removesuffix(".zarr") or "store"
+
+
+def _stores(path: str, base: Path, key: str, value: Any) -> tuple[str, ...]:
+    values = value if isinstance(value, list) else [value]
+    if not values or not all(isinstance(v, str) and v for v in values):
+        raise _fail(path, key, f"expected a path (or a list of paths) of l5kit zarr stores, got {value!r}")
+    stores = tuple(_resolve(base, v) for v in values)
+    tags = [store_tag(s) for s in stores]
+    dup = next((t for t in tags if tags.count(t) > 1), None)
+    if dup is not None:
+        raise _fail(path, key, f"two stores are named {dup!r}: a source's stores need distinct file names")
+    return stores
+
+
+def _exclude(path: str, key: str, value: Any, stores: tuple[str, ...]) -> tuple[tuple[int, ...], ...]:
+    """``[3, 7]`` (one store) or ``{store stem: [3, 7]}`` (any number of stores) → per-store scene tuples."""
+    n = max(len(stores), 1)
+    if isinstance(value, list):
+        if value and n > 1:
+            raise _fail(path, key, "this source has several stores: give {store name: [scenes]}")
+        return (tuple(_int(path, key, v, 0) for v in value),) + ((),) * (n - 1)
+    if isinstance(value, dict):
+        tags = [store_tag(s) for s in stores]
+        unknown = sorted(set(value) - set(tags))
+        if unknown:
+            raise _fail(path, f"{key}.{unknown[0]}", f"no such store; stores: {', '.join(tags)}")
+        return tuple(tuple(_int(path, f"{key}.{t}", v, 0) for v in (value.get(t) or [])) for t in tags)
+    raise _fail(path, key, "expected a list of scene indices (or {store name: [scenes]})")
 
 
 def _noise_entries(path: str, base: Path, obj: Any, key: str, depth: int = 0) -> list[Any]:
@@ -303,7 +359,7 @@ def load_catalog(path: str | os.PathLike[str], cache: str | None = None) -> Cata
             "are supported; inputs may be remote",
         )
     shards = _mapping(path, "shards", doc.get("shards"))
-    _check_keys(path, "shards", shards, {"scenes_per_shard"})
+    _check_keys(path, "shards", shards, {"scenes_per_shard", "samples_per_shard", "max_agent_rows_per_shard"})
     noise, seed = _noise(path, base, doc.get("noise"))
     return CatalogConfig(
         path=str(Path(path).resolve()),
@@ -312,7 +368,20 @@ def load_catalog(path: str | os.PathLike[str], cache: str | None = None) -> Cata
         features=_features(path, doc.get("features")),
         noise=noise,
         shards=ShardConfig(
-            scenes_per_shard=_int(path, "shards.scenes_per_shard", shards.get("scenes_per_shard", 1), 1)
+            scenes_per_shard=(
+                _int(path, "shards.scenes_per_shard", shards["scenes_per_shard"], 1)
+                if shards.get("scenes_per_shard") is not None
+                else None
+            ),
+            samples_per_shard=_int(
+                path, "shards.samples_per_shard", shards.get("samples_per_shard", DEFAULT_SAMPLES_PER_SHARD), 1
+            ),
+            max_agent_rows_per_shard=_int(
+                path,
+                "shards.max_agent_rows_per_shard",
+                shards.get("max_agent_rows_per_shard", DEFAULT_MAX_AGENT_ROWS_PER_SHARD),
+                1,
+            ),
         ),
         noise_seed=seed,
         cache_given=cache is not None,

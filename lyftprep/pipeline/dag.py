@@ -64,8 +64,9 @@ STAGES: tuple[Stage, ...] = (
 STAGE = {s.name: s for s in STAGES}
 
 
-def scenes_fingerprint(scene_digests: list[str]) -> str:
-    return digest("scenes", STAGE["scenes"].version, scene_digests)
+def scenes_fingerprint(rows_digest: str) -> str:
+    """A shard's input: the digest of its block of scenes (``L5KitStore.rows_digest``)."""
+    return digest("scenes", STAGE["scenes"].version, rows_digest)
 
 
 def tracks_fingerprint(scenes_fp: str, setting: NoiseSetting) -> str:

@@ -1,44 +1,36 @@
 """The ``index`` and ``noise_index`` stages: a source's shard tables merged into its Parquet indices.
 
-Shards are appended one at a time to a streaming Parquet writer (one row group per shard), so the driver's
-memory stays at one shard's table whatever the number of scenes. Shards come in scene order and each is
-written in (scene, frame) order, so ``sample_id`` is simply the shard's first sample id plus the sample's
-offset in it: no global sort or join.
+Shards are appended one at a time to a streaming Parquet writer (one row group per shard, statistics on every
+column), so the driver's memory stays at one shard's table whatever the number of scenes. Shards come in plan
+order (store, scene) and each is in (scene, frame) order, so ``sample_id`` is the shard's first sample id plus the
+sample's offset in it: no global sort or join. Beside the Parquet sample index, ``readers.npy`` holds the flat
+per-sample record readers memory-map (``schemas.shards.READER_RECORD``). ``index.json``, written last, is the
+index's manifest and its shard table: what readers find every shard file by.
 """
 
 from __future__ import annotations
 
-import json
-import os
 from collections.abc import Iterable
 from typing import TYPE_CHECKING
 
+import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
 
+from lyftprep.cache import layout
+from lyftprep.cache.fs import LocalCacheFS
+from lyftprep.cache.manifest import StageOutput, read_manifest
 from lyftprep.errors import BuildError
-from lyftprep.pipeline import dag
 from lyftprep.pipeline.faults import fault_point
-from lyftprep.pipeline.publish import publish, read_manifest, staging_dir, write_manifest
-from lyftprep.pipeline.stages import identity_dir, static_dir
-from lyftprep.schemas.shards import AGENT_INDEX, AGENT_NOISE_INDEX, SAMPLE_INDEX
+from lyftprep.schemas.shards import AGENT_INDEX, AGENT_NOISE_INDEX, READER_RECORD, READER_VERSION, SAMPLE_INDEX
 from lyftprep.tracking.settings import NoiseSetting
 
 if TYPE_CHECKING:
     from lyftprep.pipeline.config import CatalogConfig
-    from lyftprep.pipeline.runner import SourcePlan
+    from lyftprep.pipeline.plan import ShardSpec, SourcePlan
 
-
-def source_dir(cache: str, source: str) -> str:
-    return os.path.join(cache, "sources", source)
-
-
-def index_dir(cache: str, source: str) -> str:
-    return os.path.join(source_dir(cache, source), "index")
-
-
-def noise_index_dir(cache: str, source: str, setting: str) -> str:
-    return os.path.join(source_dir(cache, source), "noise_index", setting)
+INDEX_VERSION = 2
+READER_DTYPE = np.dtype(list(READER_RECORD))
 
 
 def _stream(path: str, tables: Iterable[pl.DataFrame]) -> int:
@@ -58,107 +50,143 @@ def _stream(path: str, tables: Iterable[pl.DataFrame]) -> int:
     return rows
 
 
-def _complete(folder: str, fingerprint: str, what: str) -> dict:
-    m = read_manifest(folder)
-    if m is None or m["fingerprint"] != fingerprint:
-        raise BuildError(f"{what}: shard folder {folder} is not complete")
-    return m
+def _manifests(fs: LocalCacheFS, sp: SourcePlan, stage: str, setting: str | None, what: str) -> list[dict]:
+    """The manifest of every shard's output, each checked complete with the planned fingerprint."""
+    out = []
+    for spec in sp.shards:
+        fp = spec.static_fp if setting is None else spec.identity_fp[setting]
+        key = layout.manifest_key(sp.name, stage, setting, spec.key)
+        m = read_manifest(fs, key)
+        if m is None or m["fingerprint"] != fp:
+            raise BuildError(f"{what}: shard output {fs.path(key)} is not complete")
+        out.append(m)
+    return out
 
 
-def _bases(sp: SourcePlan, cache: str) -> dict[str, int]:
-    """First sample id of every shard (cumulative sample counts in shard order)."""
-    bases, total = {}, 0
-    for e in sp.shards:
-        m = _complete(static_dir(source_dir(cache, sp.name), e.key), e.static_fp, f"index of source {sp.name!r}")
-        bases[e.key] = total
-        total += int(m["rows"]["samples"])
-    return bases
+def _read_part(fs: LocalCacheFS, sp: SourcePlan, stage: str, setting: str | None, spec: ShardSpec, fp: str,
+               part: str) -> pl.DataFrame:  # fmt: skip
+    return pl.read_parquet(fs.path(layout.part_key(sp.name, stage, setting, spec.key, fp, part)))
 
 
-def write_index(cfg: CatalogConfig, sp: SourcePlan) -> None:
-    """The source's sample and agent indices, and ``shards.json`` (what readers find shards by)."""
-    sdir = source_dir(cfg.cache, sp.name)
-    bases = _bases(sp, cfg.cache)
+def reader_records(samples: pl.DataFrame) -> np.ndarray:
+    """The readers' flat per-sample records of a shard's sample rows (``readers.npy``)."""
+    rec = np.zeros(samples.height, dtype=READER_DTYPE)
+    for name in READER_DTYPE.names:
+        if name != "_pad":
+            rec[name] = samples[name].to_numpy()
+    return rec
 
-    def samples():
-        for e in sp.shards:
-            df = pl.read_parquet(os.path.join(static_dir(sdir, e.key), "samples.parquet"))
-            yield df.with_columns((pl.col("offset").cast(pl.Int64) + bases[e.key]).alias("sample_id")).select(
-                SAMPLE_INDEX.names
-            )
 
-    def agents():
-        for e in sp.shards:
-            df = pl.read_parquet(os.path.join(static_dir(sdir, e.key), "agents.parquet"))
+def write_index(cfg: CatalogConfig, fs: LocalCacheFS, sp: SourcePlan) -> None:
+    """The source's sample and agent indices, its reader records and ``index.json``."""
+    manifests = _manifests(fs, sp, "static", None, f"index of source {sp.name!r}")
+    for spec, m in zip(sp.shards, manifests):
+        if int(m["rows"]["samples"]) != spec.n_samples:
+            raise BuildError(f"index of source {sp.name!r}: shard {spec.key} holds {m['rows']['samples']} samples, "
+                             f"the plan {spec.n_samples}")  # fmt: skip
+    bases = sample_bases(sp)
+    fp = sp.index_fp
+    out = StageOutput(fs, layout.index_prefix(sp.name), "index", "index", fp, manifest=layout.INDEX_MANIFEST)
+    records = np.zeros(int(bases[-1]), dtype=READER_DTYPE)
+
+    def samples() -> Iterable[pl.DataFrame]:
+        for i, spec in enumerate(sp.shards):
+            df = _read_part(fs, sp, "static", None, spec, spec.static_fp, "samples.parquet")
             df = df.with_columns(
-                pl.lit(e.key).alias("shard"), (pl.col("offset").cast(pl.Int64) + bases[e.key]).alias("sample_id")
-            )
-            yield df.select(["shard", "offset", *AGENT_INDEX.names])
+                (pl.col("offset").cast(pl.Int64) + int(bases[i])).alias("sample_id"),
+                pl.lit(i, dtype=pl.Int32).alias("shard_index"),
+            ).select(SAMPLE_INDEX.names)
+            records[bases[i] : bases[i + 1]] = reader_records(df)
+            yield df
 
-    shards = {}
-    for e in sp.shards:
-        m = read_manifest(static_dir(sdir, e.key)) or {}
-        shards[e.key] = {
-            "fingerprint": e.static_fp,
-            "scenes": list(e.scenes),
+    def agents() -> Iterable[pl.DataFrame]:
+        for i, spec in enumerate(sp.shards):
+            df = _read_part(fs, sp, "static", None, spec, spec.static_fp, "agents.parquet")
+            df = df.with_columns((pl.col("offset").cast(pl.Int64) + int(bases[i])).alias("sample_id"))
+            yield df.select(AGENT_INDEX.names)
+
+    staging = out.staging("samples.parquet")
+    n_samples = _stream(staging, samples())
+    out.add("samples.parquet", staging)
+    fault_point("index.mid-write")
+    staging = out.staging("agents.parquet")
+    n_agents = _stream(staging, agents())
+    out.add("agents.parquet", staging)
+    staging = out.staging("readers.npy")
+    with open(staging, "wb") as fh:
+        np.save(fh, records)
+    out.add("readers.npy", staging)
+    shards = [
+        {
+            "key": spec.key,
+            "fingerprint": spec.static_fp,
+            "store_index": spec.store_index,
+            "scenes": [spec.scenes[0], spec.scenes[-1]],
+            "n_scenes": len(spec.scenes),
+            "sample_base": int(bases[i]),
+            "n_samples": spec.n_samples,
             "dims": m.get("dims"),
             "bytes": m.get("bytes"),
         }
-    final = index_dir(cfg.cache, sp.name)
-    tmp = staging_dir(final)
-    n_samples = _stream(os.path.join(tmp, "samples.parquet"), samples())
-    fault_point("index.mid-write")
-    n_agents = _stream(os.path.join(tmp, "agents.parquet"), agents())
-    info = {
-        "source": sp.name,
-        "split": sp.split,
-        "store": sp.inputs.store if sp.inputs else None,
-        "map": sp.inputs.map_pb if sp.inputs else None,
-        "meta": sp.inputs.meta if sp.inputs else None,
-        "params": cfg.features.to_dict(),
-        "params_fingerprint": cfg.features.fingerprint(),
-        "shards": shards,
-    }
-    with open(os.path.join(tmp, "shards.json"), "w") as fh:
-        json.dump(info, fh, indent=1, sort_keys=True)
-    write_manifest(
-        tmp,
-        "index",
-        dag.index_fingerprint([e.static_fp for e in sp.shards]),
+        for i, (spec, m) in enumerate(zip(sp.shards, manifests))
+    ]
+    out.publish(
         {"samples": n_samples, "agents": n_agents},
+        {
+            "index_version": INDEX_VERSION,
+            "reader_version": READER_VERSION,
+            "source": sp.name,
+            "split": sp.split,
+            "stores": list(sp.inputs.stores) if sp.inputs else [],
+            "map": sp.inputs.map_pb if sp.inputs else None,
+            "meta": sp.inputs.meta if sp.inputs else None,
+            "map_fingerprint": sp.map_fp,
+            "params": cfg.features.to_dict(),
+            "params_fingerprint": cfg.features.fingerprint(),
+            "shards": shards,
+        },
     )
-    publish(tmp, final)
 
 
-def write_noise_index(cfg: CatalogConfig, sp: SourcePlan, setting: NoiseSetting) -> None:
-    """One setting's per-agent columns (history steps, switched) for the whole source."""
-    sdir = source_dir(cfg.cache, sp.name)
-    bases = _bases(sp, cfg.cache)
-    what = f"noise index {sp.name}/{setting.name}"
-    for e in sp.shards:
-        _complete(identity_dir(sdir, setting.name, e.key), e.identity_fp[setting.name], what)
+def write_noise_index(cfg: CatalogConfig, fs: LocalCacheFS, sp: SourcePlan, setting: NoiseSetting) -> None:
+    """One setting's per-agent columns (history steps, switched) for the whole source, and its shard table."""
+    name = setting.name
+    manifests = _manifests(fs, sp, "identity", name, f"noise index {sp.name}/{name}")
+    bases = sample_bases(sp)
+    out = StageOutput(
+        fs, layout.noise_index_prefix(sp.name, name), "index", "noise_index", sp.noise_index_fp(name),
+        manifest=layout.INDEX_MANIFEST,
+    )  # fmt: skip
 
-    def rows():
-        for e in sp.shards:
-            df = pl.read_parquet(os.path.join(identity_dir(sdir, setting.name, e.key), "agents_noise.parquet"))
-            df = df.with_columns((pl.col("offset").cast(pl.Int64) + bases[e.key]).alias("sample_id"))
+    def rows() -> Iterable[pl.DataFrame]:
+        for i, spec in enumerate(sp.shards):
+            df = _read_part(fs, sp, "identity", name, spec, spec.identity_fp[name], "agents_noise.parquet")
+            df = df.with_columns((pl.col("offset").cast(pl.Int64) + int(bases[i])).alias("sample_id"))
             yield df.select(AGENT_NOISE_INDEX.names)
 
-    shards = {
-        e.key: {"fingerprint": e.identity_fp[setting.name], "tracks_fingerprint": e.tracks_fp[setting.name]}
-        for e in sp.shards
-    }
-    final = noise_index_dir(cfg.cache, sp.name, setting.name)
-    tmp = staging_dir(final)
-    n = _stream(os.path.join(tmp, "agents_noise.parquet"), rows())
-    with open(os.path.join(tmp, "shards.json"), "w") as fh:
-        json.dump(
-            {"setting": setting.name, "fingerprint": setting.fingerprint(), "shards": shards},
-            fh,
-            indent=1,
-            sort_keys=True,
-        )
-    write_manifest(
-        tmp, "noise_index", dag.noise_index_fingerprint([e.identity_fp[setting.name] for e in sp.shards]), {"agents": n}
+    staging = out.staging("agents_noise.parquet")
+    n = _stream(staging, rows())
+    out.add("agents_noise.parquet", staging)
+    shards = [
+        {
+            "key": spec.key,
+            "fingerprint": spec.identity_fp[name],
+            "tracks_fingerprint": spec.tracks_fp[name],
+            "dims": m.get("dims"),
+        }
+        for spec, m in zip(sp.shards, manifests)
+    ]
+    out.publish(
+        {"agents": n},
+        {
+            "index_version": INDEX_VERSION,
+            "setting": name,
+            "setting_fingerprint": setting.fingerprint(),
+            "shards": shards,
+        },
     )
-    publish(tmp, final)
+
+
+def sample_bases(sp: SourcePlan) -> np.ndarray:
+    """The first sample id of every shard, and the total at the end (cumulative planned sample counts)."""
+    return np.concatenate([[0], np.cumsum([s.n_samples for s in sp.shards])]).astype(np.int64)

@@ -14,9 +14,14 @@ from lyftprep.pipeline.publish import publish, read_manifest, staging_dir, write
 
 @dataclass(frozen=True)
 class SourceInputs:
-    store: str
+    stores: tuple[str, ...]
     map_pb: str | None
     meta: str | None
+
+    @property
+    def store(self) -> str:
+        """The first (for most sources the only) store."""
+        return self.stores[0]
 
 
 def _synth_fingerprint(spec: SyntheticSpec) -> str:
@@ -54,12 +59,12 @@ def resolve_inputs(cache: str, source: SourceConfig, generate: bool = True, log=
         if not generate and read_manifest(folder) is None:
             return None
         return SourceInputs(
-            store=os.path.join(folder, "scenes.zarr"),
+            stores=(os.path.join(folder, "scenes.zarr"),),
             map_pb=os.path.join(folder, "semantic_map.pb"),
             meta=os.path.join(folder, "meta.json"),
         )
-    assert source.store is not None
+    assert source.stores
     for key, value in (("map", source.map), ("meta", source.meta)):
         if value is not None and "://" not in value and not Path(value).is_file():
             raise CatalogError(f"source '{source.name}', key '{key}'", f"no such file: {value}")
-    return SourceInputs(store=source.store, map_pb=source.map, meta=source.meta)
+    return SourceInputs(stores=source.stores, map_pb=source.map, meta=source.meta)

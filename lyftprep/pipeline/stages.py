@@ -1,7 +1,8 @@
 """The work of each shard-level stage, as run inside one Dask task per shard (see :mod:`lyftprep.pipeline.dag`).
 
-A task reads its scenes once, runs whichever of its stages are stale, publishes each output atomically, and
-returns only a small summary (the outputs stay on disk where the worker wrote them).
+A task reads its scenes once, runs whichever of its stages are stale (tracks per setting, then the
+identity-free features, then each setting's identities), writes each output's files and then its manifest
+(:mod:`lyftprep.cache.manifest`), and returns only a small summary: the outputs stay where the worker wrote them.
 """
 
 from __future__ import annotations
@@ -15,39 +16,18 @@ from dataclasses import dataclass, field
 import numpy as np
 import polars as pl
 
-from lyftprep.errors import BadInputError
-from lyftprep.features.config import FeatureParams
+from lyftprep.cache import layout
+from lyftprep.cache.fs import open_cache_fs
+from lyftprep.cache.manifest import StageOutput
+from lyftprep.errors import BadInputError, CacheError
 from lyftprep.io import open_store
 from lyftprep.pipeline.faults import fault_point
-from lyftprep.pipeline.publish import publish, staging_dir, write_manifest
+from lyftprep.pipeline.plan import ShardJob
 from lyftprep.scene import Scene
 from lyftprep.schemas.shards import TRACKS
-from lyftprep.shards.features import (
-    plan_shard,
-    true_history_index,
-    write_identity_shard,
-    write_static_shard,
-)
+from lyftprep.shards.features import ShardPlan, plan_shard, true_history_index, write_identity_shard, write_static_shard
 from lyftprep.tracking.settings import NoiseSetting, assign_identities
 from lyftprep.tracking.table import tracks_frame
-
-
-@dataclass(frozen=True)
-class ShardJob:
-    """Everything a worker needs to build one shard's stale stages (picklable, small)."""
-
-    source: str
-    split: str
-    store: str
-    scenes: tuple[int, ...]
-    shard: str
-    source_dir: str
-    params: FeatureParams
-    map_pb: str | None
-    meta: str | None
-    static_fp: str | None  # None: the static stage is current
-    tracks: tuple[tuple[NoiseSetting, str], ...] = ()  # stale (setting, fingerprint)
-    identity: tuple[tuple[NoiseSetting, str, str], ...] = ()  # stale (setting, tracks fp, fingerprint)
 
 
 @dataclass
@@ -56,20 +36,9 @@ class ShardResult:
     source: str
     ran: list[str] = field(default_factory=list)  # "static", "tracks:none", "identity:none", ...
     failures: list[dict] = field(default_factory=list)
-    seconds: dict[str, float] = field(default_factory=dict)
+    seconds: dict[str, float] = field(default_factory=dict)  # per stage, "scenes" (reading), "task" (wall)
+    bytes: dict[str, int] = field(default_factory=dict)  # per stage output written
     samples: int = 0
-
-
-def static_dir(source_dir: str, shard: str) -> str:
-    return os.path.join(source_dir, "static", shard)
-
-
-def tracks_dir(source_dir: str, setting: str, shard: str) -> str:
-    return os.path.join(source_dir, "tracks", setting, shard)
-
-
-def identity_dir(source_dir: str, setting: str, shard: str) -> str:
-    return os.path.join(source_dir, "identity", setting, shard)
 
 
 @functools.lru_cache(maxsize=8)
@@ -86,13 +55,20 @@ def _light_encoder(map_pb: str, meta: str):
     return LightStateEncoder(groups)
 
 
-def _limit_threads() -> None:
-    """One Dask worker thread per core: keep zarr's and OpenCV's own pools from oversubscribing it."""
+@functools.cache
+def limit_threads() -> None:
+    """One Dask worker thread per core: keep zarr's, OpenCV's and BLAS's own pools from oversubscribing it."""
     import cv2
     import zarr
 
     cv2.setNumThreads(1)
     zarr.config.set({"async.concurrency": 2, "threading.max_workers": 1})
+    try:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(1)
+    except ImportError:  # numpy's BLAS is barely used here; OMP_NUM_THREADS covers the common builds
+        os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 def read_scenes(store_path: str, scenes: tuple[int, ...]) -> list[Scene]:
@@ -104,96 +80,128 @@ def _write_parquet(df: pl.DataFrame, path: str) -> None:
     df.write_parquet(path, compression="zstd", compression_level=3, statistics=True)
 
 
-def build_tracks(job: ShardJob, scenes: list[Scene], setting: NoiseSetting, fingerprint: str) -> None:
-    final = tracks_dir(job.source_dir, setting.name, job.shard)
-    tmp = staging_dir(final)
-    tables, stats = [], []
-    for scene in scenes:
-        ident = assign_identities(scene, setting)
-        tables.append(tracks_frame(scene, ident))
-        stats.append({"scene_index": scene.scene_index, **{k: _jsonable(v) for k, v in ident.stats.items()}})
-    df = pl.concat(tables) if tables else pl.DataFrame(schema=TRACKS.polars_schema())
-    _write_parquet(df, os.path.join(tmp, "tracks.parquet"))
-    fault_point("tracks.before-manifest")
-    write_manifest(tmp, "tracks", fingerprint, {"tracks": df.height}, {"setting": setting.name, "stats": stats})
-    publish(tmp, final)
+class ShardTask:
+    """One shard job being run: its scenes, and what the stages computed that later stages reuse."""
 
+    def __init__(self, job: ShardJob) -> None:
+        self.job = job
+        self.fs = open_cache_fs(job.cache)
+        self.scenes: list[Scene] = []
+        self.tracks: dict[str, pl.DataFrame] = {}  # tracks built by this task, by setting
+        self._plan: ShardPlan | None = None
+        self._truth: list[np.ndarray] | None = None
 
-def read_tracks(source_dir: str, setting: str, shard: str) -> pl.DataFrame:
-    return pl.read_parquet(os.path.join(tracks_dir(source_dir, setting, shard), "tracks.parquet"))
+    def output(self, stage: str, setting: str | None, fingerprint: str) -> StageOutput:
+        j = self.job
+        return StageOutput(self.fs, layout.stage_prefix(j.source, stage, setting), j.shard.key, stage, fingerprint)
 
+    def structure(self) -> tuple[ShardPlan, list[np.ndarray]]:
+        """The shard's sample plan and true history, computed once and shared by the static and identity stages."""
+        if self._plan is None:
+            light_state = None
+            if self.job.map_pb is not None and self.job.meta is not None:
+                from lyftprep.maps.lights import light_state_for_frame
 
-def _shard_structure(job: ShardJob, scenes: list[Scene], shared: dict) -> tuple:
-    """The shard's plan and true history, computed once per task and shared by the static and identity stages."""
-    if "plan" not in shared:
-        shared["plan"] = plan_shard(scenes, job.params)
-        shared["truth"] = true_history_index(scenes, job.params, shared["plan"])
-    return shared["plan"], shared["truth"]
+                encoder = _light_encoder(self.job.map_pb, self.job.meta)
 
+                def light_state(scene: Scene, frame: int) -> np.ndarray:
+                    return light_state_for_frame(encoder, scene, frame)
 
-def build_static(job: ShardJob, scenes: list[Scene], shared: dict) -> int:
-    final = static_dir(job.source_dir, job.shard)
-    tmp = staging_dir(final)
-    light_state = None
-    if job.map_pb is not None and job.meta is not None:
-        from lyftprep.maps.lights import light_state_for_frame
+            self._plan = plan_shard(self.scenes, self.job.params, light_state)
+            self._truth = true_history_index(self.scenes, self.job.params, self._plan)
+        assert self._truth is not None
+        return self._plan, self._truth
 
-        encoder = _light_encoder(job.map_pb, job.meta)
+    # ---- stages ---------------------------------------------------------------------------------------------
+    def build_tracks(self, setting: NoiseSetting) -> int:
+        out = self.output("tracks", setting.name, self.job.shard.tracks_fp[setting.name])
+        tables, stats = [], []
+        for scene in self.scenes:
+            ident = assign_identities(scene, setting)
+            tables.append(tracks_frame(scene, ident, self.job.shard.store_index))
+            stats.append({"scene_index": scene.scene_index, **{k: _jsonable(v) for k, v in ident.stats.items()}})
+        df = pl.concat(tables) if tables else pl.DataFrame(schema=TRACKS.polars_schema())
+        staging = out.staging("tracks.parquet")
+        _write_parquet(df, staging)
+        out.add("tracks.parquet", staging)
+        fault_point("tracks.before-manifest")
+        m = out.publish({"tracks": df.height}, {"setting": setting.name, "stats": stats})
+        self.tracks[setting.name] = df
+        return int(m["bytes"])
 
-        def light_state(scene: Scene, frame: int) -> np.ndarray:
-            return light_state_for_frame(encoder, scene, frame)
+    def build_static(self) -> tuple[int, int]:
+        j = self.job
+        out = self.output("static", None, j.shard.static_fp)
+        plan, truth = self.structure()
+        features = out.staging("features.zarr.zip")
+        samples, agents = write_static_shard(
+            features, self.scenes, j.params, j.split, j.shard.key, plan, truth, j.shard.store_index
+        )
+        fault_point("static.mid-write")
+        out.add("features.zarr.zip", features)
+        for part, df in (("samples.parquet", samples), ("agents.parquet", agents)):
+            staging = out.staging(part)
+            _write_parquet(df, staging)
+            out.add(part, staging)
+        fault_point("static.before-publish")
+        m = out.publish(
+            {"samples": samples.height, "agents": agents.height},
+            {"dims": plan.dims, "scenes": list(j.shard.scenes), "store_index": j.shard.store_index},
+        )
+        return samples.height, int(m["bytes"])
 
-    plan, truth = _shard_structure(job, scenes, shared)
-    samples, agents, plan = write_static_shard(
-        tmp, scenes, job.params, job.split, job.shard, light_state, plan=plan, truth=truth
-    )
-    fault_point("static.mid-write")
-    _write_parquet(samples, os.path.join(tmp, "samples.parquet"))
-    _write_parquet(agents, os.path.join(tmp, "agents.parquet"))
-    write_manifest(
-        tmp,
-        "static",
-        job.static_fp or "",
-        {"samples": samples.height, "agents": agents.height},
-        {"dims": plan.dims, "scenes": list(job.scenes)},
-    )
-    fault_point("static.before-publish")
-    publish(tmp, final)
-    return samples.height
+    def tracks_of(self, setting: str) -> pl.DataFrame:
+        if setting in self.tracks:
+            return self.tracks[setting]
+        j = self.job
+        key = layout.part_key(j.source, "tracks", setting, j.shard.key, j.shard.tracks_fp[setting], "tracks.parquet")
+        try:
+            return pl.read_parquet(self.fs.path(key))
+        except (OSError, pl.exceptions.ComputeError) as exc:
+            raise CacheError(
+                f"tracks file '{self.fs.path(key)}'", f"unreadable ({exc}); rerun `lyftprep build`"
+            ) from exc
 
-
-def build_identity(job: ShardJob, scenes: list[Scene], setting: NoiseSetting, fingerprint: str, shared: dict) -> None:
-    """One setting's identity group; ``shared`` carries the shard's plan and true history across settings."""
-    final = identity_dir(job.source_dir, setting.name, job.shard)
-    tracks = read_tracks(job.source_dir, setting.name, job.shard)
-    ids = []
-    for scene in scenes:
-        sub = tracks.filter(pl.col("scene_index") == scene.scene_index).sort("agent_row")
-        track_id = sub["track_id"].to_numpy()
-        if track_id.shape[0] != scene.n_agents:
-            raise RuntimeError(
-                f"tracks of scene {scene.scene_index} have {track_id.shape[0]} rows, not {scene.n_agents}"
-            )
-        ids.append(track_id)
-    tmp = staging_dir(final)
-    plan, truth = _shard_structure(job, scenes, shared)
-    rows = write_identity_shard(tmp, scenes, ids, job.params, plan, truth)
-    _write_parquet(rows, os.path.join(tmp, "agents_noise.parquet"))
-    write_manifest(tmp, "identity", fingerprint, {"agents": rows.height}, {"setting": setting.name, "dims": plan.dims})
-    publish(tmp, final)
+    def build_identity(self, setting: NoiseSetting) -> int:
+        j = self.job
+        out = self.output("identity", setting.name, j.shard.identity_fp[setting.name])
+        tracks = self.tracks_of(setting.name)
+        ids = []
+        by_scene = tracks.partition_by("scene_index", as_dict=True, maintain_order=True)
+        for scene in self.scenes:
+            sub = by_scene.get((scene.scene_index,))
+            track_id = np.zeros(0, dtype=np.int64) if sub is None else sub.sort("agent_row")["track_id"].to_numpy()
+            if track_id.shape[0] != scene.n_agents:
+                raise CacheError(
+                    f"tracks of scene {scene.scene_index} (setting {setting.name})",
+                    f"{track_id.shape[0]} rows, not the scene's {scene.n_agents}; rerun `lyftprep build`",
+                )
+            ids.append(track_id)
+        plan, truth = self.structure()
+        features = out.staging("identity.zarr.zip")
+        rows = write_identity_shard(features, self.scenes, ids, j.params, plan, truth)
+        out.add("identity.zarr.zip", features)
+        staging = out.staging("agents_noise.parquet")
+        _write_parquet(rows, staging)
+        out.add("agents_noise.parquet", staging)
+        m = out.publish({"agents": rows.height}, {"setting": setting.name, "dims": plan.dims})
+        return int(m["bytes"])
 
 
 def run_shard(job: ShardJob) -> ShardResult:
     """Build the job's stale stages in DAG order; failures are recorded per stage, never raised."""
-    _limit_threads()
-    result = ShardResult(shard=job.shard, source=job.source)
+    limit_threads()
+    t_task = time.perf_counter()
+    task = ShardTask(job)
+    result = ShardResult(shard=job.shard.key, source=job.source)
 
     def fail(stage: str, exc: BaseException) -> None:
         result.failures.append(
             {
                 "source": job.source,
-                "shard": job.shard,
-                "scenes": list(job.scenes),
+                "shard": job.shard.key,
+                "store": job.shard.store,
+                "scenes": [job.shard.scenes[0], job.shard.scenes[-1]],
                 "stage": stage,
                 "error": type(exc).__name__,
                 "bad_input": isinstance(exc, BadInputError),
@@ -202,44 +210,43 @@ def run_shard(job: ShardJob) -> ShardResult:
             }
         )
 
-    t0 = time.perf_counter()
+    def timed(stage: str, fn, *args):
+        t = time.perf_counter()
+        try:
+            value = fn(*args)
+            result.ran.append(stage)
+            return value
+        except Exception as exc:
+            fail(stage, exc)
+            return None
+        finally:
+            result.seconds[stage] = time.perf_counter() - t
+
+    t = time.perf_counter()
     try:
-        scenes = read_scenes(job.store, job.scenes)
+        task.scenes = read_scenes(job.shard.store, job.shard.scenes)
     except Exception as exc:
         fail("scenes", exc)
         return result
-    result.seconds["scenes"] = time.perf_counter() - t0
-    tracks_failed: set[str] = set()
-    shared: dict = {}  # the shard's sample structure, computed once for every stage of the task
-    for setting, fp in job.tracks:
-        t = time.perf_counter()
-        try:
-            build_tracks(job, scenes, setting, fp)
-            result.ran.append(f"tracks:{setting.name}")
-        except Exception as exc:
-            fail(f"tracks:{setting.name}", exc)
-            tracks_failed.add(setting.name)
-        result.seconds[f"tracks:{setting.name}"] = time.perf_counter() - t
+    result.seconds["scenes"] = time.perf_counter() - t
+    for setting in job.tracks:
+        written = timed(f"tracks:{setting.name}", task.build_tracks, setting)
+        if written is not None:
+            result.bytes[f"tracks:{setting.name}"] = written
         fault_point("between-stages")
-    if job.static_fp is not None:
-        t = time.perf_counter()
-        try:
-            result.samples = build_static(job, scenes, shared)
-            result.ran.append("static")
-        except Exception as exc:
-            fail("static", exc)
-        result.seconds["static"] = time.perf_counter() - t
+    if job.static:
+        built = timed("static", task.build_static)
+        if built is not None:
+            result.samples, result.bytes["static"] = built
         fault_point("between-stages")
-    for setting, _, fp in job.identity:
-        if setting.name in tracks_failed:
+    failed = {f["stage"] for f in result.failures}
+    for setting in job.identity:
+        if f"tracks:{setting.name}" in failed:
             continue
-        t = time.perf_counter()
-        try:
-            build_identity(job, scenes, setting, fp, shared)
-            result.ran.append(f"identity:{setting.name}")
-        except Exception as exc:
-            fail(f"identity:{setting.name}", exc)
-        result.seconds[f"identity:{setting.name}"] = time.perf_counter() - t
+        written = timed(f"identity:{setting.name}", task.build_identity, setting)
+        if written is not None:
+            result.bytes[f"identity:{setting.name}"] = written
+    result.seconds["task"] = time.perf_counter() - t_task
     return result
 
 

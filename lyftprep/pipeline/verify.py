@@ -1,12 +1,13 @@
 """Verification of a built cache: everything a reader trusts, against its manifest.
 
-What is checked, for each built source: its index, every static shard the index names (fingerprints equal to
-the index's), the map raster its readers crop from, its embedded synthetic inputs, and for each noise setting
-asked for: the setting's index and every identity and tracks shard it names. The per-folder check is
-:func:`lyftprep.pipeline.publish.verify_folder`; this module only walks the cache and sorts what it finds:
+What is checked, for each built source: its index (``index.json`` and the files it names), every static shard
+output the index names (its manifest's fingerprint equal to the index's, every file's size and sha256), the map
+raster its readers crop from, its embedded synthetic inputs, and for each noise setting asked for: the
+setting's index and every identity and tracks output it names. What is found is sorted:
 
-* a **fault**: a folder that should be there and is damaged (a file missing, changed, unlisted, an unreadable
-  manifest, a fingerprint other than the index's) or missing although an index names it;
+* a **fault**: something that should be there and is damaged (a file missing, changed or unreadable, a
+  manifest missing or unreadable, a fingerprint other than the index's); the repair removes the manifest (or
+  folder) that vouches for it, so the next build rewrites exactly that output;
 * **not built**: a source or noise setting the build never published (or published for other parameters than
   the catalog now declares); not a fault, reported apart with the command that builds it.
 
@@ -16,14 +17,13 @@ not checked.
 
 from __future__ import annotations
 
-import json
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+from lyftprep.cache import layout
+from lyftprep.cache.manifest import Problem, verify_files, verify_manifest
 from lyftprep.errors import BadInputError, CacheError
-from lyftprep.pipeline.index import index_dir, noise_index_dir
-from lyftprep.pipeline.publish import VerifyProblem, read_manifest, verify_folder
+from lyftprep.pipeline.publish import verify_folder
 
 
 @dataclass(frozen=True)
@@ -40,25 +40,19 @@ class NotBuilt:
 
 @dataclass
 class VerifyReport:
-    checked: int = 0  # folders checked against their manifests
-    faults: list[VerifyProblem] = field(default_factory=list)
-    damaged: list[str] = field(default_factory=list)  # the folders holding the faults (to remove, then rebuild)
+    checked: int = 0  # outputs (manifests or folders) checked
+    faults: list[Problem] = field(default_factory=list)
+    damaged: list[str] = field(default_factory=list)  # what to remove before rebuilding: manifests, folders
     not_built: list[NotBuilt] = field(default_factory=list)
 
-    def check(self, folder: str, deep: bool, fingerprint: str | None = None) -> bool:
-        """Check one folder against its manifest (and, when given, the fingerprint its index records)."""
+    def add(self, vouching: str | None, problems: list[Problem]) -> bool:
+        """Record one checked output; ``vouching`` is the path whose removal makes a build redo it (None: a
+        build redoes it as it is)."""
         self.checked += 1
-        found = verify_folder(folder, deep)
-        m = read_manifest(folder)
-        if not found and fingerprint is not None and m is not None and m["fingerprint"] != fingerprint:
-            found = [VerifyProblem(str(folder), "fingerprint differs from the index's")]
-        self.fault(str(folder), found)
-        return not found
-
-    def fault(self, folder: str, problems: list[VerifyProblem]) -> None:
         self.faults += problems
-        if problems and os.path.isdir(folder):
-            self.damaged.append(folder)
+        if problems and vouching is not None:
+            self.damaged.append(vouching)
+        return not problems
 
 
 def verify_catalog(cat, noise: Sequence[str] | None = None, deep: bool = True) -> VerifyReport:
@@ -72,20 +66,35 @@ def verify_catalog(cat, noise: Sequence[str] | None = None, deep: bool = True) -
     return report
 
 
-def verify_source(cat, source: str, noise: Sequence[str], report: VerifyReport, deep: bool = True) -> None:
-    folder = index_dir(cat.cache, source)
-    if not os.path.isdir(folder):
-        report.not_built.append(NotBuilt(f"source {source}", "", f"run {cat.config.command(noise=noise)}"))
-        return
-    if not report.check(folder, deep):
-        return  # its shards.json cannot be trusted to say what else to check
+def _index(cat, prefix: str, report: VerifyReport, deep: bool, load, what: str, fix: str):
+    """An index's manifest and files; the loaded index, or None (not built, stale or damaged: recorded)."""
+    fs = cat.fs
+    key = f"{prefix}/{layout.INDEX_MANIFEST}"
+    if not fs.exists(key):
+        report.not_built.append(NotBuilt(what, "", f"run {fix}"))
+        return None
+    m = fs.read_json(key)
+    if m is None or not isinstance(m.get("files"), dict):
+        report.add(fs.path(key), [Problem(fs.path(key), "missing or unreadable manifest")])
+        return None
+    if not report.add(fs.path(key), verify_files(fs, prefix, m["files"], deep)):
+        return None
     try:
-        idx = cat.source_index(source)
-    except CacheError as exc:  # stale: built for other feature parameters
-        report.not_built.append(NotBuilt(f"source {source}", exc.problem, f"run {cat.config.command(noise=noise)}"))
+        return load()
+    except CacheError as exc:  # stale: built for other parameters
+        report.not_built.append(NotBuilt(what, exc.problem, f"run {fix}"))
+        return None
+
+
+def verify_source(cat, source: str, noise: Sequence[str], report: VerifyReport, deep: bool = True) -> None:
+    fix = cat.config.command(noise=noise)
+    idx = _index(
+        cat, layout.index_prefix(source), report, deep, lambda: cat.source_index(source), f"source {source}", fix
+    )
+    if idx is None:
         return
-    for shard, info in sorted(idx.shards.items()):
-        report.check(cat.static_shard(source, shard), deep, info["fingerprint"])
+    for shard in idx.shards:
+        _output(cat, report, source, "static", None, shard["key"], shard["fingerprint"], deep)
     _verify_inputs(cat, source, report, deep)
     _verify_map_raster(cat, source, report, deep)
     for name in noise:
@@ -93,23 +102,26 @@ def verify_source(cat, source: str, noise: Sequence[str], report: VerifyReport, 
 
 
 def verify_setting(cat, source: str, noise: str, report: VerifyReport, deep: bool = True) -> None:
+    fix = cat.config.command(noise=[noise])
     what = f"source {source}, noise {noise}"
-    folder = noise_index_dir(cat.cache, source, noise)
-    if not os.path.isdir(folder):
-        report.not_built.append(NotBuilt(what, "", f"run {cat.config.command(noise=[noise])}"))
+    nidx = _index(
+        cat, layout.noise_index_prefix(source, noise), report, deep, lambda: cat.noise_index(source, noise), what, fix
+    )
+    if nidx is None:
         return
-    if not report.check(folder, deep):
-        return
-    try:
-        cat.noise_folder(source, noise)
-    except CacheError as exc:  # stale: built for other noise parameters
-        report.not_built.append(NotBuilt(what, exc.problem, f"run {cat.config.command(noise=[noise])}"))
-        return
-    with open(os.path.join(folder, "shards.json")) as fh:
-        shards = json.load(fh)["shards"]
-    for shard, info in sorted(shards.items()):
-        report.check(cat.identity_shard(source, noise, shard), deep, info["fingerprint"])
-        report.check(cat.tracks_shard(source, noise, shard), deep, info["tracks_fingerprint"])
+    for shard in nidx["shards"]:
+        _output(cat, report, source, "identity", noise, shard["key"], shard["fingerprint"], deep)
+        _output(cat, report, source, "tracks", noise, shard["key"], shard["tracks_fingerprint"], deep)
+
+
+def _output(cat, report: VerifyReport, source: str, stage: str, setting: str | None, shard: str, fp: str,
+            deep: bool) -> None:  # fmt: skip
+    key = layout.manifest_key(source, stage, setting, shard)
+    report.add(cat.fs.path(key), verify_manifest(cat.fs, key, fp, deep))
+
+
+def _folder(report: VerifyReport, folder: str, deep: bool) -> None:
+    report.add(folder, [Problem(p.folder, p.problem) for p in verify_folder(folder, deep)])
 
 
 def _verify_inputs(cat, source: str, report: VerifyReport, deep: bool) -> None:
@@ -118,18 +130,18 @@ def _verify_inputs(cat, source: str, report: VerifyReport, deep: bool) -> None:
 
     spec = cat.config.source(source).synthetic
     if spec is not None:
-        report.check(synthetic_dir(cat.cache, spec), deep)
+        _folder(report, synthetic_dir(cat.cache, spec), deep)
 
 
 def _verify_map_raster(cat, source: str, report: VerifyReport, deep: bool) -> None:
     try:
         path = cat.map_raster_path(source)
     except BadInputError as exc:  # the map or meta file the index names is gone or unreadable
-        report.fault(f"source {source}", [VerifyProblem(exc.where, f"cannot locate the map raster: {exc.problem}")])
+        report.add(None, [Problem(exc.where, f"cannot locate the map raster: {exc.problem}")])
         return
     if path is None:
         return
     if not path.is_dir():
-        report.fault(str(path), [VerifyProblem(str(path), f"map raster of source {source} is missing")])
+        report.add(None, [Problem(str(path), f"map raster of source {source} is missing")])
         return
-    report.check(str(path), deep)
+    _folder(report, str(path), deep)

@@ -1,20 +1,27 @@
-"""Per-sample tensor groups as zarr 3 arrays: one inner chunk per sample, grouped into shard files.
+"""Per-sample tensor groups: one zarr 3 group per shard, in one uncompressed zip file.
 
-zarr creates every array and its metadata, so any zarr 3 reader opens a shard. The chunk bytes themselves are
-encoded here, for exactly one codec chain (``sharding_indexed``: inner ``bytes`` + ``zstd``, index ``bytes`` +
-``crc32c`` at the end), because zarr's own path is far slower for this access pattern on this machine:
-writing a 32-sample block of 11 × 512² label rasters costs ~11 ms per sample through ``Array.__setitem__``
-against ~0.45 ms for the zstd encode itself, and reading one sample through zarr costs ~1.7 ms against
-~0.4 ms for one ranged read and one decode. Tests check that zarr reads back exactly what was written and that
-the fast reader equals zarr's reads; arrays with any other metadata are read through zarr.
+Every array of a group has shape ``(n_samples, *inner)``, one inner chunk per sample (zstd) and one zarr shard
+holding all of the shard's samples (``sharding_indexed``), and the group's metadata and shards are the members
+of one ``ZIP_STORED`` zip: ``zarr.open_group(zarr.storage.ZipStore(path))`` reads it like any zarr group, and a
+shard of thousands of samples costs one file (inodes are what a 135k-scene cache runs out of first).
+
+zarr creates the metadata; the chunk bytes are encoded here for exactly one codec chain (inner ``bytes`` +
+``zstd``, index ``bytes`` + ``crc32c`` at the end), because zarr's own path is far slower for this access
+pattern on this machine: ~11 ms per sample to write a block of 11 × 512² label rasters through
+``Array.__setitem__`` against ~0.45 ms for the zstd encode itself, and ~1.7 ms to read one sample against
+~0.4 ms for one ranged read and one decode. The zip's comment records where each array's shard lies, so a
+reader needs one read of the file's tail to locate everything (no central-directory parse per open); tests
+check that zarr reads back exactly what was written and that the fast reader equals zarr's reads. A file
+without that comment (rewritten by another tool) is read through zarr.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import threading
+import zipfile
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import numcodecs
@@ -22,12 +29,18 @@ import numpy as np
 import zarr
 from google_crc32c import value as crc32c_value
 from zarr.codecs import ZstdCodec
+from zarr.storage import MemoryStore
 
 from lyftprep.errors import CacheError
 from lyftprep.schemas.shards import ArrayGroup
+from lyftprep.shards.files import OpenFile, read_exact, shard_files
 
 ZSTD_LEVEL = 1
+LAYOUT_FORMAT = "lyftprep-zarr-zip"
+LAYOUT_VERSION = 1
 _MAX_U64 = np.uint64(2**64 - 1)
+_EOCD = b"PK\x05\x06"
+_LOCAL_HEADER = 30  # bytes of a zip local file header before the name
 
 
 def resolve_shape(group: ArrayGroup, name: str, dims: Mapping[str, int]) -> tuple[int, ...]:
@@ -43,7 +56,7 @@ def resolve_dtype(group: ArrayGroup, name: str, dims: Mapping[str, int]) -> np.d
 
 
 def encode_shard(chunks: list[bytes], n_chunks: int) -> bytes:
-    """A zarr ``sharding_indexed`` shard file: inner chunks, then the (offset, nbytes) index and its crc32c.
+    """A zarr ``sharding_indexed`` shard: inner chunks, then the (offset, nbytes) index and its crc32c.
 
     ``chunks`` are already-encoded inner chunks for positions 0 … len − 1; positions up to ``n_chunks`` that are
     missing are marked empty (read back as the fill value).
@@ -57,72 +70,6 @@ def encode_shard(chunks: list[bytes], n_chunks: int) -> bytes:
     return b"".join(chunks) + raw_index + crc32c_value(raw_index).to_bytes(4, "little")
 
 
-class ArrayGroupWriter:
-    """Create a group's arrays for ``n_samples`` samples and write their shard files block by block.
-
-    A block is the samples of one shard file (``group.samples_per_file``), encoded sample by sample as they
-    come (:meth:`add`) so memory holds one block of compressed chunks, never a block of raw rasters.
-    """
-
-    def __init__(self, path: str, group: ArrayGroup, n_samples: int, dims: Mapping[str, int]) -> None:
-        self.path = path
-        self.group = group
-        self.n_samples = int(n_samples)
-        self.dims = dict(dims)
-        self.per_file = group.samples_per_file
-        root = zarr.open_group(path, mode="w", zarr_format=3)
-        root.attrs.update({"group": group.name, "version": group.version, "dims": self.dims, "n_samples": n_samples})
-        self.arrays: dict[str, Any] = {}
-        for f in group.arrays:
-            inner = resolve_shape(group, f.name, dims)
-            self.arrays[f.name] = root.create_array(
-                f.name,
-                shape=(max(self.n_samples, 1), *inner),
-                chunks=(1, *inner),
-                shards=(self.per_file, *inner),
-                dtype=resolve_dtype(group, f.name, dims),
-                compressors=ZstdCodec(level=ZSTD_LEVEL),
-                fill_value=0,
-                attributes={"columns": list(f.columns), "doc": f.doc},
-            )
-
-        self._zstd = numcodecs.Zstd(level=ZSTD_LEVEL)
-        self._pending: dict[str, list[bytes]] = {name: [] for name in self.arrays}
-        self._block = 0
-        self._shapes = {f.name: resolve_shape(group, f.name, dims) for f in group.arrays}
-        self._dtypes = {f.name: resolve_dtype(group, f.name, dims) for f in group.arrays}
-
-    def add(self, sample: Mapping[str, np.ndarray]) -> None:
-        """Append one sample (each array padded with zeros to the group's inner shape)."""
-        for name in self.arrays:
-            data = pad_to(np.asarray(sample[name]), self._shapes[name], self._dtypes[name])
-            self._pending[name].append(self._zstd.encode(np.ascontiguousarray(data)))
-        if len(self._pending[next(iter(self.arrays))]) == self.per_file:
-            self.flush()
-
-    def flush(self) -> None:
-        """Write the pending block's shard files (call once more after the last sample)."""
-        first = next(iter(self.arrays))
-        if not self._pending[first]:
-            return
-        for name, chunks in self._pending.items():
-            key = os.path.join(self.path, name, "c", str(self._block), *["0"] * len(self._shapes[name]))
-            os.makedirs(os.path.dirname(key), exist_ok=True)
-            with open(key, "wb") as fh:
-                fh.write(encode_shard(chunks, self.per_file))
-            self._pending[name] = []
-        self._block += 1
-
-    def write_block(self, start: int, block: Mapping[str, np.ndarray]) -> None:
-        """Write ``block`` (arrays stacked on the sample axis) starting at sample ``start``."""
-        if start != self._block * self.per_file:
-            raise ValueError(f"blocks must be written in order: expected start {self._block * self.per_file}")
-        n = next(iter(block.values())).shape[0]
-        for i in range(n):
-            self.add({name: block[name][i] for name in self.arrays})
-        self.flush()
-
-
 def pad_to(values: np.ndarray, shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
     """Zero-pad ``values`` to ``shape`` (the shard's padded inner shape); no copy when it already fits."""
     if values.shape == shape and values.dtype == dtype:
@@ -134,111 +81,154 @@ def pad_to(values: np.ndarray, shape: tuple[int, ...], dtype: np.dtype) -> np.nd
     return out
 
 
-class _FastArray:
-    """Direct reads of one array written by :class:`ArrayGroupWriter` (see the module docstring)."""
-
-    def __init__(self, array_dir: str, meta: dict) -> None:
-        self.dir = array_dir
-        self.shape = tuple(meta["shape"])
-        self.dtype = np.dtype(meta["data_type"])
-        codec = meta["codecs"][0]["configuration"]
-        self.per_file = int(meta["chunk_grid"]["configuration"]["chunk_shape"][0])  # samples per shard file
-        self.inner = tuple(codec["chunk_shape"][1:])
-        self.fill = meta.get("fill_value", 0)
-        self._zstd = numcodecs.Zstd()
-        self._index: dict[int, np.ndarray] = {}
-        self._files: dict[int, Any] = {}
-        self._pid = os.getpid()
-        self._lock = threading.Lock()
-
-    def _shard(self, shard: int) -> tuple[Any, np.ndarray] | None:
-        if self._pid != os.getpid():  # forked into a DataLoader worker: never share file handles
-            self._files.clear()
-            self._index.clear()
-            self._pid = os.getpid()
-        if shard not in self._index:
-            key = os.path.join(self.dir, "c", str(shard), *["0"] * len(self.inner))
-            try:
-                fh = open(key, "rb")  # kept open for later ranged reads
-            except FileNotFoundError:
-                return None
-            n = self.per_file
-            size = os.fstat(fh.fileno()).st_size
-            nbytes = n * 16 + 4
-            if size < nbytes:
-                raise CacheError(f"shard file '{key}'", f"truncated ({size} bytes, index needs {nbytes})")
-            raw = os.pread(fh.fileno(), nbytes, size - nbytes)
-            if crc32c_value(raw[:-4]) != int.from_bytes(raw[-4:], "little"):
-                raise CacheError(f"shard file '{key}'", "index checksum mismatch (corrupt file)")
-            self._index[shard] = np.frombuffer(raw[:-4], dtype="<u8").reshape(n, 2)
-            self._files[shard] = fh
-        return self._files[shard], self._index[shard]
-
-    def read(self, sample: int, out: np.ndarray | None = None) -> np.ndarray:
-        """Sample ``sample``'s inner chunk, decoded into ``out`` (C-contiguous, right shape and dtype) or a new
-        writable array."""
-        shard, local = divmod(int(sample), self.per_file)
-        with self._lock:
-            got = self._shard(shard)
-        if out is None:
-            out = np.empty(self.inner, dtype=self.dtype)
-        elif out.shape != self.inner or out.dtype != self.dtype or not out.flags.c_contiguous:
-            raise ValueError(f"out must be a C-contiguous {self.dtype} array of shape {self.inner}")
-        if got is None:
-            out.fill(self.fill)
-            return out
-        fh, index = got
-        offset, nbytes = index[local]
-        if offset == _MAX_U64:
-            out.fill(self.fill)
-            return out
-        raw = os.pread(fh.fileno(), int(nbytes), int(offset))
-        if len(raw) != int(nbytes):
-            raise CacheError(f"shard file '{self.dir}' shard {shard}", f"truncated inner chunk {local}")
-        try:
-            self._zstd.decode(raw, out=out.reshape(-1).view(np.uint8))
-        except Exception as exc:
-            raise CacheError(f"shard file '{self.dir}' shard {shard}", f"undecodable chunk {local}: {exc}") from exc
-        return out
-
-    def close(self) -> None:
-        for fh in self._files.values():
-            fh.close()
-        self._files.clear()
-        self._index.clear()
+def _shard_key(inner: tuple[int, ...]) -> str:
+    return "/".join(["c", "0", *["0"] * len(inner)])
 
 
-def _is_fast_layout(meta: dict) -> bool:
-    try:
-        codecs = meta["codecs"]
-        if len(codecs) != 1 or codecs[0]["name"] != "sharding_indexed":
-            return False
-        cfg = codecs[0]["configuration"]
-        inner = [c["name"] for c in cfg["codecs"]]
-        index = [c["name"] for c in cfg["index_codecs"]]
-        little = all(c.get("configuration", {}).get("endian", "little") == "little" for c in cfg["codecs"])
-        return (
-            inner == ["bytes", "zstd"]
-            and index == ["bytes", "crc32c"]
-            and cfg.get("index_location", "end") == "end"
-            and little
-            and cfg["chunk_shape"][0] == 1
-            and list(cfg["chunk_shape"][1:]) == list(meta["shape"][1:])
-            and list(meta["chunk_grid"]["configuration"]["chunk_shape"][1:]) == list(meta["shape"][1:])
-            and meta["chunk_key_encoding"]["name"] == "default"
-            and meta["chunk_key_encoding"].get("configuration", {}).get("separator", "/") == "/"
+def group_metadata(group: ArrayGroup, n_samples: int, dims: Mapping[str, int]) -> dict[str, bytes]:
+    """The zarr.json documents of the group and its arrays, as zarr itself writes them."""
+    docs: dict[str, Any] = {}
+    root = zarr.open_group(MemoryStore(docs), mode="w", zarr_format=3)
+    n = max(int(n_samples), 1)
+    root.attrs.update({"group": group.name, "version": group.version, "dims": dict(dims), "n_samples": n_samples})
+    for f in group.arrays:
+        inner = resolve_shape(group, f.name, dims)
+        root.create_array(
+            f.name,
+            shape=(n, *inner),
+            chunks=(1, *inner),
+            shards=(n, *inner),
+            dtype=resolve_dtype(group, f.name, dims),
+            compressors=ZstdCodec(level=ZSTD_LEVEL),
+            fill_value=0,
+            attributes={"columns": list(f.columns), "doc": f.doc},
         )
-    except (KeyError, IndexError, TypeError):
-        return False
+    return {key: buf.to_bytes() for key, buf in docs.items()}
+
+
+class ArrayGroupWriter:
+    """Encode a group's samples one by one (:meth:`add`), then write the zip (:meth:`finish`).
+
+    Memory holds the compressed chunks of the shard, never its raw rasters.
+    """
+
+    def __init__(self, group: ArrayGroup, n_samples: int, dims: Mapping[str, int]) -> None:
+        self.group = group
+        self.n_samples = int(n_samples)
+        self.dims = {k: int(v) for k, v in dims.items()}
+        self._shapes = {f.name: resolve_shape(group, f.name, dims) for f in group.arrays}
+        self._dtypes = {f.name: resolve_dtype(group, f.name, dims) for f in group.arrays}
+        self._zstd = numcodecs.Zstd(level=ZSTD_LEVEL)
+        self._chunks: dict[str, list[bytes]] = {f.name: [] for f in group.arrays}
+        self._added = 0
+
+    def dtype(self, name: str) -> np.dtype:
+        return self._dtypes[name]
+
+    def add(self, sample: Mapping[str, np.ndarray]) -> None:
+        """Append one sample (each array zero-padded to the group's inner shape)."""
+        if self._added >= self.n_samples:
+            raise ValueError(f"group {self.group.name}: more than the declared {self.n_samples} samples")
+        for name, chunks in self._chunks.items():
+            data = pad_to(np.asarray(sample[name]), self._shapes[name], self._dtypes[name])
+            chunks.append(self._zstd.encode(np.ascontiguousarray(data)))
+        self._added += 1
+
+    def finish(self, path: str) -> None:
+        """Write the zip to ``path`` (every declared sample must have been added)."""
+        if self._added != self.n_samples:
+            raise ValueError(f"group {self.group.name}: {self._added} samples added, {self.n_samples} declared")
+        n = max(self.n_samples, 1)
+        metadata = group_metadata(self.group, self.n_samples, self.dims)
+        arrays: dict[str, dict] = {}
+        with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+            for key, doc in metadata.items():
+                zf.writestr(_member(key), doc)
+            for name, chunks in self._chunks.items():
+                key = f"{name}/{_shard_key(self._shapes[name])}"
+                info = _member(key)
+                zf.writestr(info, encode_shard(chunks, n))
+                arrays[name] = {
+                    "offset": info.header_offset + _LOCAL_HEADER + len(info.filename.encode()) + len(info.extra),
+                    "size": info.file_size,
+                    "dtype": self._dtypes[name].str,
+                    "inner": list(self._shapes[name]),
+                }
+            zf.comment = json.dumps(
+                {
+                    "format": LAYOUT_FORMAT,
+                    "version": LAYOUT_VERSION,
+                    "group": self.group.name,
+                    "group_version": self.group.version,
+                    "n_samples": self.n_samples,
+                    "dims": self.dims,
+                    "arrays": arrays,
+                },
+                separators=(",", ":"),
+            ).encode()
+        self._chunks = {name: [] for name in self._chunks}
+
+
+def _member(key: str) -> zipfile.ZipInfo:
+    info = zipfile.ZipInfo(key, date_time=(2020, 1, 1, 0, 0, 0))  # fixed: equal inputs give equal bytes
+    info.compress_type = zipfile.ZIP_STORED
+    info.external_attr = 0o644 << 16
+    return info
+
+
+@dataclass(frozen=True)
+class _ArrayLayout:
+    offset: int  # where the array's shard member's data starts in the file
+    size: int
+    dtype: np.dtype
+    inner: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class GroupLayout:
+    """Where each array's zarr shard lies in a group file (from the zip comment), parsed once per open."""
+
+    n_samples: int
+    dims: dict[str, int]
+    attrs: dict
+    arrays: dict[str, _ArrayLayout]
+
+
+def parse_layout(entry: OpenFile) -> GroupLayout | None:
+    """The layout recorded in a group file's zip comment (None: no such comment; read it through zarr)."""
+    tail_len = min(entry.size, 22 + 65_535)
+    tail = os.pread(entry.fd, tail_len, entry.size - tail_len)
+    at = tail.rfind(_EOCD)
+    if at < 0 or len(tail) < at + 22:
+        raise CacheError(f"shard file '{entry.path}'", "not a zip file (no end-of-central-directory record)")
+    comment_len = int.from_bytes(tail[at + 20 : at + 22], "little")
+    if at + 22 + comment_len != len(tail):
+        raise CacheError(f"shard file '{entry.path}'", "truncated or damaged (its zip end record is inconsistent)")
+    try:
+        doc = json.loads(tail[at + 22 : at + 22 + comment_len])
+    except ValueError:
+        return None
+    if not isinstance(doc, dict) or doc.get("format") != LAYOUT_FORMAT or doc.get("version") != LAYOUT_VERSION:
+        return None
+    arrays = {
+        name: _ArrayLayout(int(a["offset"]), int(a["size"]), np.dtype(a["dtype"]), tuple(a["inner"]))
+        for name, a in doc["arrays"].items()
+    }
+    for name, a in arrays.items():
+        if a.offset + a.size > entry.size:
+            raise CacheError(f"shard file '{entry.path}', array '{name}'", f"truncated ({entry.size} bytes)")
+    attrs = {"group": doc["group"], "version": doc["group_version"], "dims": doc["dims"], "n_samples": doc["n_samples"]}
+    return GroupLayout(int(doc["n_samples"]), dict(doc["dims"]), attrs, arrays)
 
 
 class ArrayGroupReader:
-    """Random access to one sample of a group's arrays; opens lazily, safe to pickle into workers."""
+    """Random access to one sample of a group file's arrays. Holds only the path (pickles into workers); the
+    descriptor comes from the process's bounded open-file cache (:mod:`lyftprep.shards.files`)."""
 
     def __init__(self, path: str) -> None:
         self.path = str(path)
-        self._arrays: dict[str, _FastArray | Any] = {}
-        self._attrs: dict | None = None
+        self._zstd = numcodecs.Zstd()
+        self._zarr: Any = None
 
     def __getstate__(self) -> dict:
         return {"path": self.path}
@@ -248,44 +238,79 @@ class ArrayGroupReader:
 
     @property
     def attrs(self) -> dict:
-        if self._attrs is None:
-            try:
-                with open(os.path.join(self.path, "zarr.json")) as fh:
-                    self._attrs = json.load(fh).get("attributes", {})
-            except (OSError, json.JSONDecodeError) as exc:
-                raise CacheError(f"shard '{self.path}'", f"unreadable group metadata: {exc}") from exc
-        return self._attrs
-
-    def _array(self, name: str) -> _FastArray | Any:
-        if name not in self._arrays:
-            array_dir = os.path.join(self.path, name)
-            try:
-                with open(os.path.join(array_dir, "zarr.json")) as fh:
-                    meta = json.load(fh)
-            except (OSError, json.JSONDecodeError) as exc:
-                raise CacheError(f"shard '{self.path}', array '{name}'", f"unreadable metadata: {exc}") from exc
-            if _is_fast_layout(meta) and "://" not in self.path:
-                self._arrays[name] = _FastArray(array_dir, meta)
-            else:
-                self._arrays[name] = zarr.open_array(array_dir, mode="r")
-        return self._arrays[name]
+        with shard_files().open(self.path, parse_layout) as entry:
+            if entry.parsed is not None:
+                return entry.parsed.attrs
+        return dict(self._zarr_group().attrs)
 
     def dtype(self, name: str) -> np.dtype:
-        return np.dtype(self._array(name).dtype)
+        with shard_files().open(self.path, parse_layout) as entry:
+            if entry.parsed is not None:
+                return self._array_layout(entry.parsed, name).dtype
+        return np.dtype(self._zarr_group()[name].dtype)
+
+    def _array_layout(self, layout: GroupLayout, name: str) -> _ArrayLayout:
+        try:
+            return layout.arrays[name]
+        except KeyError:
+            raise CacheError(f"shard file '{self.path}'", f"has no array '{name}'") from None
 
     def read(self, name: str, sample: int, out: np.ndarray | None = None) -> np.ndarray:
-        """One sample of array ``name`` (decoded into ``out`` when given)."""
-        arr = self._array(name)
-        if isinstance(arr, _FastArray):
-            return arr.read(sample, out)
-        data = np.asarray(arr[int(sample)])
+        """Sample ``sample`` of array ``name``, decoded into ``out`` (C-contiguous, right shape and dtype) or a new
+        writable array."""
+        try:
+            with shard_files().open(self.path, parse_layout) as entry:
+                if entry.parsed is None:
+                    return self._read_zarr(name, sample, out)
+                return self._read_fast(entry, name, int(sample), out)
+        except FileNotFoundError:
+            raise CacheError(f"shard file '{self.path}'", "missing (rerun `lyftprep build`)") from None
+
+    def _read_fast(self, entry: OpenFile, name: str, sample: int, out: np.ndarray | None) -> np.ndarray:
+        layout: GroupLayout = entry.parsed
+        a = self._array_layout(layout, name)
+        n = max(layout.n_samples, 1)
+        if not 0 <= sample < n:
+            raise IndexError(f"sample {sample} of a shard of {layout.n_samples}")
+        if out is None:
+            out = np.empty(a.inner, dtype=a.dtype)
+        elif out.shape != a.inner or out.dtype != a.dtype or not out.flags.c_contiguous:
+            raise ValueError(f"out must be a C-contiguous {a.dtype} array of shape {a.inner}")
+        index_at = a.offset + a.size - 4 - 16 * n
+        if name not in entry.checked:  # once per open file: the whole index against its crc32c
+            raw = read_exact(entry, 16 * n + 4, index_at, f"array '{name}' shard index")
+            if crc32c_value(raw[:-4]) != int.from_bytes(raw[-4:], "little"):
+                raise CacheError(f"shard file '{self.path}', array '{name}'", "index checksum mismatch (corrupt file)")
+            entry.checked.add(name)
+        offset, nbytes = np.frombuffer(
+            read_exact(entry, 16, index_at + 16 * sample, f"array '{name}' index entry"), dtype="<u8"
+        )
+        if offset == _MAX_U64:
+            out.fill(0)
+            return out
+        if int(offset) + int(nbytes) > a.size - 16 * n - 4:
+            raise CacheError(f"shard file '{self.path}', array '{name}'", f"chunk {sample} lies outside its shard")
+        raw = read_exact(entry, int(nbytes), a.offset + int(offset), f"array '{name}' chunk {sample}")
+        try:
+            self._zstd.decode(raw, out=out.reshape(-1).view(np.uint8))
+        except Exception as exc:
+            raise CacheError(f"shard file '{self.path}', array '{name}'", f"undecodable chunk {sample}: {exc}") from exc
+        return out
+
+    def _zarr_group(self) -> Any:
+        if self._zarr is None:
+            from zarr.storage import ZipStore
+
+            self._zarr = zarr.open_group(ZipStore(self.path, mode="r"), mode="r")
+        return self._zarr
+
+    def _read_zarr(self, name: str, sample: int, out: np.ndarray | None) -> np.ndarray:
+        data = np.asarray(self._zarr_group()[name][int(sample)])
         if out is None:
             return data.copy()
         out[...] = data
         return out
 
     def close(self) -> None:
-        for arr in self._arrays.values():
-            if isinstance(arr, _FastArray):
-                arr.close()
-        self._arrays.clear()
+        shard_files().forget(self.path)
+        self._zarr = None

@@ -1,12 +1,12 @@
 """Write one shard's feature groups (identity-free, and per noise setting) from its scenes.
 
 The shard's padded dims come from a cheap planning pass (no drawing), so the identity-free and the per-setting
-groups of a shard always agree on them without reading each other.
+groups of a shard always agree on them without reading each other. Each group is one zip file
+(:mod:`lyftprep.shards.arrays`); the rows of the shard's Parquet tables come back as data frames.
 """
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -37,30 +37,48 @@ class ShardPlan:
     frames: tuple[np.ndarray, ...]
     dims: dict[str, int]
     structures: tuple[list[SampleStructure], ...] = ()
+    light_states: tuple[list[np.ndarray], ...] = ()  # per scene, per sample: the packed traffic-light state
 
     @property
     def n_samples(self) -> int:
         return int(sum(f.size for f in self.frames))
 
 
-def plan_shard(scenes: Sequence[Scene], params: FeatureParams) -> ShardPlan:
-    """Count agents, pool rows, boxes and slots of every sample (cheap: selection only, no rasters)."""
-    a_max = r_max = b_max = s_max = 1
-    frames, structures = [], []
+def plan_shard(scenes: Sequence[Scene], params: FeatureParams, light_state: LightStateFn | None = None) -> ShardPlan:
+    """Count agents, pool rows, boxes, slots and lit light groups of every sample (cheap: no rasters)."""
+    a_max = r_max = b_max = s_max = t_max = 1
+    frames, structures, lights = [], [], []
     for scene in scenes:
         fr = sample_frames(scene.n_frames, params)
         frames.append(fr)
         st = sample_structures(scene, params, fr)
         structures.append(st)
-        for s in st:
+        tl = [_light_state(light_state, scene, int(t)) for t in fr]
+        lights.append(tl)
+        for s, state in zip(st, tl):
             a_max = max(a_max, s.rows.size)
             r_max = max(r_max, int(s.pool_offsets[-1]))
             b_max = max(b_max, s.boxes.step.size)
             s_max = max(s_max, s.boxes.n_slots)
+            t_max = max(t_max, state.size)
     w, h = params.raster_size_px
     p = params.history_steps
-    dims = {"A": a_max, "R": r_max, "B": b_max, "S": s_max, "P": p, "F": params.future_steps, "H": h, "W": w}
-    return ShardPlan(tuple(frames), dims, tuple(structures))
+    dims = {
+        "A": a_max,
+        "R": r_max,
+        "B": b_max,
+        "S": s_max,
+        "T": t_max,
+        "P": p,
+        "F": params.future_steps,
+        "H": h,
+        "W": w,
+    }
+    return ShardPlan(tuple(frames), dims, tuple(structures), tuple(lights))
+
+
+def _light_state(fn: LightStateFn | None, scene: Scene, t: int) -> np.ndarray:
+    return np.asarray(fn(scene, t) if fn is not None else np.zeros(0), dtype=np.int32)
 
 
 def true_history_index(scenes: Sequence[Scene], params: FeatureParams, plan: ShardPlan) -> list[np.ndarray]:
@@ -71,7 +89,7 @@ def true_history_index(scenes: Sequence[Scene], params: FeatureParams, plan: Sha
     return out
 
 
-def _static_arrays(s: StaticSample) -> dict[str, np.ndarray]:
+def _static_arrays(s: StaticSample, tl_state: np.ndarray) -> dict[str, np.ndarray]:
     agents = np.column_stack([s.xy, s.yaw, s.extent, s.speed_mps, s.nn_dist_m]).astype(np.float32)
     ids = np.column_stack(
         [s.agent_row, s.track_id, s.label.astype(np.int64), s.cell.astype(np.int64), s.cell_rank.astype(np.int64)]
@@ -88,6 +106,7 @@ def _static_arrays(s: StaticSample) -> dict[str, np.ndarray]:
         "pool_xy": s.pool_xy,
         "boxes": boxes.reshape(-1, 3),
         "ego": ego,
+        "tl_state": tl_state,
     }
 
 
@@ -97,25 +116,26 @@ def write_static_shard(
     params: FeatureParams,
     split: str,
     shard: str,
-    light_state: LightStateFn | None = None,
-    plan: ShardPlan | None = None,
+    plan: ShardPlan,
     truth: list[np.ndarray] | None = None,
-) -> tuple[pl.DataFrame, pl.DataFrame, ShardPlan]:
-    """Write the identity-free group to ``path/static.zarr``; return (sample rows, agent rows, plan).
+    store_index: int = 0,
+) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """Write the identity-free group to the zip file ``path``; return (sample rows, agent rows).
 
-    ``plan`` and ``truth`` (:func:`true_history_index`) are computed when not given.
+    ``plan`` comes from :func:`plan_shard` (with the light-state function); ``truth``
+    (:func:`true_history_index`) is computed when not given. Row ``offset`` is the sample's position in the shard.
     """
-    plan = plan or plan_shard(scenes, params)
-    writer = ArrayGroupWriter(os.path.join(path, "static.zarr"), STATIC, plan.n_samples, plan.dims)
-    samples: dict[str, list] = {c: [] for c in SAMPLE_INDEX.names if c != "sample_id"}
+    writer = ArrayGroupWriter(STATIC, plan.n_samples, plan.dims)
+    samples: dict[str, list] = {c: [] for c in SAMPLE_INDEX.names if c not in _INDEX_ONLY}
     agents: dict[str, list] = {c: [] for c in AGENT_INDEX.names if c != "sample_id"}
     agents["offset"] = []
     offset = 0
-    for scene, frames in zip(scenes, plan.frames):
-        for s in static_samples(scene, params, frames):
-            writer.add(_static_arrays(s))
+    for scene, frames, lights in zip(scenes, plan.frames, plan.light_states):
+        for s, tl in zip(static_samples(scene, params, frames), lights):
+            writer.add(_static_arrays(s, tl))
             t = s.frame_index
             a = s.agent_row.size
+            samples["store_index"].append(store_index)
             samples["scene_index"].append(scene.scene_index)
             samples["frame_index"].append(t)
             samples["timestamp"].append(s.timestamp_ns)
@@ -126,6 +146,7 @@ def write_static_shard(
             samples["n_pool"].append(s.pool_xy.shape[0])
             samples["n_boxes"].append(s.box_step.size)
             samples["n_slots"].append(s.n_slots)
+            samples["n_lights"].append(int(tl.size))
             samples["pool_offsets"].append(s.pool_offsets.astype(np.int32).tolist())
             samples["world_from_bev"].append(s.world_from_bev.reshape(-1).tolist())
             samples["ego_x_m"].append(float(scene.ego_translation_m[t, 0]))
@@ -138,8 +159,7 @@ def write_static_shard(
                 else None
             )
             samples["ego_speed_mps"].append(speed)
-            tl = light_state(scene, t) if light_state is not None else np.zeros(0, dtype=np.int32)
-            samples["tl_state"].append(np.asarray(tl, dtype=np.int32).tolist())
+            agents["store_index"].extend([store_index] * a)
             agents["scene_index"].extend([scene.scene_index] * a)
             agents["frame_index"].extend([t] * a)
             agents["timestamp"].extend([s.timestamp_ns] * a)
@@ -163,16 +183,20 @@ def write_static_shard(
             agents["l5kit_future"].extend(s.l5kit_mask[:, 1].tolist())
             agents["l5kit_agent"].extend(in_l5kit_population(s.l5kit_mask).tolist())
             offset += 1
-    writer.flush()
+    writer.finish(path)
     agents["history_steps_true"] = [
         int(v)
         for h in (truth if truth is not None else true_history_index(scenes, params, plan))
         for v in (h >= 0).sum(axis=1)
     ]
-    sample_schema = {k: v for k, v in SAMPLE_INDEX.polars_schema().items() if k != "sample_id"}
+    sample_schema = {k: v for k, v in SAMPLE_INDEX.polars_schema().items() if k not in _INDEX_ONLY}
     agent_schema = {k: v for k, v in AGENT_INDEX.polars_schema().items() if k != "sample_id"}
     agent_schema["offset"] = pl.Int32
-    return pl.DataFrame(samples, schema=sample_schema), pl.DataFrame(agents, schema=agent_schema), plan
+    return pl.DataFrame(samples, schema=sample_schema), pl.DataFrame(agents, schema=agent_schema)
+
+
+# sample-index columns the index stage adds (they depend on the whole source, not on one shard)
+_INDEX_ONLY = ("sample_id", "shard_index")
 
 
 def write_identity_shard(
@@ -183,12 +207,12 @@ def write_identity_shard(
     plan: ShardPlan,
     truth: list[np.ndarray] | None = None,
 ) -> pl.DataFrame:
-    """Write one noise setting's group to ``path/identity.zarr``; return its per-agent index rows.
+    """Write one noise setting's group to the zip file ``path``; return its per-agent index rows.
 
     ``truth``: :func:`true_history_index` of the shard, computed once and shared by all settings.
     """
     truth = truth if truth is not None else true_history_index(scenes, params, plan)
-    writer = ArrayGroupWriter(os.path.join(path, "identity.zarr"), IDENTITY, plan.n_samples, plan.dims)
+    writer = ArrayGroupWriter(IDENTITY, plan.n_samples, plan.dims)
     rows: dict[str, list] = {"offset": [], "agent_index": [], "history_steps": [], "history_switched": []}
     offset = 0
     for scene, ids, structures in zip(scenes, track_ids, plan.structures):
@@ -203,7 +227,7 @@ def write_identity_shard(
             rows["history_steps"].extend(steps.tolist())
             rows["history_switched"].extend(switched.tolist())
             offset += 1
-    writer.flush()
+    writer.finish(path)
     schema = {k: v for k, v in AGENT_NOISE_INDEX.polars_schema().items() if k != "sample_id"}
     schema["offset"] = pl.Int32
     return pl.DataFrame(rows, schema=schema)

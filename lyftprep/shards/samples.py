@@ -8,16 +8,12 @@ so an instance can be pickled into DataLoader workers.
 
 from __future__ import annotations
 
-import os
-from dataclasses import dataclass
-
 import cv2
 import numpy as np
-import polars as pl
 
-from lyftprep.errors import CatalogError
+from lyftprep.errors import CacheError, CatalogError
 from lyftprep.features.compose import compose_box_vectors, compose_displacement, compose_history
-from lyftprep.features.geometry import invert_rigid
+from lyftprep.features.geometry import invert_rigid, pose_matrices
 from lyftprep.features.trajectories import agent_states
 from lyftprep.schemas.shards import AGENT_FLOAT_COLUMNS, AGENT_INT_COLUMNS
 from lyftprep.shards.arrays import ArrayGroupReader
@@ -25,13 +21,6 @@ from lyftprep.shards.arrays import ArrayGroupReader
 INPUTS = ("trackfree", "trackbased", "hybrid")
 _F = {name: i for i, name in enumerate(AGENT_FLOAT_COLUMNS)}
 _I = {name: i for i, name in enumerate(AGENT_INT_COLUMNS)}
-
-
-@dataclass(frozen=True)
-class SampleLocation:
-    static: str  # static shard folder
-    identity: str  # the setting's identity shard folder
-    offset: int
 
 
 class SampleReader:
@@ -45,6 +34,10 @@ class SampleReader:
     ``map_interpolation``: the crop's warp, ``"nearest"`` (default: ≥ 5× faster than l5kit's rasteriser on a
     map of the real one's density, ≥ 96 % of pixels within 40 of l5kit's) or ``"linear"`` (closer to l5kit's
     sub-pixel lines, ≥ 98 %, ~2× slower); see benchmarks/ and schemas/MAP.md.
+
+    Memory: the per-sample records are a memory-mapped file of the index (``readers.npy``, 72 B a sample,
+    shared by every process that reads it), the selected sample ids one int64 each, the shard table one path
+    per shard; no Python object per sample, so DataLoader workers never copy them page by page.
     """
 
     def __init__(
@@ -63,38 +56,20 @@ class SampleReader:
         if compact and inputs != "trackbased":
             raise CatalogError("compact=True", "the compact form exists for inputs='trackbased' only")
         idx = catalog.source_index(source)
-        catalog.noise_folder(idx.name, noise)
         self.source, self.noise, self.inputs, self.compact = idx.name, noise, inputs, compact
         self.params = catalog.config.features
-        samples = catalog.scan_samples(idx.name).collect()
-        if sample_ids is not None:
-            samples = samples.filter(pl.col("sample_id").is_in(np.asarray(sample_ids, dtype=np.int64).tolist()))
-        self._columns = {
-            c: samples[c].to_numpy()
-            for c in (
-                "sample_id",
-                "scene_index",
-                "frame_index",
-                "timestamp",
-                "offset",
-                "n_agents",
-                "n_pool",
-                "n_boxes",
-                "n_slots",
-            )
-        }
-        self._shard = samples["shard"].to_numpy()
-        self._pool_offsets = samples["pool_offsets"].to_list()
-        self._wfb = np.array(samples["world_from_bev"].to_list(), dtype=np.float64).reshape(-1, 3, 3)
-        self._tl = samples["tl_state"].to_list()
-        shards = np.unique(self._shard)
-        self._static_dirs = {s: os.path.join(catalog.static_shard(idx.name, s), "static.zarr") for s in shards}
-        self._identity_dirs = {
-            s: os.path.join(catalog.identity_shard(idx.name, noise, s), "identity.zarr") for s in shards
-        }
+        self._static_paths, self._identity_paths = catalog.shard_paths(idx.name, noise)
+        self._records_path = catalog.reader_records_path(idx.name)
+        self._records = _load_records(self._records_path)
+        n = self._records.shape[0]
+        if sample_ids is None:
+            self._select: np.ndarray | None = None
+        else:
+            ids = np.unique(np.asarray(sample_ids, dtype=np.int64))
+            self._select = ids[(ids >= 0) & (ids < n)]
         info = idx.info
         if with_map and info.get("map") and info.get("meta"):
-            self._map_args = (info["map"], info["meta"], os.path.join(catalog.cache, "maps"))
+            self._map_args = (info["map"], info["meta"], catalog.maps_dir)
         else:
             self._map_args = None
         self._readers: dict[str, ArrayGroupReader] = {}
@@ -103,17 +78,38 @@ class SampleReader:
         self._raster_from_bev = self.params.raster_from_bev()
 
     def __len__(self) -> int:
-        return int(self._columns["sample_id"].shape[0])
+        return int(self._records.shape[0] if self._select is None else self._select.shape[0])
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state["_readers"] = {}
         state["_map"] = None
+        state["_records"] = None  # re-mapped from its file in the other process, never pickled
         return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._records = _load_records(self._records_path)
 
     @property
     def sample_ids(self) -> np.ndarray:
-        return self._columns["sample_id"]
+        """The source's sample id of each position (``sample_id`` of the index)."""
+        if self._select is None:
+            return np.arange(self._records.shape[0], dtype=np.int64)
+        return self._select
+
+    def sample_id(self, i: int) -> int:
+        return i if self._select is None else int(self._select[i])
+
+    def world_from_bev(self, sid: int) -> np.ndarray:
+        """(3, 3) of a sample, rebuilt from its AV pose exactly as the build computed it."""
+        r = self._records[sid]
+        return pose_matrices(np.array([[r["ego_x_m"], r["ego_y_m"]]]), np.array([r["ego_yaw_rad"]]))[0]
+
+    def _light_state(self, sid: int, reader: ArrayGroupReader, n_lights: int) -> np.ndarray:
+        if n_lights == 0:
+            return np.zeros(0, dtype=np.int32)
+        return reader.read("tl_state", int(self._records[sid]["offset"]))[:n_lights]
 
     def _reader(self, folder: str) -> ArrayGroupReader:
         r = self._readers.get(folder)
@@ -138,16 +134,22 @@ class SampleReader:
         return self._map
 
     def raster_from_world(self, i: int) -> np.ndarray:
-        return self._raster_from_bev @ invert_rigid(self._wfb[i])
+        return self._raster_from_bev @ invert_rigid(self.world_from_bev(self.sample_id(i)))
 
     def map_image(self, i: int, out: np.ndarray | None = None) -> np.ndarray:
         """(H, W, 3) uint8 RGB map crop of sample ``i`` (white where the source has no map)."""
+        return self._map_image(self.sample_id(int(i)), out)
+
+    def _map_image(self, sid: int, out: np.ndarray | None = None, wfb: np.ndarray | None = None) -> np.ndarray:
         w, h = self.params.raster_size_px
         m = self.map_raster()
         if m is None:
             img = np.full((h, w, 3), 255, dtype=np.uint8)
         else:
-            img = m.crop(self.raster_from_world(i), np.asarray(self._tl[i], dtype=np.int32), size_px=(w, h))
+            r = self._records[sid]
+            tl = self._light_state(sid, self._reader(self._static_paths[int(r["shard_index"])]), int(r["n_lights"]))
+            wfb = self.world_from_bev(sid) if wfb is None else wfb
+            img = m.crop(self._raster_from_bev @ invert_rigid(wfb), tl, size_px=(w, h))
         if out is not None:
             out[...] = img
             return out
@@ -158,11 +160,14 @@ class SampleReader:
         return reader.dtype("labels") == np.uint8
 
     def map_chw(self, i: int, out: np.ndarray) -> np.ndarray:
-        """The map crop written channel-first into ``out`` (3, H, W) uint8."""
+        """The map crop of sample ``i`` written channel-first into ``out`` (3, H, W) uint8."""
+        return self._map_chw(self.sample_id(int(i)), out)
+
+    def _map_chw(self, sid: int, out: np.ndarray, wfb: np.ndarray | None = None) -> np.ndarray:
         if self._map_args is None:
             out.fill(255)
             return out
-        hwc = self.map_image(i)
+        hwc = self._map_image(sid, wfb=wfb)
         for c in range(3):
             cv2.extractChannel(hwc, c, dst=out[c])
         return out
@@ -190,12 +195,14 @@ class SampleReader:
             shape, dtype = self.image_shape()
             if image_out.shape != shape or image_out.dtype != dtype or not image_out.flags.c_contiguous:
                 raise ValueError(f"image_out must be a C-contiguous {dtype} array of shape {shape}")
-        c = {k: int(v[i]) for k, v in self._columns.items()}
-        shard = self._shard[i]
-        st = self._reader(self._static_dirs[shard])
-        ident = self._reader(self._identity_dirs[shard])
-        off = c["offset"]
-        a, r, b, n_slots = c["n_agents"], c["n_pool"], c["n_boxes"], c["n_slots"]
+        sid = self.sample_id(i)
+        rec = self._records[sid]
+        shard = int(rec["shard_index"])
+        st = self._reader(self._static_paths[shard])
+        ident = self._reader(self._identity_paths[shard])
+        off = int(rec["offset"])
+        a, r, b, n_slots = int(rec["n_agents"]), int(rec["n_pool"]), int(rec["n_boxes"]), int(rec["n_slots"])
+        wfb = self.world_from_bev(sid)
         p = self.params.history_steps
         w, h = self.params.raster_size_px
         fast_occupancy = self.inputs != "trackbased" and self._labels_u8(st)
@@ -215,11 +222,11 @@ class SampleReader:
         xy = agents[:, [_F["x_m"], _F["y_m"]]]
         history, history_avail = compose_history(xy, pool_xy, history_index)
         sample = {
-            "sample_id": c["sample_id"],
-            "scene_index": c["scene_index"],
-            "frame_index": c["frame_index"],
-            "timestamp": c["timestamp"],
-            "world_from_bev": self._wfb[i].copy(),
+            "sample_id": sid,
+            "scene_index": int(rec["scene_index"]),
+            "frame_index": int(rec["frame_index"]),
+            "timestamp": int(rec["timestamp"]),
+            "world_from_bev": wfb,
             "raster_from_bev": self._raster_from_bev.copy(),
             "agents_xy": np.ascontiguousarray(xy),
             "agents_yaw": agents[:, _F["yaw_rad"]].copy(),
@@ -238,7 +245,7 @@ class SampleReader:
         if self.inputs in ("trackfree", "hybrid"):
             if not fast_occupancy:
                 image = image_out if image_out is not None else np.empty((3 + p, h, w), dtype=np.uint8)
-            self.map_chw(i, image[:3])
+            self._map_chw(sid, image[:3], wfb)
             occupancy_u8(labels, image[3:])  # in place when the labels were decoded into the image
             sample["image"] = image
             if self.inputs == "hybrid":
@@ -248,18 +255,26 @@ class SampleReader:
         vectors = compose_box_vectors(p, n_slots, pool_xy, ego[:, :2], boxes[:, 0], boxes[:, 1], boxes[:, 2], box_link)
         if self.compact:
             rgb = np.empty((3, h, w), dtype=np.uint8)
-            sample["map"] = self.map_chw(i, rgb)
+            sample["map"] = self._map_chw(sid, rgb, wfb)
             sample["labels"] = labels
             sample["box_vectors"] = vectors
             return sample
         image = image_out if image_out is not None else np.empty((3 + 1 + 2 * (p - 1), h, w), dtype=np.float32)
         rgb = np.empty((3, h, w), dtype=np.uint8)
-        self.map_chw(i, rgb)
+        self._map_chw(sid, rgb, wfb)
         np.multiply(rgb, np.float32(1 / 255), out=image[:3])
         np.not_equal(labels[0], 0, out=image[3], casting="unsafe")
         compose_displacement(labels, vectors, out=image[4:])
         sample["image"] = image
         return sample
+
+
+def _load_records(path: str) -> np.ndarray:
+    """The index's per-sample reader records, memory-mapped read-only."""
+    try:
+        return np.load(path, mmap_mode="r")
+    except (OSError, ValueError) as exc:
+        raise CacheError(f"cache file '{path}'", f"unreadable reader records ({exc}); rerun `lyftprep build`") from None
 
 
 def occupancy_u8(labels: np.ndarray, out: np.ndarray) -> np.ndarray:

@@ -44,15 +44,33 @@ AGENT_KEYS = (
 SCALAR_KEYS = ("sample_id", "scene_index", "frame_index", "timestamp")
 
 
-def _agent_masks(lf: pl.LazyFrame) -> dict[int, np.ndarray]:
-    """sample_id → sorted agent indices of the matching agent rows."""
-    df = lf.select("sample_id", "agent_index").collect().sort("sample_id", "agent_index")
-    if df.height == 0:
-        return {}
-    sid = df["sample_id"].to_numpy()
-    aidx = df["agent_index"].to_numpy().astype(np.int64)
-    cuts = np.flatnonzero(np.diff(sid)) + 1
-    return {int(s[0]): a for s, a in zip(np.split(sid, cuts), np.split(aidx, cuts))}
+class AgentSelection:
+    """The matching agents of a query, per sample, as flat arrays (CSR): sorted sample ids, each one's first
+    position in ``agents``, and the agent indices. No Python object per sample, so a selection over tens of
+    millions of agent rows costs ~2 bytes an agent and ~16 a sample, shared by DataLoader workers."""
+
+    def __init__(self, sample_ids: np.ndarray, starts: np.ndarray, agents: np.ndarray) -> None:
+        self.sample_ids, self.starts, self.agents = sample_ids, starts, agents
+
+    @classmethod
+    def of(cls, lf: pl.LazyFrame) -> AgentSelection:
+        df = lf.select("sample_id", "agent_index").collect().sort("sample_id", "agent_index")
+        sid = df["sample_id"].to_numpy().astype(np.int64)
+        first = np.ones(sid.size, dtype=bool)
+        first[1:] = sid[1:] != sid[:-1]
+        starts = np.flatnonzero(first)
+        return cls(
+            sid[starts], np.append(starts, sid.size).astype(np.int64), df["agent_index"].to_numpy().astype(np.int16)
+        )
+
+    def mask(self, sample_id: int, n_agents: int) -> np.ndarray:
+        """(n_agents,) bool: the sample's matching agents."""
+        m = np.zeros(n_agents, dtype=bool)
+        k = int(np.searchsorted(self.sample_ids, sample_id))
+        if k < self.sample_ids.size and self.sample_ids[k] == sample_id:
+            idx = self.agents[self.starts[k] : self.starts[k + 1]]
+            m[idx[idx < n_agents]] = True
+        return m
 
 
 class ShardDataset(torch.utils.data.Dataset):
@@ -76,14 +94,14 @@ class ShardDataset(torch.utils.data.Dataset):
         sample_ids: Sequence[int] | np.ndarray | None = None,
     ) -> None:
         self.query = query
-        self._selected: dict[int, np.ndarray] | None = None
+        self._selected: AgentSelection | None = None
         keep = None if sample_ids is None else np.asarray(sample_ids, dtype=np.int64)
         if query is not None:
-            self._selected = _agent_masks(catalog.query_lazy(query, source, noise))
-            chosen = np.fromiter(self._selected, dtype=np.int64, count=len(self._selected))
+            self._selected = AgentSelection.of(catalog.query_lazy(query, source, noise))
+            chosen = self._selected.sample_ids
             keep = chosen if keep is None else np.intersect1d(keep, chosen)
         self._subsets = {
-            name: _agent_masks(catalog.query_lazy(expr, source, noise)) for name, expr in (subsets or {}).items()
+            name: AgentSelection.of(catalog.query_lazy(expr, source, noise)) for name, expr in (subsets or {}).items()
         }
         self.reader = SampleReader(
             catalog, source, noise, inputs=inputs, compact=compact, with_map=with_map, sample_ids=keep
@@ -102,12 +120,8 @@ class ShardDataset(torch.utils.data.Dataset):
     def subset_names(self) -> list[str]:
         return list(self._subsets)
 
-    def _mask(self, table: dict[int, np.ndarray], sample_id: int, n_agents: int) -> torch.Tensor:
-        m = np.zeros(n_agents, dtype=bool)
-        idx = table.get(sample_id)
-        if idx is not None:
-            m[idx[idx < n_agents]] = True
-        return torch.from_numpy(m)
+    def _mask(self, selection: AgentSelection, sample_id: int, n_agents: int) -> torch.Tensor:
+        return torch.from_numpy(selection.mask(sample_id, n_agents))
 
     def __getitem__(self, i: int) -> dict:
         return self.get(i)

@@ -77,7 +77,7 @@ def _worker_main(dataset, shm_name, layout, batch_size, slots, tasks, results, w
                 )
                 samples = [
                     dataset.get(i, image_out=views["image"][slot, j]) if direct else dataset[i]
-                    for j, i in enumerate(indices)
+                    for j, i in enumerate(int(k) for k in indices)
                 ]
                 in_slot = []
                 for key, (_off, shape, dt) in layout.items():
@@ -201,9 +201,13 @@ class ShardLoader:
         pending[item[0]] = item
 
     # ---- iteration -----------------------------------------------------------------------------------------
-    def _index_batches(self) -> list[list[int]]:
-        order = list(self.sampler) if self.sampler is not None else list(range(len(self.dataset)))
-        batches = [order[i : i + self.batch_size] for i in range(0, len(order), self.batch_size)]
+    def _index_batches(self) -> list[np.ndarray]:
+        """The pass's batches as views of one int64 order array (8 bytes a sample: no Python int per index)."""
+        if self.sampler is None:
+            order = np.arange(len(self.dataset), dtype=np.int64)
+        else:
+            order = np.fromiter(iter(self.sampler), dtype=np.int64)
+        batches = [order[i : i + self.batch_size] for i in range(0, order.size, self.batch_size)]
         if self.drop_last and batches and len(batches[-1]) < self.batch_size:
             batches.pop()
         return batches

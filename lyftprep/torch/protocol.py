@@ -67,8 +67,8 @@ def source_origin(src) -> str:
     sources with one seed share their first scenes)."""
     if src.synthetic is not None:
         return f"synthetic seed {src.synthetic.seed}"
-    store = src.store
-    return f"store {store if '://' in store else os.path.realpath(store)}"
+    paths = [s if "://" in s else os.path.realpath(s) for s in src.stores]
+    return f"store {', '.join(paths)}"
 
 
 def refuse_training_source(trained: tuple[str, str, str | None], scored: tuple[str, str, str], allow: bool) -> None:

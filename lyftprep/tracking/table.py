@@ -17,13 +17,15 @@ from lyftprep.tracking.settings import Identities
 TRACKS_SCHEMA = TRACKS.polars_schema()
 
 
-def tracks_frame(scene: Scene, identities: Identities) -> pl.DataFrame:
-    """One row per agent row of ``scene`` (in row order, so sorted by ``agent_row``)."""
+def tracks_frame(scene: Scene, identities: Identities, store_index: int = 0) -> pl.DataFrame:
+    """One row per agent row of ``scene`` (in row order, so sorted by ``agent_row``); ``store_index``: the
+    scene's store in its source."""
     n = scene.n_agents
     if identities.track_id.shape != (n,) or identities.confirmed.shape != (n,):
         raise ValueError(f"identities for {identities.track_id.shape[0]} rows, scene has {n}")
     return pl.DataFrame(
         {
+            "store_index": np.full(n, store_index, dtype=np.int16),
             "scene_index": np.full(n, scene.scene_index, dtype=np.int32),
             "frame_index": scene.agent_frame.astype(np.int32),
             "agent_row": scene.agent_row0 + np.arange(n, dtype=np.int64),

@@ -67,8 +67,10 @@ def test_changing_one_settings_seed_rebuilds_only_that_setting(small_catalog):
     assert r.ran == {"tracks": 3, "identity": 3}, r.ran  # one setting × three shards, nothing else
     after = cache_digest(cache)
     changed = {k.split("/")[0] + "/" + k.split("/")[1] for k in after if before.get(k) != after[k]}
-    assert changed <= {"toy/tracks", "toy/identity", "toy/noise_index"}, changed
-    assert all("idswitch-p0.5-N" in k for k in after if before.get(k) != after[k] and "/index/" not in k)
+    assert changed <= {"toy/noise", "toy/noise_index"}, changed  # static shards and the index untouched
+    assert all("idswitch-p0.5-N" in k for k in after if before.get(k) != after[k])
+    gone = set(before) - set(after)  # the old outputs of that setting, removed when the new ones were published
+    assert gone and all("idswitch-p0.5-N" in k for k in gone), gone
     assert build(small_catalog).nothing_to_do
 
 

@@ -93,7 +93,7 @@ def test_a_flipped_byte_in_a_map_raster_tile_is_a_fault(cache_copy, capsys):
     code, out = _verify(capsys, cache_copy, "--noise", "none")
     assert code == 2 and f"FAULT {tile}: sha256 differs from the manifest" in out
     assert f"rm -r '{raster}'" in out and "`lyftprep build --catalog" in out
-    assert any(str(tile) == p.folder for p in verify_catalog(Catalog.open(cache_copy)).faults)
+    assert any(str(tile) == p.where for p in verify_catalog(Catalog.open(cache_copy)).faults)
 
 
 def test_a_raster_without_a_manifest_is_reported_then_rebuilt(cache_copy, capsys):
@@ -114,11 +114,13 @@ def test_a_missing_raster_is_a_fault(cache_copy, capsys):
 
 
 def test_a_file_listed_but_missing_is_a_fault_even_when_another_setting_is_unbuilt(cache_copy, capsys):
-    shard = next((cache_copy.parent / "cache" / "sources" / "syn" / "identity" / "none").iterdir())
-    victim = sorted(p for p in shard.rglob("*") if p.is_file() and p.name != MANIFEST)[0]
+    folder = cache_copy.parent / "cache" / "sources" / "syn" / "noise" / "none"
+    victim = sorted(folder.glob("*.identity.zarr.zip"))[0]
     victim.unlink()
     code, out = _verify(capsys, cache_copy)
-    assert code == 2 and f"FAULT {victim}: listed in the manifest but missing" in out and "1 not built" in out
+    assert code == 2 and f"FAULT {victim}: listed in its manifest but missing" in out and "1 not built" in out
+    shard = ".".join(victim.name.split(".")[:2])  # <store>.s<first>-<last>
+    assert f"rm -r '{folder / (shard + '.identity.json')}'" in out  # the manifest vouching for it goes first
     code, out = _verify(capsys, cache_copy, "--noise", NOISY)  # not asked: the damaged setting is not checked
     assert code == 3 and "FAULT" not in out
 

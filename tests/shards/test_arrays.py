@@ -1,20 +1,24 @@
-"""The fast per-sample reader returns exactly what zarr itself reads, and fails clearly on damage."""
+"""A group file is a zarr 3 group in one zip: zarr reads what we write, our fast reads equal zarr's, damage is named."""
 
 from __future__ import annotations
+
+import pickle
+import zipfile
 
 import numpy as np
 import pytest
 import zarr
+from zarr.storage import ZipStore
 
 from lyftprep.errors import CacheError
 from lyftprep.schemas.shards import ArrayField, ArrayGroup
 from lyftprep.shards.arrays import ArrayGroupReader, ArrayGroupWriter
+from lyftprep.shards.files import shard_files
 
 GROUP = ArrayGroup(
     name="t",
     version=1,
     doc="test",
-    samples_per_file=4,
     arrays=(
         ArrayField("lab", "label", ("P", 8, 8), "labels"),
         ArrayField("vec", "float32", ("A", 3), "vectors"),
@@ -22,53 +26,82 @@ GROUP = ArrayGroup(
 )
 
 
-def _write(path, n, s_max=10):
+def _write(path, n, s_max=10, short=None):
     rng = np.random.default_rng(0)
     dims = {"P": 3, "A": 5, "S": s_max}
-    w = ArrayGroupWriter(str(path), GROUP, n, dims)
-    lab = rng.integers(0, s_max, size=(n, 3, 8, 8)).astype(w.arrays["lab"].dtype)
+    w = ArrayGroupWriter(GROUP, n, dims)
+    lab = rng.integers(0, s_max, size=(n, 3, 8, 8)).astype(w.dtype("lab"))
     vec = rng.normal(size=(n, 5, 3)).astype(np.float32)
-    for start in range(0, n, 4):
-        w.write_block(start, {"lab": lab[start : start + 4], "vec": vec[start : start + 4]})
+    for i in range(n):
+        v = vec[i] if short is None else vec[i, :short]  # padded back to A by the writer
+        w.add({"lab": lab[i], "vec": v})
+    if short is not None:
+        vec[:, short:] = 0
+    w.finish(str(path))
     return lab, vec
 
 
 @pytest.mark.parametrize("s_max", [10, 300])
 def test_fast_reads_equal_zarr(tmp_path, s_max):
-    lab, vec = _write(tmp_path / "g.zarr", 10, s_max)
-    reader = ArrayGroupReader(str(tmp_path / "g.zarr"))
-    z = zarr.open_group(str(tmp_path / "g.zarr"), mode="r")
+    lab, vec = _write(tmp_path / "g.zip", 10, s_max, short=3)
+    reader = ArrayGroupReader(str(tmp_path / "g.zip"))
+    z = zarr.open_group(ZipStore(str(tmp_path / "g.zip"), mode="r"), mode="r")
     assert z["lab"].dtype == (np.uint8 if s_max <= 255 else np.uint16)
+    assert z["lab"].shape == (10, 3, 8, 8) and z.attrs["dims"]["A"] == 5
     for i in range(10):
         np.testing.assert_array_equal(reader.read("lab", i), lab[i])
         np.testing.assert_array_equal(reader.read("lab", i), z["lab"][i])
         np.testing.assert_array_equal(reader.read("vec", i), vec[i])
+        np.testing.assert_array_equal(reader.read("vec", i), z["vec"][i])
     assert reader.attrs["n_samples"] == 10 and reader.attrs["dims"]["A"] == 5
+    out = np.empty((3, 8, 8), dtype=reader.dtype("lab"))
+    assert reader.read("lab", 4, out=out) is out
+
+
+def test_one_file_per_group_and_equal_inputs_give_equal_bytes(tmp_path):
+    _write(tmp_path / "a.zip", 6)
+    _write(tmp_path / "b.zip", 6)
+    assert (tmp_path / "a.zip").read_bytes() == (tmp_path / "b.zip").read_bytes()
+    names = zipfile.ZipFile(tmp_path / "a.zip").namelist()
+    assert sorted(names) == ["lab/c/0/0/0/0", "lab/zarr.json", "vec/c/0/0/0", "vec/zarr.json", "zarr.json"]
+
+
+def test_a_file_rewritten_by_zarr_is_still_read(tmp_path):
+    """Without our layout comment (any other writer), reads go through zarr and give the same values."""
+    lab, _ = _write(tmp_path / "g.zip", 4)
+    with zipfile.ZipFile(tmp_path / "g.zip") as src, zipfile.ZipFile(tmp_path / "plain.zip", "w") as dst:
+        for info in src.infolist():
+            dst.writestr(info.filename, src.read(info))
+    np.testing.assert_array_equal(ArrayGroupReader(str(tmp_path / "plain.zip")).read("lab", 3), lab[3])
 
 
 def test_reader_survives_pickling(tmp_path):
-    import pickle
-
-    lab, _ = _write(tmp_path / "g.zarr", 6)
-    reader = ArrayGroupReader(str(tmp_path / "g.zarr"))
+    lab, _ = _write(tmp_path / "g.zip", 6)
+    reader = ArrayGroupReader(str(tmp_path / "g.zip"))
     reader.read("lab", 0)
     clone = pickle.loads(pickle.dumps(reader))
     np.testing.assert_array_equal(clone.read("lab", 5), lab[5])
 
 
 def test_corrupt_shard_index_is_named(tmp_path):
-    _write(tmp_path / "g.zarr", 8)
-    shard = tmp_path / "g.zarr" / "vec" / "c" / "1" / "0" / "0"
-    data = bytearray(shard.read_bytes())
-    data[-10] ^= 0xFF
-    shard.write_bytes(bytes(data))
+    _write(tmp_path / "g.zip", 8)
+    path = tmp_path / "g.zip"
+    zf = zipfile.ZipFile(path)
+    info = zf.getinfo("vec/c/0/0/0")
+    data = bytearray(path.read_bytes())
+    data[info.header_offset + 30 + len(info.filename) + info.file_size - 10] ^= 0xFF  # inside the index
+    path.write_bytes(bytes(data))
+    shard_files().forget(str(path))
     with pytest.raises(CacheError, match=r"vec.*checksum mismatch"):
-        ArrayGroupReader(str(tmp_path / "g.zarr")).read("vec", 5)
+        ArrayGroupReader(str(path)).read("vec", 5)
 
 
-def test_truncated_shard_is_named(tmp_path):
-    _write(tmp_path / "g.zarr", 8)
-    shard = tmp_path / "g.zarr" / "lab" / "c" / "0" / "0" / "0" / "0"
-    shard.write_bytes(shard.read_bytes()[:10])
-    with pytest.raises(CacheError, match="truncated"):
-        ArrayGroupReader(str(tmp_path / "g.zarr")).read("lab", 1)
+def test_truncated_or_missing_file_is_named(tmp_path):
+    _write(tmp_path / "g.zip", 8)
+    path = tmp_path / "g.zip"
+    path.write_bytes(path.read_bytes()[:-200])
+    shard_files().forget(str(path))
+    with pytest.raises(CacheError, match=r"g\.zip"):
+        ArrayGroupReader(str(path)).read("lab", 1)
+    with pytest.raises(CacheError, match="missing"):
+        ArrayGroupReader(str(tmp_path / "nope.zip")).read("lab", 1)

@@ -1,0 +1,73 @@
+"""Every key of a cache, named in one place (schemas/README.md shows the tree).
+
+Stage outputs are flat files per stage folder, named ``<shard>.<fp12>.<part>``: the shard key, the first 12 hex
+digits of the output's fingerprint, the part. A shard's manifest, ``<shard>.<stage>.json``, is written last and
+names its parts. Because a fingerprint is in every data name, a rebuild with other inputs never overwrites
+files that a current manifest names, and one with the same inputs rewrites the same names (nothing is
+orphaned by a rerun after a kill). Folders: one per stage per source (and per noise setting), so a cache of
+134,622 scenes holds a few files per scene, not a folder tree per shard.
+"""
+
+from __future__ import annotations
+
+FP_CHARS = 12
+
+# parts of each shard-level stage
+STATIC_PARTS = ("features.zarr.zip", "samples.parquet", "agents.parquet")
+TRACKS_PARTS = ("tracks.parquet",)
+IDENTITY_PARTS = ("identity.zarr.zip", "agents_noise.parquet")
+STAGE_PARTS = {"static": STATIC_PARTS, "tracks": TRACKS_PARTS, "identity": IDENTITY_PARTS}
+
+# parts of the source-level indices
+INDEX_PARTS = ("samples.parquet", "agents.parquet", "readers.npy")
+NOISE_INDEX_PARTS = ("agents_noise.parquet",)
+INDEX_MANIFEST = "index.json"
+
+BUILD_STATE = "BUILD.json"
+LEDGER = "ledger.jsonl"
+LOCK = ".lock"
+MAPS = "maps"
+INPUTS = "inputs"
+SOURCES = "sources"
+
+
+def source_prefix(source: str) -> str:
+    return f"{SOURCES}/{source}"
+
+
+def stage_prefix(source: str, stage: str, setting: str | None = None) -> str:
+    """The folder of a shard-level stage's files: ``static`` per source, ``tracks``/``identity`` per setting."""
+    if stage == "static":
+        return f"{SOURCES}/{source}/static"
+    if setting is None:
+        raise ValueError(f"stage {stage!r} is per noise setting")
+    return f"{SOURCES}/{source}/noise/{setting}"
+
+
+def part_name(shard: str, fingerprint: str, part: str) -> str:
+    return f"{shard}.{fingerprint[:FP_CHARS]}.{part}"
+
+
+def manifest_name(shard: str, stage: str) -> str:
+    return f"{shard}.{stage}.json"
+
+
+def part_key(source: str, stage: str, setting: str | None, shard: str, fingerprint: str, part: str) -> str:
+    return f"{stage_prefix(source, stage, setting)}/{part_name(shard, fingerprint, part)}"
+
+
+def manifest_key(source: str, stage: str, setting: str | None, shard: str) -> str:
+    return f"{stage_prefix(source, stage, setting)}/{manifest_name(shard, stage)}"
+
+
+def index_prefix(source: str) -> str:
+    return f"{SOURCES}/{source}/index"
+
+
+def noise_index_prefix(source: str, setting: str) -> str:
+    return f"{SOURCES}/{source}/noise_index/{setting}"
+
+
+def shard_key(store_tag: str, first_scene: int, last_scene: int) -> str:
+    """``<store>.s<first>-<last>``: a shard's scenes are a block of consecutive scenes of one store."""
+    return f"{store_tag}.s{first_scene:06d}-{last_scene:06d}"

@@ -1,0 +1,133 @@
+"""``lyftprep gc``: remove what no fingerprint of the current catalog references.
+
+Every parameter change writes new outputs beside the old ones (names carry fingerprints); nothing else ever
+removes the old ones, which at full size is ~100 GB per change. What the current catalog references: each
+source's planned shards (static, and tracks / identity of every declared setting) at their current
+fingerprints with their manifests, the indices, the map rasters of the declared maps and raster parameters, the
+synthetic inputs of the declared specs, and the cache's own files. Everything else under ``sources/``, ``maps/``
+and ``inputs/`` is garbage. Runs under the cache lock, and refuses while a build holds it.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import Counter
+from dataclasses import dataclass, field
+
+from lyftprep.cache import layout
+from lyftprep.cache.fs import LocalCacheFS, open_cache_fs
+from lyftprep.cache.lock import cache_lock
+from lyftprep.pipeline.config import CatalogConfig
+from lyftprep.pipeline.inputs import resolve_inputs, synthetic_dir
+from lyftprep.pipeline.plan import map_fingerprint, plan_source_shards
+from lyftprep.pipeline.state import BuildState
+
+
+@dataclass
+class Garbage:
+    """What gc found (or removed): keys by kind, and their bytes."""
+
+    keys: dict[str, list[str]] = field(default_factory=dict)
+    bytes: Counter = field(default_factory=Counter)
+
+    def add(self, kind: str, key: str, size: int) -> None:
+        self.keys.setdefault(kind, []).append(key)
+        self.bytes[kind] += size
+
+    @property
+    def total_files(self) -> int:
+        return sum(len(v) for v in self.keys.values())
+
+    @property
+    def total_bytes(self) -> int:
+        return int(sum(self.bytes.values()))
+
+
+def referenced(cfg: CatalogConfig, fs: LocalCacheFS, log=print) -> tuple[set[str], set[str]]:
+    """(files, folders) the current catalog references; a folder keeps everything under it."""
+    from lyftprep.maps.raster import RasterParams, cached_raster_path
+    from lyftprep.maps.reader import read_meta
+
+    files = {layout.BUILD_STATE, layout.LEDGER, layout.LOCK}
+    folders: set[str] = set()
+    for name, source in cfg.sources.items():
+        if source.synthetic is not None:
+            folders.add(_rel(fs, synthetic_dir(cfg.cache, source.synthetic)))
+        inputs = resolve_inputs(cfg.cache, source, generate=False, log=log)
+        if inputs is None:
+            continue
+        if inputs.map_pb is not None and inputs.meta is not None:
+            raster = cached_raster_path(
+                inputs.map_pb, read_meta(inputs.meta), fs.path(layout.MAPS), RasterParams(cfg.features.pixel_size_m)
+            )
+            folders.add(f"{layout.MAPS}/{raster.name}")
+        shards = plan_source_shards(cfg, source, inputs, cfg.noise, map_fingerprint(inputs))
+        for spec in shards:
+            outputs = [("static", None, spec.static_fp)]
+            for s in cfg.noise:
+                outputs += [("tracks", s.name, spec.tracks_fp[s.name]), ("identity", s.name, spec.identity_fp[s.name])]
+            for stage, setting, fp in outputs:
+                prefix = layout.stage_prefix(name, stage, setting)
+                files.add(f"{prefix}/{layout.manifest_name(spec.key, stage)}")
+                files.update(f"{prefix}/{layout.part_name(spec.key, fp, p)}" for p in layout.STAGE_PARTS[stage])
+        for prefix in [layout.index_prefix(name)] + [layout.noise_index_prefix(name, s.name) for s in cfg.noise]:
+            files.add(f"{prefix}/{layout.INDEX_MANIFEST}")
+            m = fs.read_json(f"{prefix}/{layout.INDEX_MANIFEST}") or {}
+            files.update(f"{prefix}/{n}" for n in m.get("files", {}))
+    return files, folders
+
+
+def _rel(fs: LocalCacheFS, path: str) -> str:
+    return os.path.relpath(path, fs.root).replace(os.sep, "/")
+
+
+def _kind(key: str) -> str:
+    parts = key.split("/")
+    if parts[0] == layout.SOURCES and len(parts) > 2:
+        return f"{parts[2]} outputs" if parts[2] in ("static", "noise", "index", "noise_index") else "sources"
+    return parts[0]
+
+
+def find_garbage(cfg: CatalogConfig, fs: LocalCacheFS, log=print) -> Garbage:
+    files, folders = referenced(cfg, fs, log)
+    garbage = Garbage()
+    for key, size in fs.walk():
+        if "/" not in key or key in files or any(key.startswith(f"{f}/") for f in folders):
+            continue  # the cache root's own files, and what the catalog references
+        garbage.add(_kind(key), key, size)
+    return garbage
+
+
+def collect_garbage(cfg: CatalogConfig, dry_run: bool = False, log=print) -> Garbage:
+    """Find (and unless ``dry_run`` remove) the garbage of ``cfg``'s cache; refused while a build runs."""
+    fs = open_cache_fs(cfg.cache)
+    with cache_lock(cfg.cache, log, wait=False):
+        garbage = find_garbage(cfg, fs, log)
+        if not dry_run:
+            for keys in garbage.keys.values():
+                for key in keys:
+                    fs.delete(key)
+            _prune_empty_folders(fs)
+            _prune_state(cfg, fs)
+    return garbage
+
+
+def _prune_empty_folders(fs: LocalCacheFS) -> None:
+    for top in (layout.SOURCES, layout.MAPS, layout.INPUTS):
+        for dirpath, _, _ in sorted(os.walk(fs.path(top)), key=lambda t: -len(t[0])):
+            try:
+                os.rmdir(dirpath)  # only succeeds when empty
+            except OSError:
+                pass
+
+
+def _prune_state(cfg: CatalogConfig, fs: LocalCacheFS) -> None:
+    """BUILD.json keeps only the catalog's sources and settings."""
+    state = BuildState.load(fs)
+    names = {s.name for s in cfg.noise}
+    state.sources = {k: v for k, v in state.sources.items() if k in cfg.sources}
+    for shards in state.sources.values():
+        for rec in shards.values():
+            for stage in ("tracks", "identity"):
+                rec[stage] = {k: v for k, v in rec.get(stage, {}).items() if k in names}
+    state.save(fs)

@@ -1,0 +1,313 @@
+"""Planning a build: the shards of every source, their fingerprints, what is stale, and what it will cost.
+
+O(scenes) with a small constant, reading no scene: one pass over each store's ``frames`` for the scenes' row
+ranges, one listing per array for chunk sizes, one listing per stage folder for what the cache holds, and
+``BUILD.json`` for the fingerprints of outputs already complete (so an unchanged catalog reads no manifest).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lyftprep.cache import layout
+from lyftprep.cache.fs import LocalCacheFS
+from lyftprep.cache.manifest import read_manifest, sha256_file
+from lyftprep.errors import CatalogError, StoreError, location
+from lyftprep.features.config import FeatureParams
+from lyftprep.features.selection import sample_frames
+from lyftprep.io import open_store
+from lyftprep.pipeline import dag
+from lyftprep.pipeline.config import CatalogConfig, ShardConfig, SourceConfig, store_tag
+from lyftprep.pipeline.costs import CostModel
+from lyftprep.pipeline.fingerprint import digest
+from lyftprep.pipeline.inputs import SourceInputs, resolve_inputs
+from lyftprep.pipeline.state import BuildState
+from lyftprep.tracking.settings import NoiseSetting
+
+
+@dataclass(frozen=True)
+class ShardSpec:
+    """One shard: a block of consecutive scenes of one store, and the fingerprint of each of its outputs."""
+
+    key: str
+    store_index: int
+    store: str
+    scenes: tuple[int, ...]
+    n_samples: int
+    n_agent_rows: int
+    scenes_fp: str
+    static_fp: str
+    tracks_fp: dict[str, str]
+    identity_fp: dict[str, str]
+
+
+@dataclass(frozen=True)
+class ShardJob:
+    """Everything a worker needs to build one shard's stale stages (picklable, small)."""
+
+    cache: str
+    source: str
+    split: str
+    shard: ShardSpec
+    params: FeatureParams
+    map_pb: str | None
+    meta: str | None
+    static: bool  # the static stage is stale
+    tracks: tuple[NoiseSetting, ...] = ()  # settings whose tracks are stale
+    identity: tuple[NoiseSetting, ...] = ()  # settings whose identity output is stale
+
+
+@dataclass
+class SourcePlan:
+    name: str
+    inputs: SourceInputs | None
+    split: str
+    shards: list[ShardSpec]
+    map_fp: str | None
+
+    @property
+    def index_fp(self) -> str:
+        return dag.index_fingerprint([s.static_fp for s in self.shards])
+
+    def noise_index_fp(self, setting: str) -> str:
+        return dag.noise_index_fingerprint([s.identity_fp[setting] for s in self.shards])
+
+
+@dataclass
+class Estimate:
+    """Bytes to write and CPU-seconds to spend, split the way the cost model counts them."""
+
+    bytes: float = 0.0
+    seconds: Counter = field(default_factory=Counter)
+
+    @property
+    def total_s(self) -> float:
+        return float(sum(self.seconds.values()))
+
+
+@dataclass
+class BuildPlan:
+    sources: dict[str, SourcePlan]
+    settings: tuple[NoiseSetting, ...]
+    jobs: list[ShardJob]
+    stale: Counter = field(default_factory=Counter)
+    total: Counter = field(default_factory=Counter)
+    index_stale: list[str] = field(default_factory=list)  # "source" or "source/setting"
+    estimate: Estimate = field(default_factory=Estimate)
+    costs_calibrated: bool = False
+
+
+def map_fingerprint(inputs: SourceInputs | None) -> str | None:
+    if inputs is None or inputs.map_pb is None or inputs.meta is None:
+        return None
+    return _file_digest(inputs.map_pb, inputs.meta)
+
+
+@functools.lru_cache(maxsize=16)
+def _file_digest(map_pb: str, meta: str) -> str:
+    return digest("map", sha256_file(map_pb), sha256_file(meta))
+
+
+def select_settings(cfg: CatalogConfig, noise: list[str] | None) -> tuple[NoiseSetting, ...]:
+    if not noise:
+        return cfg.noise
+    return tuple(cfg.setting(n) for n in dict.fromkeys(noise))
+
+
+@functools.lru_cache(maxsize=4096)
+def _samples_for(n_frames: int, params: FeatureParams) -> int:
+    return int(sample_frames(n_frames, params).size)
+
+
+def scenes_per_shard(shards: ShardConfig, samples_per_scene: np.ndarray, rows_per_scene: np.ndarray) -> int:
+    """The block size of a store: fixed by the catalog, or its sample target / the store's median scene."""
+    if shards.scenes_per_shard is not None:
+        return shards.scenes_per_shard
+    med_samples = max(float(np.median(samples_per_scene)), 1.0) if samples_per_scene.size else 1.0
+    med_rows = max(float(np.median(rows_per_scene)), 1.0) if rows_per_scene.size else 1.0
+    by_samples = round(shards.samples_per_shard / med_samples)
+    by_rows = shards.max_agent_rows_per_shard // med_rows
+    return int(max(1, min(by_samples, by_rows)))
+
+
+def check_scene_lengths(store_path: str, frames: np.ndarray, scenes: np.ndarray, params: FeatureParams,
+                        source: str) -> None:  # fmt: skip
+    """Every scene must hold at least one sample: past + present + future frames (a clear error otherwise)."""
+    need = params.min_history_frames + 1 + params.min_future_frames
+    n = frames[scenes, 1] - frames[scenes, 0]
+    bad = np.flatnonzero(n < need)
+    if bad.size:
+        s = int(scenes[bad[0]])
+        where = location(store=store_path, array="scenes", scene=s)
+        if n[bad[0]] <= 0:
+            raise StoreError(where, "empty scene (no frames)")
+        raise StoreError(
+            where,
+            f"scene has {int(n[bad[0]])} frame(s), shorter than one sample needs ({params.min_history_frames} past "
+            f"+ 1 + {params.min_future_frames} future); drop it with sources.{source}.exclude_scenes",
+        )
+
+
+def plan_source_shards(
+    cfg: CatalogConfig, source: SourceConfig, inputs: SourceInputs, settings: tuple[NoiseSetting, ...],
+    map_fp: str | None,
+) -> list[ShardSpec]:  # fmt: skip
+    """The shards of one source, store after store, each a block of consecutive scenes of its store."""
+    shards: list[ShardSpec] = []
+    budget = source.max_scenes
+    setting_fps = {s.name: s for s in settings}
+    for store_index, path in enumerate(inputs.stores):
+        if budget is not None and budget <= 0:
+            break
+        store = open_store(path)
+        ranges = store.scene_row_ranges()
+        frames = ranges["frames"]
+        excluded = set(source.exclude_scenes[store_index]) if store_index < len(source.exclude_scenes) else set()
+        scenes = np.array([s for s in range(store.n_scenes) if s not in excluded], dtype=np.int64)
+        if budget is not None:
+            scenes = scenes[:budget]
+            budget -= scenes.size
+        if scenes.size == 0:
+            continue
+        check_scene_lengths(store.path, frames, scenes, cfg.features, source.name)
+        n_frames = frames[:, 1] - frames[:, 0]
+        samples = np.array([_samples_for(int(n_frames[s]), cfg.features) for s in scenes], dtype=np.int64)
+        rows = (ranges["agents"][:, 1] - ranges["agents"][:, 0])[scenes]
+        per = scenes_per_shard(cfg.shards, samples, rows)
+        tag = store_tag(path)
+        block = scenes // per
+        cuts = np.flatnonzero(np.diff(block)) + 1
+        for part in np.split(np.arange(scenes.size), cuts):
+            group = scenes[part]
+            first, last = int(group[0]), int(group[-1])
+            span = {
+                name: (int(r[first, 0]), int(r[last, 1])) for name, r in ranges.items()
+            }  # the rows the block's scenes read (excluded scenes between them included: conservative)
+            scenes_fp = dag.scenes_fingerprint(store.rows_digest(span, group.tolist()))
+            tracks_fp = {n: dag.tracks_fingerprint(scenes_fp, s) for n, s in setting_fps.items()}
+            shards.append(
+                ShardSpec(
+                    key=layout.shard_key(tag, int(block[part[0]]) * per, int(block[part[0]]) * per + per - 1),
+                    store_index=store_index,
+                    store=path,
+                    scenes=tuple(int(s) for s in group),
+                    n_samples=int(samples[part].sum()),
+                    n_agent_rows=int(rows[part].sum()),
+                    scenes_fp=scenes_fp,
+                    static_fp=dag.static_fingerprint(scenes_fp, cfg.features, map_fp, source.split),
+                    tracks_fp=tracks_fp,
+                    identity_fp={
+                        n: dag.identity_fingerprint(scenes_fp, cfg.features, fp) for n, fp in tracks_fp.items()
+                    },
+                )
+            )
+    if not shards:
+        raise CatalogError(f"source '{source.name}'", f"no scenes to build in {', '.join(inputs.stores)}")
+    return shards
+
+
+class CacheContents:
+    """What the cache holds, from one listing per stage folder and the fingerprints recorded in BUILD.json."""
+
+    def __init__(self, fs: LocalCacheFS, state: BuildState) -> None:
+        self.fs, self.state = fs, state
+        self._listings: dict[str, dict[str, int]] = {}
+
+    def _listing(self, prefix: str) -> dict[str, int]:
+        if prefix not in self._listings:
+            self._listings[prefix] = self.fs.listdir(prefix)
+        return self._listings[prefix]
+
+    def current(self, source: str, stage: str, setting: str | None, shard: str, fp: str) -> bool:
+        """Is the output complete with fingerprint ``fp``? Its manifest and parts must be listed; the manifest is
+        read only when BUILD.json did not record ``fp`` for it."""
+        prefix = layout.stage_prefix(source, stage, setting)
+        names = self._listing(prefix)
+        if layout.manifest_name(shard, stage) not in names:
+            return False
+        if any(layout.part_name(shard, fp, p) not in names for p in layout.STAGE_PARTS[stage]):
+            return False
+        if self.state.recorded(source, shard, stage, setting) == fp:
+            return True
+        m = read_manifest(self.fs, f"{prefix}/{layout.manifest_name(shard, stage)}")
+        return m is not None and m["fingerprint"] == fp
+
+
+def plan_build(
+    cfg: CatalogConfig, fs: LocalCacheFS, noise: list[str] | None = None, generate: bool = True, log=print
+) -> BuildPlan:
+    """What is stale, per stage, the shard jobs that rebuild it, and an estimate of their cost."""
+    settings = select_settings(cfg, noise)
+    state = BuildState.load(fs)
+    costs = CostModel.from_state(state)
+    contents = CacheContents(fs, state)
+    plan = BuildPlan(sources={}, settings=settings, jobs=[], costs_calibrated=costs.calibrated)
+    for name, source in cfg.sources.items():
+        inputs = resolve_inputs(cfg.cache, source, generate=generate, log=log)
+        if inputs is None:  # a synthetic source a dry run does not generate: count it from its spec
+            _plan_ungenerated(cfg, plan, name, source, settings, costs)
+            continue
+        map_fp = map_fingerprint(inputs)
+        shards = plan_source_shards(cfg, source, inputs, settings, map_fp)
+        sp = SourcePlan(name, inputs, source.split, shards, map_fp)
+        plan.sources[name] = sp
+        for spec in shards:
+            static = not contents.current(name, "static", None, spec.key, spec.static_fp)
+            tracks, identity = [], []
+            for s in settings:
+                t_stale = not contents.current(name, "tracks", s.name, spec.key, spec.tracks_fp[s.name])
+                i_stale = t_stale or not contents.current(name, "identity", s.name, spec.key, spec.identity_fp[s.name])
+                tracks += [s] if t_stale else []
+                identity += [s] if i_stale else []
+                for stage, stale in (("tracks", t_stale), ("identity", i_stale)):
+                    plan.total[f"{stage}:{s.name}"] += 1
+                    plan.stale[f"{stage}:{s.name}"] += int(stale)
+            plan.total["static"] += 1
+            plan.stale["static"] += int(static)
+            if static or tracks or identity:
+                job = ShardJob(
+                    cache=cfg.cache,
+                    source=name,
+                    split=source.split,
+                    shard=spec,
+                    params=cfg.features,
+                    map_pb=inputs.map_pb,
+                    meta=inputs.meta,
+                    static=static,
+                    tracks=tuple(tracks),
+                    identity=tuple(identity),
+                )
+                plan.jobs.append(job)
+                costs.add_job(plan.estimate, job)
+        if _index_stale(fs, layout.index_prefix(name), sp.index_fp):
+            plan.index_stale.append(name)
+        for s in settings:
+            if _index_stale(fs, layout.noise_index_prefix(name, s.name), sp.noise_index_fp(s.name)):
+                plan.index_stale.append(f"{name}/{s.name}")
+    return plan
+
+
+def _index_stale(fs: LocalCacheFS, prefix: str, fp: str) -> bool:
+    m = fs.read_json(f"{prefix}/{layout.INDEX_MANIFEST}")
+    return m is None or m.get("fingerprint") != fp
+
+
+def _plan_ungenerated(cfg, plan: BuildPlan, name: str, source: SourceConfig, settings, costs: CostModel) -> None:
+    spec = source.synthetic
+    assert spec is not None
+    per_scene = _samples_for(spec.frames, cfg.features)
+    per = cfg.shards.scenes_per_shard or max(1, round(cfg.shards.samples_per_shard / max(per_scene, 1)))
+    n_shards = -(-spec.scenes // per)
+    plan.sources[name] = SourcePlan(name, None, source.split, [], None)
+    plan.stale["static"] += n_shards
+    plan.total["static"] += n_shards
+    for s in settings:
+        for stage in ("tracks", "identity"):
+            plan.stale[f"{stage}:{s.name}"] += n_shards
+            plan.total[f"{stage}:{s.name}"] += n_shards
+    costs.add_synthetic(plan.estimate, spec, per_scene, n_shards, settings)
+    plan.index_stale.append(name)

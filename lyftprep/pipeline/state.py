@@ -1,0 +1,63 @@
+"""``BUILD.json`` (what the builds completed, and what their stages cost) and the failure ledger.
+
+The fingerprint of every complete output is recorded, so planning an unchanged catalog needs one listing per
+stage folder and no manifest read; the costs measured by earlier builds calibrate the dry run's estimate.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+
+from lyftprep.cache import layout
+from lyftprep.cache.fs import LocalCacheFS
+
+STATE_VERSION = 2
+
+
+@dataclass
+class BuildState:
+    sources: dict = field(default_factory=dict)  # source -> shard -> {"static": fp, "tracks": {}, "identity": {}}
+    costs: dict = field(default_factory=dict)  # cost name -> [seconds, units] summed over builds
+    catalog: str | None = None
+
+    @classmethod
+    def load(cls, fs: LocalCacheFS) -> BuildState:
+        doc = fs.read_json(layout.BUILD_STATE) or {}
+        if doc.get("version") != STATE_VERSION:
+            return cls()  # an older layout's state: planning reads manifests instead
+        return cls(doc.get("sources", {}), doc.get("costs", {}), doc.get("catalog"))
+
+    def save(self, fs: LocalCacheFS) -> None:
+        fs.write_json(
+            layout.BUILD_STATE,
+            {"version": STATE_VERSION, "sources": self.sources, "costs": self.costs, "catalog": self.catalog},
+        )
+
+    def _shard(self, source: str, shard: str) -> dict:
+        return self.sources.setdefault(source, {}).setdefault(shard, {"tracks": {}, "identity": {}})
+
+    def recorded(self, source: str, shard: str, stage: str, setting: str | None) -> str | None:
+        rec = self.sources.get(source, {}).get(shard)
+        if rec is None:
+            return None
+        return rec.get("static") if setting is None else rec.get(stage, {}).get(setting)
+
+    def record(self, source: str, shard: str, stage: str, setting: str | None, fp: str | None) -> None:
+        rec = self._shard(source, shard)
+        if setting is None:
+            rec[stage] = fp
+        else:
+            rec.setdefault(stage, {})[setting] = fp
+
+    def add_cost(self, name: str, seconds: float, units: float) -> None:
+        s, u = self.costs.get(name, [0.0, 0.0])
+        self.costs[name] = [s + float(seconds), u + float(units)]
+
+
+def append_ledger(fs: LocalCacheFS, failures: list[dict]) -> None:
+    """One JSON line per failed (source, shard, stage) in ``ledger.jsonl``, with the error and message."""
+    stamp = time.strftime("%Y-%m-%dT%H:%M:%S")
+    for f in failures:
+        fs.append_line(layout.LEDGER, json.dumps({"time": stamp, **f}))

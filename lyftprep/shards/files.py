@@ -1,0 +1,153 @@
+"""A bounded, per-process cache of open shard files: every shard reader goes through it.
+
+A reader over a whole dataset touches thousands of shard files; keeping each open would exhaust the common
+``ulimit -n 1024`` after a few hundred shards, and reopening on every read costs a parse of the file's layout.
+This keeps the most recently used ``limit`` files open (least recently used closed first) together with what
+was parsed when they were opened. An entry in use is pinned, so eviction never closes a descriptor that another
+thread is reading from. After a fork the child closes its inherited copies and starts empty.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import threading
+from collections import OrderedDict
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+DEFAULT_LIMIT = 128  # descriptors per process; LYFTPREP_OPEN_FILES overrides
+
+
+@dataclass
+class OpenFile:
+    """An open read-only descriptor and whatever its opener parsed from the file."""
+
+    path: str
+    fd: int
+    size: int
+    parsed: Any = None
+    checked: set[str] = field(default_factory=set)  # parts of the file a reader has verified since it was opened
+    pins: int = 0
+    closed: bool = False
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            os.close(self.fd)
+
+
+class OpenFileCache:
+    """LRU of open files, at most ``limit`` open at once (plus any pinned beyond it, closed when released)."""
+
+    def __init__(self, limit: int | None = None) -> None:
+        self.limit = max(1, int(limit or os.environ.get("LYFTPREP_OPEN_FILES", DEFAULT_LIMIT)))
+        self._files: OrderedDict[str, OpenFile] = OrderedDict()
+        self._lock = threading.Lock()
+        self._pid = os.getpid()
+        self.opened = 0  # files opened so far (misses), for benchmarks
+
+    @property
+    def n_open(self) -> int:
+        return len(self._files)
+
+    @contextlib.contextmanager
+    def open(self, path: str, parse: Callable[[OpenFile], Any] | None = None) -> Iterator[OpenFile]:
+        """The open file at ``path`` (opened and parsed on a miss), pinned for the ``with`` block."""
+        entry = self._acquire(path, parse)
+        try:
+            yield entry
+        finally:
+            self._release(entry)
+
+    def _acquire(self, path: str, parse: Callable[[OpenFile], Any] | None) -> OpenFile:
+        with self._lock:
+            self._after_fork()
+            entry = self._files.get(path)
+            if entry is not None:
+                self._files.move_to_end(path)
+                entry.pins += 1
+                return entry
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+        entry = OpenFile(path, fd, os.fstat(fd).st_size)
+        try:
+            entry.parsed = parse(entry) if parse is not None else None
+        except BaseException:
+            entry.close()
+            raise
+        with self._lock:
+            self._after_fork()
+            existing = self._files.get(path)
+            if existing is not None:  # another thread opened it meanwhile: keep one
+                entry.close()
+                existing.pins += 1
+                self._files.move_to_end(path)
+                return existing
+            entry.pins = 1
+            self._files[path] = entry
+            self.opened += 1
+            self._evict()
+        return entry
+
+    def _release(self, entry: OpenFile) -> None:
+        with self._lock:
+            entry.pins -= 1
+            if entry.pins == 0 and self._files.get(entry.path) is not entry:
+                entry.close()  # evicted while pinned
+            else:
+                self._evict()
+
+    def _evict(self) -> None:
+        while len(self._files) > self.limit:
+            for path, candidate in self._files.items():
+                if candidate.pins == 0:
+                    del self._files[path]
+                    candidate.close()
+                    break
+            else:
+                return  # every entry is pinned: over the limit until one is released
+
+    def _after_fork(self) -> None:
+        if self._pid != os.getpid():
+            for entry in self._files.values():  # the child's copies of the parent's descriptors (the parent's own
+                with contextlib.suppress(OSError):  # stay open): close them so the child's count starts at zero
+                    os.close(entry.fd)
+            self._files = OrderedDict()
+            self._pid = os.getpid()
+
+    def forget(self, path: str) -> None:
+        """Close ``path`` if it is open and unused (a file about to be replaced or removed)."""
+        with self._lock:
+            entry = self._files.get(path)
+            if entry is not None and entry.pins == 0:
+                del self._files[path]
+                entry.close()
+
+    def close_all(self) -> None:
+        with self._lock:
+            for entry in list(self._files.values()):
+                if entry.pins == 0:
+                    entry.close()
+            self._files = OrderedDict((p, e) for p, e in self._files.items() if not e.closed)
+
+
+_CACHE: OpenFileCache | None = None
+
+
+def shard_files() -> OpenFileCache:
+    """The process's one cache of open shard files."""
+    global _CACHE
+    if _CACHE is None:
+        _CACHE = OpenFileCache()
+    return _CACHE
+
+
+def read_exact(entry: OpenFile, nbytes: int, offset: int, what: str) -> bytes:
+    """``nbytes`` at ``offset`` of an open file, or an error naming ``what`` when the file is shorter."""
+    from lyftprep.errors import CacheError
+
+    raw = os.pread(entry.fd, nbytes, offset)
+    if len(raw) != nbytes:
+        raise CacheError(f"shard file '{entry.path}'", f"truncated: {what} needs bytes {offset}..{offset + nbytes}")
+    return raw
