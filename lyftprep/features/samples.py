@@ -250,6 +250,56 @@ def sample_structures(scene: Scene, params: FeatureParams, frames: np.ndarray | 
     return out
 
 
+@dataclass
+class IdentityBlock:
+    """The identity parts of a list of samples, concatenated: sample ``i`` owns agent rows
+    ``agent_offsets[i]:agent_offsets[i+1]`` of ``history_index`` and boxes ``box_offsets[i]:box_offsets[i+1]``."""
+
+    history_index: np.ndarray  # (ΣA, P) int32
+    box_link: np.ndarray  # (ΣB,) int32
+    agent_offsets: np.ndarray  # (S + 1,) int64
+    box_offsets: np.ndarray  # (S + 1,) int64
+
+    def sample(self, i: int) -> IdentitySample:
+        a0, a1 = self.agent_offsets[i], self.agent_offsets[i + 1]
+        b0, b1 = self.box_offsets[i], self.box_offsets[i + 1]
+        return IdentitySample(history_index=self.history_index[a0:a1], box_link=self.box_link[b0:b1])
+
+
+def identity_block(scene: Scene, track_id: np.ndarray, params: FeatureParams,
+                   structures: list[SampleStructure]) -> IdentityBlock:  # fmt: skip
+    """Every sample's identity part under one set of identities, in a handful of vectorised passes over the
+    concatenated agents and boxes of all samples (a noise setting costs this per shard, so it must be cheap)."""
+    track_id = np.asarray(track_id, dtype=np.int64)
+    lookup = TrackLookup(track_id, scene.agent_frame, scene.n_frames)
+    p = params.history_steps
+    ks = np.arange(p)
+    n_agents = np.array([st.rows.size for st in structures], dtype=np.int64)
+    n_boxes = np.array([st.boxes.row.size for st in structures], dtype=np.int64)
+    t = np.array([st.frame for st in structures], dtype=np.int64)
+    pool_offsets = np.array([st.pool_offsets for st in structures], dtype=np.int64).reshape(len(structures), p + 1)
+    empty = np.zeros(0, dtype=np.int64)
+    rows = np.concatenate([st.rows for st in structures] or [empty]).astype(np.int64)
+    agent_t = np.repeat(t, n_agents)
+    frames = agent_t[:, None] - ks[None, :]
+    hist_rows = lookup.rows(track_id[rows][:, None], frames)
+    local = hist_rows - scene.agent_offsets[np.clip(frames, 0, scene.n_frames - 1)]
+    history_index = np.where(hist_rows >= 0, np.repeat(pool_offsets[:, :p], n_agents, axis=0) + local, NO_LINK)
+    box_row = np.concatenate([st.boxes.row for st in structures] or [empty]).astype(np.int64)
+    box_t = np.repeat(t, n_boxes)
+    is_av = box_row < 0
+    present = lookup.rows(np.where(is_av, -1, track_id[np.maximum(box_row, 0)]), box_t)
+    present = np.where(is_av, -1, present)
+    link = np.where(present >= 0, present - scene.agent_offsets[np.clip(box_t, 0, scene.n_frames - 1)], NO_LINK)
+    link = np.where(is_av, AV_LINK, link)  # pool_offsets[0] == 0: step 0's rows come first in the pool
+    return IdentityBlock(
+        history_index=history_index.astype(np.int32),
+        box_link=link.astype(np.int32),
+        agent_offsets=np.concatenate([[0], np.cumsum(n_agents)]).astype(np.int64),
+        box_offsets=np.concatenate([[0], np.cumsum(n_boxes)]).astype(np.int64),
+    )
+
+
 def identity_samples(
     scene: Scene,
     track_id: np.ndarray,
@@ -263,16 +313,6 @@ def identity_samples(
     shards, so a setting can be rebuilt alone.
     """
     structures = structures if structures is not None else sample_structures(scene, params, frames)
-    track_id = np.asarray(track_id, dtype=np.int64)
-    lookup = TrackLookup(track_id, scene.agent_frame, scene.n_frames)
-    ks = np.arange(params.history_steps)
-    for st in structures:
-        t, rows, pool_offsets, boxes = st.frame, st.rows, st.pool_offsets, st.boxes
-        hist_rows = lookup.rows(track_id[rows][:, None], t - ks[None, :])
-        history_index = _pool_index(scene, pool_offsets, t, np.broadcast_to(ks, hist_rows.shape), hist_rows)
-        is_av = boxes.row < 0
-        present = lookup.rows(np.where(is_av, -1, track_id[np.maximum(boxes.row, 0)]), np.full(boxes.row.shape, t))
-        present = np.where(is_av, -1, present)
-        link = _pool_index(scene, pool_offsets, t, np.zeros_like(boxes.step), present)
-        link = np.where(is_av, AV_LINK, link)
-        yield t, IdentitySample(history_index=history_index.astype(np.int32), box_link=link.astype(np.int32))
+    block = identity_block(scene, track_id, params, structures)
+    for i, st in enumerate(structures):
+        yield st.frame, block.sample(i)

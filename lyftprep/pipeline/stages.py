@@ -89,13 +89,13 @@ class ShardTask:
         self.scenes: list[Scene] = []
         self.tracks: dict[str, pl.DataFrame] = {}  # tracks built by this task, by setting
         self._plan: ShardPlan | None = None
-        self._truth: list[np.ndarray] | None = None
+        self._truth: np.ndarray | None = None
 
     def output(self, stage: str, setting: str | None, fingerprint: str) -> StageOutput:
         j = self.job
         return StageOutput(self.fs, layout.stage_prefix(j.source, stage, setting), j.shard.key, stage, fingerprint)
 
-    def structure(self) -> tuple[ShardPlan, list[np.ndarray]]:
+    def structure(self) -> tuple[ShardPlan, np.ndarray]:
         """The shard's sample plan and true history, computed once and shared by the static and identity stages."""
         if self._plan is None:
             light_state = None

@@ -17,6 +17,7 @@ without that comment (rewritten by another tool) is read through zarr.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import zipfile
@@ -27,6 +28,7 @@ from typing import Any
 import numcodecs
 import numpy as np
 import zarr
+import zstandard
 from google_crc32c import value as crc32c_value
 from zarr.codecs import ZstdCodec
 from zarr.storage import MemoryStore
@@ -86,7 +88,14 @@ def _shard_key(inner: tuple[int, ...]) -> str:
 
 
 def group_metadata(group: ArrayGroup, n_samples: int, dims: Mapping[str, int]) -> dict[str, bytes]:
-    """The zarr.json documents of the group and its arrays, as zarr itself writes them."""
+    """The zarr.json documents of the group and its arrays, as zarr itself writes them (cached: every noise
+    setting of a shard has the same group, count and dims, and zarr takes ~10 ms to make them)."""
+    return _group_metadata(group, int(n_samples), tuple(sorted((k, int(v)) for k, v in dims.items())))
+
+
+@functools.lru_cache(maxsize=16)
+def _group_metadata(group: ArrayGroup, n_samples: int, dims_items: tuple) -> dict[str, bytes]:
+    dims = dict(dims_items)
     docs: dict[str, Any] = {}
     root = zarr.open_group(MemoryStore(docs), mode="w", zarr_format=3)
     n = max(int(n_samples), 1)
@@ -118,7 +127,8 @@ class ArrayGroupWriter:
         self.dims = {k: int(v) for k, v in dims.items()}
         self._shapes = {f.name: resolve_shape(group, f.name, dims) for f in group.arrays}
         self._dtypes = {f.name: resolve_dtype(group, f.name, dims) for f in group.arrays}
-        self._zstd = numcodecs.Zstd(level=ZSTD_LEVEL)
+        # one reused compression context: numcodecs makes a new one per call, ~20 µs more per small array
+        self._zstd = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
         self._chunks: dict[str, list[bytes]] = {f.name: [] for f in group.arrays}
         self._added = 0
 
@@ -131,7 +141,7 @@ class ArrayGroupWriter:
             raise ValueError(f"group {self.group.name}: more than the declared {self.n_samples} samples")
         for name, chunks in self._chunks.items():
             data = pad_to(np.asarray(sample[name]), self._shapes[name], self._dtypes[name])
-            chunks.append(self._zstd.encode(np.ascontiguousarray(data)))
+            chunks.append(self._zstd.compress(np.ascontiguousarray(data)))
         self._added += 1
 
     def finish(self, path: str) -> None:

@@ -15,9 +15,10 @@ import polars as pl
 
 from lyftprep.features.config import FeatureParams
 from lyftprep.features.samples import (
+    IdentityBlock,
     SampleStructure,
     StaticSample,
-    identity_samples,
+    identity_block,
     sample_structures,
     static_samples,
 )
@@ -81,12 +82,35 @@ def _light_state(fn: LightStateFn | None, scene: Scene, t: int) -> np.ndarray:
     return np.asarray(fn(scene, t) if fn is not None else np.zeros(0), dtype=np.int32)
 
 
-def true_history_index(scenes: Sequence[Scene], params: FeatureParams, plan: ShardPlan) -> list[np.ndarray]:
-    """Per sample, the history indices under the dataset's identities (what "switched" is measured against)."""
-    out = []
-    for scene, st in zip(scenes, plan.structures):
-        out.extend(ident.history_index for _, ident in identity_samples(scene, scene.track_id, params, structures=st))
-    return out
+def shard_identities(
+    scenes: Sequence[Scene], track_ids: Sequence[np.ndarray], params: FeatureParams, plan: ShardPlan
+) -> IdentityBlock:
+    """The identity part of every sample of the shard under one set of identities (scene blocks concatenated)."""
+    blocks = [identity_block(sc, ids, params, st) for sc, ids, st in zip(scenes, track_ids, plan.structures)]
+    if not blocks:
+        p = params.history_steps
+        zero = np.zeros(1, dtype=np.int64)
+        return IdentityBlock(np.zeros((0, p), np.int32), np.zeros(0, np.int32), zero, zero)
+    return IdentityBlock(
+        history_index=np.concatenate([b.history_index for b in blocks]),
+        box_link=np.concatenate([b.box_link for b in blocks]),
+        agent_offsets=_join_offsets([b.agent_offsets for b in blocks]),
+        box_offsets=_join_offsets([b.box_offsets for b in blocks]),
+    )
+
+
+def _join_offsets(parts: list[np.ndarray]) -> np.ndarray:
+    out, base = [np.zeros(1, dtype=np.int64)], 0
+    for o in parts:
+        out.append(o[1:] + base)
+        base += int(o[-1])
+    return np.concatenate(out)
+
+
+def true_history_index(scenes: Sequence[Scene], params: FeatureParams, plan: ShardPlan) -> np.ndarray:
+    """(ΣA, P): every agent's history indices under the dataset's identities (what "switched" is measured
+    against), agents of all samples of the shard in order."""
+    return shard_identities(scenes, [s.track_id for s in scenes], params, plan).history_index
 
 
 def _static_arrays(s: StaticSample, tl_state: np.ndarray) -> dict[str, np.ndarray]:
@@ -117,7 +141,7 @@ def write_static_shard(
     split: str,
     shard: str,
     plan: ShardPlan,
-    truth: list[np.ndarray] | None = None,
+    truth: np.ndarray | None = None,
     store_index: int = 0,
 ) -> tuple[pl.DataFrame, pl.DataFrame]:
     """Write the identity-free group to the zip file ``path``; return (sample rows, agent rows).
@@ -184,11 +208,8 @@ def write_static_shard(
             agents["l5kit_agent"].extend(in_l5kit_population(s.l5kit_mask).tolist())
             offset += 1
     writer.finish(path)
-    agents["history_steps_true"] = [
-        int(v)
-        for h in (truth if truth is not None else true_history_index(scenes, params, plan))
-        for v in (h >= 0).sum(axis=1)
-    ]
+    truth = truth if truth is not None else true_history_index(scenes, params, plan)
+    agents["history_steps_true"] = (truth >= 0).sum(axis=1)
     sample_schema = {k: v for k, v in SAMPLE_INDEX.polars_schema().items() if k not in _INDEX_ONLY}
     agent_schema = {k: v for k, v in AGENT_INDEX.polars_schema().items() if k != "sample_id"}
     agent_schema["offset"] = pl.Int32
@@ -205,29 +226,31 @@ def write_identity_shard(
     track_ids: Sequence[np.ndarray],
     params: FeatureParams,
     plan: ShardPlan,
-    truth: list[np.ndarray] | None = None,
+    truth: np.ndarray | None = None,
 ) -> pl.DataFrame:
     """Write one noise setting's group to the zip file ``path``; return its per-agent index rows.
 
     ``truth``: :func:`true_history_index` of the shard, computed once and shared by all settings.
     """
     truth = truth if truth is not None else true_history_index(scenes, params, plan)
+    block = shard_identities(scenes, track_ids, params, plan)
     writer = ArrayGroupWriter(IDENTITY, plan.n_samples, plan.dims)
-    rows: dict[str, list] = {"offset": [], "agent_index": [], "history_steps": [], "history_switched": []}
-    offset = 0
-    for scene, ids, structures in zip(scenes, track_ids, plan.structures):
-        for _, ident in identity_samples(scene, ids, params, structures=structures):
-            writer.add({"history_index": ident.history_index, "box_link": ident.box_link})
-            a = ident.history_index.shape[0]
-            steps = (ident.history_index >= 0).sum(axis=1)
-            # a different row (another track, or none) at any step than the dataset identities give
-            switched = (ident.history_index != truth[offset]).any(axis=1)
-            rows["offset"].extend([offset] * a)
-            rows["agent_index"].extend(range(a))
-            rows["history_steps"].extend(steps.tolist())
-            rows["history_switched"].extend(switched.tolist())
-            offset += 1
+    for i in range(plan.n_samples):
+        ident = block.sample(i)
+        writer.add({"history_index": ident.history_index, "box_link": ident.box_link})
     writer.finish(path)
+    hi = block.history_index
+    n_agents = np.diff(block.agent_offsets)
+    first = np.repeat(block.agent_offsets[:-1], n_agents)
     schema = {k: v for k, v in AGENT_NOISE_INDEX.polars_schema().items() if k != "sample_id"}
     schema["offset"] = pl.Int32
-    return pl.DataFrame(rows, schema=schema)
+    return pl.DataFrame(
+        {
+            "offset": np.repeat(np.arange(n_agents.size, dtype=np.int32), n_agents),
+            "agent_index": (np.arange(hi.shape[0]) - first).astype(np.int32),
+            "history_steps": (hi >= 0).sum(axis=1).astype(np.int16),
+            # a different row (another track, or none) at any step than the dataset identities give
+            "history_switched": (hi != truth).any(axis=1),
+        },
+        schema=schema,
+    )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -124,3 +125,19 @@ def test_history_composition_is_relative_to_the_present():
         hist, avail = compose_history(s.xy, s.pool_xy, ident.history_index)
         assert avail[:, 0].all()
         np.testing.assert_allclose(hist[:, 0], 0.0, atol=1e-5)
+
+
+@pytest.mark.realdata
+def test_vectorised_identity_pass_equals_the_per_sample_reference(real_scene):
+    """Under the dataset's ids and under switched ids, every sample's indices equal the one-sample-at-a-time pass."""
+    from lyftprep.features.samples import identity_block, sample_structures
+    from lyftprep.tracking.settings import NoiseSetting, assign_identities
+    from tests.features.reference_identity import reference_identity
+
+    structures = sample_structures(real_scene, SMALL)
+    switched = assign_identities(real_scene, NoiseSetting.parse("idswitch-p0.2-N", seed=3)).track_id
+    for ids in (real_scene.track_id, switched):
+        block = identity_block(real_scene, ids, SMALL, structures)
+        for i, ref in enumerate(reference_identity(real_scene, ids, SMALL.history_steps, structures)):
+            np.testing.assert_array_equal(block.sample(i).history_index, ref.history_index)
+            np.testing.assert_array_equal(block.sample(i).box_link, ref.box_link)
