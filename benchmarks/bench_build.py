@@ -445,15 +445,25 @@ def _vm_hwm(pid: int) -> int | None:
     return None
 
 
-def run_sampled(cmd: list[str], interval_s: float = 0.05) -> tuple[int, dict[int, dict], float]:
+def run_sampled(
+    cmd: list[str], interval_s: float = 0.05, log: str | None = None
+) -> tuple[int, dict[int, dict], float]:
     """Run ``cmd``, sampling the peak RSS (VmHWM) of it and every descendant; returns (rc, pid -> peak info, CPU
-    seconds of the whole process tree)."""
+    seconds of the whole process tree). ``log``: a file that receives its stdout and stderr."""
     import resource
 
     import psutil
 
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    sink = open(log, "w") if log else None  # noqa: SIM115  (closed below, after the process ends)
+    proc = subprocess.Popen(
+        cmd,
+        cwd=REPO,
+        stdout=sink or subprocess.DEVNULL,
+        stderr=sink or subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+    )
     peaks: dict[int, dict] = {}
     root = psutil.Process(proc.pid)
     while proc.poll() is None:
@@ -476,6 +486,9 @@ def run_sampled(cmd: list[str], interval_s: float = 0.05) -> tuple[int, dict[int
             info["peak_rss_bytes"] = max(info["peak_rss_bytes"], hwm)
         time.sleep(interval_s)
     err = proc.stderr.read() if proc.stderr else ""
+    if sink is not None:
+        sink.close()
+        err = Path(log).read_text()
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if proc.returncode != 0:
         print(f"(scaling run failed, rc {proc.returncode}: {err.strip()[-800:]})", file=sys.stderr)

@@ -56,10 +56,19 @@ def _light_encoder(map_pb: str, meta: str):
 
 
 @functools.cache
-def limit_threads() -> None:
-    """One Dask worker thread per core: keep zarr's, OpenCV's and BLAS's own pools from oversubscribing it."""
+def prepare_worker() -> None:
+    """Once per worker process: threads and memory set for one task at a time on one core.
+
+    * zarr's, OpenCV's and BLAS's own thread pools at one thread, so they do not oversubscribe the core;
+    * glibc's malloc keeps freed blocks below 64 MiB for reuse. Dask's nanny starts workers with
+      ``MALLOC_TRIM_THRESHOLD_=65536``, which also turns off glibc's adaptive mmap threshold: every raster
+      buffer (a 512² × 11 label stack is 2.9 MB) was then mapped, faulted in page by page and unmapped once per
+      sample — a fifth of the build's CPU time in system calls (BENCHMARKS.md, "CLI path").
+    """
     import cv2
     import zarr
+
+    _keep_freed_memory()
 
     cv2.setNumThreads(1)
     zarr.config.set({"async.concurrency": 2, "threading.max_workers": 1})
@@ -69,6 +78,18 @@ def limit_threads() -> None:
         threadpool_limits(1)
     except ImportError:  # numpy's BLAS is barely used here; OMP_NUM_THREADS covers the common builds
         os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def _keep_freed_memory(mmap_threshold: int = 64 << 20, trim_threshold: int = 256 << 20) -> None:
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc.mallopt(-3, mmap_threshold)  # M_MMAP_THRESHOLD
+        libc.mallopt(-1, trim_threshold)  # M_TRIM_THRESHOLD
+    except (OSError, AttributeError):  # not glibc: its allocator has its own policy
+        pass
 
 
 def read_scenes(store_path: str, scenes: tuple[int, ...]) -> list[Scene]:
@@ -190,7 +211,7 @@ class ShardTask:
 
 def run_shard(job: ShardJob) -> ShardResult:
     """Build the job's stale stages in DAG order; failures are recorded per stage, never raised."""
-    limit_threads()
+    prepare_worker()
     t_task = time.perf_counter()
     task = ShardTask(job)
     result = ShardResult(shard=job.shard.key, source=job.source)
