@@ -445,9 +445,7 @@ def _vm_hwm(pid: int) -> int | None:
     return None
 
 
-def run_sampled(
-    cmd: list[str], interval_s: float = 0.05, log: str | None = None
-) -> tuple[int, dict[int, dict], float]:
+def run_sampled(cmd: list[str], interval_s: float = 0.05, log: str | None = None) -> tuple[int, dict[int, dict], float]:
     """Run ``cmd``, sampling the peak RSS (VmHWM) of it and every descendant; returns (rc, pid -> peak info, CPU
     seconds of the whole process tree). ``log``: a file that receives its stdout and stderr."""
     import resource
@@ -455,7 +453,7 @@ def run_sampled(
     import psutil
 
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    sink = open(log, "w") if log else None  # noqa: SIM115  (closed below, after the process ends)
+    sink = open(log, "w") if log else None  # closed below, after the process ends
     proc = subprocess.Popen(
         cmd,
         cwd=REPO,

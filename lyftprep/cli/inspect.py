@@ -36,7 +36,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from lyftprep.inspect import format_summary, summarize
     from lyftprep.io import open_store
-    from lyftprep.io.validate import validate_store
+    from lyftprep.io.store_validation import validate_store
 
     if args.max_scenes is not None and args.max_scenes < 1:
         raise BadInputError("option --max-scenes", f"must be at least 1 (got {args.max_scenes})")

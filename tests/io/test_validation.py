@@ -10,7 +10,7 @@ import pytest
 
 from lyftprep.errors import BadInputError, StoreError
 from lyftprep.io import open_store, write_store
-from lyftprep.io.validate import validate_store
+from lyftprep.io.store_validation import validate_store
 from lyftprep.io.writer import scenes_to_arrays
 from tests.factories import make_scene
 

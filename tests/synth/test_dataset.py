@@ -9,7 +9,7 @@ import pytest
 
 from lyftprep.inspect import nearest_neighbour_m
 from lyftprep.io import open_store
-from lyftprep.io.validate import validate_store
+from lyftprep.io.store_validation import validate_store
 from lyftprep.maps.reader import read_meta, read_semantic_map
 from lyftprep.synth import generate_dataset, generate_scenes, network_for_seed
 from lyftprep.synth.world import SceneParams
