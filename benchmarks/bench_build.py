@@ -100,7 +100,6 @@ def write_catalog(path: Path, cache: Path, source: str, spec: dict, features: di
         "sources": {source: spec},
         "features": features,
         "noise": {"seed": 0, "settings": list(noise)},
-        "shards": {"scenes_per_shard": 1},
     }
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
     return path
@@ -164,7 +163,7 @@ def _run_timed(job) -> tuple[float, float, dict]:
     if res.failures:
         f = res.failures[0]
         raise SystemExit(f"error: the timed build failed at stage {f['stage']}: {f['message']}\n{f['traceback']}")
-    shutil.rmtree(job.source_dir, ignore_errors=True)
+    shutil.rmtree(job.cache, ignore_errors=True)
     return wall, cpu, res.seconds
 
 
@@ -172,60 +171,77 @@ def _none_seconds(sec: dict) -> float:
     return sec["scenes"] + sec["tracks:none"] + sec["static"] + sec["identity:none"]
 
 
-def real_scene(tmp: Path, rounds: int, repeats: int, l5py: Path | None, agents: bool) -> dict:
-    """Parts 1 and 2: per-frame cost of ``none`` vs l5kit, and each further setting's cost."""
+def _light_crops(job, cfg) -> list[tuple]:
+    """(raster_from_world, light state) of every sample of a built shard: the crop a loader does per sample."""
     import numpy as np
     import polars as pl
 
+    from lyftprep.cache import layout
+    from lyftprep.cache.fs import open_cache_fs
     from lyftprep.features.geometry import invert_rigid
+    from lyftprep.shards.arrays import ArrayGroupReader
+
+    fs = open_cache_fs(job.cache)
+    spec = job.shard
+
+    def part(name: str) -> str:
+        return fs.path(layout.part_key(job.source, "static", None, spec.key, spec.static_fp, name))
+
+    rows = pl.read_parquet(part("samples.parquet"))
+    features = ArrayGroupReader(part("features.zarr.zip"))
+    rfb = cfg.features.raster_from_bev()
+    return [
+        (rfb @ invert_rigid(np.asarray(m, dtype=np.float64).reshape(3, 3)), features.read("tl_state", o)[:n].copy())
+        for m, o, n in zip(rows["world_from_bev"].to_list(), rows["offset"].to_list(), rows["n_lights"].to_list())
+    ]
+
+
+def real_scene(tmp: Path, rounds: int, repeats: int, l5py: Path | None, agents: bool) -> dict:
+    """Parts 1 and 2: per-frame cost of ``none`` vs l5kit, and each further setting's cost.
+
+    lyftprep builds one shard of the default size: the real scene repeated 8 times (1,968 samples), so per-task
+    fixed costs count as they do in a real build; l5kit's samples are the real scene's same frames.
+    """
+    from lyftprep.cache.fs import open_cache_fs
     from lyftprep.features.selection import sample_frames
     from lyftprep.io import open_store
     from lyftprep.maps.crop import MapRaster
     from lyftprep.maps.raster import RasterParams
     from lyftprep.maps.reader import read_meta
     from lyftprep.pipeline.config import load_catalog
-    from lyftprep.pipeline.runner import plan_build
+    from lyftprep.pipeline.plan import plan_build
+    from lyftprep.pipeline.stages import run_shard
+    from lyftprep.synth.repeat import repeat_store
 
     features, noise = default_catalog_parts()
     spec = {
-        "store": str(SAMPLE_DIR / "single_scene.zarr"),
+        "store": repeat_store(SAMPLE_DIR / "single_scene.zarr", tmp / "real-x8.zarr", 8),
         "map": str(SAMPLE_DIR / "maps" / "map_a.pb"),
         "meta": str(SAMPLE_DIR / "meta.json"),
     }
     cfg = load_catalog(write_catalog(tmp / "real.yaml", tmp / "cache-timing", "real", spec, features, noise))
-    plan = plan_build(cfg, log=_quiet)
+    plan = plan_build(cfg, open_cache_fs(cfg.cache), log=_quiet)
     (job_all,) = plan.jobs
-    n = plan.sources["real"].shards[0].n_samples
-    tracks = {s.name: (s, fp) for s, fp in job_all.tracks}
-    ident = {s.name: (s, tfp, fp) for s, tfp, fp in job_all.identity}
+    n = job_all.shard.n_samples
+    settings = {s.name: s for s in job_all.tracks}
     # `none` first: in a task building several settings, the first identity stage computes the shared structure.
-    job_all = dataclasses.replace(
-        job_all,
-        tracks=(tracks["none"], *(v for k, v in tracks.items() if k != "none")),
-        identity=(ident["none"], *(v for k, v in ident.items() if k != "none")),
-    )
-    job_none = dataclasses.replace(job_all, tracks=(tracks["none"],), identity=(ident["none"],))
-    store = open_store(spec["store"])
+    order = (settings["none"], *(v for k, v in settings.items() if k != "none"))
+    job_all = dataclasses.replace(job_all, tracks=order, identity=order)
+    job_none = dataclasses.replace(job_all, tracks=(settings["none"],), identity=(settings["none"],))
+    store = open_store(SAMPLE_DIR / "single_scene.zarr")
     f0, f1 = store.scene_frame_range(0)
     frames = sample_frames(f1 - f0, cfg.features) + f0
 
     # the map crop a loader does per sample (nearest, as SampleReader's default), from a built shard's index rows
-    warm = dataclasses.replace(job_all, source_dir=str(tmp / "warm"))
-    from lyftprep.pipeline.stages import run_shard, static_dir
-
+    warm = dataclasses.replace(job_all, cache=str(tmp / "warm"))
     run_shard(warm)
-    rows = pl.read_parquet(Path(static_dir(warm.source_dir, warm.shard)) / "samples.parquet")
+    crops = _light_crops(warm, cfg)
     raster = MapRaster.build_or_open(
         spec["map"], read_meta(spec["meta"]), tmp / "maps", RasterParams(pixel_size_m=cfg.features.pixel_size_m),
         interpolation="nearest",
     )  # fmt: skip
-    rfb = cfg.features.raster_from_bev()
     w, h = cfg.features.raster_size_px
-    crops = [
-        (rfb @ invert_rigid(np.asarray(m, dtype=np.float64).reshape(3, 3)), np.asarray(tl, dtype=np.int32))
-        for m, tl in zip(rows["world_from_bev"].to_list(), rows["tl_state"].to_list())
-    ]
-    shutil.rmtree(warm.source_dir, ignore_errors=True)
+    shutil.rmtree(warm.cache, ignore_errors=True)
 
     l5_rounds: list[dict] = []
     none_runs, all_runs, alone_runs, crop_passes = [], [], [], []
@@ -234,17 +250,17 @@ def real_scene(tmp: Path, rounds: int, repeats: int, l5py: Path | None, agents: 
             got = run_l5kit(l5py, _frame_spec(frames), repeats, agents and r == 0, tmp)
             if got is not None:
                 l5_rounds.append(got)
-        _run_timed(dataclasses.replace(job_none, source_dir=str(tmp / "warmup")))  # warm-up after l5kit ran
+        _run_timed(dataclasses.replace(job_none, cache=str(tmp / "warmup")))  # warm-up after l5kit ran
         for i in range(repeats):
-            none_runs.append(_run_timed(dataclasses.replace(job_none, source_dir=str(tmp / f"none-{r}-{i}"))))
-            all_runs.append(_run_timed(dataclasses.replace(job_all, source_dir=str(tmp / f"all-{r}-{i}"))))
+            none_runs.append(_run_timed(dataclasses.replace(job_none, cache=str(tmp / f"none-{r}-{i}"))))
+            all_runs.append(_run_timed(dataclasses.replace(job_all, cache=str(tmp / f"all-{r}-{i}"))))
             for name in INCREMENTAL_SETTINGS:
                 job = dataclasses.replace(
                     job_all,
-                    source_dir=str(tmp / f"alone-{name}-{r}-{i}"),
-                    static_fp=None,
-                    tracks=(tracks[name],),
-                    identity=(ident[name],),
+                    cache=str(tmp / f"alone-{name}-{r}-{i}"),
+                    static=False,
+                    tracks=(settings[name],),
+                    identity=(settings[name],),
                 )
                 alone_runs.append((name, *_run_timed(job)))
         for m, tl in crops:  # warm-up: tiles decoded and cached
@@ -260,6 +276,7 @@ def real_scene(tmp: Path, rounds: int, repeats: int, l5py: Path | None, agents: 
     }
     ours = {
         "n_samples": n,
+        "shard": "the real scene repeated 8 times: one shard of the default size",
         "frames": [int(frames[0]), int(frames[-1])],
         "passes": len(none_runs),
         "none_ms_per_frame": 1e3 * median(w for w, _, _ in none_runs) / n,
@@ -289,8 +306,8 @@ def real_scene(tmp: Path, rounds: int, repeats: int, l5py: Path | None, agents: 
     # part 2: each further setting
     none_in_all = median(_none_seconds(s) for _, _, s in all_runs)
     none_alone = median(_none_seconds(s) for _, _, s in none_runs)
-    settings = []
-    for s, _ in job_all.tracks[1:]:
+    rows = []
+    for s in job_all.tracks[1:]:
         tr = median(x[f"tracks:{s.name}"] for _, _, x in all_runs)
         idn = median(x[f"identity:{s.name}"] for _, _, x in all_runs)
         row = {
@@ -305,49 +322,109 @@ def real_scene(tmp: Path, rounds: int, repeats: int, l5py: Path | None, agents: 
             a = median(x["scenes"] + x[f"tracks:{s.name}"] + x[f"identity:{s.name}"] for x in alone)
             row["alone_ms_per_frame"] = 1e3 * a / n
             row["alone_fraction_of_none"] = a / none_alone
-        settings.append(row)
-    out["noise"] = {"none_ms_per_frame_in_all_task": 1e3 * none_in_all / n, "settings": settings}
+        rows.append(row)
+    out["noise"] = {
+        "none_ms_per_frame_in_all_task": 1e3 * none_in_all / n,
+        "settings": rows,
+        "all_vs_none_cpu": median(c for _, c, _ in all_runs) / median(c for _, c, _ in none_runs),
+    }
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------- 1b: CLI path
+CLI_SCALES = (4, 16)
+
+
+def cli_path(tmp: Path, rounds: int, worker_counts: tuple[int, ...] = (2, 1)) -> dict:
+    """``lyftprep build --noise none`` as users run it: fresh processes, the real scene repeated 4× and 16×
+    (shards of the default size), marginal CPU (user + system of the whole process tree) per frame between the
+    two sizes, so start-up (interpreter, imports, cluster, map raster) cancels out."""
+    from lyftprep.synth.repeat import repeat_store
+
+    features, _ = default_catalog_parts()
+    frames = {}
+    catalogs = {}
+    for n in CLI_SCALES:
+        spec = {
+            "store": repeat_store(SAMPLE_DIR / "single_scene.zarr", tmp / f"real-x{n}.zarr", n),
+            "map": str(SAMPLE_DIR / "maps" / "map_a.pb"),
+            "meta": str(SAMPLE_DIR / "meta.json"),
+        }
+        catalogs[n] = write_catalog(tmp / f"cli-{n}.yaml", tmp / f"cache-cli-{n}", "real", spec, features, ["none"])
+        frames[n] = 246 * n
+    runs: dict[str, list[dict]] = {}
+    for _ in range(rounds):
+        for w in worker_counts:
+            for n in CLI_SCALES:  # interleaved, so a noisy spell hits every size alike
+                shutil.rmtree(tmp / f"cache-cli-{n}", ignore_errors=True)
+                usage: dict = {}
+                cmd = [sys.executable, "-m", "lyftprep", "build", "--catalog", str(catalogs[n]), "--workers", str(w),
+                       "--no-progress"]  # fmt: skip
+                t0 = time.perf_counter()
+                rc, _, cpu = run_sampled(cmd, usage=usage, log=str(tmp / "cli.log"))
+                if rc != 0:
+                    raise SystemExit(f"error: {' '.join(cmd)} failed:\n{(tmp / 'cli.log').read_text()[-2000:]}")
+                runs.setdefault(f"{n}:{w}", []).append({"cpu_s": cpu, "wall_s": time.perf_counter() - t0, **usage})
+    a, b = CLI_SCALES
+    out: dict = {"scales": list(CLI_SCALES), "rounds": rounds, "runs": runs, "workers": {}}
+    for w in worker_counts:
+        lo, hi = runs[f"{a}:{w}"], runs[f"{b}:{w}"]
+        d = frames[b] - frames[a]
+        out["workers"][str(w)] = {
+            "marginal_cpu_ms_per_frame": 1e3 * (median(r["cpu_s"] for r in hi) - median(r["cpu_s"] for r in lo)) / d,
+            "marginal_sys_ms_per_frame": 1e3 * (median(r["sys_s"] for r in hi) - median(r["sys_s"] for r in lo)) / d,
+            "wall_s": {str(a): median(r["wall_s"] for r in lo), str(b): median(r["wall_s"] for r in hi)},
+        }
     return out
 
 
 # ---------------------------------------------------------------------------------------------------- 3: bytes
-def _field_key(rel: str) -> str:
-    """``static.zarr/labels/c/0/0/0/0`` → ``static.zarr/labels``; other files keep their name."""
-    parts = rel.split("/")
-    if parts[0].endswith(".zarr"):
-        return f"{parts[0]}/{parts[1]}" if len(parts) > 2 else f"{parts[0]}/(group metadata)"
-    return parts[0]
+def _part(name: str) -> str:
+    """``<shard>.<fp>.samples.parquet`` → ``samples.parquet``; ``<shard>.static.json`` → ``manifests``."""
+    if name.endswith(".json"):
+        return "manifests"
+    return name.split(".", 3)[-1] if name.count(".") >= 3 else name
 
 
-def _walk_fields(root: Path) -> dict[str, int]:
+def _fields(folder: Path) -> dict[str, int]:
+    """Bytes by field of a stage folder: each array of a group file (its zarr shard, from the zip's layout
+    comment), the group's metadata and zip overhead, each Parquet part, the manifests."""
+    from lyftprep.shards.arrays import parse_layout
+    from lyftprep.shards.files import OpenFileCache
+
     out: dict[str, int] = {}
-    if not root.exists():
+    if not folder.is_dir():
         return out
-    for dirpath, _dirs, files in os.walk(root):
-        for f in files:
-            p = Path(dirpath) / f
-            rel = p.relative_to(root).as_posix()
-            if rel.startswith(".") or "/." in rel:
-                continue  # staging leftovers never count
-            key = _field_key(rel.split("/", 1)[1]) if "/" in rel else rel  # drop the shard folder
-            out[key] = out.get(key, 0) + p.stat().st_size
+    files = OpenFileCache(limit=4)
+    for p in sorted(folder.iterdir()):
+        if not p.is_file() or p.name.startswith("."):
+            continue  # staging leftovers never count
+        part, size = _part(p.name), p.stat().st_size
+        if part.endswith(".zarr.zip"):
+            group = part.removesuffix(".zarr.zip")
+            with files.open(str(p), parse_layout) as entry:
+                arrays = entry.parsed.arrays
+            for name, a in arrays.items():
+                out[f"{group}/{name}"] = out.get(f"{group}/{name}", 0) + a.size
+            key = f"{group}/(metadata, zip)"
+            out[key] = out.get(key, 0) + size - sum(a.size for a in arrays.values())
+        else:
+            out[part] = out.get(part, 0) + size
+    files.close_all()
     return out
 
 
 def account(cache: Path, source: str, raw_bytes: int) -> dict:
     """Bytes per stage, setting and field of a built source, per sample, and the whole cache vs the raw zarr."""
-    import polars as pl
-
     sdir = cache / "sources" / source
-    n = pl.scan_parquet(sdir / "index" / "samples.parquet").select(pl.len()).collect().item()
-    static = _walk_fields(sdir / "static")
-    index = _walk_fields_flat(sdir / "index")
-    settings = sorted(p.name for p in (sdir / "identity").iterdir() if p.is_dir() and not p.name.startswith("."))
+    n = json.loads((sdir / "index" / "index.json").read_text())["rows"]["samples"]
+    static = _fields(sdir / "static")
+    index = _fields(sdir / "index")
+    settings = sorted(p.name for p in (sdir / "noise").iterdir() if p.is_dir())
     per_setting = {}
     for s in settings:
-        fields = {f"tracks/{k}": v for k, v in _walk_fields(sdir / "tracks" / s).items()}
-        fields |= {f"identity/{k}": v for k, v in _walk_fields(sdir / "identity" / s).items()}
-        fields |= {f"noise_index/{k}": v for k, v in _walk_fields_flat(sdir / "noise_index" / s).items()}
+        fields = {f"noise/{k}": v for k, v in _fields(sdir / "noise" / s).items()}
+        fields |= {f"noise_index/{k}": v for k, v in _fields(sdir / "noise_index" / s).items()}
         per_setting[s] = {"fields": fields, "bytes": sum(fields.values()), "bytes_per_sample": sum(fields.values()) / n}
     none_bytes = sum(static.values()) + sum(index.values()) + per_setting["none"]["bytes"]
     extra = {s: v["bytes_per_sample"] for s, v in per_setting.items() if s != "none"}
@@ -367,13 +444,6 @@ def account(cache: Path, source: str, raw_bytes: int) -> dict:
         "cache_vs_raw": cache_total / raw_bytes if raw_bytes else None,
         "n_settings": len(settings),
     }
-
-
-def _walk_fields_flat(root: Path) -> dict[str, int]:
-    """Files directly in a folder (the indices), by name."""
-    if not root.exists():
-        return {}
-    return {p.name: p.stat().st_size for p in root.iterdir() if p.is_file() and not p.name.startswith(".")}
 
 
 def cache_bytes(tmp: Path, real: bool) -> dict:
@@ -445,9 +515,12 @@ def _vm_hwm(pid: int) -> int | None:
     return None
 
 
-def run_sampled(cmd: list[str], interval_s: float = 0.05, log: str | None = None) -> tuple[int, dict[int, dict], float]:
+def run_sampled(
+    cmd: list[str], interval_s: float = 0.05, log: str | None = None, usage: dict | None = None
+) -> tuple[int, dict[int, dict], float]:
     """Run ``cmd``, sampling the peak RSS (VmHWM) of it and every descendant; returns (rc, pid -> peak info, CPU
-    seconds of the whole process tree). ``log``: a file that receives its stdout and stderr."""
+    seconds of the whole process tree). ``log``: a file that receives its stdout and stderr; ``usage``: filled
+    with the tree's user and system seconds."""
     import resource
 
     import psutil
@@ -492,6 +565,8 @@ def run_sampled(cmd: list[str], interval_s: float = 0.05, log: str | None = None
         print(f"(scaling run failed, rc {proc.returncode}: {err.strip()[-800:]})", file=sys.stderr)
     # the driver and every descendant it waited for (its Dask workers), user + system
     cpu_s = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    if usage is not None:
+        usage.update(user_s=after.ru_utime - before.ru_utime, sys_s=after.ru_stime - before.ru_stime)
     return proc.returncode, peaks, cpu_s
 
 
@@ -698,6 +773,39 @@ def markdown(res: dict) -> str:
                 f"{100 * s['fraction_of_none']:.1f} % | {_f(s.get('alone_ms_per_frame'), '.3f')} | "
                 f"{_f(s.get('alone_fraction_of_none') and 100 * s['alone_fraction_of_none'], '.1f', ' %')} |"
             )
+    cl = res.get("cli")
+    if cl and real:
+        o, l5 = real["lyftprep"], real.get("l5kit", {})
+        box = l5.get("ego_getitem_box_debug")
+        a, b = cl["scales"]
+        out += [
+            "",
+            "### The CLI path, as users run it",
+            "",
+            f"`lyftprep build --noise none` in a fresh process per run (embedded Dask cluster), the real scene "
+            f"repeated {a}× and {b}× (shards of the default size); marginal CPU per frame = (CPU of the {b}× run "
+            f"− CPU of the {a}× run) ÷ the {246 * (b - a)} frames between them, user + system of the whole process "
+            f"tree (driver and workers), so start-up cancels out; medians of {cl['rounds']} interleaved rounds.",
+            "",
+            "| path | CPU ms/frame | of which system | ÷ in-process | l5kit box-only ÷ this (CPU) |",
+            "|---|---:|---:|---:|---:|",
+            f"| in-process (`run_shard`, one shard of the default size) | {o['none_cpu_ms_per_frame']:.2f} | | 1.00× | "
+            f"{_x(ratio(box and box['cpu_ms_per_item'], o['none_cpu_ms_per_frame']))} |",
+        ]
+        for w, c in cl["workers"].items():
+            out.append(
+                f"| **`lyftprep build`, {w} worker(s)** | **{c['marginal_cpu_ms_per_frame']:.2f}** | "
+                f"{c['marginal_sys_ms_per_frame']:.2f} | "
+                f"{_x(ratio(c['marginal_cpu_ms_per_frame'], o['none_cpu_ms_per_frame']))} | "
+                f"**{_x(ratio(box and box['cpu_ms_per_item'], c['marginal_cpu_ms_per_frame']))}** |"
+            )
+        if box:
+            out.append(
+                f"| l5kit `EgoDataset.__getitem__` (box_debug), one thread | {box['cpu_ms_per_item']:.2f} | | | |"
+            )
+        nz = real["noise"]
+        out += ["", f"All {o['all_settings_count']} settings of `catalog.yaml` in one task: "
+                f"**{nz['all_vs_none_cpu']:.2f}×** the CPU of `none` alone (in-process, the same shard)."]  # fmt: skip
     by = res.get("bytes")
     if by:
         out += ["", "### Bytes", ""]
@@ -727,7 +835,8 @@ def markdown(res: dict) -> str:
             + " |",
             "| **cache ÷ raw** | " + " | ".join(f"**{by[k]['cache_vs_raw']:.1f}×**" for k in names) + " |",
             "",
-            "Per sample per field, `none` (bytes; zarr arrays include their metadata, Parquet tables whole):",
+            "Per sample per field, `none` (bytes; each array's zarr shard inside its group's zip, Parquet tables "
+            "whole):",
             "",
             "| field | " + " | ".join(label[k] for k in names) + " |",
             "|---|" + "---:|" * len(names),
@@ -819,6 +928,22 @@ def targets(res: dict) -> list[dict]:
          "l5kit's box-only `EgoDataset.__getitem__`, one core", "value": _x(v),
          "met": None if v is None else v >= TARGET_BUILD_SPEEDUP}
     )  # fmt: skip
+    real, cl = res.get("real") or {}, res.get("cli")
+    box = real.get("l5kit", {}).get("ego_getitem_box_debug")
+    if real and cl:
+        inproc = real["lyftprep"]["none_cpu_ms_per_frame"]
+        two = cl["workers"].get("2") or next(iter(cl["workers"].values()))
+        r = ratio(two["marginal_cpu_ms_per_frame"], inproc)
+        out.append({"issue": 12, "target": "CLI marginal CPU per frame ≤ 1.15× the in-process figure",
+                    "value": f"{two['marginal_cpu_ms_per_frame']:.2f} vs {inproc:.2f} ms: {_x(r)}",
+                    "met": r is not None and r <= 1.15})  # fmt: skip
+        v = ratio(box and box["cpu_ms_per_item"], two["marginal_cpu_ms_per_frame"])
+        out.append({"issue": 12, "target": "`none` via the CLI ≥ 6× l5kit's box-only sample per frame (CPU)",
+                    "value": _x(v), "met": None if v is None else v >= 6.0})  # fmt: skip
+    if real:
+        v = real["noise"]["all_vs_none_cpu"]
+        out.append({"issue": 12, "target": "the default catalog's 14 settings ≤ 2× the cost of `none` alone",
+                    "value": f"{v:.2f}×", "met": v <= 2.0})  # fmt: skip
     for k, label in (("real", "real scene"), ("sample", "8-scene synthetic sample")):
         b = (res.get("bytes") or {}).get(k)
         if not b:
@@ -896,6 +1021,10 @@ def main(argv: list[str] | None = None) -> int:
             (tmp / "real").mkdir()
             res["real"] = real_scene(tmp / "real", rounds, repeats, l5py, agents=not args.quick)
             print(f"(real scene: {time.perf_counter() - t0:.0f} s)", file=sys.stderr)
+            t0 = time.perf_counter()
+            (tmp / "cli").mkdir()
+            res["cli"] = cli_path(tmp / "cli", rounds)
+            print(f"(CLI path: {time.perf_counter() - t0:.0f} s)", file=sys.stderr)
         if not args.skip_bytes:
             t0 = time.perf_counter()
             (tmp / "bytes").mkdir()

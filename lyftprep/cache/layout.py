@@ -26,6 +26,7 @@ INDEX_MANIFEST = "index.json"
 BUILD_STATE = "BUILD.json"
 LEDGER = "ledger.jsonl"
 LOCK = ".lock"
+RUNNING = ".running"  # present from a build's start to its clean end: after a kill, the next build tidies up
 MAPS = "maps"
 INPUTS = "inputs"
 SOURCES = "sources"

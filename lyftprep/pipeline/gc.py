@@ -48,7 +48,7 @@ def referenced(cfg: CatalogConfig, fs: LocalCacheFS, log=print) -> tuple[set[str
     from lyftprep.maps.raster import RasterParams, cached_raster_path
     from lyftprep.maps.reader import read_meta
 
-    files = {layout.BUILD_STATE, layout.LEDGER, layout.LOCK}
+    files = {layout.BUILD_STATE, layout.LEDGER, layout.LOCK, layout.RUNNING}
     folders: set[str] = set()
     for name, source in cfg.sources.items():
         if source.synthetic is not None:

@@ -136,9 +136,11 @@ def run_build(
         plan = plan_build(cfg, fs, noise, generate=False, log=log)
         return BuildReport(plan, Counter(), [], time.perf_counter() - t0, [])
     with cache_lock(cfg.cache, log):
-        removed = remove_leftovers(fs)
-        if removed:
-            log(f"removed {removed} unfinished file(s) left by an interrupted build")
+        if fs.exists(layout.RUNNING):  # the last build did not end: it may have left staged files behind
+            removed = remove_leftovers(fs)
+            if removed:
+                log(f"removed {removed} unfinished file(s) left by an interrupted build")
+        fs.write_bytes(layout.RUNNING, str(os.getpid()).encode())
         plan = plan_build(cfg, fs, noise, generate=True, log=log)
         for line in describe_plan(plan, workers):
             log(line)
@@ -175,5 +177,7 @@ def run_build(
         if written:
             log(f"stage index: wrote {len(written)} index(es)")
         state.save(fs)
-        remove_leftovers(fs)  # every task has ended: what is still staged belongs to one that died
+        if plan.jobs:
+            remove_leftovers(fs)  # every task has ended: what is still staged belongs to one that died
+        fs.delete(layout.RUNNING)  # a clean end: the next build need not look for leftovers
         return BuildReport(plan, ran, failures, time.perf_counter() - t0, written)
