@@ -45,6 +45,8 @@ BENCHES = (
     Bench("loader", "bench_loader.py", "Loader: ShardDataset samples/s vs l5kit (issue 7)", [],
           ["--passes", "1", "--l5kit-repeats", "1"]),
     Bench("tracker", "bench_tracker.py", "Tracking and identity noise (speed, scores)", [], ["--repeats", "2"]),
+    Bench("scale", "bench_scale.py", "Scale: 16k scenes planned, built, read and queried (issue 11)",
+          ["--png", "docs/img/scale.png"], ["--quick"]),
 )  # fmt: skip
 MAP_TARGET_MS = 1.0
 MAP_TARGET_SPEEDUP = 5.0
@@ -275,6 +277,9 @@ def document(
     targets += [t for t in build.get("targets", []) if t["issue"] == 4]
     targets += loader_targets(by.get("loader") or {})
     targets += [t for t in build.get("targets", []) if t["issue"] != 4]
+    for name, r in by.items():  # any other script that lists its own targets in its JSON
+        if name not in ("map", "build", "loader") and isinstance((r.get("data") or {}).get("targets"), list):
+            targets += r["data"]["targets"]
     cmd = "python -m benchmarks.run" + (" --quick" if quick else "")
     lines = [
         "# Benchmarks",

@@ -129,6 +129,8 @@ class Catalog:
         info = self._index_json(layout.noise_index_prefix(source, noise), what, fix)
         if info.get("setting_fingerprint") != self.config.setting(noise).fingerprint():
             raise CacheError(what, f"stale: built with other parameters than the catalog declares; run {fix}")
+        if info.get("index_fingerprint") != self.source_index(source).info["fingerprint"]:
+            raise CacheError(what, f"stale: built for another version of the source's samples; run {fix}")
         return info
 
     def _index_json(self, prefix: str, what: str, fix: str) -> dict:
@@ -216,22 +218,28 @@ class Catalog:
         return self._scan(idx.part("samples.parquet"), f"{idx.prefix}/{layout.INDEX_MANIFEST}")
 
     def scan_agents(self, source: str | None = None, noise: str = "none") -> pl.LazyFrame:
-        """Lazy agent index joined with the setting's per-agent columns, ordered by (sample_id, agent_index).
+        """Lazy agent index with the setting's per-agent columns beside it, in (sample_id, agent_index) order.
 
-        polars' join does not keep either side's order (its strategy, and so the order, varies between calls);
-        the explicit sort makes every call, CSV export and cache comparison deterministic. Filters applied to
-        the result are still pushed below the sort and the join into the Parquet scans.
+        Both tables are written shard by shard in that order with one row per (sample, agent), and the setting's
+        index records the source index it extends (:meth:`noise_index` refuses another), so they are put side by
+        side row for row: no join (whose order polars does not keep) and no sort of millions of rows per query.
         """
         idx = self.source_index(source)
         noise = self._noise_name(noise)
         nidx = self.noise_index(idx.name, noise)
+        if nidx["rows"]["agents"] != idx.info["rows"]["agents"]:
+            raise CacheError(
+                f"source '{idx.name}', noise setting '{noise}'",
+                f"its index holds {nidx['rows']['agents']} agent rows, the source's {idx.info['rows']['agents']}; "
+                f"run {self.config.command(noise=[noise])}",
+            )
         nprefix = layout.noise_index_prefix(idx.name, noise)
         agents = self._scan(idx.part("agents.parquet"), f"{idx.prefix}/{layout.INDEX_MANIFEST}")
         extra = self._scan(
             f"{nprefix}/{layout.part_name('index', nidx['fingerprint'], 'agents_noise.parquet')}",
             f"{nprefix}/{layout.INDEX_MANIFEST}",
-        )
-        return agents.join(extra, on=AGENT_KEY, how="left").sort(AGENT_KEY).with_columns(pl.lit(noise).alias("noise"))
+        ).drop(AGENT_KEY)
+        return pl.concat([agents, extra], how="horizontal").with_columns(pl.lit(noise).alias("noise"))
 
     def samples(self, source: str | None = None, noise: str = "none") -> pl.DataFrame:
         """One row per sample (frame) of ``source``; ``noise`` must be a built setting."""

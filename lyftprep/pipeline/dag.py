@@ -57,8 +57,8 @@ STAGES: tuple[Stage, ...] = (
         ("scenes", "tracks"),
         ("identity.zarr", "agents_noise.parquet"),
     ),
-    Stage("index", 1, "source", ("static",), ("samples.parquet", "agents.parquet", "shards.json")),
-    Stage("noise_index", 1, "source × setting", ("identity",), ("agents_noise.parquet", "shards.json")),
+    Stage("index", 2, "source", ("static",), ("samples.parquet", "agents.parquet", "readers.npy", "index.json")),
+    Stage("noise_index", 2, "source × setting", ("identity", "index"), ("agents_noise.parquet", "index.json")),
     Stage("map_raster", 1, "map", ("map",), ("raster zarr",)),
 )
 STAGE = {s.name: s for s in STAGES}
@@ -85,5 +85,7 @@ def index_fingerprint(static_fps: list[str]) -> str:
     return digest("index", STAGE["index"].version, static_fps)
 
 
-def noise_index_fingerprint(identity_fps: list[str]) -> str:
-    return digest("noise_index", STAGE["noise_index"].version, identity_fps)
+def noise_index_fingerprint(identity_fps: list[str], index_fp: str) -> str:
+    """A setting's index is tied to the source index it extends (row for row): a rebuilt source index (another
+    map, say) rewrites it too, so a reader never pairs a setting's rows with another version of the samples."""
+    return digest("noise_index", STAGE["noise_index"].version, identity_fps, index_fp)

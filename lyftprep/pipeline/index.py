@@ -182,6 +182,7 @@ def write_noise_index(cfg: CatalogConfig, fs: LocalCacheFS, sp: SourcePlan, sett
             "index_version": INDEX_VERSION,
             "setting": name,
             "setting_fingerprint": setting.fingerprint(),
+            "index_fingerprint": sp.index_fp,  # the source index these rows extend, row for row
             "shards": shards,
         },
     )

@@ -74,7 +74,7 @@ class SourcePlan:
         return dag.index_fingerprint([s.static_fp for s in self.shards])
 
     def noise_index_fp(self, setting: str) -> str:
-        return dag.noise_index_fingerprint([s.identity_fp[setting] for s in self.shards])
+        return dag.noise_index_fingerprint([s.identity_fp[setting] for s in self.shards], self.index_fp)
 
 
 @dataclass

@@ -157,3 +157,23 @@ def test_cache_roots(small_catalog, tmp_path):
     assert load_catalog(small_catalog, cache=f"file://{tmp_path}/c").cache == f"{tmp_path}/c"
     with pytest.raises(CatalogError, match=r"key 'cache'.*shared-filesystem"):
         load_catalog(small_catalog, cache="s3://bucket/cache")
+
+
+def test_a_setting_built_for_other_samples_is_refused(small_catalog):
+    """Rebuilding the samples for `none` only leaves the other settings' indices pointing at the old samples:
+    readers refuse them (stale) instead of pairing their rows with the new samples."""
+    build(small_catalog)
+    doc = yaml.safe_load(small_catalog.read_text())
+    doc["features"]["frame_stride"] = 2
+    small_catalog.write_text(yaml.safe_dump(doc))
+    build(small_catalog, noise=["none"])
+    cat = Catalog.open(small_catalog)
+    assert cat.agents(noise="none").height > 0
+    with pytest.raises(CacheError, match="another version of the source's samples"):
+        cat.agents(noise="idswitch-p0.5-N")
+    from lyftprep.shards.samples import SampleReader
+
+    with pytest.raises(CacheError, match="another version"):
+        SampleReader(cat, noise="idswitch-p0.5-N", with_map=False)
+    build(small_catalog, noise=["idswitch-p0.5-N"])
+    assert Catalog.open(small_catalog).agents(noise="idswitch-p0.5-N").height == cat.agents(noise="none").height

@@ -46,10 +46,23 @@ def test_agents_and_query_have_one_defined_order(built):
     assert _is_ordered(cat.scan_agents(noise="none").collect())
 
 
-def test_a_query_still_pushes_its_filter_into_the_scan(built):
-    plan = Catalog.open(built).query_lazy("speed_mps > 3").explain()
-    scan = plan[plan.index("Parquet SCAN") :]
-    assert "SELECTION" in scan and "speed_mps" in scan.split("RIGHT PLAN")[0]
+def test_a_query_reads_the_two_indices_side_by_side(built):
+    """No join and no sort of the whole index per query: the setting's rows stand beside the source's, row for
+    row (a 10 M-row query costs a scan, BENCHMARKS.md "Scale"), and match a join on (sample_id, agent_index)."""
+    cat = Catalog.open(built)
+    plan = cat.query_lazy("speed_mps > 3", noise=NOISY).explain()
+    assert "JOIN" not in plan and "SORT" not in plan and "HCONCAT" in plan
+    agents, extra = cat.agents(noise="none").drop("history_steps", "history_switched", "noise"), cat.agents(noise=NOISY)
+    idx = cat.source_index()
+    nidx = cat.noise_index(idx.name, NOISY)
+    from lyftprep.cache import layout
+
+    key = f"{layout.noise_index_prefix(idx.name, NOISY)}/" + layout.part_name(
+        "index", nidx["fingerprint"], "agents_noise.parquet"
+    )
+    noise = pl.read_parquet(cat.fs.path(key))
+    joined = agents.join(noise, on=["sample_id", "agent_index"], how="left", maintain_order="left")
+    assert extra.drop("noise").equals(joined)
 
 
 def test_query_csv_is_byte_identical_between_runs(built, tmp_path, capsys):
