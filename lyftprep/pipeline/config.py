@@ -60,8 +60,9 @@ class SourceConfig:
 # Shard size, chosen by measurement (BENCHMARKS.md, "Shard size"): ~2,000 full samples is ~50 MB of identity-free
 # features (MDS shards are 64 MiB), ≤ 10 files per scene at 14 settings, and per-task fixed costs ≤ 5 %.
 DEFAULT_SAMPLES_PER_SHARD = 2048
-# Bound on a shard task's memory: its scenes are held in memory together (~150 B per agent row).
-DEFAULT_MAX_AGENT_ROWS_PER_SHARD = 2_000_000
+# Bound on a shard task's memory: its scenes are held in memory together with what the stages derive from them
+# (~500 B per agent row measured: ~500 MB for a task of a million rows).
+DEFAULT_MAX_AGENT_ROWS_PER_SHARD = 1_000_000
 
 
 @dataclass(frozen=True)
