@@ -4,6 +4,11 @@ Everything is found from ``catalog.yaml``: the cache root, then each source's ``
 manifest and shard table) and each noise setting's, never by listing directories. An index built with other
 feature parameters than the catalog now declares is refused as stale rather than served.
 
+The cache root may be an object store (``cache="s3://bucket/prefix"``): manifests and ``index.json`` are read
+from it, and every file a reader opens (indices, shards, the map raster) is a local copy in a size-bounded
+local cache (``local_cache=DIR``, default ``~/.cache/lyftprep``), fetched whole and checked against its
+manifest (:mod:`lyftprep.cache.remote`).
+
     cat = Catalog.open("catalog.yaml")
     cat.query("speed_mps > 3 and nn_dist_m < 4", source="sample", noise="idswitch-p0.02-N")
 """
@@ -61,14 +66,24 @@ class SourceIndex:
 class Catalog:
     """A catalog file and the cache it points to."""
 
-    def __init__(self, config: CatalogConfig) -> None:
+    def __init__(self, config: CatalogConfig, local_cache: str | None = None, local_cache_bytes: int | None = None):
         self.config = config
-        self.fs = open_cache_fs(config.cache)
+        self.fs = open_cache_fs(config.cache, config.storage_options, local_cache, local_cache_bytes)
 
     @classmethod
-    def open(cls, path: str | os.PathLike[str] = DEFAULT_CATALOG, cache: str | None = None) -> Catalog:
-        """Open ``path``; ``cache`` overrides the catalog's cache root."""
-        return cls(load_catalog(path, cache=cache))
+    def open(
+        cls,
+        path: str | os.PathLike[str] = DEFAULT_CATALOG,
+        cache: str | None = None,
+        local_cache: str | None = None,
+        storage_options: dict | None = None,
+        local_cache_bytes: int | None = None,
+    ) -> Catalog:
+        """Open ``path``; ``cache`` overrides the catalog's cache root (a path or a URL such as
+        ``s3://bucket/prefix``), ``storage_options`` extend the catalog's fsspec options; ``local_cache`` is where
+        copies of a remote cache's files are kept (default ``$LYFTPREP_LOCAL_CACHE`` or ``~/.cache/lyftprep``),
+        at most ``local_cache_bytes`` (default ``$LYFTPREP_LOCAL_CACHE_BYTES`` or 32 GiB)."""
+        return cls(load_catalog(path, cache=cache, storage_options=storage_options), local_cache, local_cache_bytes)
 
     @property
     def path(self) -> str:
@@ -151,19 +166,45 @@ class Catalog:
     def maps_dir(self) -> str:
         return self.fs.path(layout.MAPS)
 
-    def map_raster_path(self, source: str | None = None) -> Path | None:
-        """The map raster a built source's readers crop from (None: the source has no map)."""
-        from lyftprep.maps.raster import RasterParams, cached_raster_path
+    def _map_raster(self, source: str | None):
+        """(key of the map raster a built source's readers crop from, its map file, meta, parameters), or None."""
+        from lyftprep.maps.raster import RasterParams, raster_name
         from lyftprep.maps.reader import read_meta
 
         info = self.source_index(source).info
         if not info.get("map"):
             return None
         params = RasterParams(pixel_size_m=info["params"]["pixel_size_m"])
-        return cached_raster_path(info["map"], read_meta(info["meta"]), self.maps_dir, params)
+        w2e = read_meta(info["meta"])
+        return f"{layout.MAPS}/{raster_name(info['map'], w2e, params)}", info["map"], w2e, params
+
+    def map_raster_key(self, source: str | None = None) -> str | None:
+        """The cache key of the map raster a built source's readers crop from (None: the source has no map)."""
+        found = self._map_raster(source)
+        return None if found is None else found[0]
+
+    def map_raster_path(self, source: str | None = None) -> Path | None:
+        """Where that map raster lives on a local cache (None: no map); see :meth:`map_raster_dir` to read it."""
+        key = self.map_raster_key(source)
+        return None if key is None else Path(self.fs.path(key))
+
+    def map_raster_dir(self, source: str | None = None) -> str | None:
+        """A local folder holding the source's map raster, for readers (None: no map). On a local cache it is
+        built first when missing (from the map file the index names); from an object store it is fetched
+        into the local cache and checked against its manifest (a CacheError when the build never made it)."""
+        found = self._map_raster(source)
+        if found is None:
+            return None
+        key, pb, w2e, params = found
+        if self.fs.is_remote:
+            return self.fs.local_folder(key)
+        from lyftprep.maps.raster import build_raster_in
+
+        return self.fs.path(build_raster_in(self.fs, layout.MAPS, pb, w2e, params))
 
     def shard_paths(self, source: str, noise: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
-        """Local paths of every shard's feature files, by ``shard_index``: (identity-free, the setting's)."""
+        """Local paths of every shard's feature files, by ``shard_index``: (identity-free, the setting's). From an
+        object store they are paths in the local cache, present once :attr:`shard_fetch` has fetched them."""
         idx = self.source_index(source)
         nidx = self.noise_index(idx.name, noise)
         by_key = {s["key"]: s for s in nidx["shards"]}
@@ -181,17 +222,23 @@ class Catalog:
         return tuple(static), tuple(identity)
 
     def _part(self, stage: str, setting: str | None, shard: str, fp: str, part: str, idx: SourceIndex) -> str:
-        return self.fs.path(layout.part_key(idx.name, stage, setting, shard, fp, part))
+        return self.fs.reader_path(layout.part_key(idx.name, stage, setting, shard, fp, part))
+
+    @property
+    def shard_fetch(self):
+        """What shard readers call with a path of :meth:`shard_paths` before opening it (None on a local cache:
+        the files are there; from an object store: fetch it whole into the local cache)."""
+        return self.fs.reader_fetch
 
     def reader_records_path(self, source: str | None = None) -> str:
-        """The memory-mappable per-sample records of a source (``readers.npy``)."""
-        return self.fs.path(self.source_index(source).part("readers.npy"))
+        """The memory-mappable per-sample records of a source (``readers.npy``), a local file."""
+        return self.fs.local(self.source_index(source).part("readers.npy"))
 
     # ---- tables -----------------------------------------------------------------------------------------
     def _scan(self, key: str, manifest: str) -> pl.LazyFrame:
         """A lazy Parquet scan whose file is checked readable first (its footer), naming it when it is not;
         ``manifest`` is the key of the manifest that vouches for it (what a repair removes)."""
-        path = self.fs.path(key)
+        path = self.fs.local(key)
         try:
             pl.read_parquet_schema(path)
         except Exception as exc:

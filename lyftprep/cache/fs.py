@@ -3,23 +3,189 @@
 The protocol every stage output follows, whatever the storage: write each data file under a name that carries
 the output's fingerprint, then write the manifest that names those files (their sizes and sha256) last. A
 reader trusts a file only through a manifest whose fingerprint it expects, so nothing needs an atomic folder
-rename, and a killed build leaves at most files that no manifest names. On a local or shared filesystem a
-file is written to a temporary name beside its final one, flushed and renamed into place.
+rename, and a killed build leaves at most files that no manifest names.
+
+Two storages implement one interface (:class:`CacheFS`), and this module is the one place that picks:
+
+* :class:`LocalCacheFS`, a local or shared filesystem: a file is written to a temporary name beside its final
+  one, flushed and renamed into place; readers open the files themselves.
+* :class:`lyftprep.cache.remote.RemoteCacheFS`, any fsspec URL (``s3://bucket/prefix``, ``gs://``, …): a file is
+  staged on local disk and uploaded (one PUT is atomic: an object is whole or absent); readers get local copies
+  from a size-bounded local cache (:mod:`lyftprep.cache.mirror`), each checked against its manifest.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import shutil
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Mapping
+from typing import Any
+
+from lyftprep.cache import layout
 
 TMP_PREFIX = ".tmp-"
 
 
-class LocalCacheFS:
+def is_url(path: str) -> bool:
+    """An fsspec URL other than ``file://`` (those are local paths)."""
+    return "://" in str(path) and not str(path).startswith("file://")
+
+
+def read_path_bytes(path: str | os.PathLike[str]) -> bytes:
+    """The bytes of a local file or an fsspec URL (the maps and metadata a remote cache holds)."""
+    path = str(path)
+    if is_url(path):
+        import fsspec
+
+        with fsspec.open(path, "rb") as fh:
+            return fh.read()
+    with open(path.removeprefix("file://"), "rb") as fh:
+        return fh.read()
+
+
+def sha256_path(path: str | os.PathLike[str]) -> str:
+    """sha256 of a local file or an fsspec URL, streamed."""
+    path = str(path)
+    h = hashlib.sha256()
+    if is_url(path):
+        import fsspec
+
+        opener = fsspec.open(path, "rb")
+    else:
+        opener = open(path.removeprefix("file://"), "rb")
+    with opener as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+class CacheFS:
+    """What every reader and writer of a cache uses. Subclasses implement the storage; the JSON helpers, key
+    names and the folder-output protocol are shared."""
+
+    root: str
+    is_remote = False
+
+    # ---- naming and reading (implemented by each storage) -------------------------------------------------
+    def path(self, key: str) -> str:
+        """Where ``key`` lives: a local path, or a URL (messages name it; local readers open it)."""
+        raise NotImplementedError
+
+    def local(self, key: str) -> str:
+        """A local file holding ``key``'s content (polars, numpy, zip readers open it)."""
+        raise NotImplementedError
+
+    def reader_path(self, key: str) -> str:
+        """The local path a shard reader opens for ``key``; on a remote cache it appears on first open through
+        :attr:`reader_fetch` (not fetched here)."""
+        raise NotImplementedError
+
+    @property
+    def reader_fetch(self) -> Callable[[str], None] | None:
+        """Called with a :meth:`reader_path` before it is opened, to bring it onto local disk (None: local)."""
+        return None
+
+    def local_folder(self, prefix: str) -> str:
+        """A local folder holding the folder output at ``prefix`` (a map raster)."""
+        raise NotImplementedError
+
+    def read_bytes(self, key: str) -> bytes | None:
+        raise NotImplementedError
+
+    def exists(self, key: str) -> bool:
+        raise NotImplementedError
+
+    def size(self, key: str) -> int | None:
+        raise NotImplementedError
+
+    def sha256(self, key: str) -> str | None:
+        """sha256 of ``key``'s content (None when missing), streamed from the storage."""
+        raise NotImplementedError
+
+    def listdir(self, prefix: str) -> dict[str, int]:
+        """{name: bytes} of the files directly under the folder ``prefix`` (one listing, no per-file request)."""
+        raise NotImplementedError
+
+    def subfolders(self, prefix: str) -> list[str]:
+        raise NotImplementedError
+
+    def walk(self, prefix: str = "") -> Iterator[tuple[str, int]]:
+        """(key, bytes) of every file under ``prefix`` (a listing by prefix)."""
+        raise NotImplementedError
+
+    # ---- writing ------------------------------------------------------------------------------------------
+    def staging_path(self, key: str) -> str:
+        """A fresh local path to write ``key``'s content to before :meth:`commit`."""
+        raise NotImplementedError
+
+    def commit(self, staging: str, key: str) -> None:
+        """Make the staged file ``key`` (the staging file is consumed)."""
+        raise NotImplementedError
+
+    def write_bytes(self, key: str, data: bytes) -> None:
+        raise NotImplementedError
+
+    def append_line(self, key: str, line: str) -> None:
+        raise NotImplementedError
+
+    def staging_folder(self, prefix: str) -> str:
+        """A fresh, empty local folder to build the folder output ``prefix`` in (with its MANIFEST.json last)."""
+        raise NotImplementedError
+
+    def publish_folder(self, staged: str, prefix: str) -> None:
+        """Put a staged folder (holding its MANIFEST.json) in place of ``prefix``; the staged folder is consumed."""
+        raise NotImplementedError
+
+    # ---- removing -----------------------------------------------------------------------------------------
+    def delete(self, key: str) -> None:
+        raise NotImplementedError
+
+    def delete_tree(self, prefix: str) -> None:
+        raise NotImplementedError
+
+    def prune_empty(self, prefix: str) -> None:
+        """Remove empty folders under ``prefix`` (object stores have none)."""
+
+    def remove_staging_leftovers(self) -> int:
+        """Remove what killed writers staged and never committed; returns how many entries went."""
+        return 0
+
+    # ---- the build's lock ---------------------------------------------------------------------------------
+    def lock(self, log: Callable[[str], None] = print, timeout_s: float | None = None, wait: bool = True):
+        """The cache's exclusive build lock (a context manager yielding a handle with ``check()``)."""
+        raise NotImplementedError
+
+    # ---- shared helpers -----------------------------------------------------------------------------------
+    def write_json(self, key: str, obj: object) -> None:
+        self.write_bytes(key, json.dumps(obj, indent=1, sort_keys=True).encode())
+
+    def read_json(self, key: str) -> dict | None:
+        """The JSON object at ``key``, or None when it is missing or unreadable."""
+        raw = self.read_bytes(key)
+        if raw is None:
+            return None
+        try:
+            obj = json.loads(raw)
+        except ValueError:
+            return None
+        return obj if isinstance(obj, dict) else None
+
+    def key_of(self, path: str) -> str:
+        """The key of a path or URL under this root (inverse of :meth:`path`)."""
+        root = self.root.rstrip("/")
+        path = str(path)
+        if path == root:
+            return ""
+        if not path.startswith(root + ("/" if self.is_remote else os.sep)):
+            raise ValueError(f"{path!r} is not under the cache root {self.root!r}")
+        return path[len(root) + 1 :].replace(os.sep, "/")
+
+
+class LocalCacheFS(CacheFS):
     """A cache root on a local or shared filesystem."""
 
     def __init__(self, root: str, fsync: bool = True) -> None:
@@ -30,19 +196,20 @@ class LocalCacheFS:
         return f"LocalCacheFS({self.root!r})"
 
     def path(self, key: str) -> str:
-        """The local path of ``key`` (what readers open)."""
         return os.path.join(self.root, *key.split("/")) if key else self.root
+
+    local = path
+    reader_path = path
+    local_folder = path
 
     # ---- writing ------------------------------------------------------------------------------------------
     def staging_path(self, key: str) -> str:
-        """A fresh local path to write ``key``'s content to before :meth:`commit` (beside the final file)."""
         final = self.path(key)
         folder, name = os.path.split(final)
         os.makedirs(folder, exist_ok=True)
         return os.path.join(folder, f"{TMP_PREFIX}{uuid.uuid4().hex[:10]}-{name}")
 
     def commit(self, staging: str, key: str) -> None:
-        """Make the staged file ``key`` (durably, when ``fsync``)."""
         if self.fsync:
             fd = os.open(staging, os.O_RDONLY)
             try:
@@ -57,32 +224,40 @@ class LocalCacheFS:
             fh.write(data)
         self.commit(staging, key)
 
-    def write_json(self, key: str, obj: object) -> None:
-        self.write_bytes(key, json.dumps(obj, indent=1, sort_keys=True).encode())
-
     def append_line(self, key: str, line: str) -> None:
         os.makedirs(os.path.dirname(self.path(key)), exist_ok=True)
         with open(self.path(key), "a") as fh:
             fh.write(line.rstrip("\n") + "\n")
+
+    def staging_folder(self, prefix: str) -> str:
+        from lyftprep.pipeline.publish import staging_dir
+
+        return staging_dir(self.path(prefix))
+
+    def publish_folder(self, staged: str, prefix: str) -> None:
+        """Rename into place, replacing an older version; when another process finished the same output first
+        (same fingerprint), keep theirs."""
+        from lyftprep.pipeline.publish import is_current, publish, read_manifest
+
+        final = self.path(prefix)
+        fingerprint = (read_manifest(staged) or {}).get("fingerprint")
+        try:
+            if fingerprint is not None and is_current(final, fingerprint):
+                shutil.rmtree(staged, ignore_errors=True)
+            else:
+                publish(staged, final)
+        except OSError:
+            shutil.rmtree(staged, ignore_errors=True)
+            if fingerprint is None or not is_current(final, fingerprint):
+                raise
 
     # ---- reading ------------------------------------------------------------------------------------------
     def read_bytes(self, key: str) -> bytes | None:
         try:
             with open(self.path(key), "rb") as fh:
                 return fh.read()
-        except (FileNotFoundError, NotADirectoryError):
+        except (FileNotFoundError, NotADirectoryError, IsADirectoryError):
             return None
-
-    def read_json(self, key: str) -> dict | None:
-        """The JSON object at ``key``, or None when it is missing or unreadable."""
-        raw = self.read_bytes(key)
-        if raw is None:
-            return None
-        try:
-            obj = json.loads(raw)
-        except ValueError:
-            return None
-        return obj if isinstance(obj, dict) else None
 
     def exists(self, key: str) -> bool:
         return os.path.exists(self.path(key))
@@ -93,8 +268,13 @@ class LocalCacheFS:
         except OSError:
             return None
 
+    def sha256(self, key: str) -> str | None:
+        try:
+            return sha256_path(self.path(key))
+        except (FileNotFoundError, IsADirectoryError):
+            return None
+
     def listdir(self, prefix: str) -> dict[str, int]:
-        """{name: bytes} of the files directly under the folder ``prefix`` (one listing, no per-file request)."""
         out = {}
         try:
             with os.scandir(self.path(prefix)) as it:
@@ -113,7 +293,6 @@ class LocalCacheFS:
             return []
 
     def walk(self, prefix: str = "") -> Iterator[tuple[str, int]]:
-        """(key, bytes) of every file under ``prefix``."""
         base = self.path(prefix)
         for dirpath, _, names in os.walk(base):
             rel = os.path.relpath(dirpath, self.root).replace(os.sep, "/")
@@ -130,7 +309,41 @@ class LocalCacheFS:
     def delete_tree(self, prefix: str) -> None:
         shutil.rmtree(self.path(prefix), ignore_errors=True)
 
+    def prune_empty(self, prefix: str) -> None:
+        for dirpath, _, _ in sorted(os.walk(self.path(prefix)), key=lambda t: -len(t[0])):
+            with contextlib.suppress(OSError):
+                os.rmdir(dirpath)  # only succeeds when empty
 
-def open_cache_fs(root: str) -> LocalCacheFS:
-    """The storage of a cache root (a local or shared-filesystem path)."""
+    def remove_staging_leftovers(self) -> int:
+        """Staged (``.tmp-``) files under the sources, staging folders of maps and inputs."""
+        from lyftprep.pipeline.publish import clean_staging
+
+        n = 0
+        for key, _ in list(self.walk(layout.SOURCES)):
+            if key.rsplit("/", 1)[-1].startswith(TMP_PREFIX):
+                self.delete(key)
+                n += 1
+        for prefix in (layout.MAPS, layout.INPUTS):
+            n += clean_staging(self.path(prefix))
+        return n
+
+    def lock(self, log: Callable[[str], None] = print, timeout_s: float | None = None, wait: bool = True):
+        from lyftprep.cache.lock import file_lock
+
+        return file_lock(self.root, log, timeout_s, wait)
+
+
+def open_cache_fs(
+    root: str,
+    storage_options: Mapping[str, Any] | None = None,
+    local_cache: str | None = None,
+    local_cache_bytes: int | None = None,
+) -> CacheFS:
+    """The storage of a cache root: a local or shared-filesystem path (or ``file://``), or any fsspec URL, whose
+    credentials and endpoint come from ``storage_options`` or the environment (fsspec's way, e.g.
+    ``AWS_ENDPOINT_URL``); ``local_cache`` is where a remote cache's readers keep their local copies."""
+    if is_url(root):
+        from lyftprep.cache.remote import RemoteCacheFS
+
+        return RemoteCacheFS(root, storage_options, local_cache, local_cache_bytes)
     return LocalCacheFS(root.removeprefix("file://"))

@@ -25,10 +25,14 @@ INDEX_MANIFEST = "index.json"
 
 BUILD_STATE = "BUILD.json"
 LEDGER = "ledger.jsonl"
-LOCK = ".lock"
+LOCK = ".lock"  # a local or shared filesystem's lock file (fcntl)
+LOCKS = ".locks"  # an object store's lock objects, one per generation (lyftprep.cache.objlock)
 MAPS = "maps"
 INPUTS = "inputs"
 SOURCES = "sources"
+FOLDER_MANIFEST = "MANIFEST.json"  # the manifest of a folder output (the map raster, the synthetic inputs)
+
+_PART_STAGE = {part: stage for stage, parts in STAGE_PARTS.items() for part in parts}
 
 
 def source_prefix(source: str) -> str:
@@ -71,3 +75,33 @@ def noise_index_prefix(source: str, setting: str) -> str:
 def shard_key(store_tag: str, first_scene: int, last_scene: int) -> str:
     """``<store>.s<first>-<last>``: a shard's scenes are a block of consecutive scenes of one store."""
     return f"{store_tag}.s{first_scene:06d}-{last_scene:06d}"
+
+
+def synthetic_prefix(fingerprint: str) -> str:
+    return f"{INPUTS}/synthetic-{fingerprint}"
+
+
+def is_shard_part(key: str) -> bool:
+    """A shard stage's data file (what a reader's local copy may evict), not an index, map or input."""
+    parts = key.split("/")
+    return len(parts) >= 4 and parts[0] == SOURCES and parts[2] in ("static", "noise")
+
+
+def manifest_of(key: str) -> tuple[str, str]:
+    """(the key of the manifest that names ``key``, the name it is listed under there).
+
+    A shard part ``<folder>/<shard>.<fp>.<part>`` is named by ``<folder>/<shard>.<stage>.json``; an index file by
+    its folder's ``index.json``; a file of a folder output (``maps/<raster>/…``, ``inputs/<dataset>/…``) by that
+    folder's ``MANIFEST.json``, relative to it.
+    """
+    parts = key.split("/")
+    if parts[0] in (MAPS, INPUTS) and len(parts) >= 3:
+        return f"{parts[0]}/{parts[1]}/{FOLDER_MANIFEST}", "/".join(parts[2:])
+    folder, name = key.rsplit("/", 1)
+    if len(parts) >= 4 and parts[0] == SOURCES and parts[2] in ("index", "noise_index"):
+        return f"{folder}/{INDEX_MANIFEST}", name
+    for part, stage in _PART_STAGE.items():
+        stem = name.removesuffix(f".{part}")
+        if stem != name and len(stem) > FP_CHARS + 1 and stem[-FP_CHARS - 1] == ".":
+            return f"{folder}/{manifest_name(stem[: -FP_CHARS - 1], stage)}", name
+    raise ValueError(f"no manifest names cache key {key!r}")

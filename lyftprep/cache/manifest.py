@@ -9,21 +9,30 @@ names has the recorded size (and hash).
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 from dataclasses import dataclass, field
 
 from lyftprep.cache import layout
-from lyftprep.cache.fs import LocalCacheFS
+from lyftprep.cache.fs import CacheFS, sha256_path
 
 MANIFEST_VERSION = 2
+SEAL = "manifest_sha256"
 
 
-def sha256_file(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+sha256_file = sha256_path  # of a local file or an fsspec URL (the map files a remote cache holds)
+
+
+def seal(manifest: dict) -> dict:
+    """The manifest with the sha256 of its own canonical JSON (without this field), so a changed byte in a
+    manifest is found like one in the files it names."""
+    body = {k: v for k, v in manifest.items() if k != SEAL}
+    return {**body, SEAL: hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()}
+
+
+def seal_intact(manifest: dict) -> bool:
+    """True unless the manifest carries a seal that its content no longer matches (older ones carry none)."""
+    return SEAL not in manifest or seal(manifest)[SEAL] == manifest[SEAL]
 
 
 @dataclass
@@ -31,7 +40,7 @@ class StageOutput:
     """One shard-level stage output being written: ``staging(part)`` → write there → ``add(part, path)`` for each
     part, then ``publish``."""
 
-    fs: LocalCacheFS
+    fs: CacheFS
     prefix: str  # the stage folder
     shard: str
     stage: str
@@ -68,13 +77,13 @@ class StageOutput:
             "bytes": sum(f["bytes"] for f in self.files.values()),
             **(extra or {}),
         }
-        self.fs.write_json(self.manifest_key, manifest)
+        self.fs.write_json(self.manifest_key, seal(manifest))
         for name in set(previous.get("files", {})) - set(self.files):
             self.fs.delete(f"{self.prefix}/{name}")
         return manifest
 
 
-def read_manifest(fs: LocalCacheFS, key: str) -> dict | None:
+def read_manifest(fs: CacheFS, key: str) -> dict | None:
     """A manifest, or None when missing, unreadable or not a manifest (then its output is not complete)."""
     m = fs.read_json(key)
     return m if m is not None and "fingerprint" in m and isinstance(m.get("files"), dict) else None
@@ -88,26 +97,49 @@ class Problem:
     problem: str
 
 
-def verify_files(fs: LocalCacheFS, prefix: str, files: dict[str, dict], deep: bool = True) -> list[Problem]:
-    """Each listed file (relative to ``prefix``) present with its size, and its sha256 when ``deep``."""
+def verify_files(
+    fs: CacheFS, prefix: str, files: dict[str, dict], deep: bool = True, its: str = "its"
+) -> list[Problem]:
+    """Each listed file (relative to ``prefix``) present with its size, and its sha256 when ``deep``
+    (``its``: how messages refer to the manifest, "its" or "the" for a folder's)."""
     problems = []
     for name, info in sorted(files.items()):
         key = f"{prefix}/{name}"
         size = fs.size(key)
         if size is None:
-            problems.append(Problem(fs.path(key), "listed in its manifest but missing"))
+            problems.append(Problem(fs.path(key), f"listed in {its} manifest but missing"))
         elif size != info["bytes"]:
             problems.append(Problem(fs.path(key), f"size {size} != manifest {info['bytes']}"))
-        elif deep and sha256_file(fs.path(key)) != info["sha256"]:
-            problems.append(Problem(fs.path(key), "sha256 differs from its manifest"))
+        elif deep and fs.sha256(key) != info["sha256"]:
+            problems.append(Problem(fs.path(key), f"sha256 differs from {its} manifest"))
     return problems
 
 
-def verify_manifest(fs: LocalCacheFS, key: str, fingerprint: str | None = None, deep: bool = True) -> list[Problem]:
+def verify_manifest(fs: CacheFS, key: str, fingerprint: str | None = None, deep: bool = True) -> list[Problem]:
     """The files of the manifest at ``key`` (and its fingerprint, when one is expected)."""
     m = read_manifest(fs, key)
     if m is None:
         return [Problem(fs.path(key), "missing or unreadable manifest")]
+    if not seal_intact(m):
+        return [Problem(fs.path(key), "the manifest was altered (its own sha256 differs)")]
     if fingerprint is not None and m["fingerprint"] != fingerprint:
         return [Problem(fs.path(key), "fingerprint differs from the index's (a stale or foreign output)")]
     return verify_files(fs, key.rsplit("/", 1)[0], m["files"], deep)
+
+
+def verify_folder_output(fs: CacheFS, prefix: str, deep: bool = True) -> list[Problem]:
+    """A folder output (a map raster, the synthetic inputs) against its MANIFEST.json: every listed file present
+    with its size (and hash when ``deep``), none unlisted."""
+    key = f"{prefix}/{layout.FOLDER_MANIFEST}"
+    present = {k[len(prefix) + 1 :]: size for k, size in fs.walk(prefix)}
+    if not present:
+        return [Problem(fs.path(prefix), "missing folder")]
+    m = fs.read_json(key)
+    if m is None or "fingerprint" not in m or not isinstance(m.get("files"), dict):
+        return [Problem(fs.path(prefix), f"missing or unreadable {layout.FOLDER_MANIFEST}")]
+    if not seal_intact(m):
+        return [Problem(fs.path(key), "the manifest was altered (its own sha256 differs)")]
+    problems = verify_files(fs, prefix, m["files"], deep, its="the")
+    for name in sorted(set(present) - set(m["files"]) - {layout.FOLDER_MANIFEST}):
+        problems.append(Problem(fs.path(f"{prefix}/{name}"), "not listed in the manifest"))
+    return problems

@@ -13,7 +13,7 @@ import sys
 from collections.abc import Sequence
 
 from lyftprep import __version__
-from lyftprep.cli.common import add_top_level_options, apply_shared_defaults
+from lyftprep.cli.common import add_top_level_options, apply_local_cache, apply_shared_defaults
 from lyftprep.errors import LyftprepError
 
 # (command, module) in the order `--help` lists them.
@@ -66,6 +66,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
+    apply_local_cache(args)
     try:
         return int(args._run(args) or 0)
     except LyftprepError as exc:

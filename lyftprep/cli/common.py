@@ -19,8 +19,25 @@ HELP = {
 }
 
 
+LOCAL_CACHE_HELP = (
+    "where copies of an object-store cache's files are kept on this machine, size-bounded (default: "
+    "$LYFTPREP_LOCAL_CACHE or ~/.cache/lyftprep; $LYFTPREP_LOCAL_CACHE_BYTES bounds it, default 32GiB)"
+)
+
+
 def _declare(p: argparse.ArgumentParser, name: str, help: str | None = None) -> None:
     p.add_argument(f"--{name}", default=argparse.SUPPRESS, metavar=name.upper(), help=help or HELP[name])
+    if name == "cache":  # wherever a cache is named, so is where its remote files are kept locally
+        p.add_argument("--local-cache", default=argparse.SUPPRESS, metavar="DIR", help=LOCAL_CACHE_HELP)
+
+
+def apply_local_cache(args: argparse.Namespace) -> None:
+    """``--local-cache DIR`` applies to every catalog the command (and its worker processes) opens: it becomes
+    ``$LYFTPREP_LOCAL_CACHE``."""
+    import os
+
+    if getattr(args, "local_cache", None):
+        os.environ["LYFTPREP_LOCAL_CACHE"] = os.path.abspath(os.path.expanduser(args.local_cache))
 
 
 def add_shared_option(p: argparse.ArgumentParser, name: str, default: str | None, help: str | None = None) -> None:

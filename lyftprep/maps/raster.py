@@ -24,7 +24,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -261,51 +260,63 @@ def build_map_raster(
     return stats
 
 
+def raster_name(pb_path: str | Path, world_to_ecef: np.ndarray, params: RasterParams) -> str:
+    """The cache folder name of the raster of this map file (a local path or a URL), ``world_to_ecef`` and
+    parameters: ``map_raster_<fingerprint>.zarr``."""
+    from lyftprep.cache.fs import read_path_bytes
+    from lyftprep.errors import MapError
+
+    try:
+        data = read_path_bytes(pb_path)
+    except OSError as exc:
+        raise MapError(f"map file '{pb_path}'", f"cannot read: {exc}") from None
+    return f"map_raster_{map_fingerprint(data, world_to_ecef, params)[:24]}.zarr"
+
+
 def cached_raster_path(
     pb_path: str | Path, world_to_ecef: np.ndarray, cache_dir: str | Path, params: RasterParams
 ) -> Path:
-    """Where the raster of this map file, ``world_to_ecef`` and parameters lives (built or not)."""
-    from lyftprep.errors import MapError
+    """Where the raster of this map file, ``world_to_ecef`` and parameters lives under a local folder."""
+    return Path(cache_dir) / raster_name(pb_path, world_to_ecef, params)
 
-    pb_path = Path(pb_path)
-    try:
-        data = pb_path.read_bytes()
-    except OSError as exc:
-        raise MapError(f"map file '{pb_path}'", f"cannot read: {exc}") from None
-    return Path(cache_dir) / f"map_raster_{map_fingerprint(data, world_to_ecef, params)[:24]}.zarr"
+
+def build_raster_in(fs, prefix: str, pb_path: str | Path, world_to_ecef: np.ndarray,
+                    params: RasterParams | None = None) -> str:  # fmt: skip
+    """The key of the raster under ``prefix`` of a cache's storage (``fs``: a
+    :class:`~lyftprep.cache.fs.CacheFS`), built first when absent or incomplete.
+
+    Built like every stage output: drawn into a local staging folder, ``MANIFEST.json`` (every file's size and
+    sha256) written last, then published through the storage (renamed into place on a filesystem, uploaded
+    with the manifest last to an object store), so ``lyftprep verify`` can check every tile. A raster without
+    a current manifest (a killed build's, or one written before rasters had manifests) is rebuilt.
+    """
+    from lyftprep.maps.reader import read_semantic_map
+    from lyftprep.pipeline.publish import write_manifest
+
+    params = params or RasterParams()
+    name = raster_name(pb_path, world_to_ecef, params)
+    key = f"{prefix}/{name}" if prefix else name
+    fingerprint = name.removeprefix("map_raster_").removesuffix(".zarr")
+    current = fs.read_json(f"{key}/MANIFEST.json")
+    if current is not None and current.get("fingerprint") == fingerprint:
+        return key
+    vmap = read_semantic_map(pb_path, world_to_ecef)
+    geom = MapGeometry.from_vector_map(vmap, params.interpolation_points)
+    tmp = fs.staging_folder(key)
+    map_file = str(pb_path).rstrip("/").rsplit("/", 1)[-1]
+    stats = build_map_raster(geom, params, tmp, {"fingerprint": fingerprint, "map_file": map_file})
+    write_manifest(
+        tmp, "map_raster", fingerprint, {"tiles_rgb": stats["tiles_rgb"], "tiles_light": stats["tiles_light"]}
+    )
+    fs.publish_folder(tmp, key)
+    return key
 
 
 def build_or_reuse(
     pb_path: str | Path, world_to_ecef: np.ndarray, cache_dir: str | Path, params: RasterParams | None = None
 ) -> Path:
-    """The cached raster's path, built first when absent or incomplete.
+    """The raster's path under a local folder, built first when absent or incomplete (:func:`build_raster_in`)."""
+    from lyftprep.cache.fs import LocalCacheFS
 
-    Built like every stage output: into a staging folder, ``MANIFEST.json`` (every file's size and sha256)
-    written last, then renamed into place, so ``lyftprep verify`` can check every tile. A raster without a
-    current manifest (a killed build's, or one written before rasters had manifests) is rebuilt.
-    """
-    from lyftprep.maps.reader import read_semantic_map
-    from lyftprep.pipeline.publish import is_current, publish, staging_dir, write_manifest
-
-    params = params or RasterParams()
-    path = cached_raster_path(pb_path, world_to_ecef, cache_dir, params)
-    fingerprint = path.stem.removeprefix("map_raster_")
-    if is_current(path, fingerprint):
-        return path
-    vmap = read_semantic_map(pb_path, world_to_ecef)
-    geom = MapGeometry.from_vector_map(vmap, params.interpolation_points)
-    tmp = staging_dir(path)
-    stats = build_map_raster(geom, params, tmp, {"fingerprint": fingerprint, "map_file": Path(pb_path).name})
-    write_manifest(
-        tmp, "map_raster", fingerprint, {"tiles_rgb": stats["tiles_rgb"], "tiles_light": stats["tiles_light"]}
-    )
-    try:
-        if is_current(path, fingerprint):  # another process finished the same build first
-            shutil.rmtree(tmp, ignore_errors=True)
-        else:
-            publish(tmp, path)
-    except OSError:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if not is_current(path, fingerprint):
-            raise
-    return path
+    fs = LocalCacheFS(str(cache_dir), fsync=False)
+    return Path(fs.path(build_raster_in(fs, "", pb_path, world_to_ecef, params)))

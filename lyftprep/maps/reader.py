@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from google.protobuf.message import DecodeError
 
+from lyftprep.cache.fs import read_path_bytes
 from lyftprep.errors import MapError
 from lyftprep.maps import proto
 from lyftprep.maps.geo import deltas_cm_to_world
@@ -26,11 +27,11 @@ from lyftprep.maps.vector import Crosswalk, Lane, TrafficLight, TrafficLightFace
 
 
 def read_meta(path: str | Path) -> np.ndarray:
-    """``world_to_ecef`` (4, 4) float64 from a dataset's ``meta.json``; errors name the file and the key."""
-    path = Path(path)
+    """``world_to_ecef`` (4, 4) float64 from a dataset's ``meta.json`` (a path or an fsspec URL); errors name the
+    file and the key."""
     where = f"meta file '{path}'"
     try:
-        text = path.read_text(encoding="utf-8")
+        text = read_path_bytes(path).decode("utf-8")
     except FileNotFoundError:
         raise MapError(where, "file not found") from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -154,11 +155,10 @@ def vector_map_from_fragment(fragment, world_to_ecef: np.ndarray, where: str) ->
 
 
 def read_semantic_map(pb_path: str | Path, world_to_ecef: np.ndarray, allow_no_lanes: bool = False) -> VectorMap:
-    """Decode ``semantic_map.pb`` into world-frame geometry, as l5kit's ``MapAPI`` does."""
-    pb_path = Path(pb_path)
+    """Decode ``semantic_map.pb`` (a path or an fsspec URL) into world-frame geometry, as l5kit's ``MapAPI`` does."""
     where = f"map file '{pb_path}'"
     try:
-        data = pb_path.read_bytes()
+        data = read_path_bytes(pb_path)
     except FileNotFoundError:
         raise MapError(where, "file not found") from None
     except OSError as exc:

@@ -15,6 +15,7 @@ from typing import Any
 
 import yaml
 
+from lyftprep.cache.options import StorageOptions
 from lyftprep.errors import CatalogError
 from lyftprep.features.config import FeatureParams
 from lyftprep.tracking.settings import NoiseSetting
@@ -87,6 +88,11 @@ class CatalogConfig:
     shards: ShardConfig = field(default_factory=ShardConfig)
     noise_seed: int = 0
     cache_given: bool = False  # the cache root came from --cache / cache=, not from the file
+    storage_options: StorageOptions = field(default_factory=StorageOptions)  # fsspec kwargs of a URL cache
+
+    @property
+    def cache_is_url(self) -> bool:
+        return "://" in self.cache
 
     @property
     def noise_names(self) -> list[str]:
@@ -326,8 +332,54 @@ def _noise(path: str, base: Path, obj: Any) -> tuple[tuple[NoiseSetting, ...], i
     return tuple(settings.values()), seed
 
 
-def load_catalog(path: str | os.PathLike[str], cache: str | None = None) -> CatalogConfig:
-    """Read and validate a catalog file; ``cache`` overrides its cache root (``--cache``)."""
+_SCALARS = (str, int, float, bool, type(None))
+
+
+def _storage_options(path: str, obj: Any) -> StorageOptions:
+    """``storage_options``: fsspec keyword arguments of a URL cache (endpoint, region, credentials or a
+    profile), e.g. ``{client_kwargs: {endpoint_url: http://minio:9000}, anon: false}``. Credentials are better
+    left to the environment (``AWS_ACCESS_KEY_ID``, ``AWS_PROFILE``, …) than written into a catalog file."""
+
+    def check(key: str, value: Any) -> None:
+        if isinstance(value, dict):
+            for k, v in value.items():
+                if not isinstance(k, str) or not k:
+                    raise _fail(path, key, f"option names must be non-empty strings, got {k!r}")
+                check(f"{key}.{k}", v)
+        elif isinstance(value, list):
+            for i, v in enumerate(value):
+                check(f"{key}[{i}]", v)
+        elif not isinstance(value, _SCALARS):
+            raise _fail(path, key, f"expected a string, number, true/false, a list or a mapping, got {value!r}")
+
+    obj = _mapping(path, "storage_options", obj)
+    check("storage_options", obj)
+    return StorageOptions(obj)
+
+
+def _cache_root(path: str, cache_root: Any) -> str:
+    if not isinstance(cache_root, str) or not cache_root:
+        raise _fail(path, "cache", f"expected a path or URL, got {cache_root!r}")
+    if cache_root.startswith("file://"):
+        return cache_root.removeprefix("file://")
+    if "://" in cache_root:
+        protocol, rest = cache_root.split("://", 1)
+        try:
+            import fsspec
+
+            fsspec.get_filesystem_class(protocol)
+        except (ImportError, ValueError) as exc:
+            raise _fail(path, "cache", f"{cache_root!r}: no fsspec filesystem for {protocol!r} ({exc})") from None
+        if not rest.strip("/"):
+            raise _fail(path, "cache", f"{cache_root!r}: name a bucket (and a prefix), e.g. s3://bucket/lyftprep")
+    return cache_root
+
+
+def load_catalog(
+    path: str | os.PathLike[str], cache: str | None = None, storage_options: dict[str, Any] | None = None
+) -> CatalogConfig:
+    """Read and validate a catalog file; ``cache`` overrides its cache root (``--cache``), ``storage_options``
+    extend (and override) the file's fsspec options for a URL cache."""
     path = str(path)
     try:
         text = Path(path).read_text()
@@ -338,26 +390,13 @@ def load_catalog(path: str | os.PathLike[str], cache: str | None = None) -> Cata
     except yaml.YAMLError as exc:
         raise CatalogError(f"catalog '{path}'", f"not valid YAML: {exc}") from None
     doc = _mapping(path, "(top level)", doc)
-    _check_keys(path, "", doc, {"version", "cache", "sources", "features", "noise", "shards"})
+    _check_keys(path, "", doc, {"version", "cache", "storage_options", "sources", "features", "noise", "shards"})
     version = doc.get("version", CATALOG_VERSION)
     if version != CATALOG_VERSION:
         raise _fail(path, "version", f"this lyftprep reads catalog version {CATALOG_VERSION}, got {version!r}")
     base = Path(path).resolve().parent
-    cache_root = cache if cache is not None else doc.get("cache", DEFAULT_CACHE)
-    if not isinstance(cache_root, str):
-        raise _fail(path, "cache", f"expected a path or URL, got {cache_root!r}")
-    if cache_root.startswith("file://"):
-        cache_root = cache_root.removeprefix("file://")
-    elif "://" in cache_root:
-        # Shards are published by atomic folder renames and guarded by an fcntl lock, which object stores
-        # do not offer; a cluster builds into a shared filesystem (NFS, Lustre, …) instead. Stores (inputs)
-        # may be any fsspec URL.
-        raise _fail(
-            path,
-            "cache",
-            f"{cache_root!r}: only local or shared-filesystem caches (or file:// URLs) "
-            "are supported; inputs may be remote",
-        )
+    cache_root = _cache_root(path, cache if cache is not None else doc.get("cache", DEFAULT_CACHE))
+    options = {**_storage_options(path, doc.get("storage_options")), **(storage_options or {})}
     shards = _mapping(path, "shards", doc.get("shards"))
     _check_keys(path, "shards", shards, {"scenes_per_shard", "samples_per_shard", "max_agent_rows_per_shard"})
     noise, seed = _noise(path, base, doc.get("noise"))
@@ -385,4 +424,5 @@ def load_catalog(path: str | os.PathLike[str], cache: str | None = None) -> Cata
         ),
         noise_seed=seed,
         cache_given=cache is not None,
+        storage_options=StorageOptions(options),
     )

@@ -5,20 +5,20 @@ removes the old ones, which at full size is ~100 GB per change. What the current
 source's planned shards (static, and tracks / identity of every declared setting) at their current
 fingerprints with their manifests, the indices, the map rasters of the declared maps and raster parameters, the
 synthetic inputs of the declared specs, and the cache's own files. Everything else under ``sources/``, ``maps/``
-and ``inputs/`` is garbage. Runs under the cache lock, and refuses while a build holds it.
+and ``inputs/`` is garbage. Runs under the cache lock, and refuses while a build holds it. On an object store
+the same rule holds: one listing by prefix finds every object, and no folder is left to prune.
 """
 
 from __future__ import annotations
 
-import os
 from collections import Counter
 from dataclasses import dataclass, field
 
 from lyftprep.cache import layout
-from lyftprep.cache.fs import LocalCacheFS, open_cache_fs
+from lyftprep.cache.fs import CacheFS, open_cache_fs
 from lyftprep.cache.lock import cache_lock
 from lyftprep.pipeline.config import CatalogConfig
-from lyftprep.pipeline.inputs import resolve_inputs, synthetic_dir
+from lyftprep.pipeline.inputs import resolve_inputs, synthetic_key
 from lyftprep.pipeline.plan import map_fingerprint, plan_source_shards
 from lyftprep.pipeline.state import BuildState
 
@@ -43,24 +43,22 @@ class Garbage:
         return int(sum(self.bytes.values()))
 
 
-def referenced(cfg: CatalogConfig, fs: LocalCacheFS, log=print) -> tuple[set[str], set[str]]:
+def referenced(cfg: CatalogConfig, fs: CacheFS, log=print) -> tuple[set[str], set[str]]:
     """(files, folders) the current catalog references; a folder keeps everything under it."""
-    from lyftprep.maps.raster import RasterParams, cached_raster_path
+    from lyftprep.maps.raster import RasterParams, raster_name
     from lyftprep.maps.reader import read_meta
 
     files = {layout.BUILD_STATE, layout.LEDGER, layout.LOCK}
-    folders: set[str] = set()
+    folders: set[str] = {layout.LOCKS}
     for name, source in cfg.sources.items():
         if source.synthetic is not None:
-            folders.add(_rel(fs, synthetic_dir(cfg.cache, source.synthetic)))
-        inputs = resolve_inputs(cfg.cache, source, generate=False, log=log)
+            folders.add(synthetic_key(source.synthetic))
+        inputs = resolve_inputs(fs, source, generate=False, log=log)
         if inputs is None:
             continue
         if inputs.map_pb is not None and inputs.meta is not None:
-            raster = cached_raster_path(
-                inputs.map_pb, read_meta(inputs.meta), fs.path(layout.MAPS), RasterParams(cfg.features.pixel_size_m)
-            )
-            folders.add(f"{layout.MAPS}/{raster.name}")
+            params = RasterParams(cfg.features.pixel_size_m)
+            folders.add(f"{layout.MAPS}/{raster_name(inputs.map_pb, read_meta(inputs.meta), params)}")
         shards = plan_source_shards(cfg, source, inputs, cfg.noise, map_fingerprint(inputs))
         for spec in shards:
             outputs = [("static", None, spec.static_fp)]
@@ -77,10 +75,6 @@ def referenced(cfg: CatalogConfig, fs: LocalCacheFS, log=print) -> tuple[set[str
     return files, folders
 
 
-def _rel(fs: LocalCacheFS, path: str) -> str:
-    return os.path.relpath(path, fs.root).replace(os.sep, "/")
-
-
 def _kind(key: str) -> str:
     parts = key.split("/")
     if parts[0] == layout.SOURCES and len(parts) > 2:
@@ -88,7 +82,7 @@ def _kind(key: str) -> str:
     return parts[0]
 
 
-def find_garbage(cfg: CatalogConfig, fs: LocalCacheFS, log=print) -> Garbage:
+def find_garbage(cfg: CatalogConfig, fs: CacheFS, log=print) -> Garbage:
     files, folders = referenced(cfg, fs, log)
     garbage = Garbage()
     for key, size in fs.walk():
@@ -100,28 +94,20 @@ def find_garbage(cfg: CatalogConfig, fs: LocalCacheFS, log=print) -> Garbage:
 
 def collect_garbage(cfg: CatalogConfig, dry_run: bool = False, log=print) -> Garbage:
     """Find (and unless ``dry_run`` remove) the garbage of ``cfg``'s cache; refused while a build runs."""
-    fs = open_cache_fs(cfg.cache)
-    with cache_lock(cfg.cache, log, wait=False):
+    fs = open_cache_fs(cfg.cache, cfg.storage_options)
+    with cache_lock(fs, log, wait=False):
         garbage = find_garbage(cfg, fs, log)
         if not dry_run:
             for keys in garbage.keys.values():
                 for key in keys:
                     fs.delete(key)
-            _prune_empty_folders(fs)
+            for top in (layout.SOURCES, layout.MAPS, layout.INPUTS):
+                fs.prune_empty(top)
             _prune_state(cfg, fs)
     return garbage
 
 
-def _prune_empty_folders(fs: LocalCacheFS) -> None:
-    for top in (layout.SOURCES, layout.MAPS, layout.INPUTS):
-        for dirpath, _, _ in sorted(os.walk(fs.path(top)), key=lambda t: -len(t[0])):
-            try:
-                os.rmdir(dirpath)  # only succeeds when empty
-            except OSError:
-                pass
-
-
-def _prune_state(cfg: CatalogConfig, fs: LocalCacheFS) -> None:
+def _prune_state(cfg: CatalogConfig, fs: CacheFS) -> None:
     """BUILD.json keeps only the catalog's sources and settings."""
     state = BuildState.load(fs)
     names = {s.name for s in cfg.noise}

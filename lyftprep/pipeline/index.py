@@ -65,7 +65,7 @@ def _manifests(fs: LocalCacheFS, sp: SourcePlan, stage: str, setting: str | None
 
 def _read_part(fs: LocalCacheFS, sp: SourcePlan, stage: str, setting: str | None, spec: ShardSpec, fp: str,
                part: str) -> pl.DataFrame:  # fmt: skip
-    return pl.read_parquet(fs.path(layout.part_key(sp.name, stage, setting, spec.key, fp, part)))
+    return pl.read_parquet(fs.local(layout.part_key(sp.name, stage, setting, spec.key, fp, part)))
 
 
 def reader_records(samples: pl.DataFrame) -> np.ndarray:

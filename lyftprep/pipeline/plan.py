@@ -16,6 +16,7 @@ import numpy as np
 from lyftprep.cache import layout
 from lyftprep.cache.fs import LocalCacheFS
 from lyftprep.cache.manifest import read_manifest, sha256_file
+from lyftprep.cache.options import StorageOptions
 from lyftprep.errors import CatalogError, StoreError, location
 from lyftprep.features.config import FeatureParams
 from lyftprep.features.selection import sample_frames
@@ -59,6 +60,7 @@ class ShardJob:
     static: bool  # the static stage is stale
     tracks: tuple[NoiseSetting, ...] = ()  # settings whose tracks are stale
     identity: tuple[NoiseSetting, ...] = ()  # settings whose identity output is stale
+    storage_options: StorageOptions = field(default_factory=StorageOptions)  # a URL cache's fsspec options
 
 
 @dataclass
@@ -247,7 +249,7 @@ def plan_build(
     contents = CacheContents(fs, state)
     plan = BuildPlan(sources={}, settings=settings, jobs=[], costs_calibrated=costs.calibrated)
     for name, source in cfg.sources.items():
-        inputs = resolve_inputs(cfg.cache, source, generate=generate, log=log)
+        inputs = resolve_inputs(fs, source, generate=generate, log=log)
         if inputs is None:  # a synthetic source a dry run does not generate: count it from its spec
             _plan_ungenerated(cfg, plan, name, source, settings, costs)
             continue
@@ -280,6 +282,7 @@ def plan_build(
                     static=static,
                     tracks=tuple(tracks),
                     identity=tuple(identity),
+                    storage_options=cfg.storage_options,
                 )
                 plan.jobs.append(job)
                 costs.add_job(plan.estimate, job)

@@ -8,7 +8,6 @@ staging folder, which the next build removes.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -17,19 +16,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from lyftprep.cache.fs import sha256_path as sha256_file
+from lyftprep.cache.layout import FOLDER_MANIFEST
 from lyftprep.errors import CacheError
 
-MANIFEST = "MANIFEST.json"
+MANIFEST = FOLDER_MANIFEST
 STAGING_PREFIX = ".staging-"
 RETIRED_PREFIX = ".retired-"
-
-
-def sha256_file(path: str | os.PathLike[str]) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def staging_dir(final: str | os.PathLike[str]) -> str:
@@ -52,6 +45,8 @@ def _files(root: Path) -> list[str]:
 
 
 def write_manifest(tmp: str, stage: str, fingerprint: str, rows: dict[str, int], extra: dict | None = None) -> dict:
+    from lyftprep.cache.manifest import seal
+
     root = Path(tmp)
     files = {rel: {"bytes": (root / rel).stat().st_size, "sha256": sha256_file(root / rel)} for rel in _files(root)}
     manifest = {
@@ -62,6 +57,7 @@ def write_manifest(tmp: str, stage: str, fingerprint: str, rows: dict[str, int],
         "bytes": sum(f["bytes"] for f in files.values()),
         **(extra or {}),
     }
+    manifest = seal(manifest)
     with open(root / MANIFEST, "w") as fh:
         json.dump(manifest, fh, indent=1, sort_keys=True)
         fh.flush()
@@ -109,9 +105,13 @@ def verify_folder(folder: str | os.PathLike[str], deep: bool = True) -> list[Ver
     folder = Path(folder)
     if not folder.is_dir():
         return [VerifyProblem(str(folder), "missing folder")]
+    from lyftprep.cache.manifest import seal_intact
+
     manifest = read_manifest(folder)
     if manifest is None:
         return [VerifyProblem(str(folder), f"missing or unreadable {MANIFEST}")]
+    if not seal_intact(manifest):
+        return [VerifyProblem(str(folder / MANIFEST), "the manifest was altered (its own sha256 differs)")]
     problems = []
     listed = manifest.get("files", {})
     present = set(_files(folder))

@@ -13,10 +13,9 @@ import os
 import time
 from collections import Counter
 from dataclasses import dataclass
-from pathlib import Path
 
 from lyftprep.cache import layout
-from lyftprep.cache.fs import LocalCacheFS, open_cache_fs
+from lyftprep.cache.fs import CacheFS, open_cache_fs
 from lyftprep.cache.lock import cache_lock
 from lyftprep.pipeline.config import CatalogConfig
 from lyftprep.pipeline.costs import record_costs
@@ -58,32 +57,29 @@ def describe_plan(plan: BuildPlan, workers: int | None = None) -> list[str]:
     return lines
 
 
-def map_rasters(cfg: CatalogConfig, plan: BuildPlan, log=print) -> None:
-    """Build each source's global map raster once (the ``map_raster`` stage)."""
+def map_rasters(cfg: CatalogConfig, fs: CacheFS, plan: BuildPlan, log=print) -> None:
+    """Build each source's global map raster once (the ``map_raster`` stage), by the driver, into ``maps/`` of
+    the cache's storage (uploaded with its manifest last to an object store)."""
     done = set()
     for sp in plan.sources.values():
         if sp.inputs is None or sp.inputs.map_pb is None or sp.map_fp in done:
             continue
-        from lyftprep.maps.crop import MapRaster
-        from lyftprep.maps.raster import RasterParams
+        from lyftprep.maps.raster import RasterParams, build_raster_in
         from lyftprep.maps.reader import read_meta
 
         t = time.perf_counter()
-        MapRaster.build_or_open(
-            sp.inputs.map_pb,
-            read_meta(sp.inputs.meta),
-            os.path.join(cfg.cache, layout.MAPS),
-            RasterParams(pixel_size_m=cfg.features.pixel_size_m),
-        )
+        params = RasterParams(pixel_size_m=cfg.features.pixel_size_m)
+        build_raster_in(fs, layout.MAPS, sp.inputs.map_pb, read_meta(sp.inputs.meta), params)
         done.add(sp.map_fp)
-        log(f"stage map_raster: {Path(sp.inputs.map_pb).name} ready ({time.perf_counter() - t:.1f} s)")
+        name = sp.inputs.map_pb.rstrip("/").rsplit("/", 1)[-1]
+        log(f"stage map_raster: {name} ready ({time.perf_counter() - t:.1f} s)")
 
 
 class _Recorder:
     """Folds each finished task into BUILD.json's state as results arrive (saved at the end, and every
     ``save_every`` tasks so a killed build of hours keeps most of what it learned)."""
 
-    def __init__(self, fs: LocalCacheFS, state: BuildState, save_every: int = 200) -> None:
+    def __init__(self, fs: CacheFS, state: BuildState, save_every: int = 200) -> None:
         self.fs, self.state, self.save_every, self.n = fs, state, save_every, 0
 
     def __call__(self, job: ShardJob, result: ShardResult) -> None:
@@ -131,18 +127,18 @@ def run_build(
     log=print,
 ) -> BuildReport:
     t0 = time.perf_counter()
-    fs = open_cache_fs(cfg.cache)
+    fs = open_cache_fs(cfg.cache, cfg.storage_options)
     if dry_run:
         plan = plan_build(cfg, fs, noise, generate=False, log=log)
         return BuildReport(plan, Counter(), [], time.perf_counter() - t0, [])
-    with cache_lock(cfg.cache, log):
+    with cache_lock(fs, log) as lock:
         removed = remove_leftovers(fs)
         if removed:
             log(f"removed {removed} unfinished file(s) left by an interrupted build")
         plan = plan_build(cfg, fs, noise, generate=True, log=log)
         for line in describe_plan(plan, workers):
             log(line)
-        map_rasters(cfg, plan, log)
+        map_rasters(cfg, fs, plan, log)
         state = BuildState.load(fs)
         state.catalog = cfg.path
         _record_current(state, plan)
@@ -159,6 +155,7 @@ def run_build(
         for stage in ("tracks", "static", "identity"):
             if ran[stage]:
                 log(f"stage {stage}: built {ran[stage]} shard output(s) in {seconds[stage]:.1f} worker-s")
+        lock.check()  # a build whose lock was taken over publishes nothing more
         append_ledger(fs, failures)
         failed_sources = {f["source"] for f in failures}
         written = []
@@ -174,6 +171,7 @@ def run_build(
                     written.append(f"{name}/{s.name}")
         if written:
             log(f"stage index: wrote {len(written)} index(es)")
+        lock.check()
         state.save(fs)
         remove_leftovers(fs)  # every task has ended: what is still staged belongs to one that died
         return BuildReport(plan, ran, failures, time.perf_counter() - t0, written)

@@ -85,7 +85,7 @@ class ShardTask:
 
     def __init__(self, job: ShardJob) -> None:
         self.job = job
-        self.fs = open_cache_fs(job.cache)
+        self.fs = open_cache_fs(job.cache, job.storage_options)
         self.scenes: list[Scene] = []
         self.tracks: dict[str, pl.DataFrame] = {}  # tracks built by this task, by setting
         self._plan: ShardPlan | None = None
@@ -156,7 +156,7 @@ class ShardTask:
         j = self.job
         key = layout.part_key(j.source, "tracks", setting, j.shard.key, j.shard.tracks_fp[setting], "tracks.parquet")
         try:
-            return pl.read_parquet(self.fs.path(key))
+            return pl.read_parquet(self.fs.local(key))
         except (OSError, pl.exceptions.ComputeError) as exc:
             raise CacheError(
                 f"tracks file '{self.fs.path(key)}'", f"unreadable ({exc}); rerun `lyftprep build`"

@@ -1,19 +1,17 @@
-"""Removing what interrupted builds left behind: staged files no manifest names (run under the cache lock)."""
+"""Removing what interrupted builds left behind (run under the cache lock).
+
+On a filesystem: staged (``.tmp-``) files no manifest names and staging folders of maps and inputs. On an object
+store nothing is staged in the bucket (files are staged on local disk and uploaded under their final names), so
+what a killed build leaves there are objects no manifest names yet: a rerun of the same catalog rewrites them
+under the same names before writing their manifests, and ``lyftprep gc`` removes those of other fingerprints;
+here only this machine's local staging folders of dead writers go.
+"""
 
 from __future__ import annotations
 
-from lyftprep.cache import layout
-from lyftprep.cache.fs import TMP_PREFIX, LocalCacheFS
-from lyftprep.pipeline.publish import clean_staging
+from lyftprep.cache.fs import CacheFS
 
 
-def remove_leftovers(fs: LocalCacheFS) -> int:
-    """Delete every staged (``.tmp-``) file under the sources, and staging folders of maps and inputs."""
-    n = 0
-    for key, _ in list(fs.walk(layout.SOURCES)):
-        if key.rsplit("/", 1)[-1].startswith(TMP_PREFIX):
-            fs.delete(key)
-            n += 1
-    for prefix in (layout.MAPS, layout.INPUTS):
-        n += clean_staging(fs.path(prefix))
-    return n
+def remove_leftovers(fs: CacheFS) -> int:
+    """Delete what killed writers staged; returns how many files or folders went."""
+    return fs.remove_staging_leftovers()

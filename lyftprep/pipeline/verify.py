@@ -12,7 +12,8 @@ setting's index and every identity and tracks output it names. What is found is 
   the catalog now declares); not a fault, reported apart with the command that builds it.
 
 ``BUILD.json`` and the ledger are read by the builder only (readers trust manifests, never them), so they are
-not checked.
+not checked. Everything goes through the cache's storage: on an object store sizes come from the store and
+hashes are streamed from it (nothing is copied to the local cache).
 """
 
 from __future__ import annotations
@@ -21,9 +22,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from lyftprep.cache import layout
-from lyftprep.cache.manifest import Problem, verify_files, verify_manifest
+from lyftprep.cache.manifest import Problem, seal_intact, verify_files, verify_folder_output, verify_manifest
 from lyftprep.errors import BadInputError, CacheError
-from lyftprep.pipeline.publish import verify_folder
 
 
 @dataclass(frozen=True)
@@ -77,6 +77,9 @@ def _index(cat, prefix: str, report: VerifyReport, deep: bool, load, what: str, 
     if m is None or not isinstance(m.get("files"), dict):
         report.add(fs.path(key), [Problem(fs.path(key), "missing or unreadable manifest")])
         return None
+    if not seal_intact(m):
+        report.add(fs.path(key), [Problem(fs.path(key), "the manifest was altered (its own sha256 differs)")])
+        return None
     if not report.add(fs.path(key), verify_files(fs, prefix, m["files"], deep)):
         return None
     try:
@@ -120,28 +123,28 @@ def _output(cat, report: VerifyReport, source: str, stage: str, setting: str | N
     report.add(cat.fs.path(key), verify_manifest(cat.fs, key, fp, deep))
 
 
-def _folder(report: VerifyReport, folder: str, deep: bool) -> None:
-    report.add(folder, [Problem(p.folder, p.problem) for p in verify_folder(folder, deep)])
+def _folder(cat, report: VerifyReport, prefix: str, deep: bool) -> None:
+    report.add(cat.fs.path(prefix), verify_folder_output(cat.fs, prefix, deep))
 
 
 def _verify_inputs(cat, source: str, report: VerifyReport, deep: bool) -> None:
     """An embedded synthetic dataset lives in the cache (its map and meta locate the raster): check it too."""
-    from lyftprep.pipeline.inputs import synthetic_dir
+    from lyftprep.pipeline.inputs import synthetic_key
 
     spec = cat.config.source(source).synthetic
     if spec is not None:
-        _folder(report, synthetic_dir(cat.cache, spec), deep)
+        _folder(cat, report, synthetic_key(spec), deep)
 
 
 def _verify_map_raster(cat, source: str, report: VerifyReport, deep: bool) -> None:
     try:
-        path = cat.map_raster_path(source)
+        key = cat.map_raster_key(source)
     except BadInputError as exc:  # the map or meta file the index names is gone or unreadable
         report.add(None, [Problem(exc.where, f"cannot locate the map raster: {exc.problem}")])
         return
-    if path is None:
+    if key is None:
         return
-    if not path.is_dir():
-        report.add(None, [Problem(str(path), f"map raster of source {source} is missing")])
+    if not any(True for _ in cat.fs.walk(key)):
+        report.add(None, [Problem(cat.fs.path(key), f"map raster of source {source} is missing")])
         return
-    _folder(report, str(path), deep)
+    _folder(cat, report, key, deep)

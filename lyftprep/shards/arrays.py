@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import os
 import zipfile
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -223,28 +223,31 @@ def parse_layout(entry: OpenFile) -> GroupLayout | None:
 
 class ArrayGroupReader:
     """Random access to one sample of a group file's arrays. Holds only the path (pickles into workers); the
-    descriptor comes from the process's bounded open-file cache (:mod:`lyftprep.shards.files`)."""
+    descriptor comes from the process's bounded open-file cache (:mod:`lyftprep.shards.files`). ``fetch``
+    (a remote cache's :attr:`~lyftprep.catalog.Catalog.shard_fetch`) brings the file onto local disk whenever it
+    is (re)opened."""
 
-    def __init__(self, path: str) -> None:
+    def __init__(self, path: str, fetch: Callable[[str], None] | None = None) -> None:
         self.path = str(path)
+        self.fetch = fetch
         self._zstd = numcodecs.Zstd()
         self._zarr: Any = None
 
     def __getstate__(self) -> dict:
-        return {"path": self.path}
+        return {"path": self.path, "fetch": self.fetch}
 
     def __setstate__(self, state: dict) -> None:
-        self.__init__(state["path"])
+        self.__init__(state["path"], state.get("fetch"))
 
     @property
     def attrs(self) -> dict:
-        with shard_files().open(self.path, parse_layout) as entry:
+        with shard_files().open(self.path, parse_layout, self.fetch) as entry:
             if entry.parsed is not None:
                 return entry.parsed.attrs
         return dict(self._zarr_group().attrs)
 
     def dtype(self, name: str) -> np.dtype:
-        with shard_files().open(self.path, parse_layout) as entry:
+        with shard_files().open(self.path, parse_layout, self.fetch) as entry:
             if entry.parsed is not None:
                 return self._array_layout(entry.parsed, name).dtype
         return np.dtype(self._zarr_group()[name].dtype)
@@ -259,7 +262,7 @@ class ArrayGroupReader:
         """Sample ``sample`` of array ``name``, decoded into ``out`` (C-contiguous, right shape and dtype) or a new
         writable array."""
         try:
-            with shard_files().open(self.path, parse_layout) as entry:
+            with shard_files().open(self.path, parse_layout, self.fetch) as entry:
                 if entry.parsed is None:
                     return self._read_zarr(name, sample, out)
                 return self._read_fast(entry, name, int(sample), out)

@@ -53,15 +53,19 @@ class OpenFileCache:
         return len(self._files)
 
     @contextlib.contextmanager
-    def open(self, path: str, parse: Callable[[OpenFile], Any] | None = None) -> Iterator[OpenFile]:
-        """The open file at ``path`` (opened and parsed on a miss), pinned for the ``with`` block."""
-        entry = self._acquire(path, parse)
+    def open(
+        self, path: str, parse: Callable[[OpenFile], Any] | None = None, fetch: Callable[[str], None] | None = None
+    ) -> Iterator[OpenFile]:
+        """The open file at ``path`` (opened and parsed on a miss), pinned for the ``with`` block; ``fetch(path)``
+        runs before each open (a remote cache's local copy: fetched if absent, marked used)."""
+        entry = self._acquire(path, parse, fetch)
         try:
             yield entry
         finally:
             self._release(entry)
 
-    def _acquire(self, path: str, parse: Callable[[OpenFile], Any] | None) -> OpenFile:
+    def _acquire(self, path: str, parse: Callable[[OpenFile], Any] | None,
+                 fetch: Callable[[str], None] | None = None) -> OpenFile:  # fmt: skip
         with self._lock:
             self._after_fork()
             entry = self._files.get(path)
@@ -69,7 +73,7 @@ class OpenFileCache:
                 self._files.move_to_end(path)
                 entry.pins += 1
                 return entry
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+        fd = _open_read(path, fetch)
         entry = OpenFile(path, fd, os.fstat(fd).st_size)
         try:
             entry.parsed = parse(entry) if parse is not None else None
@@ -130,6 +134,18 @@ class OpenFileCache:
                 if entry.pins == 0:
                     entry.close()
             self._files = OrderedDict((p, e) for p, e in self._files.items() if not e.closed)
+
+
+def _open_read(path: str, fetch: Callable[[str], None] | None) -> int:
+    flags = os.O_RDONLY | getattr(os, "O_CLOEXEC", 0)
+    if fetch is None:
+        return os.open(path, flags)
+    fetch(path)
+    try:
+        return os.open(path, flags)
+    except FileNotFoundError:  # evicted by another process between the fetch and the open: once more
+        fetch(path)
+        return os.open(path, flags)
 
 
 _CACHE: OpenFileCache | None = None

@@ -59,6 +59,7 @@ class SampleReader:
         self.source, self.noise, self.inputs, self.compact = idx.name, noise, inputs, compact
         self.params = catalog.config.features
         self._static_paths, self._identity_paths = catalog.shard_paths(idx.name, noise)
+        self._fetch = catalog.shard_fetch  # None on a local cache; else brings a shard into the local cache
         self._records_path = catalog.reader_records_path(idx.name)
         self._records = _load_records(self._records_path)
         n = self._records.shape[0]
@@ -69,7 +70,7 @@ class SampleReader:
             self._select = ids[(ids >= 0) & (ids < n)]
         info = idx.info
         if with_map and info.get("map") and info.get("meta"):
-            self._map_args = (info["map"], info["meta"], catalog.maps_dir)
+            self._map_args = (catalog.map_raster_dir(idx.name),)  # a local folder (fetched from an object store)
         else:
             self._map_args = None
         self._readers: dict[str, ArrayGroupReader] = {}
@@ -114,23 +115,14 @@ class SampleReader:
     def _reader(self, folder: str) -> ArrayGroupReader:
         r = self._readers.get(folder)
         if r is None:
-            r = self._readers[folder] = ArrayGroupReader(folder)
+            r = self._readers[folder] = ArrayGroupReader(folder, self._fetch)
         return r
 
     def map_raster(self):
         if self._map is None and self._map_args is not None:
             from lyftprep.maps.crop import MapRaster
-            from lyftprep.maps.raster import RasterParams
-            from lyftprep.maps.reader import read_meta
 
-            pb, meta, cache = self._map_args
-            self._map = MapRaster.build_or_open(
-                pb,
-                read_meta(meta),
-                cache,
-                RasterParams(pixel_size_m=self.params.pixel_size_m),
-                interpolation=self._map_interpolation,
-            )
+            self._map = MapRaster(self._map_args[0], interpolation=self._map_interpolation)
         return self._map
 
     def raster_from_world(self, i: int) -> np.ndarray:

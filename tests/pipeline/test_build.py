@@ -155,5 +155,6 @@ def test_history_switches_change_only_identity_dependent_tensors(small_catalog):
 
 def test_cache_roots(small_catalog, tmp_path):
     assert load_catalog(small_catalog, cache=f"file://{tmp_path}/c").cache == f"{tmp_path}/c"
-    with pytest.raises(CatalogError, match=r"key 'cache'.*shared-filesystem"):
-        load_catalog(small_catalog, cache="s3://bucket/cache")
+    assert load_catalog(small_catalog, cache="s3://bucket/cache").cache == "s3://bucket/cache"  # issue 13
+    with pytest.raises(CatalogError, match=r"key 'cache'.*no fsspec filesystem for 'nosuch'"):
+        load_catalog(small_catalog, cache="nosuch://bucket/cache")

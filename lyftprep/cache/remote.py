@@ -1,0 +1,348 @@
+"""A cache root on an object store (any fsspec URL): the :class:`~lyftprep.cache.fs.CacheFS` interface over fsspec.
+
+How it differs from a local cache:
+
+* **writing**: a file is staged on local disk and uploaded under its final name (a PUT is atomic: the object is
+  whole or absent), so no rename is needed; the manifest's PUT, last, is the commit point. The ledger, which
+  an object store cannot append to, is read, extended and rewritten by the driver (under the lock).
+* **reading**: :meth:`RemoteCacheFS.local` fetches whole files into the machine's local disk cache
+  (:class:`~lyftprep.cache.mirror.LocalMirror`) and checks each against the manifest that names it (size and
+  sha256) before it is renamed into place; readers then read local files. ``read_bytes`` / ``read_json``
+  (manifests, index.json, BUILD.json) always go to the store.
+* **listing**: by prefix, with fsspec's listing cache off (other processes write the same bucket).
+* **the lock**: lock objects with conditional puts (:mod:`lyftprep.cache.objlock`).
+
+Credentials and endpoint come from ``storage_options`` or the environment (``AWS_ENDPOINT_URL``,
+``AWS_ACCESS_KEY_ID``, …). Given options also become the process's fsspec defaults for the URL's protocol, so
+the inputs the cache holds (the embedded synthetic store, read by zarr, and its map) open with them too.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import shutil
+import tempfile
+import uuid
+from collections.abc import Callable, Iterator, Mapping
+from typing import Any
+
+from lyftprep.cache import layout
+from lyftprep.cache.fs import CacheFS
+from lyftprep.cache.mirror import LocalMirror
+from lyftprep.cache.options import StorageOptions
+from lyftprep.errors import CacheError
+
+STAGING_PREFIX = "lyftprep-staging-"
+BLOCK = 8 * 2**20
+
+
+def _apply_defaults(protocol: str, options: StorageOptions) -> None:
+    import fsspec.config
+
+    conf = fsspec.config.conf.setdefault(protocol, {})
+    for k, v in options.items():
+        conf.setdefault(k, v)
+
+
+class RemoteCacheFS(CacheFS):
+    """A cache root at an fsspec URL, e.g. ``s3://bucket/prefix``."""
+
+    is_remote = True
+
+    def __init__(
+        self,
+        url: str,
+        storage_options: Mapping[str, Any] | None = None,
+        local_cache: str | None = None,
+        local_cache_bytes: int | None = None,
+    ) -> None:
+        self.root = url.rstrip("/")
+        self.protocol = self.root.split("://", 1)[0]
+        self.storage_options = StorageOptions(storage_options)
+        self.mirror = LocalMirror(local_cache, local_cache_bytes)
+        self._fs: Any = None
+        self._base = ""
+        self._pid = 0
+        self._staging: str | None = None
+        if self.storage_options:
+            _apply_defaults(self.protocol, self.storage_options)
+
+    def __repr__(self) -> str:
+        return f"RemoteCacheFS({self.root!r})"
+
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k not in ("_fs", "_staging")} | {"_fs": None, "_pid": 0}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._staging = None
+        if self.storage_options:
+            _apply_defaults(self.protocol, self.storage_options)
+
+    @property
+    def fs(self):
+        """This process's fsspec filesystem (made lazily, anew after a fork: their event loops don't survive)."""
+        if self._fs is None or self._pid != os.getpid():
+            from fsspec.core import url_to_fs
+
+            self._fs, self._base = url_to_fs(
+                self.root, skip_instance_cache=True, use_listings_cache=False, **self.storage_options.as_kwargs()
+            )
+            self._base = self._base.rstrip("/")
+            self._pid = os.getpid()
+        return self._fs
+
+    def full(self, key: str) -> str:
+        """The filesystem path (no protocol) of ``key``."""
+        self.fs  # noqa: B018 (sets _base)
+        return f"{self._base}/{key}" if key else self._base
+
+    def path(self, key: str) -> str:
+        return f"{self.root}/{key}" if key else self.root
+
+    # ---- writing ------------------------------------------------------------------------------------------
+    def _staging_dir(self) -> str:
+        if self._staging is None or not os.path.isdir(self._staging):
+            self._staging = tempfile.mkdtemp(prefix=f"{STAGING_PREFIX}{os.getpid()}-")
+        return self._staging
+
+    def staging_path(self, key: str) -> str:
+        return os.path.join(self._staging_dir(), f"{uuid.uuid4().hex[:10]}-{key.rsplit('/', 1)[-1]}")
+
+    def commit(self, staging: str, key: str) -> None:
+        try:
+            self.fs.put_file(staging, self.full(key))
+        finally:
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(staging)
+
+    def write_bytes(self, key: str, data: bytes) -> None:
+        self.fs.pipe_file(self.full(key), data)
+
+    def create(self, key: str, data: bytes) -> bool:
+        """Create ``key`` only if it does not exist (a conditional put); False when it exists. Raises
+        NotImplementedError where the storage has no such write."""
+        try:
+            self.fs.pipe_file(self.full(key), data, mode="create")
+        except FileExistsError:
+            return False
+        except TypeError as exc:  # an fsspec implementation without ``mode``
+            raise NotImplementedError(str(exc)) from None
+        return True
+
+    def append_line(self, key: str, line: str) -> None:
+        old = self.read_bytes(key) or b""
+        self.write_bytes(key, old + (line.rstrip("\n") + "\n").encode())
+
+    def staging_folder(self, prefix: str) -> str:
+        return tempfile.mkdtemp(prefix="folder-", dir=self._staging_dir())
+
+    def publish_folder(self, staged: str, prefix: str) -> None:
+        """Upload every file, then the folder's MANIFEST.json; then remove what only the previous one named."""
+        import json
+
+        try:
+            with open(os.path.join(staged, layout.FOLDER_MANIFEST)) as fh:
+                manifest = json.load(fh)
+            previous = self.read_json(f"{prefix}/{layout.FOLDER_MANIFEST}") or {}
+            names = sorted(manifest.get("files", {}))
+            if names:
+                self.fs.put(
+                    [os.path.join(staged, *n.split("/")) for n in names], [self.full(f"{prefix}/{n}") for n in names]
+                )
+            manifest_key = f"{prefix}/{layout.FOLDER_MANIFEST}"
+            self.fs.put_file(os.path.join(staged, layout.FOLDER_MANIFEST), self.full(manifest_key))
+            for name in set(previous.get("files", {})) - set(names):
+                self.delete(f"{prefix}/{name}")
+        finally:
+            shutil.rmtree(staged, ignore_errors=True)
+
+    # ---- reading ------------------------------------------------------------------------------------------
+    def read_bytes(self, key: str) -> bytes | None:
+        try:
+            return self.fs.cat_file(self.full(key))
+        except (FileNotFoundError, IsADirectoryError):
+            return None
+
+    def exists(self, key: str) -> bool:
+        return self.size(key) is not None
+
+    def size(self, key: str) -> int | None:
+        try:
+            info = self.fs.info(self.full(key))
+        except FileNotFoundError:
+            return None
+        return int(info["size"]) if info.get("type") == "file" else None
+
+    def sha256(self, key: str) -> str | None:
+        h = hashlib.sha256()
+        try:
+            with self.fs.open(self.full(key), "rb", block_size=BLOCK) as fh:
+                for block in iter(lambda: fh.read(BLOCK), b""):
+                    h.update(block)
+        except (FileNotFoundError, IsADirectoryError):
+            return None
+        return h.hexdigest()
+
+    def _ls(self, prefix: str) -> list[dict]:
+        try:
+            return self.fs.ls(self.full(prefix), detail=True)
+        except (FileNotFoundError, NotADirectoryError):
+            return []
+
+    def listdir(self, prefix: str) -> dict[str, int]:
+        entries = self._ls(prefix)
+        return {e["name"].rstrip("/").rsplit("/", 1)[-1]: int(e["size"]) for e in entries if e["type"] == "file"}
+
+    def subfolders(self, prefix: str) -> list[str]:
+        return sorted(e["name"].rstrip("/").rsplit("/", 1)[-1] for e in self._ls(prefix) if e["type"] == "directory")
+
+    def walk(self, prefix: str = "") -> Iterator[tuple[str, int]]:
+        try:
+            found = self.fs.find(self.full(prefix), detail=True)
+        except FileNotFoundError:
+            return
+        base = self.full("") + "/"
+        for name, info in sorted(found.items()):
+            if info.get("type") == "file" and name.startswith(base):
+                yield name[len(base) :], int(info["size"])
+
+    # ---- local copies ---------------------------------------------------------------------------------------
+    def reader_path(self, key: str) -> str:
+        return os.path.join(self.mirror.folder(self.root), *key.split("/"))
+
+    @property
+    def reader_fetch(self) -> Callable[[str], None]:
+        return self.fetch_reader_path
+
+    def fetch_reader_path(self, path: str) -> None:
+        """Bring a :meth:`reader_path` onto local disk (what shard readers call before opening it)."""
+        folder = self.mirror.folder(self.root)
+        self.local(os.path.relpath(path, folder).replace(os.sep, "/"))
+
+    def _listed(self, key: str) -> dict:
+        """The manifest record (bytes, sha256) of ``key``: what a local copy must match."""
+        manifest_key, name = layout.manifest_of(key)
+        m = self.read_json(manifest_key)
+        info = (m or {}).get("files", {}).get(name) if isinstance((m or {}).get("files"), dict) else None
+        if info is None:
+            raise CacheError(
+                f"cache object '{self.path(key)}'",
+                f"not named by its manifest '{self.path(manifest_key)}' (an unfinished or replaced output): rerun "
+                "`lyftprep build`",
+            )
+        return info
+
+    def _download(self, key: str, info: dict) -> Callable[[str], None]:
+        def download(tmp: str) -> None:
+            try:
+                self.fs.get_file(self.full(key), tmp)
+            except FileNotFoundError:
+                raise CacheError(
+                    f"cache object '{self.path(key)}'", "missing although its manifest names it; run `lyftprep verify`"
+                ) from None
+            _check_copy(self.path(key), tmp, info)
+
+        return download
+
+    def local(self, key: str) -> str:
+        path = self.reader_path(key)
+        if self.mirror.touch(path):
+            return path
+        return self.mirror.get(path, self._download(key, self._listed(key)), evictable=layout.is_shard_part(key))
+
+    def local_folder(self, prefix: str) -> str:
+        """Every file of the folder output at ``prefix`` (a map raster), fetched once and checked against its
+        MANIFEST.json, which is written last locally too (a local copy is complete exactly when it has one)."""
+        from lyftprep.pipeline.publish import is_current
+
+        final = self.reader_path(prefix)
+        manifest = self.read_json(f"{prefix}/{layout.FOLDER_MANIFEST}")
+        if manifest is None or not isinstance(manifest.get("files"), dict):
+            raise CacheError(f"cache folder '{self.path(prefix)}'", "missing or incomplete: rerun `lyftprep build`")
+        if is_current(final, manifest["fingerprint"]):
+            self.mirror.touch(os.path.join(final, layout.FOLDER_MANIFEST))
+            return final
+        with self.mirror.locked_path(final):
+            if not is_current(final, manifest["fingerprint"]):
+                self._fetch_folder(prefix, final, manifest)
+        return final
+
+    def _fetch_folder(self, prefix: str, final: str, manifest: dict) -> None:
+        import json
+
+        files = manifest["files"]
+        todo = [n for n, info in sorted(files.items()) if _local_size(os.path.join(final, n)) != info["bytes"]]
+        tmps = [self.mirror.temp_path(os.path.join(final, *n.split("/"))) for n in todo]
+        try:
+            if todo:
+                self.fs.get([self.full(f"{prefix}/{n}") for n in todo], tmps)
+            for name, tmp in zip(todo, tmps):
+                _check_copy(self.path(f"{prefix}/{name}"), tmp, files[name])
+                os.replace(tmp, os.path.join(final, *name.split("/")))
+        finally:
+            for tmp in tmps:
+                with contextlib.suppress(FileNotFoundError):
+                    os.remove(tmp)
+        tmp = self.mirror.temp_path(os.path.join(final, layout.FOLDER_MANIFEST))
+        with open(tmp, "w") as fh:
+            json.dump(manifest, fh, indent=1, sort_keys=True)
+        os.replace(tmp, os.path.join(final, layout.FOLDER_MANIFEST))
+
+    # ---- removing -----------------------------------------------------------------------------------------
+    def delete(self, key: str) -> None:
+        with contextlib.suppress(FileNotFoundError):
+            self.fs.rm_file(self.full(key))
+
+    def delete_tree(self, prefix: str) -> None:
+        with contextlib.suppress(FileNotFoundError):
+            self.fs.rm(self.full(prefix), recursive=True)
+
+    def remove_staging_leftovers(self) -> int:
+        """Local staging folders of this machine's writers that died (their pid is gone)."""
+        n = 0
+        base = tempfile.gettempdir()
+        with contextlib.suppress(FileNotFoundError):
+            for name in os.listdir(base):
+                if not name.startswith(STAGING_PREFIX):
+                    continue
+                pid = name[len(STAGING_PREFIX) :].split("-", 1)[0]
+                if pid.isdigit() and not _alive(int(pid)):
+                    shutil.rmtree(os.path.join(base, name), ignore_errors=True)
+                    n += 1
+        return n
+
+    def lock(self, log: Callable[[str], None] = print, timeout_s: float | None = None, wait: bool = True):
+        from lyftprep.cache.objlock import object_lock
+
+        return object_lock(self, log, timeout_s, wait)
+
+
+def _local_size(path: str) -> int | None:
+    try:
+        return os.stat(path).st_size
+    except FileNotFoundError:
+        return None
+
+
+def _check_copy(where: str, tmp: str, info: dict) -> None:
+    """A downloaded file must be what its manifest recorded (else nothing is kept: the caller removes ``tmp``)."""
+    from lyftprep.cache.fs import sha256_path
+
+    size = os.path.getsize(tmp)
+    if size != info["bytes"]:
+        raise CacheError(f"cache object '{where}'", f"size {size} != manifest {info['bytes']}; run `lyftprep verify`")
+    if sha256_path(tmp) != info["sha256"]:
+        raise CacheError(f"cache object '{where}'", "sha256 differs from its manifest (corrupt); run `lyftprep verify`")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
