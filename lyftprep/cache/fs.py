@@ -102,8 +102,8 @@ class CacheFS:
     def size(self, key: str) -> int | None:
         raise NotImplementedError
 
-    def sha256(self, key: str) -> str | None:
-        """sha256 of ``key``'s content (None when missing), streamed from the storage."""
+    def sha256(self, key: str, size: int | None = None) -> str | None:
+        """sha256 of ``key``'s content (None when missing), streamed from the storage (``size``: when known)."""
         raise NotImplementedError
 
     def listdir(self, prefix: str) -> dict[str, int]:
@@ -268,7 +268,7 @@ class LocalCacheFS(CacheFS):
         except OSError:
             return None
 
-    def sha256(self, key: str) -> str | None:
+    def sha256(self, key: str, size: int | None = None) -> str | None:
         try:
             return sha256_path(self.path(key))
         except (FileNotFoundError, IsADirectoryError):

@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 from lyftprep.cache import layout
@@ -98,25 +99,30 @@ class Problem:
 
 
 def verify_files(
-    fs: CacheFS, prefix: str, files: dict[str, dict], deep: bool = True, its: str = "its"
-) -> list[Problem]:
+    fs: CacheFS, prefix: str, files: dict[str, dict], deep: bool = True, its: str = "its",
+    sizes: Mapping[str, int] | None = None,
+) -> list[Problem]:  # fmt: skip
     """Each listed file (relative to ``prefix``) present with its size, and its sha256 when ``deep``
-    (``its``: how messages refer to the manifest, "its" or "the" for a folder's)."""
+    (``its``: how messages refer to the manifest, "its" or "the" for a folder's; ``sizes``: a listing of
+    ``prefix`` already made, {name: bytes}, so an object store is not asked once per file)."""
     problems = []
     for name, info in sorted(files.items()):
         key = f"{prefix}/{name}"
-        size = fs.size(key)
+        size = fs.size(key) if sizes is None else sizes.get(name)
         if size is None:
             problems.append(Problem(fs.path(key), f"listed in {its} manifest but missing"))
         elif size != info["bytes"]:
             problems.append(Problem(fs.path(key), f"size {size} != manifest {info['bytes']}"))
-        elif deep and fs.sha256(key) != info["sha256"]:
+        elif deep and fs.sha256(key, size) != info["sha256"]:
             problems.append(Problem(fs.path(key), f"sha256 differs from {its} manifest"))
     return problems
 
 
-def verify_manifest(fs: CacheFS, key: str, fingerprint: str | None = None, deep: bool = True) -> list[Problem]:
-    """The files of the manifest at ``key`` (and its fingerprint, when one is expected)."""
+def verify_manifest(
+    fs: CacheFS, key: str, fingerprint: str | None = None, deep: bool = True, sizes: Mapping[str, int] | None = None
+) -> list[Problem]:
+    """The files of the manifest at ``key`` (and its fingerprint, when one is expected; ``sizes``: a listing of
+    its folder)."""
     m = read_manifest(fs, key)
     if m is None:
         return [Problem(fs.path(key), "missing or unreadable manifest")]
@@ -124,7 +130,7 @@ def verify_manifest(fs: CacheFS, key: str, fingerprint: str | None = None, deep:
         return [Problem(fs.path(key), "the manifest was altered (its own sha256 differs)")]
     if fingerprint is not None and m["fingerprint"] != fingerprint:
         return [Problem(fs.path(key), "fingerprint differs from the index's (a stale or foreign output)")]
-    return verify_files(fs, key.rsplit("/", 1)[0], m["files"], deep)
+    return verify_files(fs, key.rsplit("/", 1)[0], m["files"], deep, sizes=sizes)
 
 
 def verify_folder_output(fs: CacheFS, prefix: str, deep: bool = True) -> list[Problem]:
@@ -139,7 +145,7 @@ def verify_folder_output(fs: CacheFS, prefix: str, deep: bool = True) -> list[Pr
         return [Problem(fs.path(prefix), f"missing or unreadable {layout.FOLDER_MANIFEST}")]
     if not seal_intact(m):
         return [Problem(fs.path(key), "the manifest was altered (its own sha256 differs)")]
-    problems = verify_files(fs, prefix, m["files"], deep, its="the")
+    problems = verify_files(fs, prefix, m["files"], deep, its="the", sizes=present)
     for name in sorted(set(present) - set(m["files"]) - {layout.FOLDER_MANIFEST}):
         problems.append(Problem(fs.path(f"{prefix}/{name}"), "not listed in the manifest"))
     return problems

@@ -176,12 +176,17 @@ class RemoteCacheFS(CacheFS):
             return None
         return int(info["size"]) if info.get("type") == "file" else None
 
-    def sha256(self, key: str) -> str | None:
+    def sha256(self, key: str, size: int | None = None) -> str | None:
+        """Streamed in ranged GETs of 8 MiB (one GET for a small object; ``size``, when known, saves a HEAD)."""
         h = hashlib.sha256()
+        path = self.full(key)
         try:
-            with self.fs.open(self.full(key), "rb", block_size=BLOCK) as fh:
-                for block in iter(lambda: fh.read(BLOCK), b""):
-                    h.update(block)
+            if size is None:
+                size = self.size(key)
+                if size is None:
+                    return None
+            for start in range(0, max(size, 1), BLOCK):
+                h.update(self.fs.cat_file(path, start=start, end=min(start + BLOCK, size)) if size else b"")
         except (FileNotFoundError, IsADirectoryError):
             return None
         return h.hexdigest()

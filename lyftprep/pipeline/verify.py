@@ -44,6 +44,13 @@ class VerifyReport:
     faults: list[Problem] = field(default_factory=list)
     damaged: list[str] = field(default_factory=list)  # what to remove before rebuilding: manifests, folders
     not_built: list[NotBuilt] = field(default_factory=list)
+    listings: dict[str, dict[str, int]] = field(default_factory=dict, repr=False)  # folder -> {name: bytes}
+
+    def listing(self, fs, prefix: str) -> dict[str, int]:
+        """One listing per folder per run (an object store answers a listing for the price of one file)."""
+        if prefix not in self.listings:
+            self.listings[prefix] = fs.listdir(prefix)
+        return self.listings[prefix]
 
     def add(self, vouching: str | None, problems: list[Problem]) -> bool:
         """Record one checked output; ``vouching`` is the path whose removal makes a build redo it (None: a
@@ -80,7 +87,7 @@ def _index(cat, prefix: str, report: VerifyReport, deep: bool, load, what: str, 
     if not seal_intact(m):
         report.add(fs.path(key), [Problem(fs.path(key), "the manifest was altered (its own sha256 differs)")])
         return None
-    if not report.add(fs.path(key), verify_files(fs, prefix, m["files"], deep)):
+    if not report.add(fs.path(key), verify_files(fs, prefix, m["files"], deep, sizes=report.listing(fs, prefix))):
         return None
     try:
         return load()
@@ -120,7 +127,8 @@ def verify_setting(cat, source: str, noise: str, report: VerifyReport, deep: boo
 def _output(cat, report: VerifyReport, source: str, stage: str, setting: str | None, shard: str, fp: str,
             deep: bool) -> None:  # fmt: skip
     key = layout.manifest_key(source, stage, setting, shard)
-    report.add(cat.fs.path(key), verify_manifest(cat.fs, key, fp, deep))
+    sizes = report.listing(cat.fs, layout.stage_prefix(source, stage, setting))
+    report.add(cat.fs.path(key), verify_manifest(cat.fs, key, fp, deep, sizes))
 
 
 def _folder(cat, report: VerifyReport, prefix: str, deep: bool) -> None:

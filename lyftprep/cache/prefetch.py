@@ -1,0 +1,114 @@
+"""Prefetch of a remote cache's shards in the order a sampler will read them.
+
+A cold epoch from an object store is bounded by the network only if the next shards arrive while the current
+ones are read. :class:`PrefetchSampler` wraps any sampler (``EpochSampler`` included; ``ShardLoader`` and a
+torch ``DataLoader`` iterate it in the main process): when an iteration starts it takes the epoch's order and
+starts one background thread that fetches the shard files of the upcoming samples into the machine's local
+cache, in the order they are first needed. It stays at most ``ahead`` shards ahead of the readers: a fetched
+shard counts as used once any process on the machine has opened it (opening marks a local copy used, see
+:mod:`lyftprep.cache.mirror`), so the bound holds whichever loader and however many worker processes read.
+Readers never wait for the thread: a shard it has not fetched yet is fetched by the reader that needs it (the
+per-file lock makes the two share one download). On a local cache it is a plain pass-through.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import threading
+import time
+from collections import deque
+from collections.abc import Iterable, Iterator
+
+import numpy as np
+
+POLL_S = 0.05
+FORGET_S = 30.0  # a fetched shard nobody opened for this long no longer holds a place in the window
+
+
+class PrefetchSampler:
+    """``sampler`` (its indices are positions of ``dataset``) with the shards of its order prefetched.
+
+    ``dataset``: a :class:`~lyftprep.torch.ShardDataset` (or anything with ``source``, ``noise`` and
+    ``sample_ids``) of ``catalog``. Attributes the wrapped sampler has (``set_epoch``, ``state_dict``, …) pass
+    through, so it drops in where the sampler was.
+    """
+
+    def __init__(self, sampler: Iterable[int], dataset, catalog, ahead: int = 4) -> None:
+        self.sampler, self.ahead = sampler, max(1, int(ahead))
+        self._fetch = catalog.shard_fetch
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self.fetched = 0  # shard files this process's thread fetched or found present (for tests, benchmarks)
+        if self._fetch is None:
+            return
+        static, identity = catalog.shard_paths(dataset.source, dataset.noise)
+        shards = catalog.source_index(dataset.source).shards
+        bases = np.array([s["sample_base"] for s in shards], dtype=np.int64)
+        self._paths = [(a, b) for a, b in zip(static, identity)]
+        self._shard_of = np.searchsorted(bases, np.asarray(dataset.sample_ids, dtype=np.int64), side="right") - 1
+
+    def __getattr__(self, name: str):
+        return getattr(self.sampler, name)
+
+    def __len__(self) -> int:
+        return len(self.sampler)  # type: ignore[arg-type]
+
+    def __iter__(self) -> Iterator[int]:
+        if self._fetch is None:
+            yield from self.sampler
+            return
+        order = np.fromiter(iter(self.sampler), dtype=np.int64)
+        self.stop()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(
+            target=self._run, args=(self.first_needed(order), self._stop), name="lyftprep-prefetch", daemon=True
+        )
+        self._thread.start()
+        for i in order:
+            yield int(i)
+
+    def first_needed(self, order: np.ndarray) -> list[int]:
+        """The shards of ``order`` (dataset positions), each once, in the order they are first needed."""
+        shards = self._shard_of[order] if order.size else np.zeros(0, dtype=np.int64)
+        _, first = np.unique(shards, return_index=True)
+        return [int(shards[k]) for k in np.sort(first)]
+
+    def _run(self, shards: list[int], stop: threading.Event) -> None:
+        waiting: deque[tuple[str, float]] = deque()  # (path, mtime when fetched): fetched, not yet opened
+        for shard in shards:
+            for path in self._paths[shard]:
+                while len(waiting) >= self.ahead and not stop.is_set():
+                    _drop_used(waiting)
+                    if len(waiting) >= self.ahead:
+                        stop.wait(POLL_S)
+                if stop.is_set():
+                    return
+                try:
+                    self._fetch(path)
+                    fetched = time.time() - 1.0  # backdated: any later open moves it, whatever the clock's tick
+                    os.utime(path, (fetched, fetched))
+                    waiting.append((path, fetched))
+                    self.fetched += 1
+                except Exception:  # the reader that needs it fetches it (and reports what is wrong)
+                    continue
+
+    def stop(self) -> None:
+        """Stop the prefetch thread (at the next file)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=30)
+            self._thread = None
+
+
+def _drop_used(waiting: deque[tuple[str, float]]) -> None:
+    """Forget the fetched files some reader has opened since (their mtime moved), that were evicted, or that
+    nobody opened for :data:`FORGET_S` (a touch lost to a race must not stall the window)."""
+    keep = deque()
+    now = time.time()
+    while waiting:
+        path, fetched = waiting.popleft()
+        with contextlib.suppress(FileNotFoundError):
+            if os.stat(path).st_mtime <= fetched and now - fetched < FORGET_S:
+                keep.append((path, fetched))
+    waiting.extend(keep)

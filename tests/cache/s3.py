@@ -1,0 +1,149 @@
+"""A loopback S3 API for tests: moto's standalone server on 127.0.0.1 (a free port), stopped at the end.
+
+Only loopback addresses are used; the credentials are dummies. ``s3_env`` points s3fs (botocore) at the server
+through the environment (``AWS_ENDPOINT_URL``), the way a user points lyftprep at MinIO or another S3 API.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Iterator
+
+DUMMY_ENV = {
+    "AWS_ACCESS_KEY_ID": "testing",
+    "AWS_SECRET_ACCESS_KEY": "testing",
+    "AWS_SESSION_TOKEN": "testing",
+    "AWS_DEFAULT_REGION": "us-east-1",
+}
+
+
+@contextlib.contextmanager
+def moto_server(start_timeout_s: float = 30.0) -> Iterator[str]:
+    """A running moto S3 server (``python -m moto.server``, its own process: it does not compete with the test
+    for the GIL) on 127.0.0.1 and a free port; yields its endpoint URL. Stopped (and waited for) at the end."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + start_timeout_s
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+                break
+            except OSError:
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError(f"moto's server did not start on 127.0.0.1:{port}") from None
+                time.sleep(0.05)
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
+def new_bucket(endpoint: str) -> str:
+    """Create a fresh bucket on the server; returns its name."""
+    import boto3
+
+    name = f"lyftprep-{uuid.uuid4().hex[:12]}"
+    boto3.client("s3", endpoint_url=endpoint, **_creds()).create_bucket(Bucket=name)
+    return name
+
+
+def _creds() -> dict:
+    return {
+        "aws_access_key_id": DUMMY_ENV["AWS_ACCESS_KEY_ID"],
+        "aws_secret_access_key": DUMMY_ENV["AWS_SECRET_ACCESS_KEY"],
+        "region_name": DUMMY_ENV["AWS_DEFAULT_REGION"],
+    }
+
+
+def objects(endpoint: str, bucket: str, prefix: str = "") -> dict[str, bytes]:
+    """{key relative to ``prefix``: bytes} of every object under ``prefix``."""
+    import boto3
+
+    client = boto3.client("s3", endpoint_url=endpoint, **_creds())
+    out = {}
+    for page in client.get_paginator("list_objects_v2").paginate(Bucket=bucket, Prefix=prefix):
+        for item in page.get("Contents", []):
+            key = item["Key"]
+            out[key[len(prefix) :].lstrip("/")] = client.get_object(Bucket=bucket, Key=key)["Body"].read()
+    return out
+
+
+def put_object(endpoint: str, bucket: str, key: str, data: bytes) -> None:
+    import boto3
+
+    boto3.client("s3", endpoint_url=endpoint, **_creds()).put_object(Bucket=bucket, Key=key, Body=data)
+
+
+def digest(blobs: dict[str, bytes], under: str = "sources") -> dict[str, str]:
+    """sha256 of each object under ``under/``, by path relative to it (as ``cache_digest`` of a local cache)."""
+    import hashlib
+
+    return {k[len(under) + 1 :]: hashlib.sha256(v).hexdigest() for k, v in blobs.items() if k.startswith(f"{under}/")}
+
+
+# ---- fixtures (import them into a test module) ---------------------------------------------------------------
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def s3_endpoint() -> Iterator[str]:
+    pytest.importorskip("moto.server", reason="moto[server] is in the test extra")
+    with moto_server() as endpoint:
+        yield endpoint
+
+
+def point_at(mp: pytest.MonkeyPatch, endpoint: str, local_cache: str) -> None:
+    """The environment a user sets for an S3-compatible endpoint, and where local copies go."""
+    for k, v in DUMMY_ENV.items():
+        mp.setenv(k, v)
+    mp.setenv("AWS_ENDPOINT_URL", endpoint)
+    mp.setenv("LYFTPREP_LOCAL_CACHE", local_cache)
+    mp.setenv("LYFTPREP_LOCK_TTL_S", "3")  # a killed build's lock is taken over within seconds
+
+
+@pytest.fixture
+def s3(s3_endpoint, monkeypatch, tmp_path):
+    """A fresh bucket, s3fs pointed at the server through the environment, a local cache under ``tmp_path``."""
+    point_at(monkeypatch, s3_endpoint, str(tmp_path / "local-cache"))
+    return S3(s3_endpoint, new_bucket(s3_endpoint))
+
+
+class S3:
+    def __init__(self, endpoint: str, bucket: str) -> None:
+        self.endpoint, self.bucket = endpoint, bucket
+
+    def url(self, prefix: str = "cache") -> str:
+        return f"s3://{self.bucket}/{prefix}"
+
+    def objects(self, prefix: str = "cache") -> dict[str, bytes]:
+        return objects(self.endpoint, self.bucket, prefix)
+
+    def put(self, key: str, data: bytes, prefix: str = "cache") -> None:
+        put_object(self.endpoint, self.bucket, f"{prefix}/{key}", data)
+
+
+def copy_prefix(endpoint: str, bucket: str, src: str, dst: str) -> None:
+    """Copy every object under ``src/`` to ``dst/`` (server-side)."""
+    import boto3
+
+    client = boto3.client("s3", endpoint_url=endpoint, **_creds())
+    for page in client.get_paginator("list_objects_v2").paginate(Bucket=bucket, Prefix=f"{src}/"):
+        for item in page.get("Contents", []):
+            key = item["Key"]
+            client.copy_object(Bucket=bucket, Key=dst + key[len(src) :], CopySource={"Bucket": bucket, "Key": key})

@@ -1,0 +1,259 @@
+"""Caches on object storage (issue 13), against a real S3 API on loopback (moto's server, tests/cache/s3.py).
+
+One catalog (a small store and an embedded synthetic source with a map) is built once into a bucket and once into
+a local folder; the bucket's objects, the samples read back, a loader epoch and the catalog commands must equal
+the local cache's.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from lyftprep.catalog import Catalog
+from lyftprep.pipeline.config import load_catalog
+from lyftprep.pipeline.runner import run_build
+from lyftprep.pipeline.verify import verify_catalog
+from tests.cache.s3 import S3, copy_prefix, moto_server, new_bucket, point_at
+from tests.pipeline.conftest import write_catalog, write_small_store
+
+NOISE = ["none", "idswitch-p0.5-N"]
+LYFTPREP = [sys.executable, "-m", "lyftprep"]
+
+
+def quiet(*_):
+    pass
+
+
+def build(catalog: Path, cache: str, **kw):
+    cfg = load_catalog(catalog, cache=cache)
+    report = run_build(cfg, workers=kw.pop("workers", 0), progress=False, log=quiet, **kw)
+    assert report.failures == []
+    return report
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """(catalog, local cache, S3) with the same catalog built into both."""
+    pytest.importorskip("moto.server")
+    tmp = tmp_path_factory.mktemp("objstore")
+    store = write_small_store(tmp / "data" / "scenes.zarr", n_scenes=2)
+    sources = {"toy": {"store": str(store)}, "syn": {"synthetic": {"scenes": 2, "frames": 40}}}
+    catalog = write_catalog(tmp / "catalog.yaml", sources, NOISE)
+    with moto_server() as endpoint, pytest.MonkeyPatch.context() as mp:
+        point_at(mp, endpoint, str(tmp / "local-cache"))
+        s3 = S3(endpoint, new_bucket(endpoint))
+        build(catalog, str(tmp / "local"))
+        build(catalog, s3.url())
+        yield catalog, tmp / "local", s3
+
+
+def same(a, b) -> bool:
+    """Equal tensors, NaN equal to NaN (a speed without a past is NaN)."""
+    a, b = a.numpy(), b.numpy()
+    return a.dtype == b.dtype and np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+
+
+def _local_files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in root.rglob("*") if p.is_file()}
+
+
+def _without_paths(raw: bytes) -> dict:
+    """An index.json minus what names the cache root (the synthetic source's store, map and meta) and its seal."""
+    doc = json.loads(raw)
+    for k in ("stores", "map", "meta", "manifest_sha256"):
+        doc.pop(k)
+    return doc
+
+
+def test_the_buckets_objects_are_the_local_caches_files(built):
+    _, local, s3 = built
+    blobs, files = s3.objects(), _local_files(local)
+    lock_objects = {k for k in blobs if k.startswith(".locks/")}
+    assert lock_objects and set(blobs) - lock_objects == set(files) - {".lock"}
+    differ = {k for k in files if k in blobs and blobs[k] != files[k]}
+    # BUILD.json holds measured costs, the map raster's attributes its build time (and so its manifest); the
+    # synthetic source's index names its inputs (under the cache root)
+    raster = next("/".join(k.split("/")[:2]) for k in blobs if k.startswith("maps/"))
+    expect = {"BUILD.json", "sources/syn/index/index.json", f"{raster}/zarr.json", f"{raster}/MANIFEST.json"}
+    assert differ <= expect and "sources/syn/index/index.json" in differ
+    index = "sources/syn/index/index.json"
+    assert _without_paths(blobs[index]) == _without_paths(files[index])
+    assert any(k.startswith("maps/map_raster_") for k in blobs)
+    assert any(k.startswith("inputs/synthetic-") for k in blobs)
+    info = json.loads(blobs[index])
+    assert info["stores"][0].startswith(s3.url() + "/inputs/synthetic-")  # workers read the store by its URL
+
+
+def test_samples_from_the_bucket_equal_the_local_caches(built):
+    pytest.importorskip("torch")
+    from lyftprep.torch import ShardDataset
+
+    catalog, local, s3 = built
+    remote, here = Catalog.open(catalog, cache=s3.url()), Catalog.open(catalog, cache=str(local))
+    for source in ("toy", "syn"):
+        for noise, inputs in (("none", "trackfree"), ("idswitch-p0.5-N", "hybrid")):
+            a = ShardDataset(remote, source=source, noise=noise, inputs=inputs)
+            b = ShardDataset(here, source=source, noise=noise, inputs=inputs)
+            assert len(a) == len(b) > 0
+            for i in range(len(a)):
+                x, y = a[i], b[i]
+                assert x.keys() == y.keys()
+                for k in x:
+                    assert same(x[k], y[k]), (source, noise, i, k)
+    assert remote.agents("syn", "idswitch-p0.5-N").equals(here.agents("syn", "idswitch-p0.5-N"))
+    assert remote.tracks("toy", "none").equals(here.tracks("toy", "none"))
+
+
+def test_verify_and_a_rebuild_from_the_bucket(built):
+    catalog, _, s3 = built
+    report = verify_catalog(Catalog.open(catalog, cache=s3.url()))
+    assert report.faults == [] and report.not_built == [] and report.checked > 20
+    again = run_build(load_catalog(catalog, cache=s3.url()), workers=0, progress=False, log=quiet)
+    assert again.nothing_to_do
+
+
+def _cli(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [*LYFTPREP, *args], env={**os.environ, **(env or {})}, capture_output=True, text=True, timeout=240
+    )
+
+
+def test_catalog_commands_on_the_bucket_with_a_local_cache_option(built, tmp_path):
+    catalog, local, s3 = built
+    query = ["catalog", "query", "speed_mps > 1", "--source", "syn", "--noise", "none", "--format", "csv"]
+    remote = _cli(*query, "--catalog", str(catalog), "--cache", s3.url(), "--local-cache", str(tmp_path / "lc"))
+    here = _cli(*query, "--catalog", str(catalog), "--cache", str(local))
+    assert remote.returncode == 0, remote.stderr
+    assert remote.stdout == here.stdout and remote.stdout.count("\n") > 10
+    assert any((tmp_path / "lc").rglob("*.agents.parquet"))  # the index came through the given local cache
+    ls = _cli("catalog", "ls", "--catalog", str(catalog), "--cache", s3.url())
+    assert ls.returncode == 0 and "syn" in ls.stdout and "toy" in ls.stdout, ls.stderr
+    verify = _cli("verify", "--catalog", str(catalog), "--cache", s3.url(), "--quick")
+    assert verify.returncode == 0 and "0 fault(s)" in verify.stdout, verify.stdout + verify.stderr
+
+
+def test_a_flipped_byte_in_any_object_is_found(built, tmp_path):
+    """Every object a reader trusts, data and manifests alike (one flip per output, so none hides another)."""
+    catalog, _, s3 = built
+    blobs = s3.objects()
+    rng = np.random.default_rng(13)
+
+    def flip(key: str) -> None:
+        data = bytearray(blobs[key])
+        data[int(rng.integers(len(data)))] ^= 0x01
+        s3.put(key, bytes(data))
+
+    def first(prefix: str, suffix: str, nth: int = 0) -> str:
+        return sorted(k for k in blobs if k.startswith(prefix) and k.endswith(suffix))[nth]
+
+    rounds = [
+        [  # data files and manifests, each in its own output (a damaged manifest hides its files' damage)
+            first("sources/toy/static/scenes.s000000", ".features.zarr.zip"),
+            first("sources/toy/static/scenes.s000001", ".static.json"),
+            first("sources/syn/static/", ".samples.parquet"),
+            first("sources/toy/noise/none/", ".identity.zarr.zip"),
+            first("sources/syn/noise/none/", ".identity.json"),
+            first("sources/syn/noise/idswitch", ".tracks.parquet"),
+            next(k for k in blobs if k.startswith("maps/") and "/rgb/c/" in k),
+            next(k for k in blobs if k.startswith("inputs/") and "/agents/" in k and k[-1].isdigit()),
+        ],
+        [  # index files, folder manifests (a damaged index hides what it names: syn's map and inputs stay intact)
+            first("sources/toy/index/", ".readers.npy"),
+            first("sources/syn/noise_index/none/", ".parquet"),
+            first("maps/", "/MANIFEST.json"),
+            first("inputs/", "/MANIFEST.json"),
+            "sources/syn/noise_index/idswitch-p0.5-N/index.json",
+        ],
+        ["sources/toy/index/index.json"],
+    ]
+    try:
+        for keys in rounds:
+            for key in keys:
+                flip(key)
+            report = verify_catalog(Catalog.open(catalog, cache=s3.url()))
+            found = {p.where for p in report.faults}
+            for key in keys:  # a folder's unreadable manifest is reported at the folder
+                url = f"{s3.url()}/{key}"
+                assert url in found or url.removesuffix("/MANIFEST.json") in found, (key, found)
+            for key in keys:
+                s3.put(key, blobs[key])
+    finally:
+        for keys in rounds:
+            for key in keys:
+                s3.put(key, blobs[key])
+    assert verify_catalog(Catalog.open(catalog, cache=s3.url())).faults == []
+
+
+def test_a_corrupt_object_is_refused_by_readers_too(built, tmp_path, monkeypatch):
+    """A reader's local copy is checked against its manifest: a flipped byte is an error, never a sample."""
+    from lyftprep.errors import CacheError
+    from lyftprep.shards.samples import SampleReader
+
+    catalog, _, s3 = built
+    monkeypatch.setenv("LYFTPREP_LOCAL_CACHE", str(tmp_path / "fresh"))
+    key = next(k for k in s3.objects() if k.startswith("sources/toy/static/") and k.endswith(".features.zarr.zip"))
+    good = s3.objects()[key]
+    s3.put(key, good[:100] + bytes([good[100] ^ 1]) + good[101:])
+    try:
+        reader = SampleReader(Catalog.open(catalog, cache=s3.url()), source="toy", noise="none")
+        with pytest.raises(CacheError, match="sha256 differs from its manifest"):
+            for i in range(len(reader)):
+                reader[i]
+    finally:
+        s3.put(key, good)
+
+
+def test_a_loader_epoch_from_the_bucket_equals_one_from_a_local_cache(built, tmp_path, monkeypatch):
+    """ShardLoader and a torch DataLoader, 2 workers each, a cold local cache small enough to evict during the
+    epoch, the shards prefetched in the sampler's order."""
+    torch = pytest.importorskip("torch")
+    from lyftprep.cache.prefetch import PrefetchSampler
+    from lyftprep.torch import EpochSampler, ShardDataset, collate
+    from lyftprep.torch.loader import ShardLoader
+
+    catalog, local, s3 = built
+    monkeypatch.setenv("LYFTPREP_LOCAL_CACHE", str(tmp_path / "cold"))
+    remote = Catalog.open(catalog, cache=s3.url(), local_cache_bytes=1)  # everything evictable goes after use
+    ds = ShardDataset(remote, source="syn", noise="idswitch-p0.5-N", inputs="trackfree")
+    ref = ShardDataset(Catalog.open(catalog, cache=str(local)), source="syn", noise="idswitch-p0.5-N")
+
+    def epoch(loader) -> list[dict]:
+        return [{k: v.clone() for k, v in b.items()} for b in loader]
+
+    sampler = EpochSampler(len(ds), batch_size=4, seed=5)
+    prefetching = PrefetchSampler(EpochSampler(len(ds), batch_size=4, seed=5), ds, remote, ahead=2)
+    expect = epoch(ShardLoader(ref, 4, sampler=sampler, workers=2))
+    with ShardLoader(ds, 4, sampler=prefetching, workers=2) as loader:
+        got = epoch(loader)
+    dl = torch.utils.data.DataLoader(ds, batch_size=4, sampler=prefetching, num_workers=2, collate_fn=collate)
+    for batches in (got, epoch(dl)):
+        assert len(batches) == len(expect)
+        for a, b in zip(batches, expect):
+            assert a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+    assert prefetching.fetched > 0
+
+
+def test_gc_on_the_bucket_removes_what_no_fingerprint_references(built, tmp_path):
+    from lyftprep.pipeline.gc import collect_garbage
+
+    catalog, _, s3 = built
+    copy_prefix(s3.endpoint, s3.bucket, "cache", "gc")
+    url = s3.url("gc")
+    fewer = tmp_path / "fewer.yaml"  # the same catalog without its second noise setting
+    doc = yaml.safe_load(catalog.read_text())
+    doc["noise"]["settings"] = ["none"]
+    fewer.write_text(yaml.safe_dump(doc))
+    before = s3.objects("gc")
+    garbage = collect_garbage(load_catalog(fewer, cache=url), log=quiet)
+    after = s3.objects("gc")
+    gone = {k for k in set(before) - set(after) if not k.startswith(".locks/")}  # gc took the lock too
+    assert gone and len(gone) == garbage.total_files and all("idswitch-p0.5-N" in k for k in gone)
+    assert verify_catalog(Catalog.open(fewer, cache=url)).faults == []
