@@ -22,12 +22,13 @@ import json
 import os
 import shutil
 import uuid
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from typing import Any
 
 from lyftprep.cache import layout
 
 TMP_PREFIX = ".tmp-"
+REMOTE_CONCURRENCY = 16  # requests in flight when a remote cache is read object by object (verify)
 
 
 def is_url(path: str) -> bool:
@@ -160,6 +161,17 @@ class CacheFS:
         raise NotImplementedError
 
     # ---- shared helpers -----------------------------------------------------------------------------------
+    def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> list[Any]:
+        """``[fn(x) for x in items]``, concurrently where each call waits on the network (an object store:
+        a verify of thousands of objects is latency-bound), in order."""
+        items = list(items)
+        if not self.is_remote or len(items) < 2:
+            return [fn(x) for x in items]
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(min(REMOTE_CONCURRENCY, len(items))) as pool:
+            return list(pool.map(fn, items))
+
     def write_json(self, key: str, obj: object) -> None:
         self.write_bytes(key, json.dumps(obj, indent=1, sort_keys=True).encode())
 

@@ -105,16 +105,20 @@ def verify_files(
     """Each listed file (relative to ``prefix``) present with its size, and its sha256 when ``deep``
     (``its``: how messages refer to the manifest, "its" or "the" for a folder's; ``sizes``: a listing of
     ``prefix`` already made, {name: bytes}, so an object store is not asked once per file)."""
-    problems = []
-    for name, info in sorted(files.items()):
+
+    def check(item: tuple[str, dict]) -> Problem | None:
+        name, info = item
         key = f"{prefix}/{name}"
         size = fs.size(key) if sizes is None else sizes.get(name)
         if size is None:
-            problems.append(Problem(fs.path(key), f"listed in {its} manifest but missing"))
-        elif size != info["bytes"]:
-            problems.append(Problem(fs.path(key), f"size {size} != manifest {info['bytes']}"))
-        elif deep and fs.sha256(key, size) != info["sha256"]:
-            problems.append(Problem(fs.path(key), f"sha256 differs from {its} manifest"))
+            return Problem(fs.path(key), f"listed in {its} manifest but missing")
+        if size != info["bytes"]:
+            return Problem(fs.path(key), f"size {size} != manifest {info['bytes']}")
+        if deep and fs.sha256(key, size) != info["sha256"]:
+            return Problem(fs.path(key), f"sha256 differs from {its} manifest")
+        return None
+
+    problems = [p for p in fs.map(check, sorted(files.items())) if p is not None]
     return problems
 
 

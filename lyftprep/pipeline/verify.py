@@ -103,8 +103,7 @@ def verify_source(cat, source: str, noise: Sequence[str], report: VerifyReport, 
     )
     if idx is None:
         return
-    for shard in idx.shards:
-        _output(cat, report, source, "static", None, shard["key"], shard["fingerprint"], deep)
+    _outputs(cat, report, source, [("static", None, s["key"], s["fingerprint"]) for s in idx.shards], deep)
     _verify_inputs(cat, source, report, deep)
     _verify_map_raster(cat, source, report, deep)
     for name in noise:
@@ -119,16 +118,27 @@ def verify_setting(cat, source: str, noise: str, report: VerifyReport, deep: boo
     )
     if nidx is None:
         return
-    for shard in nidx["shards"]:
-        _output(cat, report, source, "identity", noise, shard["key"], shard["fingerprint"], deep)
-        _output(cat, report, source, "tracks", noise, shard["key"], shard["tracks_fingerprint"], deep)
+    outputs = []
+    for s in nidx["shards"]:
+        outputs.append(("identity", noise, s["key"], s["fingerprint"]))
+        outputs.append(("tracks", noise, s["key"], s["tracks_fingerprint"]))
+    _outputs(cat, report, source, outputs, deep)
 
 
-def _output(cat, report: VerifyReport, source: str, stage: str, setting: str | None, shard: str, fp: str,
-            deep: bool) -> None:  # fmt: skip
-    key = layout.manifest_key(source, stage, setting, shard)
-    sizes = report.listing(cat.fs, layout.stage_prefix(source, stage, setting))
-    report.add(cat.fs.path(key), verify_manifest(cat.fs, key, fp, deep, sizes))
+def _outputs(cat, report: VerifyReport, source: str, outputs: list[tuple], deep: bool) -> None:
+    """Shard outputs ``(stage, setting, shard, fingerprint)`` against their manifests (concurrently on an object
+    store), recorded in order."""
+    for stage, setting in dict.fromkeys((o[0], o[1]) for o in outputs):
+        report.listing(cat.fs, layout.stage_prefix(source, stage, setting))
+
+    def check(output: tuple) -> tuple[str, list[Problem]]:
+        stage, setting, shard, fp = output
+        key = layout.manifest_key(source, stage, setting, shard)
+        sizes = report.listings[layout.stage_prefix(source, stage, setting)]
+        return cat.fs.path(key), verify_manifest(cat.fs, key, fp, deep, sizes)
+
+    for where, problems in cat.fs.map(check, outputs):
+        report.add(where, problems)
 
 
 def _folder(cat, report: VerifyReport, prefix: str, deep: bool) -> None:

@@ -84,6 +84,17 @@ def objects(endpoint: str, bucket: str, prefix: str = "") -> dict[str, bytes]:
     return out
 
 
+def keys(endpoint: str, bucket: str, prefix: str = "") -> list[str]:
+    """Every key under ``prefix``, relative to it (a listing; no object is read)."""
+    import boto3
+
+    client = boto3.client("s3", endpoint_url=endpoint, **_creds())
+    out = []
+    for page in client.get_paginator("list_objects_v2").paginate(Bucket=bucket, Prefix=prefix):
+        out += [item["Key"][len(prefix) :].lstrip("/") for item in page.get("Contents", [])]
+    return out
+
+
 def put_object(endpoint: str, bucket: str, key: str, data: bytes) -> None:
     import boto3
 
@@ -97,34 +108,18 @@ def digest(blobs: dict[str, bytes], under: str = "sources") -> dict[str, str]:
     return {k[len(under) + 1 :]: hashlib.sha256(v).hexdigest() for k, v in blobs.items() if k.startswith(f"{under}/")}
 
 
-# ---- fixtures (import them into a test module) ---------------------------------------------------------------
-import pytest  # noqa: E402
-
-
-@pytest.fixture(scope="session")
-def s3_endpoint() -> Iterator[str]:
-    pytest.importorskip("moto.server", reason="moto[server] is in the test extra")
-    with moto_server() as endpoint:
-        yield endpoint
-
-
-def point_at(mp: pytest.MonkeyPatch, endpoint: str, local_cache: str) -> None:
+def point_at(mp, endpoint: str, local_cache: str) -> None:
     """The environment a user sets for an S3-compatible endpoint, and where local copies go."""
     for k, v in DUMMY_ENV.items():
         mp.setenv(k, v)
     mp.setenv("AWS_ENDPOINT_URL", endpoint)
     mp.setenv("LYFTPREP_LOCAL_CACHE", local_cache)
-    mp.setenv("LYFTPREP_LOCK_TTL_S", "3")  # a killed build's lock is taken over within seconds
-
-
-@pytest.fixture
-def s3(s3_endpoint, monkeypatch, tmp_path):
-    """A fresh bucket, s3fs pointed at the server through the environment, a local cache under ``tmp_path``."""
-    point_at(monkeypatch, s3_endpoint, str(tmp_path / "local-cache"))
-    return S3(s3_endpoint, new_bucket(s3_endpoint))
+    mp.setenv("LYFTPREP_LOCK_TTL_S", "2")  # a killed build's lock is taken over within seconds
 
 
 class S3:
+    """One bucket of the server, and the cache prefix in it."""
+
     def __init__(self, endpoint: str, bucket: str) -> None:
         self.endpoint, self.bucket = endpoint, bucket
 
@@ -134,16 +129,14 @@ class S3:
     def objects(self, prefix: str = "cache") -> dict[str, bytes]:
         return objects(self.endpoint, self.bucket, prefix)
 
+    def keys(self, prefix: str = "cache") -> list[str]:
+        return keys(self.endpoint, self.bucket, prefix)
+
+    def get(self, key: str, prefix: str = "cache") -> bytes:
+        import boto3
+
+        client = boto3.client("s3", endpoint_url=self.endpoint, **_creds())
+        return client.get_object(Bucket=self.bucket, Key=f"{prefix}/{key}")["Body"].read()
+
     def put(self, key: str, data: bytes, prefix: str = "cache") -> None:
         put_object(self.endpoint, self.bucket, f"{prefix}/{key}", data)
-
-
-def copy_prefix(endpoint: str, bucket: str, src: str, dst: str) -> None:
-    """Copy every object under ``src/`` to ``dst/`` (server-side)."""
-    import boto3
-
-    client = boto3.client("s3", endpoint_url=endpoint, **_creds())
-    for page in client.get_paginator("list_objects_v2").paginate(Bucket=bucket, Prefix=f"{src}/"):
-        for item in page.get("Contents", []):
-            key = item["Key"]
-            client.copy_object(Bucket=bucket, Key=dst + key[len(src) :], CopySource={"Bucket": bucket, "Key": key})

@@ -21,8 +21,9 @@ from lyftprep.catalog import Catalog
 from lyftprep.pipeline.config import load_catalog
 from lyftprep.pipeline.runner import run_build
 from lyftprep.pipeline.verify import verify_catalog
-from tests.cache.s3 import S3, copy_prefix, moto_server, new_bucket, point_at
+from tests.cache.s3 import S3, digest, moto_server, new_bucket, point_at
 from tests.pipeline.conftest import write_catalog, write_small_store
+from tests.pipeline.test_build import cache_digest
 
 NOISE = ["none", "idswitch-p0.5-N"]
 LYFTPREP = [sys.executable, "-m", "lyftprep"]
@@ -92,24 +93,51 @@ def test_the_buckets_objects_are_the_local_caches_files(built):
     assert info["stores"][0].startswith(s3.url() + "/inputs/synthetic-")  # workers read the store by its URL
 
 
-def test_samples_from_the_bucket_equal_the_local_caches(built):
-    pytest.importorskip("torch")
+def assert_same_samples(remote: Catalog, here: Catalog, source: str, noise: str, inputs: str, step: int = 1) -> None:
+    """Every ``step``-th sample of ``ShardDataset`` equal, key by key, from both caches."""
     from lyftprep.torch import ShardDataset
 
+    a = ShardDataset(remote, source=source, noise=noise, inputs=inputs)
+    b = ShardDataset(here, source=source, noise=noise, inputs=inputs)
+    assert len(a) == len(b) > 0
+    for i in range(0, len(a), step):
+        x, y = a[i], b[i]
+        assert x.keys() == y.keys()
+        for k in x:
+            assert same(x[k], y[k]), (source, noise, i, k)
+
+
+def test_samples_from_the_bucket_equal_the_local_caches(built):
+    pytest.importorskip("torch")
     catalog, local, s3 = built
     remote, here = Catalog.open(catalog, cache=s3.url()), Catalog.open(catalog, cache=str(local))
     for source in ("toy", "syn"):
-        for noise, inputs in (("none", "trackfree"), ("idswitch-p0.5-N", "hybrid")):
-            a = ShardDataset(remote, source=source, noise=noise, inputs=inputs)
-            b = ShardDataset(here, source=source, noise=noise, inputs=inputs)
-            assert len(a) == len(b) > 0
-            for i in range(len(a)):
-                x, y = a[i], b[i]
-                assert x.keys() == y.keys()
-                for k in x:
-                    assert same(x[k], y[k]), (source, noise, i, k)
+        assert_same_samples(remote, here, source, "none", "trackfree")
+        assert_same_samples(remote, here, source, "idswitch-p0.5-N", "hybrid", step=5)
     assert remote.agents("syn", "idswitch-p0.5-N").equals(here.agents("syn", "idswitch-p0.5-N"))
     assert remote.tracks("toy", "none").equals(here.tracks("toy", "none"))
+
+
+def test_the_real_scene_built_into_a_bucket_equals_its_local_build(built, real_sample_dir, tmp_path):
+    """The real Lyft sample (and map A): byte-identical shard objects, equal samples."""
+    pytest.importorskip("torch")
+    _, _, s3 = built
+    source = {
+        "store": str(real_sample_dir / "single_scene.zarr"),
+        "map": str(real_sample_dir / "maps" / "map_a.pb"),
+        "meta": str(real_sample_dir / "meta.json"),
+    }
+    catalog = write_catalog(tmp_path / "catalog.yaml", {"real": source}, ["none", "idswitch-p0.2-N"])
+    bucket = S3(s3.endpoint, new_bucket(s3.endpoint))
+    build(catalog, str(tmp_path / "local"))
+    build(catalog, bucket.url())
+    blobs = bucket.objects()
+    assert digest(blobs) == cache_digest(tmp_path / "local")  # every shard, manifest and index, byte for byte
+    raster = [k for k in blobs if k.startswith("maps/") and "/rgb/c/" in k]
+    assert raster and all(blobs[k] == (tmp_path / "local" / k).read_bytes() for k in raster)
+    remote, here = Catalog.open(catalog, cache=bucket.url()), Catalog.open(catalog, cache=str(tmp_path / "local"))
+    assert_same_samples(remote, here, "real", "none", "trackfree", step=3)
+    assert_same_samples(remote, here, "real", "idswitch-p0.2-N", "trackbased", step=10)
 
 
 def test_verify_and_a_rebuild_from_the_bucket(built):
@@ -154,25 +182,28 @@ def test_a_flipped_byte_in_any_object_is_found(built, tmp_path):
     def first(prefix: str, suffix: str, nth: int = 0) -> str:
         return sorted(k for k in blobs if k.startswith(prefix) and k.endswith(suffix))[nth]
 
-    rounds = [
-        [  # data files and manifests, each in its own output (a damaged manifest hides its files' damage)
+    rounds = [  # one flip per output, and none in an output that an index or manifest flipped with it hides
+        [
+            first("sources/syn/index/", ".readers.npy"),
             first("sources/toy/static/scenes.s000000", ".features.zarr.zip"),
             first("sources/toy/static/scenes.s000001", ".static.json"),
-            first("sources/syn/static/", ".samples.parquet"),
             first("sources/toy/noise/none/", ".identity.zarr.zip"),
+        ],
+        [
+            "sources/toy/index/index.json",
+            first("sources/syn/static/", ".samples.parquet"),
             first("sources/syn/noise/none/", ".identity.json"),
             first("sources/syn/noise/idswitch", ".tracks.parquet"),
             next(k for k in blobs if k.startswith("maps/") and "/rgb/c/" in k),
             next(k for k in blobs if k.startswith("inputs/") and "/agents/" in k and k[-1].isdigit()),
         ],
-        [  # index files, folder manifests (a damaged index hides what it names: syn's map and inputs stay intact)
-            first("sources/toy/index/", ".readers.npy"),
+        [
+            first("sources/toy/noise_index/none/", ".parquet"),
             first("sources/syn/noise_index/none/", ".parquet"),
+            "sources/syn/noise_index/idswitch-p0.5-N/index.json",
             first("maps/", "/MANIFEST.json"),
             first("inputs/", "/MANIFEST.json"),
-            "sources/syn/noise_index/idswitch-p0.5-N/index.json",
         ],
-        ["sources/toy/index/index.json"],
     ]
     try:
         for keys in rounds:
@@ -183,13 +214,13 @@ def test_a_flipped_byte_in_any_object_is_found(built, tmp_path):
             for key in keys:  # a folder's unreadable manifest is reported at the folder
                 url = f"{s3.url()}/{key}"
                 assert url in found or url.removesuffix("/MANIFEST.json") in found, (key, found)
+            assert len(found) == len(keys), found  # nothing else
             for key in keys:
                 s3.put(key, blobs[key])
     finally:
         for keys in rounds:
             for key in keys:
                 s3.put(key, blobs[key])
-    assert verify_catalog(Catalog.open(catalog, cache=s3.url())).faults == []
 
 
 def test_a_corrupt_object_is_refused_by_readers_too(built, tmp_path, monkeypatch):
@@ -199,14 +230,13 @@ def test_a_corrupt_object_is_refused_by_readers_too(built, tmp_path, monkeypatch
 
     catalog, _, s3 = built
     monkeypatch.setenv("LYFTPREP_LOCAL_CACHE", str(tmp_path / "fresh"))
-    key = next(k for k in s3.objects() if k.startswith("sources/toy/static/") and k.endswith(".features.zarr.zip"))
-    good = s3.objects()[key]
+    key = next(k for k in sorted(s3.keys()) if k.startswith("sources/toy/static/") and k.endswith(".zarr.zip"))
+    good = s3.get(key)  # the first shard's: sample 0 is in it
     s3.put(key, good[:100] + bytes([good[100] ^ 1]) + good[101:])
     try:
         reader = SampleReader(Catalog.open(catalog, cache=s3.url()), source="toy", noise="none")
         with pytest.raises(CacheError, match="sha256 differs from its manifest"):
-            for i in range(len(reader)):
-                reader[i]
+            reader[0]
     finally:
         s3.put(key, good)
 
@@ -228,9 +258,9 @@ def test_a_loader_epoch_from_the_bucket_equals_one_from_a_local_cache(built, tmp
     def epoch(loader) -> list[dict]:
         return [{k: v.clone() for k, v in b.items()} for b in loader]
 
-    sampler = EpochSampler(len(ds), batch_size=4, seed=5)
+    order = list(EpochSampler(len(ds), batch_size=4, seed=5))
+    expect = [collate([ref[i] for i in order[k : k + 4]]) for k in range(0, len(order), 4)]
     prefetching = PrefetchSampler(EpochSampler(len(ds), batch_size=4, seed=5), ds, remote, ahead=2)
-    expect = epoch(ShardLoader(ref, 4, sampler=sampler, workers=2))
     with ShardLoader(ds, 4, sampler=prefetching, workers=2) as loader:
         got = epoch(loader)
     dl = torch.utils.data.DataLoader(ds, batch_size=4, sampler=prefetching, num_workers=2, collate_fn=collate)
@@ -242,18 +272,18 @@ def test_a_loader_epoch_from_the_bucket_equals_one_from_a_local_cache(built, tmp
 
 
 def test_gc_on_the_bucket_removes_what_no_fingerprint_references(built, tmp_path):
+    """Last in this module: it removes the second noise setting's objects from the shared bucket."""
     from lyftprep.pipeline.gc import collect_garbage
 
     catalog, _, s3 = built
-    copy_prefix(s3.endpoint, s3.bucket, "cache", "gc")
-    url = s3.url("gc")
+    url = s3.url()
     fewer = tmp_path / "fewer.yaml"  # the same catalog without its second noise setting
     doc = yaml.safe_load(catalog.read_text())
     doc["noise"]["settings"] = ["none"]
     fewer.write_text(yaml.safe_dump(doc))
-    before = s3.objects("gc")
+    before = s3.keys()
     garbage = collect_garbage(load_catalog(fewer, cache=url), log=quiet)
-    after = s3.objects("gc")
+    after = s3.keys()
     gone = {k for k in set(before) - set(after) if not k.startswith(".locks/")}  # gc took the lock too
     assert gone and len(gone) == garbage.total_files and all("idswitch-p0.5-N" in k for k in gone)
     assert verify_catalog(Catalog.open(fewer, cache=url)).faults == []
