@@ -1,0 +1,108 @@
+"""The local disk cache of remote files: atomic arrival, one download per file across processes, LRU eviction
+that spares indices, recently used files and the file being added."""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import time
+
+import pytest
+
+from lyftprep.cache.mirror import LocalMirror, parse_bytes
+from lyftprep.errors import CatalogError
+
+SHARD = "sources/s/static/x.s000000-000000.abcdefabcdef.features.zarr.zip"
+
+
+def _writer(data: bytes, calls: list | None = None):
+    def download(tmp: str) -> None:
+        if calls is not None:
+            calls.append(tmp)
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+
+    return download
+
+
+def test_get_downloads_once_and_renames_into_place(tmp_path):
+    m = LocalMirror(str(tmp_path), max_bytes=10**6)
+    path = os.path.join(m.folder("s3://b/c"), *SHARD.split("/"))
+    calls: list = []
+    assert m.get(path, _writer(b"abc", calls)) == path
+    assert m.get(path, _writer(b"xyz", calls)) == path
+    assert open(path, "rb").read() == b"abc" and len(calls) == 1
+    assert open(os.path.join(m.folder("s3://b/c"), "ROOT")).read().strip() == "s3://b/c"
+
+
+def test_a_failed_download_leaves_nothing(tmp_path):
+    m = LocalMirror(str(tmp_path), max_bytes=10**6)
+    path = str(tmp_path / "root" / "f")
+
+    def bad(tmp: str) -> None:
+        open(tmp, "wb").write(b"partial")
+        raise ValueError("checksum")
+
+    with pytest.raises(ValueError):
+        m.get(path, bad)
+    assert not os.path.exists(path) and os.listdir(tmp_path / "root") == []
+
+
+def _race(directory: str, path: str, log: str) -> None:
+    def download(tmp: str) -> None:
+        with open(log, "a") as fh:
+            fh.write("x")
+        time.sleep(0.3)
+        with open(tmp, "wb") as fh:
+            fh.write(b"data")
+
+    LocalMirror(directory, max_bytes=10**6).get(path, download)
+
+
+def test_processes_fetching_one_file_download_it_once(tmp_path):
+    path, log = str(tmp_path / "r" / "shard"), str(tmp_path / "downloads")
+    ctx = multiprocessing.get_context("spawn")
+    procs = [ctx.Process(target=_race, args=(str(tmp_path), path, log)) for _ in range(3)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(60)
+    assert all(p.exitcode == 0 for p in procs)
+    assert open(log).read() == "x" and open(path, "rb").read() == b"data"
+
+
+def _put(m: LocalMirror, root: str, key: str, size: int, used: float) -> str:
+    path = os.path.join(root, *key.split("/"))
+    m.get(path, _writer(b"x" * size), evictable=False)
+    os.utime(path, (used, used))
+    return path
+
+
+def test_eviction_is_lru_spares_indices_and_recent_files(tmp_path):
+    m = LocalMirror(str(tmp_path), max_bytes=1000, grace_s=60)
+    root = m.folder("s3://b/c")
+    now = time.time()
+    old = [_put(m, root, SHARD.replace("s000000", f"s00000{i}"), 300, now - 1000 + i) for i in range(3)]
+    index = _put(m, root, "sources/s/index/index.abcdefabcdef.readers.npy", 300, now - 5000)
+    recent = _put(m, root, SHARD.replace("s000000", "s000009"), 300, now)
+    removed = m.evict()
+    assert removed == 900  # 1500 bytes held: the oldest shards go until at most 90 % of 1000 is left
+    assert not any(os.path.exists(p) for p in old)
+    assert os.path.exists(index) and os.path.exists(recent)  # an index is never evicted, a recent file neither
+    assert m.evict() == 0  # 600 bytes: under the bound
+
+
+def test_a_file_in_use_survives_its_eviction(tmp_path):
+    m = LocalMirror(str(tmp_path), max_bytes=10, grace_s=0)
+    root = m.folder("s3://b/c")
+    path = _put(m, root, SHARD, 100, time.time() - 10)
+    fh = open(path, "rb")
+    m.evict()
+    assert not os.path.exists(path) and fh.read() == b"x" * 100  # unlinked; the open descriptor still reads
+    fh.close()
+
+
+def test_parse_bytes():
+    assert parse_bytes("20GB") == 20 * 10**9 and parse_bytes("512MiB") == 512 * 2**20 and parse_bytes("10") == 10
+    with pytest.raises(CatalogError, match="local cache size"):
+        parse_bytes("lots")
