@@ -45,6 +45,8 @@ BENCHES = (
     Bench("loader", "bench_loader.py", "Loader: ShardDataset samples/s vs l5kit (issue 7)", [],
           ["--passes", "1", "--l5kit-repeats", "1"]),
     Bench("tracker", "bench_tracker.py", "Tracking and identity noise (speed, scores)", [], ["--repeats", "2"]),
+    Bench("object_store", "bench_object_store.py", "Caches on object storage: bucket vs local disk (issue 13)", [],
+          ["--quick"]),
 )  # fmt: skip
 MAP_TARGET_MS = 1.0
 MAP_TARGET_SPEEDUP = 5.0

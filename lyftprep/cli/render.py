@@ -53,9 +53,10 @@ def run(args: argparse.Namespace) -> int:
 
         cat = Catalog.open(args.catalog, cache=args.cache)
         source = cat.config.source(cat.source_name(args.source))
-        inputs = resolve_inputs(cat.cache, source)
+        inputs = resolve_inputs(cat.fs, source)
         args.store, args.map_pb, args.meta = inputs.store, inputs.map_pb, inputs.meta
-        args.cache = f"{cat.cache}/maps"  # where `lyftprep build` put the raster (under --cache when given)
+        # where `lyftprep build` put the raster (under --cache when given); from a bucket: drawn in a temporary one
+        args.cache = None if cat.fs.is_remote else f"{cat.cache}/maps"
     if args.map_pb and not args.meta:
         raise BadInputError("option --map", "needs --meta (the dataset's meta.json with world_to_ecef)")
     store = open_store(args.store)

@@ -47,7 +47,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"NOT BUILT {nb}")
     print(f"checked {report.checked} output(s): {len(report.faults)} fault(s), {len(report.not_built)} not built")
     if report.faults:
-        if report.damaged:
+        if report.damaged and cat.fs.is_remote:
+            print("to repair: delete what vouches for the damaged files (these objects, or every object under these "
+                  "prefixes), then rebuild:")  # fmt: skip
+            for d in report.damaged:
+                print(f"  {d}")
+        elif report.damaged:
             print("to repair: remove what vouches for the damaged files (their manifest, or the folder), then rebuild:")
             print("  rm -r " + " ".join(f"'{d}'" for d in report.damaged))
         print(f"  {cat.config.command()}")

@@ -20,24 +20,9 @@ from lyftprep.pipeline.runner import run_build
 from lyftprep.pipeline.verify import verify_catalog
 from tests.cache.s3 import DUMMY_ENV, S3, digest, moto_server, new_bucket, point_at
 from tests.pipeline.test_build import cache_digest
+from tests.pipeline.test_faults import _cli_build  # the CLI in its own session (killable with its Dask workers)
 
 LYFTPREP = [sys.executable, "-m", "lyftprep"]
-
-
-def _cli_build(catalog: Path, cache: str, fault: str | None = None, workers: int = 0, wait: bool = True,
-               env: dict | None = None):  # fmt: skip
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path), **(env or {})}
-    env.pop("LYFTPREP_FAULT", None)
-    if fault:
-        env["LYFTPREP_FAULT"] = fault
-    cmd = [*LYFTPREP, "build", "--catalog", str(catalog), "--cache", cache, "--workers", str(workers), "--no-progress"]
-    proc = subprocess.Popen(
-        cmd, env=env, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-    )
-    if wait:
-        out, _ = proc.communicate(timeout=240)
-        return proc.returncode, out
-    return proc
 
 
 @pytest.fixture(scope="module")
