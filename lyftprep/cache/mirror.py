@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from lyftprep.errors import CatalogError
 
 DEFAULT_BYTES = 32 * 2**30  # LYFTPREP_LOCAL_CACHE_BYTES overrides
-DEFAULT_GRACE_S = 120.0
+DEFAULT_GRACE_S = 120.0  # LYFTPREP_LOCAL_CACHE_GRACE_S overrides
 LOW_WATER = 0.9
 TMP = ".tmp-"
 LOCKS = ".locks"
@@ -76,10 +76,11 @@ class LocalMirror:
     """The local copies under ``directory`` (picklable: plain settings; every process opens its own locks)."""
 
     def __init__(self, directory: str | None = None, max_bytes: int | None = None,
-                 grace_s: float = DEFAULT_GRACE_S) -> None:  # fmt: skip
+                 grace_s: float | None = None) -> None:  # fmt: skip
         self.directory = os.path.abspath(directory) if directory else default_dir()
         self.max_bytes = int(max_bytes if max_bytes is not None else default_bytes())
-        self.grace_s = grace_s
+        env = os.environ.get("LYFTPREP_LOCAL_CACHE_GRACE_S")
+        self.grace_s = float(grace_s if grace_s is not None else env if env else DEFAULT_GRACE_S)
 
     def __repr__(self) -> str:
         return f"LocalMirror({self.directory!r}, max_bytes={self.max_bytes})"

@@ -49,6 +49,8 @@ class PrefetchSampler:
         self._shard_of = np.searchsorted(bases, np.asarray(dataset.sample_ids, dtype=np.int64), side="right") - 1
 
     def __getattr__(self, name: str):
+        if name == "sampler":  # not set yet (a copy being made): no recursion
+            raise AttributeError(name)
         return getattr(self.sampler, name)
 
     def __len__(self) -> int:

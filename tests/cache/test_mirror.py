@@ -71,20 +71,21 @@ def test_processes_fetching_one_file_download_it_once(tmp_path):
     assert open(log).read() == "x" and open(path, "rb").read() == b"data"
 
 
-def _put(m: LocalMirror, root: str, key: str, size: int, used: float) -> str:
+def _put(m: LocalMirror, root: str, key: str, size: int, used: float | None = None) -> str:
+    """A file of ``size`` bytes last used at ``used`` (seconds since 1970; None: now)."""
     path = os.path.join(root, *key.split("/"))
     m.get(path, _writer(b"x" * size), evictable=False)
-    os.utime(path, (used, used))
+    if used is not None:
+        os.utime(path, (used, used))
     return path
 
 
 def test_eviction_is_lru_spares_indices_and_recent_files(tmp_path):
     m = LocalMirror(str(tmp_path), max_bytes=1000, grace_s=60)
     root = m.folder("s3://b/c")
-    now = time.time()
-    old = [_put(m, root, SHARD.replace("s000000", f"s00000{i}"), 300, now - 1000 + i) for i in range(3)]
-    index = _put(m, root, "sources/s/index/index.abcdefabcdef.readers.npy", 300, now - 5000)
-    recent = _put(m, root, SHARD.replace("s000000", "s000009"), 300, now)
+    old = [_put(m, root, SHARD.replace("s000000", f"s00000{i}"), 300, 1000.0 + i) for i in range(3)]
+    index = _put(m, root, "sources/s/index/index.abcdefabcdef.readers.npy", 300, 10.0)
+    recent = _put(m, root, SHARD.replace("s000000", "s000009"), 300)  # used just now
     removed = m.evict()
     assert removed == 900  # 1500 bytes held: the oldest shards go until at most 90 % of 1000 is left
     assert not any(os.path.exists(p) for p in old)
@@ -95,7 +96,7 @@ def test_eviction_is_lru_spares_indices_and_recent_files(tmp_path):
 def test_a_file_in_use_survives_its_eviction(tmp_path):
     m = LocalMirror(str(tmp_path), max_bytes=10, grace_s=0)
     root = m.folder("s3://b/c")
-    path = _put(m, root, SHARD, 100, time.time() - 10)
+    path = _put(m, root, SHARD, 100, 1000.0)
     fh = open(path, "rb")
     m.evict()
     assert not os.path.exists(path) and fh.read() == b"x" * 100  # unlinked; the open descriptor still reads

@@ -242,8 +242,9 @@ def test_a_corrupt_object_is_refused_by_readers_too(built, tmp_path, monkeypatch
 
 
 def test_a_loader_epoch_from_the_bucket_equals_one_from_a_local_cache(built, tmp_path, monkeypatch):
-    """ShardLoader and a torch DataLoader, 2 workers each, a cold local cache small enough to evict during the
-    epoch, the shards prefetched in the sampler's order."""
+    """ShardLoader and a torch DataLoader, 2 workers each, a cold local cache that evicts every shard file as soon
+    as it is no longer the newest (no grace: a reader's file may go between its fetch and its open, or while it
+    is open), the shards prefetched in the sampler's order."""
     torch = pytest.importorskip("torch")
     from lyftprep.cache.prefetch import PrefetchSampler
     from lyftprep.torch import EpochSampler, ShardDataset, collate
@@ -251,7 +252,8 @@ def test_a_loader_epoch_from_the_bucket_equals_one_from_a_local_cache(built, tmp
 
     catalog, local, s3 = built
     monkeypatch.setenv("LYFTPREP_LOCAL_CACHE", str(tmp_path / "cold"))
-    remote = Catalog.open(catalog, cache=s3.url(), local_cache_bytes=1)  # everything evictable goes after use
+    monkeypatch.setenv("LYFTPREP_LOCAL_CACHE_GRACE_S", "0")
+    remote = Catalog.open(catalog, cache=s3.url(), local_cache_bytes=1)
     ds = ShardDataset(remote, source="syn", noise="idswitch-p0.5-N", inputs="trackfree")
     ref = ShardDataset(Catalog.open(catalog, cache=str(local)), source="syn", noise="idswitch-p0.5-N")
 
