@@ -1,4 +1,9 @@
 """The cache as storage: where each output lives (``layout``), how it is written so that a killed build never
 leaves anything that looks complete (``fs`` + ``manifest``: data first, the manifest naming it last), and the
 build's exclusive lock (``lock``). Every writer and reader of the cache goes through here.
+
+A cache root is a local or shared-filesystem folder (``fs.LocalCacheFS``) or any fsspec URL (``remote``: an
+object store, with ``objlock`` for its lock, ``mirror`` for the readers' size-bounded local copies and
+``prefetch`` to fetch them ahead of a sampler); ``fs.open_cache_fs`` picks, and ``options`` holds the storage
+options (credentials) that are never shown or written.
 """

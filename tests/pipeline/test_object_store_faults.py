@@ -52,15 +52,16 @@ def clean(tmp_path_factory):
     return catalog, cache_digest(tmp / "clean")
 
 
-def _assert_recovered(catalog: Path, s3, expect: dict, again: bool = False) -> None:
+def _assert_recovered(catalog: Path, s3, expect: dict, again: bool = False) -> str:
     rc, out = _cli_build(catalog, s3.url())
     assert rc == 0, out
     assert digest(s3.objects()) == expect
     report = verify_catalog(Catalog.open(catalog, cache=s3.url()))
     assert report.faults == [] and report.not_built == []
     if again:
-        rc, out = _cli_build(catalog, s3.url())
-        assert rc == 0 and "nothing to do" in out, out
+        rc, again_out = _cli_build(catalog, s3.url())
+        assert rc == 0 and "nothing to do" in again_out, again_out
+    return out
 
 
 def _nothing_complete_looking_is_partial(catalog: Path, s3) -> None:
@@ -81,7 +82,8 @@ def test_sigkill_at_a_point_then_rerun(clean, s3, fault):
     rc, out = _cli_build(catalog, s3.url(), fault=fault)
     assert rc == -signal.SIGKILL, out
     _nothing_complete_looking_is_partial(catalog, s3)
-    _assert_recovered(catalog, s3, expect)  # the rerun takes over the dead build's lock once it expires
+    out = _assert_recovered(catalog, s3, expect)
+    assert "took over the cache lock of pid" in out  # the dead build's lock, once it expired
 
 
 @pytest.mark.slow
