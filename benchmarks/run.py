@@ -47,6 +47,8 @@ BENCHES = (
     Bench("tracker", "bench_tracker.py", "Tracking and identity noise (speed, scores)", [], ["--repeats", "2"]),
     Bench("scale", "bench_scale.py", "Scale: 16k scenes planned, built, read and queried (issue 11)",
           ["--png", "docs/img/scale.png"], ["--quick"]),
+    Bench("object_store", "bench_object_store.py", "Caches on object storage: bucket vs local disk (issue 13)", [],
+          ["--quick"]),
 )  # fmt: skip
 MAP_TARGET_MS = 1.0
 MAP_TARGET_SPEEDUP = 5.0
