@@ -2,27 +2,29 @@
 
 A shard task reads and tracks its scenes whole whatever ``frame_stride`` is, so the model counts per agent row
 (reading, tracking), per sample (features), per sample and setting (identities) and per task (fixed costs).
-Defaults were measured on the real sample scene on the 2-core reference machine (BENCHMARKS.md, "Dry-run
-estimate"); once a cache has builds of its own, BUILD.json's measured totals replace them, so the estimate
-follows the machine and the data it is run on.
+Defaults were measured on the real sample scene on the 2-core reference machine (below; BENCHMARKS.md, "Scale",
+compares the estimate with builds); once a cache has builds of its own, BUILD.json's measured totals replace them,
+so the estimate follows the machine and the data it is run on.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-# (seconds or bytes) per unit; units: "row" = agent row of a scene read, "sample", "task"
+# (seconds or bytes) per unit; units: "row" = agent row of a scene read, "sample", "task". Measured by one
+# `lyftprep build --workers 1` of the real scene repeated 16 times, the study's features, the default catalog's
+# 14 settings (BUILD.json's totals), on the 2-core reference machine.
 DEFAULTS: dict[str, float] = {
-    "read": 1.2e-6,  # s per agent row: read, decode, validate
-    "tracks:none": 0.05e-6,
-    "tracks:idswitch": 1.0e-6,
-    "tracks:tracker": 12e-6,
-    "static": 3.6e-3,  # s per sample: rasters, targets, pool, map state, encode
-    "identity": 0.35e-3,  # s per sample and setting
-    "task": 0.15,  # s per shard task: fixed costs
-    "bytes:static": 23_000,  # per sample
-    "bytes:identity": 700,  # per sample and setting
-    "bytes:tracks": 3.0,  # per agent row and setting
+    "read": 0.72e-6,  # s per agent row: read, decode, validate
+    "tracks:none": 0.33e-6,
+    "tracks:idswitch": 0.32e-6,
+    "tracks:tracker": 5.9e-6,
+    "static": 2.9e-3,  # s per sample: rasters, targets, pool, map state, encode
+    "identity": 0.08e-3,  # s per sample and setting
+    "task": 0.05,  # s per shard task: fixed costs (zarr metadata, Parquet footers, manifests, fsync)
+    "bytes:static": 21_100,  # per sample
+    "bytes:identity": 600,  # per sample and setting
+    "bytes:tracks": 2.5,  # per agent row and setting
 }
 
 
