@@ -8,6 +8,7 @@ ranges, one listing per array for chunk sizes, one listing per stage folder for 
 from __future__ import annotations
 
 import functools
+import os
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -106,11 +107,20 @@ class BuildPlan:
 def map_fingerprint(inputs: SourceInputs | None) -> str | None:
     if inputs is None or inputs.map_pb is None or inputs.meta is None:
         return None
-    return _file_digest(inputs.map_pb, inputs.meta)
+    return _file_digest(inputs.map_pb, inputs.meta, _stamp(inputs.map_pb), _stamp(inputs.meta))
+
+
+def _stamp(path: str) -> tuple[int, int] | None:
+    """(size, mtime) of a local file: part of the digest cache's key, so an edited map is hashed again."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_size, st.st_mtime_ns
 
 
 @functools.lru_cache(maxsize=16)
-def _file_digest(map_pb: str, meta: str) -> str:
+def _file_digest(map_pb: str, meta: str, *_stamps) -> str:
     return digest("map", sha256_file(map_pb), sha256_file(meta))
 
 
@@ -161,7 +171,7 @@ def plan_source_shards(
     """The shards of one source, store after store, each a block of consecutive scenes of its store."""
     shards: list[ShardSpec] = []
     budget = source.max_scenes
-    setting_fps = {s.name: s for s in settings}
+    by_name = {s.name: s for s in settings}
     for store_index, path in enumerate(inputs.stores):
         if budget is not None and budget <= 0:
             break
@@ -190,7 +200,7 @@ def plan_source_shards(
                 name: (int(r[first, 0]), int(r[last, 1])) for name, r in ranges.items()
             }  # the rows the block's scenes read (excluded scenes between them included: conservative)
             scenes_fp = dag.scenes_fingerprint(store.rows_digest(span, group.tolist()))
-            tracks_fp = {n: dag.tracks_fingerprint(scenes_fp, s) for n, s in setting_fps.items()}
+            tracks_fp = {n: dag.tracks_fingerprint(scenes_fp, s) for n, s in by_name.items()}
             shards.append(
                 ShardSpec(
                     key=layout.shard_key(tag, int(block[part[0]]) * per, int(block[part[0]]) * per + per - 1),
