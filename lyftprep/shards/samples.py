@@ -1,12 +1,15 @@
 """Random access to built samples as numpy dicts with CONTRACT.md's keys (torch-free; the Dataset wraps it).
 
 Per sample: one ranged read + zstd decode per array of the identity-free group and of the noise setting's
-group, the map crop from the global raster (one warp), then composition: occupancy = labels > 0; history,
-LSTM states and displacement vectors from the setting's pool indices. Readers open lazily and per process,
+group that the inputs need, the map crop from the global raster (one warp), then composition: occupancy =
+labels > 0 (dense forms; the compact forms leave it to the model's device); history, LSTM states and
+displacement vectors from the setting's pool indices. Readers open lazily and per process,
 so an instance can be pickled into DataLoader workers.
 """
 
 from __future__ import annotations
+
+from collections.abc import Mapping
 
 import cv2
 import numpy as np
@@ -28,8 +31,11 @@ class SampleReader:
 
     ``inputs``: ``trackfree`` | ``hybrid`` give a uint8 image (map RGB, then occupancy at t, t−1, … as 0/255);
     ``trackbased`` a float32 image (map RGB / 255, occupancy at t as 0/1, then (dx, dy) metres for t−1 … t−(P−1)).
-    ``compact=True`` (track-based only) returns the identity-free ``labels`` and per-slot ``box_vectors``
-    instead of the dense displacement channels, for the model to compose on its device.
+    ``compact=True`` (every input kind) returns, instead of the dense ``image``, what it is composed from: the
+    uint8 ``map`` crop (3, H, W; a channel-first view of channels-last memory), the identity-free ``labels``
+    (P, H, W) and, track-based, the per-slot ``box_vectors``; the model composes the image on its device
+    (:class:`lyftprep.torch.models.InputComposer`), equal to the dense one bit for bit. It ships ~3.6 MB a
+    sample at 512² (P = 11) against 3.7 MB (track-free) or 25 MB (track-based) and saves the thresholding.
     ``with_map=False`` leaves the map channels white (255) — for sources without a map.
     ``map_interpolation``: the crop's warp, ``"nearest"`` (default: ≥ 5× faster than l5kit's rasteriser on a
     map of the real one's density, ≥ 96 % of pixels within 40 of l5kit's) or ``"linear"`` (closer to l5kit's
@@ -53,8 +59,6 @@ class SampleReader:
     ) -> None:
         if inputs not in INPUTS:
             raise CatalogError(f"inputs={inputs!r}", f"expected one of {', '.join(INPUTS)}")
-        if compact and inputs != "trackbased":
-            raise CatalogError("compact=True", "the compact form exists for inputs='trackbased' only")
         idx = catalog.source_index(source)
         self.source, self.noise, self.inputs, self.compact = idx.name, noise, inputs, compact
         self.params = catalog.config.features
@@ -141,19 +145,20 @@ class SampleReader:
         return self._map_image(self.sample_id(int(i)), out)
 
     def _map_image(self, sid: int, out: np.ndarray | None = None, wfb: np.ndarray | None = None) -> np.ndarray:
+        """The crop warped straight into ``out`` (H, W, 3) uint8, C-contiguous (white where there is no map)."""
         w, h = self.params.raster_size_px
+        if out is None:
+            out = np.empty((h, w, 3), dtype=np.uint8)
+        elif out.shape != (h, w, 3) or out.dtype != np.uint8 or not out.flags.c_contiguous:
+            raise ValueError(f"out must be a C-contiguous uint8 array of shape {(h, w, 3)}")
         m = self.map_raster()
         if m is None:
-            img = np.full((h, w, 3), 255, dtype=np.uint8)
-        else:
-            r = self._records[sid]
-            tl = self._light_state(sid, self._reader(self._static_paths[int(r["shard_index"])]), int(r["n_lights"]))
-            wfb = self.world_from_bev(sid) if wfb is None else wfb
-            img = m.crop(self._raster_from_bev @ invert_rigid(wfb), tl, size_px=(w, h))
-        if out is not None:
-            out[...] = img
+            out.fill(255)
             return out
-        return img
+        r = self._records[sid]
+        tl = self._light_state(sid, self._reader(self._static_paths[int(r["shard_index"])]), int(r["n_lights"]))
+        wfb = self.world_from_bev(sid) if wfb is None else wfb
+        return m.crop(self._raster_from_bev @ invert_rigid(wfb), tl, size_px=(w, h), out=out)
 
     def _labels_u8(self, reader: ArrayGroupReader) -> bool:
         """Whether a shard stores uint8 labels (only shards with > 255 slots in a sample use uint16)."""
@@ -172,53 +177,109 @@ class SampleReader:
             cv2.extractChannel(hwc, c, dst=out[c])
         return out
 
+    def _map_into(self, sid: int, wfb: np.ndarray, out: np.ndarray | None) -> np.ndarray:
+        """The (3, H, W) map of the compact form: a channel-first view of the (H, W, 3) crop (no transposing
+        copy: ~0.2 ms a sample), warped into ``out`` when that views channels-last memory, else copied there."""
+        if out is None:
+            return self._map_image(sid, wfb=wfb).transpose(2, 0, 1)
+        w, h = self.params.raster_size_px
+        if out.shape != (3, h, w) or out.dtype != np.uint8:
+            raise ValueError(f"buffers['map'] must be a uint8 array of shape {(3, h, w)}")
+        hwc = out.transpose(1, 2, 0)
+        if hwc.flags.c_contiguous:
+            self._map_image(sid, hwc, wfb)
+        else:
+            self._map_chw(sid, out, wfb)
+        return out
+
     def image_shape(self) -> tuple[tuple[int, int, int], np.dtype]:
-        """Shape and dtype of ``sample["image"]`` for this reader's inputs (for preallocated buffers)."""
+        """Shape and dtype of the dense ``sample["image"]`` for this reader's inputs (for preallocated buffers)."""
         w, h = self.params.raster_size_px
         p = self.params.history_steps
         if self.inputs == "trackbased":
             return (3 + 1 + 2 * (p - 1), h, w), np.dtype(np.float32)
         return (3 + p, h, w), np.dtype(np.uint8)
 
+    def buffer_layout(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+        """The big arrays :meth:`read` writes into caller buffers (``buffers=``), with shapes and dtypes: ``image``
+        (dense) or ``map`` and ``labels`` (compact). A ``map`` buffer is fastest as the channel-first view of an
+        (H, W, 3) array (``hwc.transpose(2, 0, 1)``): the crop is then warped straight into it."""
+        if not self.compact:
+            return {"image": self.image_shape()}
+        w, h = self.params.raster_size_px
+        u8 = np.dtype(np.uint8)
+        return {"map": ((3, h, w), u8), "labels": ((self.params.history_steps, h, w), u8)}
+
     def __getitem__(self, i: int) -> dict:
         return self.read(i)
 
-    def read(self, i: int, image_out: np.ndarray | None = None) -> dict:
-        """Sample ``i``; with ``image_out`` (see :meth:`image_shape`) the image is written there, not allocated
-        (a loader's shared-memory slot, say). Every array returned is writable and owned by the caller."""
+    def read(
+        self, i: int, image_out: np.ndarray | None = None, buffers: Mapping[str, np.ndarray] | None = None
+    ) -> dict:
+        """Sample ``i``. Big arrays go into caller buffers where given (a loader's shared-memory slot: no fresh
+        allocation to fault in, no copy): ``image_out`` (= ``buffers["image"]``, dense; see :meth:`image_shape`),
+        ``buffers["map"]`` and ``buffers["labels"]`` (compact; see :meth:`buffer_layout`; the labels of a shard
+        whose dtype is not the buffer's, uint16 ones, come in a fresh array). Every array returned is writable
+        and the caller's."""
         i = int(i)
         if not 0 <= i < len(self):
             raise IndexError(i)
-        if self.compact:
-            image_out = None
-        elif image_out is not None:
-            shape, dtype = self.image_shape()
-            if image_out.shape != shape or image_out.dtype != dtype or not image_out.flags.c_contiguous:
-                raise ValueError(f"image_out must be a C-contiguous {dtype} array of shape {shape}")
+        bufs = self._buffers(image_out, buffers)
         sid = self.sample_id(i)
         rec = self._records[sid]
-        shard = int(rec["shard_index"])
+        shard, off = int(rec["shard_index"]), int(rec["offset"])
         st = self._reader(self._static_paths[shard])
         ident = self._reader(self._identity_paths[shard])
-        off = int(rec["offset"])
-        a, r, b, n_slots = int(rec["n_agents"]), int(rec["n_pool"]), int(rec["n_boxes"]), int(rec["n_slots"])
         wfb = self.world_from_bev(sid)
-        p = self.params.history_steps
-        w, h = self.params.raster_size_px
-        fast_occupancy = self.inputs != "trackbased" and self._labels_u8(st)
-        if fast_occupancy:  # decode the labels straight into the image and threshold them in place
-            image = image_out if image_out is not None else np.empty((3 + p, h, w), dtype=np.uint8)
-            labels = st.read("labels", off, out=image[3:])
+        sample, pool_xy = self._agents_part(sid, rec, st, ident, off, wfb)
+        if self.inputs == "hybrid":
+            sample["states"], sample["states_avail"] = agent_states(
+                sample["history"], sample["history_avail"], self.params.step_time_s
+            )
+        vectors = self._box_vectors(rec, st, ident, off, pool_xy) if self.inputs == "trackbased" else None
+        if self.compact:
+            sample["map"] = self._map_into(sid, wfb, bufs.get("map"))
+            sample["labels"] = self._read_labels(st, off, bufs.get("labels"))
+            if vectors is not None:
+                sample["box_vectors"] = vectors
+        elif vectors is None:
+            sample["image"] = self._occupancy_image(sid, st, off, wfb, bufs.get("image"))
         else:
-            labels = st.read("labels", off)
+            sample["image"] = self._displacement_image(sid, st, off, wfb, vectors, bufs.get("image"))
+        return sample
+
+    def _buffers(self, image_out: np.ndarray | None, buffers: Mapping[str, np.ndarray] | None) -> dict:
+        """The caller's buffers by key (``image`` checked here; the compact ones where they are used)."""
+        bufs = dict(buffers or {})
+        unknown = set(bufs) - {"image", "map", "labels"}
+        if unknown:
+            raise ValueError(f"buffers: unknown key(s) {sorted(unknown)}; expected image, map or labels")
+        if image_out is not None:
+            bufs["image"] = image_out
+        image = bufs.get("image")
+        if self.compact:
+            bufs.pop("image", None)  # the compact form has no image
+        elif image is not None:
+            shape, dtype = self.image_shape()
+            if image.shape != shape or image.dtype != dtype or not image.flags.c_contiguous:
+                raise ValueError(f"image_out must be a C-contiguous {dtype} array of shape {shape}")
+        return bufs
+
+    def _new_image(self, out: np.ndarray | None) -> np.ndarray:
+        if out is not None:
+            return out
+        shape, dtype = self.image_shape()
+        return np.empty(shape, dtype=dtype)
+
+    def _agents_part(self, sid: int, rec, st: ArrayGroupReader, ident: ArrayGroupReader, off: int, wfb: np.ndarray):
+        """Keys, transforms and the per-agent arrays (history composed from the setting's pool indices); and the
+        pool, which the displacement vectors also need."""
+        a, r = int(rec["n_agents"]), int(rec["n_pool"])
         agents = st.read("agents", off)[:a]
         ids = st.read("agent_ids", off)[:a]
         targets = st.read("targets", off)[:a]
         pool_xy = st.read("pool_xy", off)[:r]
-        boxes = st.read("boxes", off)[:b]
-        ego = st.read("ego", off)
         history_index = ident.read("history_index", off)[:a]
-        box_link = ident.read("box_link", off)[:b]
         xy = agents[:, [_F["x_m"], _F["y_m"]]]
         history, history_avail = compose_history(xy, pool_xy, history_index)
         sample = {
@@ -242,31 +303,40 @@ class SampleReader:
             "targets_yaw": np.ascontiguousarray(targets[..., 2]),
             "targets_avail": st.read("targets_avail", off)[:a].copy(),
         }
-        if self.inputs in ("trackfree", "hybrid"):
-            if not fast_occupancy:
-                image = image_out if image_out is not None else np.empty((3 + p, h, w), dtype=np.uint8)
-            self._map_chw(sid, image[:3], wfb)
-            occupancy_u8(labels, image[3:])  # in place when the labels were decoded into the image
-            sample["image"] = image
-            if self.inputs == "hybrid":
-                states, states_avail = agent_states(history, history_avail, self.params.step_time_s)
-                sample["states"], sample["states_avail"] = states, states_avail
-            return sample
-        vectors = compose_box_vectors(p, n_slots, pool_xy, ego[:, :2], boxes[:, 0], boxes[:, 1], boxes[:, 2], box_link)
-        if self.compact:
-            rgb = np.empty((3, h, w), dtype=np.uint8)
-            sample["map"] = self._map_chw(sid, rgb, wfb)
-            sample["labels"] = labels
-            sample["box_vectors"] = vectors
-            return sample
-        image = image_out if image_out is not None else np.empty((3 + 1 + 2 * (p - 1), h, w), dtype=np.float32)
-        rgb = np.empty((3, h, w), dtype=np.uint8)
-        self._map_chw(sid, rgb, wfb)
-        np.multiply(rgb, np.float32(1 / 255), out=image[:3])
+        return sample, pool_xy
+
+    def _box_vectors(self, rec, st: ArrayGroupReader, ident: ArrayGroupReader, off: int, pool_xy: np.ndarray):
+        """(P, slots + 1, 2) displacement vectors per step and slot (track-based inputs only: 3 more reads)."""
+        b = int(rec["n_boxes"])
+        boxes = st.read("boxes", off)[:b]
+        ego = st.read("ego", off)
+        box_link = ident.read("box_link", off)[:b]
+        p, n_slots = self.params.history_steps, int(rec["n_slots"])
+        return compose_box_vectors(p, n_slots, pool_xy, ego[:, :2], boxes[:, 0], boxes[:, 1], boxes[:, 2], box_link)
+
+    def _read_labels(self, st: ArrayGroupReader, off: int, out: np.ndarray | None) -> np.ndarray:
+        """The (P, H, W) label rasters, decoded into ``out`` when it has the shard's dtype."""
+        if out is not None and out.dtype == st.dtype("labels") and out.flags.c_contiguous:
+            return st.read("labels", off, out=out)
+        return st.read("labels", off)
+
+    def _occupancy_image(self, sid: int, st: ArrayGroupReader, off: int, wfb: np.ndarray, out) -> np.ndarray:
+        """Dense track-free/hybrid image: map RGB, then occupancy 0/255 (uint8 labels are decoded straight into
+        the image and thresholded in place)."""
+        image = self._new_image(out)
+        labels = st.read("labels", off, out=image[3:]) if self._labels_u8(st) else st.read("labels", off)
+        self._map_chw(sid, image[:3], wfb)
+        occupancy_u8(labels, image[3:])
+        return image
+
+    def _displacement_image(self, sid: int, st, off: int, wfb: np.ndarray, vectors: np.ndarray, out) -> np.ndarray:
+        """Dense track-based image: map / 255, occupancy at t as 0/1, then the (dx, dy) channels."""
+        image = self._new_image(out)
+        labels = st.read("labels", off)
+        np.multiply(self._map_into(sid, wfb, None), np.float32(1 / 255), out=image[:3])
         np.not_equal(labels[0], 0, out=image[3], casting="unsafe")
         compose_displacement(labels, vectors, out=image[4:])
-        sample["image"] = image
-        return sample
+        return image
 
 
 def _load_records(path: str) -> np.ndarray:

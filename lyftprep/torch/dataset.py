@@ -76,9 +76,10 @@ class AgentSelection:
 class ShardDataset(torch.utils.data.Dataset):
     """Map-style dataset over one source and noise setting of a built catalog.
 
-    ``inputs``: ``trackfree`` | ``trackbased`` | ``hybrid`` (CONTRACT.md); ``compact=True`` (track-based) returns
-    ``map``, ``labels`` and ``box_vectors`` for :class:`lyftprep.torch.models.DisplacementComposer` instead of
-    the dense ``image``. ``sample_ids`` restricts to given samples (intersected with ``query``).
+    ``inputs``: ``trackfree`` | ``trackbased`` | ``hybrid`` (CONTRACT.md); ``compact=True`` (any of them) returns
+    ``map`` and ``labels`` (uint8; uint16 labels as int32) and, track-based, ``box_vectors`` instead of the dense
+    ``image``, for :class:`lyftprep.torch.models.InputComposer` to compose on the model's device (the models do it
+    when a batch has no ``image``). ``sample_ids`` restricts to given samples (intersected with ``query``).
     """
 
     def __init__(
@@ -126,14 +127,15 @@ class ShardDataset(torch.utils.data.Dataset):
     def __getitem__(self, i: int) -> dict:
         return self.get(i)
 
-    def image_layout(self) -> tuple[tuple[int, ...], np.dtype] | None:
-        """(shape, dtype) of ``image`` when the samples have one (not in the compact form)."""
-        return None if self.reader.compact else self.reader.image_shape()
+    def buffer_layout(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+        """key → (shape, dtype) of the big arrays :meth:`get` can write into caller buffers (``image``, or
+        ``map`` and ``labels`` in the compact form; :meth:`SampleReader.buffer_layout`)."""
+        return self.reader.buffer_layout()
 
-    def get(self, i: int, image_out: np.ndarray | None = None) -> dict:
-        """Sample ``i`` as tensors; ``image_out`` (see :meth:`image_layout`) receives the image instead of a fresh
-        allocation (a loader's preallocated slot: no page faults, no copy)."""
-        s = self.reader.read(i, image_out=image_out)
+    def get(self, i: int, image_out: np.ndarray | None = None, buffers: Mapping[str, np.ndarray] | None = None) -> dict:
+        """Sample ``i`` as tensors; ``image_out`` / ``buffers`` (see :meth:`buffer_layout`) receive the big arrays
+        instead of fresh allocations (a loader's preallocated slot: no page faults, no copy)."""
+        s = self.reader.read(i, image_out=image_out, buffers=buffers)
         out: dict = {}
         for k, v in s.items():
             if k == "labels" and v.dtype == np.uint16:

@@ -6,12 +6,13 @@ offset (Δx, Δy) from its present centre (BEV metres) and two raw AT/CT scale v
 them the Laplace diversities b̂ > 0).
 
 - track-free CNN: the (3 + P)-channel uint8 image, scaled to [0, 1];
-- track-based CNN: the same net on the (3 + 1 + 2(P − 1))-channel displacement image; with compact samples the
-  :class:`DisplacementComposer` builds that image on the model's device from ``map``, ``labels`` and
-  ``box_vectors``;
+- track-based CNN: the same net on the (3 + 1 + 2(P − 1))-channel displacement image;
 - hybrid CNN-LSTM: the track-free image plus, per agent, an LSTM over its states (oldest to present); the final
   hidden state is written into the cell holding the agent's present centre (cells without an agent: zero) and
   concatenated with the CNN features before the head.
+
+With compact samples (any of the three inputs) the :class:`InputComposer` builds the image on the model's
+device from ``map``, ``labels`` (and ``box_vectors``), equal to the dense image the reader would have shipped.
 """
 
 from __future__ import annotations
@@ -131,23 +132,62 @@ class TinyBackbone(nn.Module):
 
 
 # ---- compact → dense --------------------------------------------------------------------------------------
-class DisplacementComposer(nn.Module):
-    """The track-based image from the compact form, on the tensors' device: map / 255, occupancy(t) 0/1, then
-    for k = 1 … P − 1 the (dx, dy) channels ``box_vectors[k][labels[k]]`` (one gather per batch). Equal, bit for
-    bit, to the reader's dense ``image`` (tests/torch/test_models.py)."""
+class InputComposer(nn.Module):
+    """The reader's dense ``image`` from the compact form, on the tensors' device, for all three inputs: the
+    loader ships the uint8 ``map`` (B, 3, H, W) and ``labels`` (B, P, H, W) (plus ``box_vectors`` track-based),
+    ~1 byte a pixel and channel, and the occupancy (``labels > 0``) and displacement channels are made here.
 
-    def forward(self, map_u8: torch.Tensor, labels: torch.Tensor, box_vectors: torch.Tensor) -> torch.Tensor:
-        b, p, h, w = labels.shape
-        out = torch.empty((b, 4 + 2 * (p - 1), h, w), dtype=torch.float32, device=labels.device)
-        out[:, :3] = map_u8.to(torch.float32) * torch.tensor(_INV_255, device=labels.device)
-        out[:, 3] = labels[:, 0] != 0
-        if p > 1:
-            idx = labels[:, 1:].reshape(b, p - 1, h * w).to(torch.int64)
-            vec = box_vectors[:, 1:].to(torch.float32)
-            dx = torch.gather(vec[..., 0], 2, idx)
-            dy = torch.gather(vec[..., 1], 2, idx)
-            out[:, 4:] = torch.stack([dx, dy], dim=2).reshape(b, 2 * (p - 1), h, w)
-        return out
+    - track-free / hybrid: uint8 (B, 3 + P, H, W): the map, then occupancy at t, t − 1, … as 0/255;
+    - track-based: float32 (B, 4 + 2 (P − 1), H, W): map / 255, occupancy at t as 0/1, then for k = 1 … P − 1
+      the (dx, dy) channels ``box_vectors[k][labels[k]]`` (one gather per batch).
+
+    Equal, bit for bit, to the reader's dense ``image`` on uint8 and wider labels (tests/torch/test_models.py).
+    """
+
+    def __init__(self, inputs: str = "trackbased") -> None:
+        super().__init__()
+        if inputs not in INPUT_KINDS:
+            raise ValueError(f"inputs={inputs!r}: expected one of {', '.join(INPUT_KINDS)}")
+        self.inputs = inputs
+
+    def forward(
+        self, map_u8: torch.Tensor, labels: torch.Tensor, box_vectors: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        if self.inputs == "trackbased":
+            if box_vectors is None:
+                raise ValueError("the track-based image needs box_vectors")
+            return _displacement_image(map_u8, labels, box_vectors)
+        return _occupancy_image(map_u8, labels)
+
+
+def _occupancy_image(map_u8: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    b, p, h, w = labels.shape
+    out = torch.empty((b, 3 + p, h, w), dtype=torch.uint8, device=labels.device)
+    out[:, :3] = map_u8
+    torch.ne(labels, 0, out=out[:, 3:])  # 0/1 as uint8, then 0/255 in place
+    out[:, 3:] *= 255
+    return out
+
+
+def _displacement_image(map_u8: torch.Tensor, labels: torch.Tensor, box_vectors: torch.Tensor) -> torch.Tensor:
+    b, p, h, w = labels.shape
+    out = torch.empty((b, 4 + 2 * (p - 1), h, w), dtype=torch.float32, device=labels.device)
+    out[:, :3] = map_u8.to(torch.float32) * torch.tensor(_INV_255, device=labels.device)
+    out[:, 3] = labels[:, 0] != 0
+    if p > 1:
+        idx = labels[:, 1:].reshape(b, p - 1, h * w).to(torch.int64)
+        vec = box_vectors[:, 1:].to(torch.float32)
+        dx = torch.gather(vec[..., 0], 2, idx)
+        dy = torch.gather(vec[..., 1], 2, idx)
+        out[:, 4:] = torch.stack([dx, dy], dim=2).reshape(b, 2 * (p - 1), h, w)
+    return out
+
+
+class DisplacementComposer(InputComposer):
+    """The track-based :class:`InputComposer` (the name older code imports)."""
+
+    def __init__(self) -> None:
+        super().__init__("trackbased")
 
 
 # ---- the models -------------------------------------------------------------------------------------------
@@ -189,7 +229,7 @@ class MotionModel(nn.Module):
         else:
             self.backbone = TinyBackbone(in_ch, spec.width, spec.blocks)
         feat = self.backbone.out_channels
-        self.composer = DisplacementComposer() if spec.inputs == "trackbased" else None
+        self.composer = InputComposer(spec.inputs)
         self.lstm = None
         if spec.inputs == "hybrid":
             self.state_in = nn.Linear(spec.state_features + 1, spec.lstm_hidden)
@@ -206,11 +246,10 @@ class MotionModel(nn.Module):
 
     def image(self, batch: dict) -> torch.Tensor:
         """The float32 network input for this model's kind (composing the compact form if that is given)."""
-        if "image" not in batch:
-            if self.composer is None:
-                raise KeyError("batch has no 'image' (compact samples are for the track-based model)")
-            return self.composer(batch["map"], batch["labels"], batch["box_vectors"])
-        img = batch["image"]
+        if "image" in batch:
+            img = batch["image"]
+        else:
+            img = self.composer(batch["map"], batch["labels"], batch.get("box_vectors"))
         if img.dtype == torch.uint8:
             return img.to(torch.float32) * torch.tensor(_INV_255, device=img.device)
         return img.to(torch.float32)
