@@ -82,7 +82,8 @@ def time_loader(ds, workers: int, batch_size: int, passes: int, kind: str) -> di
 
     from lyftprep.torch import EpochSampler, collate
     from lyftprep.torch.loader import ShardLoader
-    from lyftprep.torch.train import _worker_init, worker_context
+    from lyftprep.torch.threads import worker_init
+    from lyftprep.torch.train import worker_context
 
     sampler = EpochSampler(len(ds), batch_size=1, shuffle=True, seed=0)
     if kind == "shard":
@@ -95,7 +96,7 @@ def time_loader(ds, workers: int, batch_size: int, passes: int, kind: str) -> di
             collate_fn=collate,
             num_workers=workers,
             persistent_workers=workers > 0,
-            worker_init_fn=_worker_init if workers else None,
+            worker_init_fn=worker_init if workers else None,
             multiprocessing_context=worker_context() if workers else None,
             prefetch_factor=4 if workers else None,
         )

@@ -8,12 +8,20 @@ study's tables and plots, ``study`` runs the whole declared experiment (``pipeli
 
 from lyftprep.torch.dataset import ShardDataset, collate
 from lyftprep.torch.loss import LaplaceTargets, agent_errors, laplace_kl, prediction_loss
-from lyftprep.torch.models import DisplacementComposer, ModelSpec, MotionModel, build_model, gather_agents
+from lyftprep.torch.models import (
+    DisplacementComposer,
+    InputComposer,
+    ModelSpec,
+    MotionModel,
+    build_model,
+    gather_agents,
+)
 from lyftprep.torch.sampler import EpochSampler
 
 __all__ = [
     "DisplacementComposer",
     "EpochSampler",
+    "InputComposer",
     "LaplaceTargets",
     "ModelSpec",
     "MotionModel",

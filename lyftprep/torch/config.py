@@ -25,7 +25,7 @@ class TrainConfig:
     source: str | None = None
     noise: str = "none"  # the identities the model is trained on (the study: the dataset's)
     inputs: str = "trackfree"
-    compact: bool = False  # track-based: load the compact form, compose on the model's device
+    compact: bool = False  # load the compact form (any inputs), compose the image on the model's device
     query: str | None = None  # train only on samples holding a matching agent; loss on those agents
     backbone: str = "resnet50"
     width: int = 32
@@ -45,7 +45,7 @@ class TrainConfig:
     seed: int = 0
     workers: int = 0
     loader: str = "shard"  # with workers: shard (shared-memory slots) | torch (DataLoader)
-    threads: int | None = None  # torch intra-op threads (None: torch's default)
+    threads: int | None = None  # this process's thread pools: torch, OpenCV, BLAS (None: their defaults)
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     checkpoint_every: int = 500
     log_every: int = 50

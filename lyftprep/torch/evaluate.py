@@ -186,7 +186,7 @@ def evaluate(
     }
     subsets = dict(STUDY_SUBSETS if subsets is None else subsets)
     queries = {k: v for k, v in subsets.items() if v}
-    compact = (spec.inputs == "trackbased") if compact is None else compact
+    compact = True if compact is None else compact  # by default: the same image, composed on the model's device
     rows = []
     for setting in noise:
         t0 = time.perf_counter()

@@ -25,6 +25,7 @@ from lyftprep.torch.loss import LaplaceTargets, eval_agents, prediction_loss
 from lyftprep.torch.models import ModelSpec, MotionModel, build_model, gather_agents, to_device
 from lyftprep.torch.protocol import source_origin
 from lyftprep.torch.sampler import EpochSampler
+from lyftprep.torch.threads import set_threads, worker_init
 
 CHECKPOINT_VERSION = 1
 CHECKPOINT = "last.pt"
@@ -34,6 +35,7 @@ RESUMABLE_CHANGES = {
     "max_steps",
     "workers",
     "loader",
+    "compact",  # the compact and dense forms give the model the same image, bit for bit
     "threads",
     "device",
     "checkpoint_every",
@@ -165,12 +167,6 @@ def _check_resumable(path: Path, saved: dict, cfg: TrainConfig) -> None:
             )
 
 
-def _worker_init(_: int) -> None:
-    import cv2
-
-    cv2.setNumThreads(1)  # one decode thread per loader worker: workers already use the cores
-
-
 def worker_context():
     """Loader workers start from a forkserver: a clean single-threaded process, not a fork of this one.
 
@@ -197,13 +193,14 @@ def make_loader(
     persistent: bool = False,
     kind: str = "shard",
 ):
-    """A collating loader. ``workers`` = 0: in this process (a DataLoader). Otherwise ``kind`` ``shard``: a
-    :class:`~lyftprep.torch.loader.ShardLoader` (shared-memory slots; ~2-4× the DataLoader's rate on big samples),
-    or ``torch``: a DataLoader whose workers start from a forkserver (see :func:`worker_context`)."""
+    """A collating loader. ``workers`` = 0: in this process (a DataLoader; its thread pools are the caller's).
+    Otherwise ``kind`` ``shard``: a :class:`~lyftprep.torch.loader.ShardLoader` (shared-memory slots; ~2-4× the
+    DataLoader's rate on big samples), or ``torch``: a DataLoader whose workers start from a forkserver (see
+    :func:`worker_context`). Workers of both run every thread pool at one thread (:func:`worker_init`)."""
     if workers and kind == "shard":
         from lyftprep.torch.loader import ShardLoader
 
-        return ShardLoader(ds, batch_size, sampler, workers=workers)
+        return ShardLoader(ds, batch_size, sampler, workers=workers, pin_memory=pin)
     if kind not in ("shard", "torch"):
         raise BadInputError("option 'loader'", f"expected 'shard' or 'torch', got {kind!r}")
     return DataLoader(
@@ -214,7 +211,7 @@ def make_loader(
         collate_fn=collate,
         num_workers=workers,
         pin_memory=pin,
-        worker_init_fn=_worker_init if workers else None,
+        worker_init_fn=worker_init if workers else None,
         multiprocessing_context=worker_context() if workers else None,
         persistent_workers=persistent and workers > 0,
     )
@@ -223,13 +220,11 @@ def make_loader(
 def train(cfg: TrainConfig, log=print) -> TrainSummary:
     """Train one model as ``cfg`` says (resuming from ``cfg.out/last.pt`` when it exists and ``cfg.resume``)."""
     if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+        set_threads(cfg.threads)  # this process's pools (torch, OpenCV, BLAS); loader workers use one thread each
     device = select_device(cfg.device)
     cat = open_catalog(cfg.catalog, cfg.cache)
     params = cat.config.features
     spec = model_spec(cfg, params)
-    if cfg.compact and cfg.inputs != "trackbased":
-        raise BadInputError("option 'compact'", "the compact form exists for inputs 'trackbased' only")
     ds = ShardDataset(cat, cfg.source, cfg.noise, inputs=cfg.inputs, compact=cfg.compact, query=cfg.query)
     if len(ds) < cfg.batch_size:
         raise BadInputError(

@@ -59,6 +59,36 @@ def test_items_are_the_readers_arrays_as_tensors(small_catalog, inputs):
         assert item["image"].dtype == (torch.float32 if inputs == "trackbased" else torch.uint8)
 
 
+@pytest.mark.parametrize("inputs", ["trackfree", "trackbased", "hybrid"])
+def test_compact_items_and_caller_buffers(small_catalog, inputs):
+    """The compact form of every input: ``map`` and ``labels`` instead of ``image`` (plus ``box_vectors``
+    track-based), the same map as the dense image's; written into caller buffers when given."""
+    reader = SampleReader(small_catalog, "syn", NOISY, inputs=inputs, compact=True)
+    s = reader[7]
+    assert (
+        "image" not in s
+        and ("box_vectors" in s) == (inputs == "trackbased")
+        and ("states" in s) == (inputs == "hybrid")
+    )
+    layout = reader.buffer_layout()
+    assert {k: (v.shape, v.dtype) for k, v in s.items() if k in layout} == layout
+    chw = np.empty(layout["map"][0], dtype=np.uint8)
+    np.testing.assert_array_equal(s["map"], SampleReader(small_catalog, "syn", NOISY, inputs=inputs).map_chw(7, chw))
+    hwc = np.full((*layout["map"][0][1:], 3), 7, dtype=np.uint8)
+    labels = np.full(layout["labels"][0], 7, dtype=layout["labels"][1])
+    got = reader.read(7, buffers={"map": hwc.transpose(2, 0, 1), "labels": labels})
+    assert got["labels"] is labels and np.shares_memory(got["map"], hwc)  # warped straight into the buffer
+    planar = np.zeros(layout["map"][0], dtype=np.uint8)  # a channel-first buffer works too (one more copy)
+    assert reader.read(7, buffers={"map": planar})["map"] is planar
+    for key in ("map", "labels"):
+        np.testing.assert_array_equal(got[key], s[key])
+    np.testing.assert_array_equal(planar, s["map"])
+    item = ShardDataset(small_catalog, "syn", NOISY, inputs=inputs, compact=True)[7]
+    assert item["labels"].dtype == torch.uint8 and item["map"].shape == layout["map"][0]
+    with pytest.raises(ValueError, match="unknown"):
+        reader.read(7, buffers={"img": chw})
+
+
 def test_query_keeps_samples_with_a_matching_agent_and_marks_them(small_catalog):
     expr = "speed_mps > 3 and nn_dist_m < 6"
     ds = ShardDataset(small_catalog, "syn", "none", query=expr)

@@ -1,13 +1,18 @@
-"""Models: compact → dense composition equals the reader's image, output shapes, the hybrid's agent grid,
-the ResNet-50 backbone's geometry, and tiny-backbone models overfitting a handful of samples."""
+"""Models: compact → dense composition equals the reader's image (all three inputs, uint8 and uint16 labels),
+output shapes, the hybrid's agent grid, the ResNet-50 backbone's geometry, and tiny-backbone models overfitting a
+handful of samples."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
+from lyftprep.features.compose import compose_displacement
+from lyftprep.shards.samples import occupancy_u8
 from lyftprep.torch import (
     DisplacementComposer,
+    InputComposer,
     LaplaceTargets,
     ModelSpec,
     ShardDataset,
@@ -32,24 +37,65 @@ def _spec(cat, inputs, **kw):
     )
 
 
+@pytest.mark.parametrize("inputs", ["trackfree", "trackbased", "hybrid"])
 @pytest.mark.parametrize("noise", ["none", NOISY])
-def test_compact_composition_equals_the_dense_image(small_catalog, noise):
-    dense = ShardDataset(small_catalog, "syn", noise, inputs="trackbased")
-    compact = ShardDataset(small_catalog, "syn", noise, inputs="trackbased", compact=True)
+def test_compact_composition_equals_the_dense_image(small_catalog, inputs, noise):
+    dense = ShardDataset(small_catalog, "syn", noise, inputs=inputs)
+    compact = ShardDataset(small_catalog, "syn", noise, inputs=inputs, compact=True)
     idx = list(range(0, len(dense), 3))
     bd = collate([dense[i] for i in idx])
     bc = collate([compact[i] for i in idx])
-    assert "image" not in bc and "labels" in bc
-    img = DisplacementComposer()(bc["map"], bc["labels"], bc["box_vectors"])
+    assert "image" not in bc and bc["labels"].dtype == torch.uint8 and bc["map"].dtype == torch.uint8
+    assert ("box_vectors" in bc) == (inputs == "trackbased")
+    img = InputComposer(inputs)(bc["map"], bc["labels"], bc.get("box_vectors"))
     assert img.dtype == bd["image"].dtype and img.shape == bd["image"].shape
     assert torch.equal(img, bd["image"])  # bit for bit
-    assert bool(bd["image"][:, 4:].abs().sum() > 0), "the samples should hold some displacement"
+    if inputs == "trackbased":
+        assert bool(bd["image"][:, 4:].abs().sum() > 0), "the samples should hold some displacement"
+        assert torch.equal(DisplacementComposer()(bc["map"], bc["labels"], bc["box_vectors"]), img)  # the old name
+    else:
+        assert bool((bd["image"][:, 3:] == 255).any()), "the samples should hold some occupancy"
     # and through the model: both forms give the same network input
-    model = build_model(_spec(small_catalog, "trackbased"))
+    model = build_model(_spec(small_catalog, inputs))
     assert torch.equal(model.image(bc), model.image(bd))
 
 
-def test_compact_composition_with_uint16_labels():
+def _wide_labels(p: int, h: int, w: int) -> np.ndarray:
+    """uint16 label rasters with slots beyond 255 (a shard with > 255 boxes in a sample's window)."""
+    rng = np.random.default_rng(3)
+    labels = rng.integers(0, 300, size=(p, h, w)).astype(np.uint16)
+    labels[rng.random((p, h, w)) < 0.5] = 0
+    labels[:, 0, :3] = [256, 257, 299]  # 256 ≡ 0 and 257 ≡ 1 modulo 256: a truncation would show
+    return labels
+
+
+@pytest.mark.parametrize("inputs", ["trackfree", "trackbased", "hybrid"])
+def test_compact_composition_with_uint16_labels(inputs):
+    """The reader's own dense composition of uint16 labels (occupancy_u8, compose_displacement, map / 255) equals
+    the composer's on the int32 labels ShardDataset ships for them."""
+    p, h, w = 4, 6, 5
+    labels = _wide_labels(p, h, w)
+    rng = np.random.default_rng(4)
+    rgb = rng.integers(0, 256, size=(3, h, w), dtype=np.uint8)
+    vectors = rng.normal(size=(p, 300, 2)).astype(np.float32)
+    vectors[:, 0] = 0.0
+    if inputs == "trackbased":
+        dense = np.empty((4 + 2 * (p - 1), h, w), dtype=np.float32)
+        np.multiply(rgb, np.float32(1 / 255), out=dense[:3])
+        np.not_equal(labels[0], 0, out=dense[3], casting="unsafe")
+        compose_displacement(labels, vectors, out=dense[4:])
+    else:
+        dense = np.empty((3 + p, h, w), dtype=np.uint8)
+        dense[:3] = rgb
+        occupancy_u8(labels, dense[3:])
+    shipped = torch.from_numpy(labels.astype(np.int32))[None]  # ShardDataset's dtype for uint16 labels
+    vec = torch.from_numpy(vectors)[None] if inputs == "trackbased" else None
+    img = InputComposer(inputs)(torch.from_numpy(rgb)[None], shipped, vec)
+    assert img.dtype == torch.from_numpy(dense).dtype
+    assert torch.equal(img[0], torch.from_numpy(dense))
+
+
+def test_displacement_composer_with_uint16_labels():
     labels = torch.tensor([[[[0, 300], [2, 1]], [[300, 0], [1, 2]]]], dtype=torch.int32)  # (1, P=2, 2, 2)
     vec = torch.zeros(1, 2, 301, 2)
     vec[0, 1, 300] = torch.tensor([1.5, -2.0])
@@ -63,7 +109,7 @@ def test_compact_composition_with_uint16_labels():
 
 @pytest.mark.parametrize("inputs", ["trackfree", "trackbased", "hybrid"])
 def test_output_shape(small_catalog, inputs):
-    ds = ShardDataset(small_catalog, "syn", "none", inputs=inputs, compact=inputs == "trackbased")
+    ds = ShardDataset(small_catalog, "syn", "none", inputs=inputs, compact=True)
     b = collate([ds[i] for i in range(3)])
     spec = _spec(small_catalog, inputs)
     out = build_model(spec)(b)
@@ -104,7 +150,7 @@ def test_resnet50_backbone_geometry():
 @pytest.mark.parametrize("inputs", ["trackfree", "trackbased", "hybrid"])
 def test_tiny_models_overfit_a_few_samples(small_catalog, inputs):
     """The loss on 4 samples falls at least 10× (typically in 60-100 Adam steps, a few seconds)."""
-    ds = ShardDataset(small_catalog, "syn", "none", inputs=inputs, compact=inputs == "trackbased")
+    ds = ShardDataset(small_catalog, "syn", "none", inputs=inputs, compact=True)
     b = collate([ds[i] for i in (10, 30, 50, 70)])
     assert int(b["agents_mask"].sum()) >= 8
     torch.manual_seed(0)

@@ -1,0 +1,32 @@
+"""Thread pools of a loading process: OpenCV's, torch's intra-op pool, BLAS/OpenMP (``threadpoolctl``) and zarr's.
+
+Each library starts one thread per core by default. A loader worker already is one of several processes sharing
+the cores, so its pools would oversubscribe them (the issue measured 12.2 ms of CPU for 8.1 ms of wall time per
+track-free sample with OpenCV's default threads, against 8.3 ms at one thread). Loader workers therefore run every
+pool at one thread (:func:`worker_init`, also the ``worker_init_fn`` for a ``DataLoader``); the training process
+keeps whatever its caller sets (:func:`set_threads`, ``lyftprep train --threads``).
+"""
+
+from __future__ import annotations
+
+
+def set_threads(n: int) -> None:
+    """Every thread pool a sample's decode, warp, gathers and the model's CPU ops use, at ``n`` threads."""
+    import cv2
+    import torch
+    import zarr
+    from threadpoolctl import threadpool_limits
+
+    if n < 1:
+        raise ValueError(f"threads must be >= 1, got {n}")
+    cv2.setNumThreads(n)
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+    threadpool_limits(n)  # BLAS and OpenMP libraries loaded in this process; stays set after the call
+    zarr.config.set({"threading.max_workers": n})
+
+
+def worker_init(worker_id: int, threads: int = 1) -> None:
+    """A ``DataLoader`` ``worker_init_fn`` (and what :class:`~lyftprep.torch.loader.ShardLoader` workers run):
+    every pool at ``threads`` (``functools.partial(worker_init, threads=2)`` for another count)."""
+    set_threads(threads)
