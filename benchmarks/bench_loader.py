@@ -1,46 +1,64 @@
 #!/usr/bin/env python
-"""``ShardDataset`` samples/s per input kind, in-process and with one and two workers (torch's ``DataLoader`` and
-lyftprep's ``ShardLoader``), side by side with l5kit 1.5.0's ``EgoDataset.__getitem__`` on the same frames of the
-real scene.
+"""Loading cost per input form: per core (one process, CPU time) and with one and two workers (lyftprep's
+``ShardLoader`` and torch's ``DataLoader``), side by side with l5kit 1.5.0's ``EgoDataset.__getitem__`` on the same
+frames of the real scene; and where a sample's time goes.
 
-    .venv/bin/python benchmarks/bench_loader.py [--out result.json] [--cache DIR] [--workers 0 1 2]
-        [--passes 3] [--batch-size 4] [--l5kit-python /root/l5kit-venv/bin/python] [--no-l5kit] [--profile]
+    .venv/bin/python benchmarks/bench_loader.py [--out result.json] [--cache DIR] [--workers 1 2]
+        [--kinds ...] [--passes 3] [--batch-size 4] [--l5kit-python PY] [--no-l5kit] [--no-dataloader]
+        [--profile]
 
 Builds a catalog for ``../shared/data/lyft-sample/single_scene.zarr`` (map ``maps/map_a.pb``, ``meta.json``) with
 the study's features (512², 0.25 m/px, P = 11, H = 50) and the ``none`` setting into a temporary cache (or
-``--cache``), then times a loader pass over every sample (seeded random order, the study's batch of 4, collated;
-one warm-up pass first, workers kept between passes; the median pass is reported). The l5kit figures come from
-``benchmarks/l5kit_baseline.py`` run with l5kit's venv on the same frames (one thread): ``EgoDataset.__getitem__``
-with the box rasterizer (its default input; the conservative reference) and, with the map, the semantic
-rasterizer; their sum approximates l5kit's semantic+box input, which is what the study's images hold.
-Prints a Markdown table; ``--out`` writes JSON.
+``--cache``), then per input form (track-free, hybrid and track-based, each dense and compact):
+
+- **per core**: ``ShardDataset[i]`` over every sample in a fresh seeded random order per pass, in this process,
+  OpenCV, BLAS/OpenMP, torch and zarr at one thread; CPU time (``time.process_time``) per sample, median of
+  ``--passes`` passes after a warm-up pass. This is the issue's measure, and what one loader core delivers.
+- **workers**: wall-clock samples/s of full collated passes (the study's batch of 4, seeded random order, workers
+  kept between passes, one warm-up pass; median pass) through ``ShardLoader`` and ``DataLoader``.
+- **where the time goes** (per core, compact forms): the same random order through the reader's parts: the
+  map crop (tile window, traffic lights, warp), the labels' zstd decode, the other arrays (ranged reads, decodes)
+  with the history, the LSTM states, the box vectors, and what is left (the sample dict, the tensors).
+
+The l5kit figures come from ``benchmarks/l5kit_baseline.py`` run with l5kit's venv on the same frames (one
+thread, frames in order, so its frame cache helps it): ``EgoDataset.__getitem__`` with the box rasterizer (its
+default input, no map: the conservative reference) and with ``py_semantic`` (boxes + map: the study's input);
+CPU time per sample, the median pass. Prints Markdown; ``--out`` writes JSON, with the targets
+(``"targets"``, read by ``benchmarks/run.py``).
 """
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: make the repo (and so `benchmarks`) importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import argparse
+import json
 import os
+import statistics
+import subprocess
+import tempfile
+import time
 
-for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_v, "1")
+import benchmarks  # pins OMP/BLAS threads before numpy is imported
+from benchmarks import REPO, SAMPLE_DIR
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import statistics  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-REPO = Path(__file__).resolve().parents[1]
-SAMPLE = REPO.parent / "shared" / "data" / "lyft-sample"
-KINDS = {
-    "trackfree": ("trackfree", False),
-    "hybrid": ("hybrid", False),
+SAMPLE = SAMPLE_DIR
+KINDS = {  # name → (inputs, compact)
+    "trackfree dense": ("trackfree", False),
+    "trackfree compact": ("trackfree", True),
+    "hybrid dense": ("hybrid", False),
+    "hybrid compact": ("hybrid", True),
     "trackbased dense": ("trackbased", False),
     "trackbased compact": ("trackbased", True),
 }
-TARGETS = {"trackfree": 15.0, "hybrid": 15.0, "trackbased dense": 6.0, "trackbased compact": 6.0}
+# Issue 12: ≥ 15× l5kit's box-only sample per core for the track-free and hybrid inputs and the compact
+# track-based form (the dense track-based image, 25 MB a sample, keeps issue 7's 6×).
+TARGETS = {name: (6.0 if name == "trackbased dense" else 15.0) for name in KINDS}
+ISSUE = 12
 
 CATALOG = """\
 version: 1
@@ -75,8 +93,82 @@ def build_catalog(folder: Path, cache: Path, store: Path, map_pb: Path, meta: Pa
     return str(path)
 
 
+# ---- per core -----------------------------------------------------------------------------------------------
+def _orders(n: int, passes: int, seed: int = 0) -> list:
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    return [rng.permutation(n).tolist() for _ in range(passes + 1)]
+
+
+def cpu_ms_per_item(fn, orders: list) -> dict:
+    """Median CPU ms per call of ``fn(i)`` over passes in the given orders (the first pass warms up)."""
+    per_pass = []
+    for p, order in enumerate(orders):
+        t0 = time.process_time()
+        for i in order:
+            fn(i)
+        if p:
+            per_pass.append((time.process_time() - t0) / len(order) * 1e3)
+    ms = statistics.median(per_pass)
+    passes_ms = [round(x, 4) for x in per_pass]
+    return {"cpu_ms_per_sample": round(ms, 4), "samples_per_s": round(1e3 / ms, 1), "passes_ms": passes_ms}
+
+
+def per_core(ds, passes: int) -> dict:
+    """``ds[i]`` in shuffled order, one process, every pool at one thread: CPU ms per sample."""
+    return cpu_ms_per_item(ds.__getitem__, _orders(len(ds), passes))
+
+
+def breakdown(ds, passes: int) -> dict:
+    """Per-core CPU ms of each part of a compact sample: the reader's own steps, one at a time, in a random order
+    (each step's inputs prepared beforehand, so a part's time is its own)."""
+    from lyftprep.features.trajectories import agent_states
+
+    r = ds.reader
+    n = len(ds)
+    orders = _orders(n, passes, seed=1)
+    ctx = []
+    for i in range(n):
+        sid = r.sample_id(i)
+        rec = r._records[sid]
+        shard, off = int(rec["shard_index"]), int(rec["offset"])
+        st, ident = r._reader(r._static_paths[shard]), r._reader(r._identity_paths[shard])
+        ctx.append((sid, rec, off, st, ident, r.world_from_bev(sid)))
+    agents = [r._agents_part(*c[:2], c[3], c[4], c[2], c[5]) for c in ctx]  # (sample, pool) per sample
+
+    def agents_part(i: int):
+        sid, rec, off, st, ident, wfb = ctx[i]
+        return r._agents_part(sid, rec, st, ident, off, wfb)
+
+    out = {
+        "total (ShardDataset[i])": cpu_ms_per_item(ds.__getitem__, orders),
+        "map crop (tile window, lights, warp)": cpu_ms_per_item(
+            lambda i: r._map_into(ctx[i][0], ctx[i][5], None), orders
+        ),
+        "labels decode (zstd, P × H × W)": cpu_ms_per_item(
+            lambda i: r._read_labels(ctx[i][3], ctx[i][2], None), orders
+        ),
+        "agents, targets, pool, history (5 reads)": cpu_ms_per_item(agents_part, orders),
+    }
+    if r.inputs == "hybrid":
+        step = r.params.step_time_s
+        out["LSTM states"] = cpu_ms_per_item(
+            lambda i: agent_states(agents[i][0]["history"], agents[i][0]["history_avail"], step), orders
+        )
+    if r.inputs == "trackbased":
+        out["box vectors (3 reads + compose)"] = cpu_ms_per_item(
+            lambda i: r._box_vectors(ctx[i][1], ctx[i][3], ctx[i][4], ctx[i][2], agents[i][1]), orders
+        )
+    listed = sum(v["cpu_ms_per_sample"] for k, v in out.items() if not k.startswith("total"))
+    rest = out["total (ShardDataset[i])"]["cpu_ms_per_sample"] - listed
+    out["the rest (sample dict, tensors, records)"] = {"cpu_ms_per_sample": round(rest, 4)}
+    return out
+
+
+# ---- workers ------------------------------------------------------------------------------------------------
 def time_loader(ds, workers: int, batch_size: int, passes: int, kind: str) -> dict:
-    """Median samples/s of full passes (seeded random order), after one warm-up pass; workers persist."""
+    """Median wall samples/s of full passes (seeded random order), after one warm-up pass; workers persist."""
     import torch
     from torch.utils.data import DataLoader
 
@@ -95,10 +187,10 @@ def time_loader(ds, workers: int, batch_size: int, passes: int, kind: str) -> di
             sampler=sampler,
             collate_fn=collate,
             num_workers=workers,
-            persistent_workers=workers > 0,
-            worker_init_fn=worker_init if workers else None,
-            multiprocessing_context=worker_context() if workers else None,
-            prefetch_factor=4 if workers else None,
+            persistent_workers=True,
+            worker_init_fn=worker_init,
+            multiprocessing_context=worker_context(),
+            prefetch_factor=4,
         )
     rates, n = [], len(ds)
     for p in range(passes + 1):
@@ -115,21 +207,18 @@ def time_loader(ds, workers: int, batch_size: int, passes: int, kind: str) -> di
         loader.close()
     del loader
     torch.set_num_threads(1)
-    return {"samples_per_s": statistics.median(rates), "passes": [round(r, 1) for r in rates], "samples": n}
+    return {"samples_per_s": round(statistics.median(rates), 1), "passes": [round(r, 1) for r in rates]}
 
 
-def columns(workers: list[int]) -> list[tuple[str, str, int]]:
-    """(column name, loader kind, workers): in-process once, then each worker count with both loaders."""
-    cols = []
-    for w in workers:
-        if w == 0:
-            cols.append(("in-process", "torch", 0))
-        else:
-            cols.append((f"DataLoader {w}w", "torch", w))
-            cols.append((f"ShardLoader {w}w", "shard", w))
+def loader_columns(workers: list[int], dataloader: bool) -> list[tuple[str, str, int]]:
+    """(column name, loader kind, workers) for each worker count: ShardLoader, then DataLoader."""
+    cols = [(f"ShardLoader {w}w", "shard", w) for w in workers]
+    if dataloader:
+        cols += [(f"DataLoader {w}w", "torch", w) for w in workers]
     return cols
 
 
+# ---- l5kit ---------------------------------------------------------------------------------------------------
 def frames_spec(frames: list[int]) -> str:
     """'1-246' style ranges for l5kit_baseline.py's --frames."""
     parts, start, prev = [], frames[0], frames[0]
@@ -155,18 +244,81 @@ def run_l5kit(python: str, store: Path, map_pb: Path, meta: Path, frames: list[i
     return json.loads(proc.stdout)
 
 
-def profile_reader(ds, n: int = 40) -> str:
+def l5kit_cpu_ms(l5: dict, key: str) -> float | None:
+    """CPU ms per sample of one l5kit timing (median pass)."""
+    r = (l5.get("results") or {}).get(key)
+    if not r:
+        return None
+    return statistics.median(r["cpu_s_per_repeat"]) / r["n_items"] * 1e3
+
+
+# ---- report --------------------------------------------------------------------------------------------------
+def targets(result: dict) -> list[dict]:
+    """Issue 12's loader goals, judged per core against l5kit's box-only sample (CPU time, one process)."""
+    ref = (result.get("l5kit_cpu_ms_per_sample") or {}).get("box_debug")
+    out = []
+    for kind, row in result["rows"].items():
+        name = f"loading ≥ {TARGETS[kind]:g}× l5kit's box-only `EgoDataset` sample per core, CPU time ({kind})"
+        core = row["per core"]["cpu_ms_per_sample"]
+        if not ref:
+            out.append({"issue": ISSUE, "target": name, "value": f"{core:.2f} ms; no l5kit reference", "met": None})
+            continue
+        x = ref / core
+        value = f"{x:.1f}× ({core:.2f} vs l5kit {ref:.1f} ms per sample)"
+        out.append({"issue": ISSUE, "target": name, "value": value, "met": x >= TARGETS[kind]})
+    return out
+
+
+def markdown(result: dict) -> str:
+    cols = [c for c in result["columns"]]
+    ref = result.get("l5kit_cpu_ms_per_sample") or {}
+    box, py = ref.get("box_debug"), ref.get("py_semantic")
+    heads = ["input", "per core ms/sample (CPU)", "per core samples/s"]
+    heads += [f"per core ÷ l5kit {n}" for n, v in (("box", box), ("py_semantic", py)) if v]
+    heads += [f"{c} samples/s" for c in cols]
+    heads += [f"ShardLoader {c.split()[-1]} ÷ l5kit box" for c in cols if c.startswith("ShardLoader") and box]
+    heads.append("target (per core ÷ box)")
+    lines = ["| " + " | ".join(heads) + " |", "|" + "|".join(["---"] + ["---:"] * (len(heads) - 1)) + "|"]
+    for kind, row in result["rows"].items():
+        core = row["per core"]["cpu_ms_per_sample"]
+        cells = [kind, f"{core:.2f}", f"{1e3 / core:.0f}"]
+        cells += [f"{v / core:.1f}×" for v in (box, py) if v]
+        cells += [f"{row[c]['samples_per_s']:.0f}" for c in cols]
+        cells += [f"{row[c]['samples_per_s'] * box / 1e3:.1f}×" for c in cols if c.startswith("ShardLoader") and box]
+        met = "" if not box else (" ✅" if box / core >= TARGETS[kind] else " ❌")
+        cells.append(f"≥ {TARGETS[kind]:g}×{met}")
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "| l5kit 1.5.0, one thread, same frames (in order) | CPU ms/sample | samples/s |", "|---|---:|---:|"]
+    if box:
+        lines.append(f"| EgoDataset.__getitem__, box_debug | {box:.1f} | {1e3 / box:.1f} |")
+    if py:
+        lines.append(
+            f"| EgoDataset.__getitem__, py_semantic (boxes + map: the study's input) | {py:.1f} | {1e3 / py:.1f} |"
+        )
+    if not (box or py):
+        lines.append(f"| {result['l5kit']} | | |")
+    for kind, parts in (result.get("breakdown") or {}).items():
+        lines += ["", f"Where a {kind} sample's time goes (per core, CPU ms, random order):", ""]
+        lines += ["| part | ms | share |", "|---|---:|---:|"]
+        total = parts["total (ShardDataset[i])"]["cpu_ms_per_sample"]
+        for name, v in parts.items():
+            ms = v["cpu_ms_per_sample"]
+            lines.append(f"| {name} | {ms:.3f} | {'' if name.startswith('total') else f'{ms / total:.0%}'} |")
+    return "\n".join(lines)
+
+
+def profile_reader(ds, n: int = 120) -> str:
     import cProfile
     import io
     import pstats
 
     pr = cProfile.Profile()
     pr.enable()
-    for i in range(n):
-        ds[i % len(ds)]
+    for i in _orders(len(ds), 0)[0][:n]:
+        ds[i]
     pr.disable()
     s = io.StringIO()
-    pstats.Stats(pr, stream=s).sort_stats("tottime").print_stats(12)
+    pstats.Stats(pr, stream=s).sort_stats("tottime").print_stats(14)
     return s.getvalue()
 
 
@@ -176,29 +328,30 @@ def main() -> int:
     ap.add_argument("--map", type=Path, default=SAMPLE / "maps" / "map_a.pb")
     ap.add_argument("--meta", type=Path, default=SAMPLE / "meta.json")
     ap.add_argument("--cache", type=Path, default=None, help="keep the built catalog here (default: a temp dir)")
-    ap.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2], help="worker counts (0: in-process)")
+    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="worker counts for the loaders")
     ap.add_argument("--kinds", nargs="+", default=list(KINDS), choices=list(KINDS))
     ap.add_argument("--passes", type=int, default=3)
     ap.add_argument("--batch-size", type=int, default=4)
-    ap.add_argument("--l5kit-python", default="/root/l5kit-venv/bin/python")
+    default_l5 = benchmarks.find_l5kit_python()
+    ap.add_argument("--l5kit-python", default=str(default_l5) if default_l5 else None)
     ap.add_argument("--l5kit-repeats", type=int, default=2)
     ap.add_argument("--no-l5kit", action="store_true")
-    ap.add_argument("--profile", action="store_true", help="print a cProfile of SampleReader per kind")
+    ap.add_argument("--no-dataloader", action="store_true", help="ShardLoader columns only")
+    ap.add_argument("--profile", action="store_true", help="print a cProfile of ShardDataset[i] per kind")
     ap.add_argument("--out", type=Path, help="also write the JSON here")
     args = ap.parse_args()
     if not (args.zarr / ".zgroup").exists():
         print(f"error: {args.zarr}: the real Lyft sample is not here", file=sys.stderr)
         return 2
 
-    import cv2
-    import torch
-
     from lyftprep.catalog import Catalog
     from lyftprep.torch import ShardDataset
+    from lyftprep.torch.threads import set_threads
 
-    cv2.setNumThreads(1)
-    torch.set_num_threads(1)
-    result: dict = {"zarr": str(args.zarr), "batch_size": args.batch_size, "rows": {}, "cpu_count": os.cpu_count()}
+    set_threads(1)
+    cols = [c for c, _, _ in loader_columns(args.workers, not args.no_dataloader)]
+    result: dict = {"zarr": str(args.zarr), "batch_size": args.batch_size, "rows": {}, "breakdown": {}}
+    result.update({"cpu_count": os.cpu_count(), "columns": cols})
     with tempfile.TemporaryDirectory(prefix="bench-loader-") as tmp:
         cache = args.cache or Path(tmp) / "cache"
         cat_path = build_catalog(Path(tmp), cache, args.zarr.resolve(), args.map.resolve(), args.meta.resolve())
@@ -208,79 +361,34 @@ def main() -> int:
         for kind in args.kinds:
             inputs, compact = KINDS[kind]
             ds = ShardDataset(cat, "real", "none", inputs=inputs, compact=compact)
-            row = {}
-            for col, loader_kind, w in columns(args.workers):
-                r = time_loader(ds, w, args.batch_size, args.passes, loader_kind)
-                row[col] = r
-                print(f"{kind:20s} {col:18s}: {r['samples_per_s']:7.1f} samples/s {r['passes']}", file=sys.stderr)
+            row = {"per core": per_core(ds, args.passes)}
+            print(f"{kind:20s} per core: {row['per core']['cpu_ms_per_sample']:.3f} CPU ms/sample", file=sys.stderr)
+            if compact:
+                result["breakdown"][kind] = breakdown(ds, args.passes)
+            for col, loader_kind, w in loader_columns(args.workers, not args.no_dataloader):
+                row[col] = time_loader(ds, w, args.batch_size, args.passes, loader_kind)
+                print(f"{kind:20s} {col:16s}: {row[col]['samples_per_s']:7.1f} samples/s", file=sys.stderr)
             result["rows"][kind] = row
             if args.profile:
-                print(f"--- SampleReader profile, {kind}\n{profile_reader(ds.reader)}", file=sys.stderr)
+                print(f"--- ShardDataset[i] profile, {kind}\n{profile_reader(ds)}", file=sys.stderr)
     l5 = None
     if args.no_l5kit:
         result["l5kit"] = "skipped (--no-l5kit)"
-    elif not Path(args.l5kit_python).exists():
-        result["l5kit"] = f"skipped: no l5kit venv at {args.l5kit_python} (benchmarks/l5kit_venv.sh creates it)"
+    elif not args.l5kit_python or not Path(args.l5kit_python).exists():
+        result["l5kit"] = f"skipped: {benchmarks.l5kit_missing_message()}"
     else:
         l5 = run_l5kit(args.l5kit_python, args.zarr, args.map, args.meta, frames, args.l5kit_repeats)
         result["l5kit"] = l5 if l5 is not None else "failed (see stderr)"
-    if l5 is None:
-        print(f"l5kit row: {result['l5kit']}", file=sys.stderr)
-
-    ref_box = ref_sem = ref_py = None
     if l5 is not None:
-        ref_box = l5["results"]["ego_getitem_box_debug"]["median_items_per_s"]
-        sem = l5["results"].get("ego_getitem_semantic_debug")
-        if sem:
-            ref_sem = 1.0 / (1.0 / ref_box + 1.0 / sem["median_items_per_s"])  # box + semantic per sample
-        py = l5["results"].get("ego_getitem_py_semantic")
-        if py:  # boxes and map in one l5kit sample: the same content as lyftprep's track-free image
-            ref_py = py["median_items_per_s"]
-    cols = columns(args.workers)
-    heads = ["input (samples/s)", *[c for c, _, _ in cols]]
-    ref_cols = [c for c, _, w in cols if w]
-    if ref_box:
-        heads += [f"{c} ÷ l5kit box" for c in ref_cols]
-    if ref_sem:
-        heads += [f"{c} ÷ l5kit sem+box" for c in ref_cols]
-    if ref_py:
-        heads += [f"{c} ÷ l5kit py_semantic" for c in ref_cols]
-    heads.append("target")
-    lines = ["| " + " | ".join(heads) + " |", "|" + "|".join("---" for _ in heads) + "|"]
-    ratios: dict = {}
-    for kind, row in result["rows"].items():
-        cells = [kind] + [f"{row[c]['samples_per_s']:.1f}" for c, _, _ in cols]
-        for ref, label in ((ref_box, "box"), (ref_sem, "sem+box"), (ref_py, "py_semantic")):
-            if not ref:
-                continue
-            for c in ref_cols:
-                x = row[c]["samples_per_s"] / ref
-                ratios[f"{kind}, {c} / l5kit {label}"] = round(x, 2)
-                cells.append(f"{x:.1f}×")
-        cells.append(f"≥ {TARGETS[kind]:g}×")
-        lines.append("| " + " | ".join(cells) + " |")
-    if l5 is not None:
-        lines += ["", "| l5kit 1.5.0, one thread, same frames | samples/s |", "|---|---|"]
-        lines.append(f"| EgoDataset.__getitem__, box_debug | {ref_box:.1f} |")
-        if ref_sem:
-            sem_rate = l5["results"]["ego_getitem_semantic_debug"]["median_items_per_s"]
-            lines.append(f"| EgoDataset.__getitem__, semantic_debug | {sem_rate:.1f} |")
-            lines.append(f"| box + semantic, the two timings added (per sample) | {ref_sem:.1f} |")
-        if ref_py:
-            lines.append(
-                f"| EgoDataset.__getitem__, py_semantic (boxes + map in one sample: the study's input) | {ref_py:.1f} |"
-            )
+        result["l5kit_cpu_ms_per_sample"] = {
+            "box_debug": l5kit_cpu_ms(l5, "ego_getitem_box_debug"),
+            "py_semantic": l5kit_cpu_ms(l5, "ego_getitem_py_semantic"),
+        }
     else:
-        lines += ["", f"l5kit: {result['l5kit']}"]
-    result["ratios"] = ratios
-    result["l5kit_reference_samples_per_s"] = {
-        "box_debug": ref_box,
-        "semantic_plus_box": ref_sem,
-        "py_semantic": ref_py,
-    }
-    table = "\n".join(lines)
-    result["table"] = table
-    print(table)
+        print(f"(l5kit rows {result['l5kit']})", file=sys.stderr)
+    result["targets"] = targets(result)
+    result["table"] = markdown(result)
+    print(result["table"])
     if args.out:
         args.out.write_text(json.dumps(result, indent=1) + "\n")
     return 0

@@ -42,8 +42,8 @@ BENCHES = (
           ["--quick"]),
     Bench("map", "bench_map.py", "Map crops vs l5kit's SemanticRasterizer (issue 3)", [],
           ["--repeats", "1", "--dense-frames", "200"]),
-    Bench("loader", "bench_loader.py", "Loader: ShardDataset samples/s vs l5kit (issue 7)", [],
-          ["--passes", "1", "--l5kit-repeats", "1"]),
+    Bench("loader", "bench_loader.py", "Loader: every input form, per core and with 1–2 workers, vs l5kit (issue 12)",
+          [], ["--passes", "1", "--l5kit-repeats", "1", "--no-dataloader"]),
     Bench("tracker", "bench_tracker.py", "Tracking and identity noise (speed, scores)", [], ["--repeats", "2"]),
 )  # fmt: skip
 MAP_TARGET_MS = 1.0
@@ -186,9 +186,10 @@ def _find_ratios(obj, found: list[dict], ctx: dict | None = None) -> None:
 
 
 def loader_targets(result: dict) -> list[dict]:
-    """Loader targets against two l5kit references: its box-only sample (the conservative one: l5kit draws no
-    map there, lyftprep's image holds one) and its py_semantic sample (boxes + map, the same content as the
-    track-free image and the study's input). Both verdicts are shown."""
+    """Loader targets: bench_loader.py's own list (issue 12: per core, CPU time, against l5kit's box-only sample)
+    when its JSON has one; else, for older saved runs, issue 7's against two l5kit references: its box-only sample
+    (the conservative one: l5kit draws no map there, lyftprep's image holds one) and its py_semantic sample
+    (boxes + map, the same content as the track-free image and the study's input)."""
     data = result.get("data")
     name = "`ShardDataset` samples/s ≥ {t:.0f}× l5kit's `EgoDataset.__getitem__`, {ref} ({kind}{extra})"
     refs_named = (("box_debug", "box-only"), ("py_semantic", "py_semantic = boxes + map"))
