@@ -16,9 +16,10 @@ the study's features (512², 0.25 m/px, P = 11, H = 50) and the ``none`` setting
   ``--passes`` passes after a warm-up pass. This is the issue's measure, and what one loader core delivers.
 - **workers**: wall-clock samples/s of full collated passes (the study's batch of 4, seeded random order, workers
   kept between passes, one warm-up pass; median pass) through ``ShardLoader`` and ``DataLoader``.
-- **where the time goes** (per core, compact forms): the same random order through the reader's parts: the
-  map crop (tile window, traffic lights, warp), the labels' zstd decode, the other arrays (ranged reads, decodes)
-  with the history, the LSTM states, the box vectors, and what is left (the sample dict, the tensors).
+- **where the time goes** (per core, compact forms): ``ShardDataset[i]`` in a random order with each of the
+  reader's steps wrapped in a thread-CPU timer: the map crop (tile window, traffic lights, warp), the labels'
+  zstd decode, the other arrays (ranged reads, decodes) with the history, the LSTM states, the box vectors, and
+  what is left (records, the sample dict, the tensors).
 
 The l5kit figures come from ``benchmarks/l5kit_baseline.py`` run with l5kit's venv on the same frames (one
 thread, frames in order, so its frame cache helps it): ``EgoDataset.__getitem__`` with the box rasterizer (its
@@ -42,6 +43,7 @@ import statistics
 import subprocess
 import tempfile
 import time
+from collections import Counter
 
 import benchmarks  # pins OMP/BLAS threads before numpy is imported
 from benchmarks import REPO, SAMPLE_DIR
@@ -120,49 +122,54 @@ def per_core(ds, passes: int) -> dict:
     return cpu_ms_per_item(ds.__getitem__, _orders(len(ds), passes))
 
 
+PARTS = {  # reader step → what it does (the breakdown's rows)
+    "_map_into": "map crop (light state read, tile window, lights, warp)",
+    "_read_labels": "labels decode (zstd, P × H × W)",
+    "_agents_part": "agents, targets, pool, history (5 reads + gathers)",
+    "agent_states": "LSTM states (hybrid)",
+    "_box_vectors": "box vectors (3 reads + compose; track-based)",
+}
+
+
+def _timed(fn, spent: Counter, label: str):
+    def call(*args, **kwargs):
+        t0 = time.thread_time_ns()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            spent[label] += time.thread_time_ns() - t0
+
+    return call
+
+
 def breakdown(ds, passes: int) -> dict:
-    """Per-core CPU ms of each part of a compact sample: the reader's own steps, one at a time, in a random order
-    (each step's inputs prepared beforehand, so a part's time is its own)."""
-    from lyftprep.features.trajectories import agent_states
+    """CPU ms per sample of each step of ``ShardDataset[i]``, measured in place (each step of the reader wrapped
+    with a thread-CPU timer for the run, so cache effects between steps count where they happen), random order."""
+    from lyftprep.shards import samples
 
-    r = ds.reader
-    n = len(ds)
-    orders = _orders(n, passes, seed=1)
-    ctx = []
-    for i in range(n):
-        sid = r.sample_id(i)
-        rec = r._records[sid]
-        shard, off = int(rec["shard_index"]), int(rec["offset"])
-        st, ident = r._reader(r._static_paths[shard]), r._reader(r._identity_paths[shard])
-        ctx.append((sid, rec, off, st, ident, r.world_from_bev(sid)))
-    agents = [r._agents_part(*c[:2], c[3], c[4], c[2], c[5]) for c in ctx]  # (sample, pool) per sample
-
-    def agents_part(i: int):
-        sid, rec, off, st, ident, wfb = ctx[i]
-        return r._agents_part(sid, rec, st, ident, off, wfb)
-
-    out = {
-        "total (ShardDataset[i])": cpu_ms_per_item(ds.__getitem__, orders),
-        "map crop (tile window, lights, warp)": cpu_ms_per_item(
-            lambda i: r._map_into(ctx[i][0], ctx[i][5], None), orders
-        ),
-        "labels decode (zstd, P × H × W)": cpu_ms_per_item(
-            lambda i: r._read_labels(ctx[i][3], ctx[i][2], None), orders
-        ),
-        "agents, targets, pool, history (5 reads)": cpu_ms_per_item(agents_part, orders),
-    }
-    if r.inputs == "hybrid":
-        step = r.params.step_time_s
-        out["LSTM states"] = cpu_ms_per_item(
-            lambda i: agent_states(agents[i][0]["history"], agents[i][0]["history_avail"], step), orders
-        )
-    if r.inputs == "trackbased":
-        out["box vectors (3 reads + compose)"] = cpu_ms_per_item(
-            lambda i: r._box_vectors(ctx[i][1], ctx[i][3], ctx[i][4], ctx[i][2], agents[i][1]), orders
-        )
-    listed = sum(v["cpu_ms_per_sample"] for k, v in out.items() if not k.startswith("total"))
-    rest = out["total (ShardDataset[i])"]["cpu_ms_per_sample"] - listed
-    out["the rest (sample dict, tensors, records)"] = {"cpu_ms_per_sample": round(rest, 4)}
+    r, spent = ds.reader, Counter()
+    orig_states = samples.agent_states
+    for name, label in PARTS.items():
+        if name == "agent_states":
+            samples.agent_states = _timed(orig_states, spent, label)
+        else:
+            setattr(r, name, _timed(getattr(r, name), spent, label))
+    get = _timed(ds.__getitem__, spent, "total")
+    try:
+        for p, order in enumerate(_orders(len(ds), passes, seed=1)):
+            if p == 1:
+                spent.clear()  # the first pass warms up
+            for i in order:
+                get(i)
+    finally:
+        samples.agent_states = orig_states
+        for name in PARTS:
+            r.__dict__.pop(name, None)
+    per = {k: v / (passes * len(ds)) / 1e6 for k, v in spent.items()}
+    total = per.pop("total")
+    out = {"total (ShardDataset[i])": round(total, 4)}
+    out.update({label: round(per[label], 4) for label in PARTS.values() if label in per})
+    out["the rest (records, sample dict, tensors)"] = round(total - sum(per.values()), 4)
     return out
 
 
@@ -244,12 +251,14 @@ def run_l5kit(python: str, store: Path, map_pb: Path, meta: Path, frames: list[i
     return json.loads(proc.stdout)
 
 
-def l5kit_cpu_ms(l5: dict, key: str) -> float | None:
-    """CPU ms per sample of one l5kit timing (median pass)."""
-    r = (l5.get("results") or {}).get(key)
-    if not r:
-        return None
-    return statistics.median(r["cpu_s_per_repeat"]) / r["n_items"] * 1e3
+def l5kit_cpu_ms(runs: list[dict], key: str) -> float | None:
+    """CPU ms per sample of one l5kit timing: the median pass of all runs (one before lyftprep's, one after)."""
+    per_pass = []
+    for l5 in runs:
+        r = (l5.get("results") or {}).get(key)
+        if r:
+            per_pass += [s / r["n_items"] * 1e3 for s in r["cpu_s_per_repeat"]]
+    return statistics.median(per_pass) if per_pass else None
 
 
 # ---- report --------------------------------------------------------------------------------------------------
@@ -297,12 +306,20 @@ def markdown(result: dict) -> str:
         )
     if not (box or py):
         lines.append(f"| {result['l5kit']} | | |")
+    load = [f"{x:.1f}" for x in (*result.get("loadavg_start", ())[:1], *result.get("loadavg_end", ())[:1])]
+    lines += [
+        "",
+        f"Per core: `ShardDataset[i]` over the real scene's {result.get('samples')} samples in a fresh random order "
+        "per pass, one process, every thread pool at one thread, CPU "
+        "time, median pass. Workers: wall-clock samples/s of collated batches of "
+        f"{result['batch_size']}. l5kit: the median pass of its runs before and after lyftprep's (frames in "
+        f"order). 1-min load average at start / end: {' / '.join(load)} on {result['cpu_count']} cores.",
+    ]
     for kind, parts in (result.get("breakdown") or {}).items():
-        lines += ["", f"Where a {kind} sample's time goes (per core, CPU ms, random order):", ""]
+        lines += ["", f"Where a {kind} sample's time goes (per core, CPU ms per sample, in place, random order):", ""]
         lines += ["| part | ms | share |", "|---|---:|---:|"]
-        total = parts["total (ShardDataset[i])"]["cpu_ms_per_sample"]
-        for name, v in parts.items():
-            ms = v["cpu_ms_per_sample"]
+        total = parts["total (ShardDataset[i])"]
+        for name, ms in parts.items():
             lines.append(f"| {name} | {ms:.3f} | {'' if name.startswith('total') else f'{ms / total:.0%}'} |")
     return "\n".join(lines)
 
@@ -320,6 +337,40 @@ def profile_reader(ds, n: int = 120) -> str:
     s = io.StringIO()
     pstats.Stats(pr, stream=s).sort_stats("tottime").print_stats(14)
     return s.getvalue()
+
+
+def l5kit_run(args, frames: list[int], result: dict) -> list[dict]:
+    """One l5kit baseline run on the same frames ([] when skipped or failed; the reason goes to ``result``)."""
+    if args.no_l5kit:
+        result["l5kit"] = "skipped (--no-l5kit)"
+        return []
+    if not args.l5kit_python or not Path(args.l5kit_python).exists():
+        result["l5kit"] = f"skipped: {benchmarks.l5kit_missing_message()}"
+        return []
+    l5 = run_l5kit(args.l5kit_python, args.zarr, args.map, args.meta, frames, args.l5kit_repeats)
+    if l5 is None:
+        result["l5kit"] = "failed (see stderr)"
+        return []
+    return [l5]
+
+
+def measure_kinds(cat, args, result: dict) -> None:
+    """Per core, the breakdown (compact forms) and each loader column, for every input form asked for."""
+    from lyftprep.torch import ShardDataset
+
+    for kind in args.kinds:
+        inputs, compact = KINDS[kind]
+        ds = ShardDataset(cat, "real", "none", inputs=inputs, compact=compact)
+        row = {"per core": per_core(ds, args.passes)}
+        print(f"{kind:20s} per core: {row['per core']['cpu_ms_per_sample']:.3f} CPU ms/sample", file=sys.stderr)
+        if compact:
+            result["breakdown"][kind] = breakdown(ds, args.passes)
+        for col, loader_kind, w in loader_columns(args.workers, not args.no_dataloader):
+            row[col] = time_loader(ds, w, args.batch_size, args.passes, loader_kind)
+            print(f"{kind:20s} {col:16s}: {row[col]['samples_per_s']:7.1f} samples/s", file=sys.stderr)
+        result["rows"][kind] = row
+        if args.profile:
+            print(f"--- ShardDataset[i] profile, {kind}\n{profile_reader(ds)}", file=sys.stderr)
 
 
 def main() -> int:
@@ -345,44 +396,28 @@ def main() -> int:
         return 2
 
     from lyftprep.catalog import Catalog
-    from lyftprep.torch import ShardDataset
     from lyftprep.torch.threads import set_threads
 
     set_threads(1)
     cols = [c for c, _, _ in loader_columns(args.workers, not args.no_dataloader)]
     result: dict = {"zarr": str(args.zarr), "batch_size": args.batch_size, "rows": {}, "breakdown": {}}
-    result.update({"cpu_count": os.cpu_count(), "columns": cols})
+    result.update({"cpu_count": os.cpu_count(), "columns": cols, "loadavg_start": os.getloadavg()})
+    l5_runs: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="bench-loader-") as tmp:
         cache = args.cache or Path(tmp) / "cache"
         cat_path = build_catalog(Path(tmp), cache, args.zarr.resolve(), args.map.resolve(), args.meta.resolve())
         cat = Catalog.open(cat_path)
         frames = cat.samples("real")["frame_index"].to_list()
-        result["frames"] = frames_spec(frames)
-        for kind in args.kinds:
-            inputs, compact = KINDS[kind]
-            ds = ShardDataset(cat, "real", "none", inputs=inputs, compact=compact)
-            row = {"per core": per_core(ds, args.passes)}
-            print(f"{kind:20s} per core: {row['per core']['cpu_ms_per_sample']:.3f} CPU ms/sample", file=sys.stderr)
-            if compact:
-                result["breakdown"][kind] = breakdown(ds, args.passes)
-            for col, loader_kind, w in loader_columns(args.workers, not args.no_dataloader):
-                row[col] = time_loader(ds, w, args.batch_size, args.passes, loader_kind)
-                print(f"{kind:20s} {col:16s}: {row[col]['samples_per_s']:7.1f} samples/s", file=sys.stderr)
-            result["rows"][kind] = row
-            if args.profile:
-                print(f"--- ShardDataset[i] profile, {kind}\n{profile_reader(ds)}", file=sys.stderr)
-    l5 = None
-    if args.no_l5kit:
-        result["l5kit"] = "skipped (--no-l5kit)"
-    elif not args.l5kit_python or not Path(args.l5kit_python).exists():
-        result["l5kit"] = f"skipped: {benchmarks.l5kit_missing_message()}"
-    else:
-        l5 = run_l5kit(args.l5kit_python, args.zarr, args.map, args.meta, frames, args.l5kit_repeats)
-        result["l5kit"] = l5 if l5 is not None else "failed (see stderr)"
-    if l5 is not None:
+        result["frames"], result["samples"] = frames_spec(frames), len(frames)
+        l5_runs += l5kit_run(args, frames, result)  # before lyftprep's and after: the machine drifts
+        measure_kinds(cat, args, result)
+        l5_runs += l5kit_run(args, frames, result)
+    result["loadavg_end"] = os.getloadavg()
+    if l5_runs:
+        result["l5kit"] = l5_runs
         result["l5kit_cpu_ms_per_sample"] = {
-            "box_debug": l5kit_cpu_ms(l5, "ego_getitem_box_debug"),
-            "py_semantic": l5kit_cpu_ms(l5, "ego_getitem_py_semantic"),
+            "box_debug": l5kit_cpu_ms(l5_runs, "ego_getitem_box_debug"),
+            "py_semantic": l5kit_cpu_ms(l5_runs, "ego_getitem_py_semantic"),
         }
     else:
         print(f"(l5kit rows {result['l5kit']})", file=sys.stderr)
