@@ -20,12 +20,12 @@ from __future__ import annotations
 import functools
 import json
 import os
+import threading
 import zipfile
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-import numcodecs
 import numpy as np
 import zarr
 import zstandard
@@ -179,6 +179,37 @@ class ArrayGroupWriter:
         self._chunks = {name: [] for name in self._chunks}
 
 
+_LOCAL = threading.local()
+_STREAM_AT = 64 << 10  # bytes of output from which streaming into the caller's buffer beats decompress + copy
+
+
+def decode_into(raw: bytes, out: memoryview | np.ndarray) -> int:
+    """Decode one zstd frame into ``out`` (a writable uint8 buffer); returns the bytes it produced.
+
+    Through one reused decompression context per thread: numcodecs makes a new one per call, which costs
+    ~25-60 µs on each of a sample's small arrays (BENCHMARKS.md, loader breakdown); a large chunk is streamed
+    straight into ``out`` (no intermediate copy: ~0.2 ms for an 11 × 512² label stack against ~0.36 ms).
+    """
+    dctx = getattr(_LOCAL, "dctx", None)
+    if dctx is None:
+        dctx = _LOCAL.dctx = zstandard.ZstdDecompressor()
+    view = memoryview(out).cast("B")
+    if view.nbytes < _STREAM_AT:
+        data = dctx.decompress(raw, max_output_size=view.nbytes)
+        view[: len(data)] = data
+        return len(data)
+    done = 0
+    with dctx.stream_reader(raw) as reader:
+        while done < view.nbytes:
+            n = reader.readinto(view[done:])
+            if n == 0:
+                break
+            done += n
+        if done == view.nbytes and reader.read(1):
+            return done + 1  # more data than the chunk's shape holds
+    return done
+
+
 def _member(key: str) -> zipfile.ZipInfo:
     info = zipfile.ZipInfo(key, date_time=(2020, 1, 1, 0, 0, 0))  # fixed: equal inputs give equal bytes
     info.compress_type = zipfile.ZIP_STORED
@@ -240,7 +271,6 @@ class ArrayGroupReader:
     def __init__(self, path: str, fetch: Callable[[str], None] | None = None) -> None:
         self.path = str(path)
         self.fetch = fetch
-        self._zstd = numcodecs.Zstd()
         self._zarr: Any = None
 
     def __getstate__(self) -> dict:
@@ -305,9 +335,13 @@ class ArrayGroupReader:
             raise CacheError(f"shard file '{self.path}', array '{name}'", f"chunk {sample} lies outside its shard")
         raw = read_exact(entry, int(nbytes), a.offset + int(offset), f"array '{name}' chunk {sample}")
         try:
-            self._zstd.decode(raw, out=out.reshape(-1).view(np.uint8))
-        except Exception as exc:
+            got = decode_into(raw, out.reshape(-1).view(np.uint8))
+        except zstandard.ZstdError as exc:
             raise CacheError(f"shard file '{self.path}', array '{name}'", f"undecodable chunk {sample}: {exc}") from exc
+        if got != out.nbytes:
+            raise CacheError(
+                f"shard file '{self.path}', array '{name}'", f"chunk {sample} decodes to {got} bytes, not {out.nbytes}"
+            )
         return out
 
     def _zarr_group(self) -> Any:

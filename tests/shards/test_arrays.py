@@ -105,3 +105,18 @@ def test_truncated_or_missing_file_is_named(tmp_path):
         ArrayGroupReader(str(path)).read("lab", 1)
     with pytest.raises(CacheError, match="missing"):
         ArrayGroupReader(str(tmp_path / "nope.zip")).read("lab", 1)
+
+
+def test_a_damaged_chunk_is_named_not_returned(tmp_path):
+    """Bytes of a chunk's compressed data changed: the read fails naming the file and array (never garbage)."""
+    _write(tmp_path / "g.zip", 8)
+    path = tmp_path / "g.zip"
+    info = zipfile.ZipFile(path).getinfo("lab/c/0/0/0/0")
+    data = bytearray(path.read_bytes())
+    start = info.header_offset + 30 + len(info.filename)
+    for i in range(start + 4, start + 40):  # inside the first chunk's frame (past its magic number)
+        data[i] ^= 0x5A
+    path.write_bytes(bytes(data))
+    shard_files().forget(str(path))
+    with pytest.raises(CacheError, match=r"g\.zip.*'lab'"):
+        ArrayGroupReader(str(path)).read("lab", 0)
