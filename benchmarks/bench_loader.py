@@ -181,8 +181,7 @@ def time_loader(ds, workers: int, batch_size: int, passes: int, kind: str) -> di
 
     from lyftprep.torch import EpochSampler, collate
     from lyftprep.torch.loader import ShardLoader
-    from lyftprep.torch.threads import worker_init
-    from lyftprep.torch.train import worker_context
+    from lyftprep.torch.workers import worker_context, worker_init
 
     sampler = EpochSampler(len(ds), batch_size=1, shuffle=True, seed=0)
     if kind == "shard":
@@ -401,7 +400,7 @@ def main() -> int:
         return 2
 
     from lyftprep.catalog import Catalog
-    from lyftprep.torch.threads import set_threads
+    from lyftprep.torch.workers import set_threads
 
     set_threads(1)
     cols = [c for c, _, _ in loader_columns(args.workers, not args.no_dataloader)]

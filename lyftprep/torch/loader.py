@@ -22,8 +22,8 @@ available (the CPU-only build: nothing to pin for). ``map`` tensors are channels
 
 Order is deterministic: batch ``k`` of a pass is built by worker ``k % workers``. The sampler is iterated in this
 process, so ``EpochSampler.set_epoch`` and a resumed position take effect at the next pass, exactly as with a
-DataLoader. Workers start from a forkserver (:func:`lyftprep.torch.train.worker_context`), set their thread pools
-(:func:`lyftprep.torch.threads.worker_init`, ``worker_threads`` each) and persist until :meth:`close` (or garbage
+DataLoader. Workers start from a forkserver (:func:`lyftprep.torch.workers.worker_context`), set their thread pools
+(:func:`lyftprep.torch.workers.worker_init`, ``worker_threads`` each) and persist until :meth:`close` (or garbage
 collection).
 """
 
@@ -139,7 +139,7 @@ def _fill_batch(dataset, views: dict, layout: dict, direct: list[str], slot: int
 
 
 def _worker_main(dataset, shm_name, layout, batch_size, slots, tasks, results, worker_id, threads) -> None:
-    from lyftprep.torch.threads import worker_init
+    from lyftprep.torch.workers import worker_init
 
     worker_init(worker_id, threads)
     shm = shared_memory.SharedMemory(name=shm_name)
@@ -244,7 +244,7 @@ class ShardLoader:
     def _start(self) -> None:
         if self._procs:
             return
-        from lyftprep.torch.train import worker_context
+        from lyftprep.torch.workers import worker_context
 
         ctx = worker_context()
         layout, nbytes = _layout(_sample_arrays(self.dataset), self.batch_size, self.slots)

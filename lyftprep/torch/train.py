@@ -25,7 +25,7 @@ from lyftprep.torch.loss import LaplaceTargets, eval_agents, prediction_loss
 from lyftprep.torch.models import ModelSpec, MotionModel, build_model, gather_agents, to_device
 from lyftprep.torch.protocol import source_origin
 from lyftprep.torch.sampler import EpochSampler
-from lyftprep.torch.threads import set_threads, worker_init
+from lyftprep.torch.workers import set_threads, worker_context, worker_init
 
 CHECKPOINT_VERSION = 1
 CHECKPOINT = "last.pt"
@@ -165,23 +165,6 @@ def _check_resumable(path: Path, saved: dict, cfg: TrainConfig) -> None:
                 f"checkpoint '{path}', key '{key}'",
                 f"the run was started with {value!r}, now {now.get(key)!r}: use another --out or --no-resume",
             )
-
-
-def worker_context():
-    """Loader workers start from a forkserver: a clean single-threaded process, not a fork of this one.
-
-    Forking a process that already runs threads (Dask's, zarr's I/O loop, OpenCV's and OpenMP's pools, a previous
-    loader's queue feeders) can copy a held lock into the child, which then waits on it forever; it happened here
-    at an epoch's second loader after an in-process evaluation. The server preloads torch and lyftprep, so a
-    worker starts in ~0.1 s after the first. Where forkserver does not exist, spawn.
-    """
-    import multiprocessing as mp
-
-    if "forkserver" not in mp.get_all_start_methods():
-        return mp.get_context("spawn")
-    ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload(["numpy", "cv2", "torch", "lyftprep.torch.dataset"])
-    return ctx
 
 
 def make_loader(

@@ -137,8 +137,7 @@ class _ThreadProbe(_Wrapped):
 def test_workers_run_every_thread_pool_at_one_thread(small_catalog):
     from torch.utils.data import DataLoader
 
-    from lyftprep.torch.threads import set_threads, worker_init
-    from lyftprep.torch.train import worker_context
+    from lyftprep.torch.workers import set_threads, worker_context, worker_init
 
     probe = _ThreadProbe(ShardDataset(small_catalog, "syn", "none", inputs="trackfree", compact=True))
     set_threads(2)  # the training process's own pools stay the caller's choice...

@@ -83,7 +83,7 @@ def test_resume_through_a_prefetching_dataloader():
     data = torch.arange(40)
     s = EpochSampler(40, batch_size=4, seed=0)
     s.set_epoch(1)
-    from lyftprep.torch.train import worker_context
+    from lyftprep.torch.workers import worker_context
 
     loader = DataLoader(
         data, batch_size=4, sampler=s, num_workers=2, prefetch_factor=2, multiprocessing_context=worker_context()

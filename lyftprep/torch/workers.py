@@ -1,4 +1,6 @@
-"""Thread pools of a loading process: OpenCV's, torch's intra-op pool, BLAS/OpenMP (``threadpoolctl``) and zarr's.
+"""Loader worker processes: how they start (:func:`worker_context`) and their thread pools (OpenCV's, torch's
+intra-op pool, BLAS/OpenMP through ``threadpoolctl``, zarr's). Shared by ``ShardLoader`` and the DataLoader that
+``train`` builds, so neither imports the other.
 
 Each library starts one thread per core by default. A loader worker already is one of several processes sharing
 the cores, so its pools would oversubscribe them (the issue measured 12.2 ms of CPU for 8.1 ms of wall time per
@@ -30,3 +32,20 @@ def worker_init(worker_id: int, threads: int = 1) -> None:
     """A ``DataLoader`` ``worker_init_fn`` (and what :class:`~lyftprep.torch.loader.ShardLoader` workers run):
     every pool at ``threads`` (``functools.partial(worker_init, threads=2)`` for another count)."""
     set_threads(threads)
+
+
+def worker_context():
+    """Loader workers start from a forkserver: a clean single-threaded process, not a fork of this one.
+
+    Forking a process that already runs threads (Dask's, zarr's I/O loop, OpenCV's and OpenMP's pools, a previous
+    loader's queue feeders) can copy a held lock into the child, which then waits on it forever; it happened here
+    at an epoch's second loader after an in-process evaluation. The server preloads torch and lyftprep, so a
+    worker starts in ~0.1 s after the first. Where forkserver does not exist, spawn.
+    """
+    import multiprocessing as mp
+
+    if "forkserver" not in mp.get_all_start_methods():
+        return mp.get_context("spawn")
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(["numpy", "cv2", "torch", "lyftprep.torch.dataset"])
+    return ctx
