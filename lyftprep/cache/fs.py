@@ -242,14 +242,14 @@ class LocalCacheFS(CacheFS):
             fh.write(line.rstrip("\n") + "\n")
 
     def staging_folder(self, prefix: str) -> str:
-        from lyftprep.pipeline.publish import staging_dir
+        from lyftprep.cache.folder import staging_dir
 
         return staging_dir(self.path(prefix))
 
     def publish_folder(self, staged: str, prefix: str) -> None:
         """Rename into place, replacing an older version; when another process finished the same output first
         (same fingerprint), keep theirs."""
-        from lyftprep.pipeline.publish import is_current, publish, read_manifest
+        from lyftprep.cache.folder import is_current, publish, read_manifest
 
         final = self.path(prefix)
         fingerprint = (read_manifest(staged) or {}).get("fingerprint")
@@ -328,7 +328,7 @@ class LocalCacheFS(CacheFS):
 
     def remove_staging_leftovers(self) -> int:
         """Staged (``.tmp-``) files under the sources, staging folders of maps and inputs."""
-        from lyftprep.pipeline.publish import clean_staging
+        from lyftprep.cache.folder import clean_staging
 
         n = 0
         for key, _ in list(self.walk(layout.SOURCES)):

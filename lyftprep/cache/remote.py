@@ -261,7 +261,7 @@ class RemoteCacheFS(CacheFS):
     def local_folder(self, prefix: str) -> str:
         """Every file of the folder output at ``prefix`` (a map raster), fetched once and checked against its
         MANIFEST.json, which is written last locally too (a local copy is complete exactly when it has one)."""
-        from lyftprep.pipeline.publish import is_current
+        from lyftprep.cache.folder import is_current
 
         final = self.reader_path(prefix)
         manifest = self.read_json(f"{prefix}/{layout.FOLDER_MANIFEST}")

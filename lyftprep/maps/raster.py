@@ -290,8 +290,8 @@ def build_raster_in(fs, prefix: str, pb_path: str | Path, world_to_ecef: np.ndar
     with the manifest last to an object store), so ``lyftprep verify`` can check every tile. A raster without
     a current manifest (a killed build's, or one written before rasters had manifests) is rebuilt.
     """
+    from lyftprep.cache.folder import write_manifest
     from lyftprep.maps.reader import read_semantic_map
-    from lyftprep.pipeline.publish import write_manifest
 
     params = params or RasterParams()
     name = raster_name(pb_path, world_to_ecef, params)

@@ -12,11 +12,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from lyftprep.cache import layout
+from lyftprep.cache.folder import write_manifest
 from lyftprep.cache.fs import CacheFS, is_url, open_cache_fs
 from lyftprep.errors import CatalogError
 from lyftprep.pipeline.config import SourceConfig, SyntheticSpec
 from lyftprep.pipeline.fingerprint import digest
-from lyftprep.pipeline.publish import write_manifest
 
 
 @dataclass(frozen=True)

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import pytest
 
+from lyftprep.cache.folder import MANIFEST
 from lyftprep.catalog import Catalog
 from lyftprep.pipeline.config import load_catalog
-from lyftprep.pipeline.publish import MANIFEST
 from lyftprep.pipeline.runner import run_build
 from lyftprep.pipeline.verify import verify_catalog
 from tests.pipeline.test_build import cache_digest
@@ -71,7 +71,7 @@ def _assert_recovered(small_catalog, cache: Path, clean_digest) -> None:
 
 def _no_complete_looking_partial(cache: Path) -> None:
     """Every folder with a manifest verifies; everything else is a staging leftover or has no manifest."""
-    from lyftprep.pipeline.publish import verify_folder
+    from lyftprep.cache.folder import verify_folder
 
     for manifest in cache.rglob(MANIFEST):
         folder = manifest.parent

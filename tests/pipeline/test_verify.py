@@ -8,10 +8,10 @@ from pathlib import Path
 
 import pytest
 
+from lyftprep.cache.folder import MANIFEST, verify_folder
 from lyftprep.catalog import Catalog
 from lyftprep.cli import main
 from lyftprep.pipeline.config import load_catalog
-from lyftprep.pipeline.publish import MANIFEST, verify_folder
 from lyftprep.pipeline.runner import run_build
 from lyftprep.pipeline.verify import verify_catalog
 from tests.pipeline.conftest import write_catalog

@@ -1,7 +1,8 @@
-"""Atomic publishing of stage outputs with manifests, and their verification.
+"""Folder outputs (the map raster, the embedded synthetic inputs) on a filesystem: staged, manifested, renamed.
 
-A stage writes into a fresh staging folder next to its final place, writes ``MANIFEST.json`` (fingerprint, row
-counts, every file's size and sha256) last, then renames the folder into place. A folder without a manifest,
+A folder is written into a fresh staging folder next to its final place, gets ``MANIFEST.json`` (fingerprint, row
+counts, every file's size and sha256) last, then is renamed into place (an object store uploads the files, then
+the manifest: :mod:`lyftprep.cache.remote`). A folder without a manifest,
 or whose manifest does not match its files, is never treated as complete; a killed build leaves at most a
 staging folder, which the next build removes.
 """
@@ -14,11 +15,9 @@ import shutil
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from lyftprep.cache.fs import sha256_path as sha256_file
 from lyftprep.cache.layout import FOLDER_MANIFEST
-from lyftprep.errors import CacheError
 
 MANIFEST = FOLDER_MANIFEST
 STAGING_PREFIX = ".staging-"
@@ -143,13 +142,3 @@ def clean_staging(root: str | os.PathLike[str]) -> int:
                 dirnames.remove(d)
                 n += 1
     return n
-
-
-def require_manifest(folder: str | os.PathLike[str], fingerprint: str | None = None) -> dict[str, Any]:
-    """The manifest of a folder a reader needs, or a CacheError that names it."""
-    m = read_manifest(folder)
-    if m is None:
-        raise CacheError(f"cache folder '{folder}'", f"incomplete: no readable {MANIFEST} (rerun `lyftprep build`)")
-    if fingerprint is not None and m["fingerprint"] != fingerprint:
-        raise CacheError(f"cache folder '{folder}'", "stale: built from other inputs (rerun `lyftprep build`)")
-    return m
