@@ -28,9 +28,9 @@ evaluate:
   batch_size: 8
   workers: 2
 models:
-  trackfree: {inputs: trackfree}
-  trackbased: {inputs: trackbased, compact: true}   # compact shards, displacement composed on the device
-  hybrid: {inputs: hybrid}
+  trackfree: {inputs: trackfree, compact: true}     # compact: map + labels shipped, occupancy composed on the device
+  trackbased: {inputs: trackbased, compact: true}   # + box vectors: displacement composed on the device
+  hybrid: {inputs: hybrid, compact: true}
 training:                         # the paper's §4: ResNet-50, batch 4, 2 epochs, Adam 1e-4 × 0.9 every 200 k
   backbone: resnet50
   alpha_at: 0.3                   # the ground-truth Laplace diversity b = α t + β (m/s, m; t in seconds) per
