@@ -2,6 +2,7 @@
 
     .venv/bin/python -m benchmarks.run [--quick] [--out BENCHMARKS.md] [--json-dir DIR] [--only build,map]
     .venv/bin/python -m benchmarks.run --render DIR/run.json     # rewrite the document from a saved run
+    .venv/bin/python -m benchmarks.run --with scale=DIR/scale.json   # take one script's result from an earlier run
 
 Each script runs as its own subprocess, one after another (never two at once: they measure one core), with its
 ``--out`` JSON; its stdout (Markdown) becomes its section, and the targets of issues 3, 4, 6 and 7 are read from
@@ -53,7 +54,7 @@ BENCHES = (
 MAP_TARGET_MS = 1.0
 MAP_TARGET_SPEEDUP = 5.0
 LOADER_TARGETS = {"trackfree": 15.0, "hybrid": 15.0, "trackbased": 6.0}
-TIMEOUT_S = 45 * 60
+TIMEOUT_S = 90 * 60  # bench_scale builds 16,265 scenes
 
 
 def _env(l5py: Path | None) -> dict[str, str]:
@@ -116,6 +117,16 @@ def run_bench(b: Bench, quick: bool, json_dir: Path, l5py: Path | None) -> dict:
         "stderr_tail": stderr.strip()[-1500:] if rc != 0 else "",
         "data": data,
     }
+
+
+def reused(b: Bench, path: Path) -> dict:
+    """A script's result from an earlier run's JSON: its Markdown re-rendered by the script's ``markdown``."""
+    import importlib
+
+    data = json.loads(path.read_text())
+    module = importlib.import_module(f"benchmarks.{b.script.removesuffix('.py')}")
+    return {"name": b.name, "script": b.script, "args": ["(from", f"{path.name})"], "rc": 0, "seconds": 0.0,
+            "markdown": module.markdown(data), "notes": [], "stderr_tail": "", "data": data}  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------------------ targets
@@ -330,6 +341,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json-dir", type=Path, help="keep each script's JSON here (default: a temporary folder)")
     ap.add_argument("--only", help="comma-separated subset of: " + ",".join(b.name for b in BENCHES))
     ap.add_argument("--render", type=Path, metavar="RUN_JSON", help="only rewrite --out from a saved run.json")
+    ap.add_argument(
+        "--with",
+        dest="reuse",
+        action="append",
+        default=[],
+        metavar="NAME=JSON",
+        help="use a script's saved --out JSON (and its Markdown, re-rendered) instead of running it; repeatable",
+    )
     args = ap.parse_args(argv)
     if args.render:  # re-render a previous run (e.g. after changing how targets are judged), measuring nothing
         saved = json.loads(args.render.read_text())
@@ -353,7 +372,12 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="lyftprep-bench-") as tmp:
         json_dir = args.json_dir or Path(tmp)
         json_dir.mkdir(parents=True, exist_ok=True)
-        results = [run_bench(b, args.quick, json_dir, l5py) for b in BENCHES if only is None or b.name in only]
+        reuse = dict(item.split("=", 1) for item in args.reuse)
+        results = [
+            reused(b, Path(reuse[b.name])) if b.name in reuse else run_bench(b, args.quick, json_dir, l5py)
+            for b in BENCHES
+            if only is None or b.name in only or b.name in reuse
+        ]
         total_s = time.perf_counter() - t0
         saved = {"machine": machine, "quick": args.quick, "total_s": total_s, "results": results,
                  "l5kit_python": str(l5py) if l5py else None}  # fmt: skip
