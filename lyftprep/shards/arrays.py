@@ -237,9 +237,13 @@ class GroupLayout:
 
 def parse_layout(entry: OpenFile) -> GroupLayout | None:
     """The layout recorded in a group file's zip comment (None: no such comment; read it through zarr)."""
-    tail_len = min(entry.size, 22 + 65_535)
+    tail_len = min(entry.size, 4096)  # our comment is ~1-2 kB: one small read, a larger one only when needed
     tail = os.pread(entry.fd, tail_len, entry.size - tail_len)
     at = tail.rfind(_EOCD)
+    if (at < 0 or at + 22 + int.from_bytes(tail[at + 20 : at + 22], "little") != len(tail)) and tail_len < entry.size:
+        tail_len = min(entry.size, 22 + 65_535)
+        tail = os.pread(entry.fd, tail_len, entry.size - tail_len)
+        at = tail.rfind(_EOCD)
     if at < 0 or len(tail) < at + 22:
         raise CacheError(f"shard file '{entry.path}'", "not a zip file (no end-of-central-directory record)")
     comment_len = int.from_bytes(tail[at + 20 : at + 22], "little")

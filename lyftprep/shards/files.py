@@ -3,8 +3,11 @@
 A reader over a whole dataset touches thousands of shard files; keeping each open would exhaust the common
 ``ulimit -n 1024`` after a few hundred shards, and reopening on every read costs a parse of the file's layout.
 This keeps the most recently used ``limit`` files open (least recently used closed first) together with what
-was parsed when they were opened. An entry in use is pinned, so eviction never closes a descriptor that another
-thread is reading from. After a fork the child closes its inherited copies and starts empty.
+was parsed when they were opened. What was parsed (and verified) outlives the descriptor in a larger bounded
+table keyed by the file's identity (device, inode, size, mtime), so reopening an evicted file costs an ``open``
+and an ``fstat``, not a parse: random access over thousands of shards then runs nearly as fast as within one.
+An entry in use is pinned, so eviction never closes a descriptor that another thread is reading from. After a
+fork the child closes its inherited copies and starts empty.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 DEFAULT_LIMIT = 128  # descriptors per process; LYFTPREP_OPEN_FILES overrides
+PARSED_LIMIT = 4096  # files whose parse is remembered after their descriptor closed (~2 kB each)
 
 
 @dataclass
@@ -44,6 +48,7 @@ class OpenFileCache:
     def __init__(self, limit: int | None = None) -> None:
         self.limit = max(1, int(limit or os.environ.get("LYFTPREP_OPEN_FILES", DEFAULT_LIMIT)))
         self._files: OrderedDict[str, OpenFile] = OrderedDict()
+        self._parsed: OrderedDict[str, tuple[tuple, Any, set[str]]] = OrderedDict()  # path -> (stamp, parsed, checked)
         self._lock = threading.Lock()
         self._pid = os.getpid()
         self.opened = 0  # files opened so far (misses), for benchmarks
@@ -74,12 +79,24 @@ class OpenFileCache:
                 entry.pins += 1
                 return entry
         fd = _open_read(path, fetch)
-        entry = OpenFile(path, fd, os.fstat(fd).st_size)
-        try:
-            entry.parsed = parse(entry) if parse is not None else None
-        except BaseException:
-            entry.close()
-            raise
+        st = os.fstat(fd)
+        entry = OpenFile(path, fd, st.st_size)
+        stamp = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, parse)
+        with self._lock:
+            known = self._parsed.get(path)
+        if known is not None and known[0] == stamp:  # the same file parsed before: reuse what was parsed and checked
+            entry.parsed, entry.checked = known[1], known[2]
+        else:
+            try:
+                entry.parsed = parse(entry) if parse is not None else None
+            except BaseException:
+                entry.close()
+                raise
+        with self._lock:
+            self._parsed[path] = (stamp, entry.parsed, entry.checked)
+            self._parsed.move_to_end(path)
+            while len(self._parsed) > PARSED_LIMIT:
+                self._parsed.popitem(last=False)
         with self._lock:
             self._after_fork()
             existing = self._files.get(path)
@@ -118,11 +135,13 @@ class OpenFileCache:
                 with contextlib.suppress(OSError):  # stay open): close them so the child's count starts at zero
                     os.close(entry.fd)
             self._files = OrderedDict()
+            self._parsed = OrderedDict()
             self._pid = os.getpid()
 
     def forget(self, path: str) -> None:
         """Close ``path`` if it is open and unused (a file about to be replaced or removed)."""
         with self._lock:
+            self._parsed.pop(path, None)
             entry = self._files.get(path)
             if entry is not None and entry.pins == 0:
                 del self._files[path]

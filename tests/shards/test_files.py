@@ -76,3 +76,22 @@ def test_a_forked_child_starts_empty_and_keeps_its_bound(files):
     os.waitpid(pid, 0)
     assert os.read(r, 1) == b"1"
     assert cache.n_open == 2  # the parent's are untouched
+
+
+def test_an_evicted_file_reopens_without_a_new_parse_unless_it_changed(files):
+    calls = []
+
+    def parse(entry):
+        calls.append(entry.path)
+        return len(calls)
+
+    cache = OpenFileCache(limit=1)
+    for p in (files[0], files[1], files[0]):  # files[0] evicted by files[1], then reopened
+        with cache.open(p, parse):
+            pass
+    assert calls == [files[0], files[1]] and cache.opened == 3
+    with open(files[0], "ab") as fh:  # the file changes (size, mtime): parsed again
+        fh.write(b"more")
+    with cache.open(files[1], parse), cache.open(files[0], parse) as f:
+        assert f.size == 20
+    assert calls == [files[0], files[1], files[0]]
