@@ -52,7 +52,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
     p.add_argument("--device", default="auto")
-    p.add_argument("--dense", action="store_true", help="load dense images instead of the compact form (map + labels, composed on the device)")
+    p.add_argument(
+        "--dense", action="store_true", help="load dense images instead of the compact form (composed on the device)"
+    )
     p.add_argument("--name", default=None, help="model name in the table (default: from the model kind)")
     p.add_argument("--out", default=None, help="write the table as CSV (.csv), JSON (.json) or Markdown (.md)")
     p.add_argument(

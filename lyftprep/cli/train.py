@@ -55,7 +55,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
             add_noise_option(p, many=False, dest=f"opt_{dest}", help=text)
         else:
             p.add_argument(flag, dest=f"opt_{dest}", metavar=dest.upper(), type=kind, default=None, help=text)
-    p.add_argument("--compact", action="store_true", default=None, help="load the compact form (map + labels, composed on the device; any input kind)")
+    p.add_argument(
+        "--compact", action="store_true", default=None, help="load the compact form (composed on the device)"
+    )
     p.add_argument("--no-resume", action="store_true", help="start afresh even if the run folder has a checkpoint")
     return p
 
