@@ -18,7 +18,7 @@ import polars as pl
 import pyarrow.parquet as pq
 
 from lyftprep.cache import layout
-from lyftprep.cache.fs import LocalCacheFS
+from lyftprep.cache.fs import CacheFS
 from lyftprep.cache.manifest import StageOutput, read_manifest
 from lyftprep.errors import BuildError
 from lyftprep.pipeline.faults import fault_point
@@ -50,7 +50,7 @@ def _stream(path: str, tables: Iterable[pl.DataFrame]) -> int:
     return rows
 
 
-def _manifests(fs: LocalCacheFS, sp: SourcePlan, stage: str, setting: str | None, what: str) -> list[dict]:
+def _manifests(fs: CacheFS, sp: SourcePlan, stage: str, setting: str | None, what: str) -> list[dict]:
     """The manifest of every shard's output, each checked complete with the planned fingerprint."""
     out = []
     for spec in sp.shards:
@@ -63,7 +63,7 @@ def _manifests(fs: LocalCacheFS, sp: SourcePlan, stage: str, setting: str | None
     return out
 
 
-def _read_part(fs: LocalCacheFS, sp: SourcePlan, stage: str, setting: str | None, spec: ShardSpec, fp: str,
+def _read_part(fs: CacheFS, sp: SourcePlan, stage: str, setting: str | None, spec: ShardSpec, fp: str,
                part: str) -> pl.DataFrame:  # fmt: skip
     return pl.read_parquet(fs.local(layout.part_key(sp.name, stage, setting, spec.key, fp, part)))
 
@@ -77,7 +77,7 @@ def reader_records(samples: pl.DataFrame) -> np.ndarray:
     return rec
 
 
-def write_index(cfg: CatalogConfig, fs: LocalCacheFS, sp: SourcePlan) -> None:
+def write_index(cfg: CatalogConfig, fs: CacheFS, sp: SourcePlan) -> None:
     """The source's sample and agent indices, its reader records and ``index.json``."""
     manifests = _manifests(fs, sp, "static", None, f"index of source {sp.name!r}")
     for spec, m in zip(sp.shards, manifests):
@@ -148,7 +148,7 @@ def write_index(cfg: CatalogConfig, fs: LocalCacheFS, sp: SourcePlan) -> None:
     )
 
 
-def write_noise_index(cfg: CatalogConfig, fs: LocalCacheFS, sp: SourcePlan, setting: NoiseSetting) -> None:
+def write_noise_index(cfg: CatalogConfig, fs: CacheFS, sp: SourcePlan, setting: NoiseSetting) -> None:
     """One setting's per-agent columns (history steps, switched) for the whole source, and its shard table."""
     name = setting.name
     manifests = _manifests(fs, sp, "identity", name, f"noise index {sp.name}/{name}")

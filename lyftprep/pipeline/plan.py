@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lyftprep.cache import layout
-from lyftprep.cache.fs import LocalCacheFS
+from lyftprep.cache.fs import CacheFS
 from lyftprep.cache.manifest import read_manifest, sha256_file
 from lyftprep.cache.options import StorageOptions
 from lyftprep.errors import CatalogError, StoreError, location
@@ -225,7 +225,7 @@ def plan_source_shards(
 class CacheContents:
     """What the cache holds, from one listing per stage folder and the fingerprints recorded in BUILD.json."""
 
-    def __init__(self, fs: LocalCacheFS, state: BuildState) -> None:
+    def __init__(self, fs: CacheFS, state: BuildState) -> None:
         self.fs, self.state = fs, state
         self._listings: dict[str, dict[str, int]] = {}
 
@@ -250,7 +250,7 @@ class CacheContents:
 
 
 def plan_build(
-    cfg: CatalogConfig, fs: LocalCacheFS, noise: list[str] | None = None, generate: bool = True, log=print
+    cfg: CatalogConfig, fs: CacheFS, noise: list[str] | None = None, generate: bool = True, log=print
 ) -> BuildPlan:
     """What is stale, per stage, the shard jobs that rebuild it, and an estimate of their cost."""
     settings = select_settings(cfg, noise)
@@ -304,7 +304,7 @@ def plan_build(
     return plan
 
 
-def _index_stale(fs: LocalCacheFS, prefix: str, fp: str) -> bool:
+def _index_stale(fs: CacheFS, prefix: str, fp: str) -> bool:
     m = fs.read_json(f"{prefix}/{layout.INDEX_MANIFEST}")
     return m is None or m.get("fingerprint") != fp
 

@@ -11,7 +11,7 @@ import time
 from dataclasses import dataclass, field
 
 from lyftprep.cache import layout
-from lyftprep.cache.fs import LocalCacheFS
+from lyftprep.cache.fs import CacheFS
 
 STATE_VERSION = 2
 
@@ -23,13 +23,13 @@ class BuildState:
     catalog: str | None = None
 
     @classmethod
-    def load(cls, fs: LocalCacheFS) -> BuildState:
+    def load(cls, fs: CacheFS) -> BuildState:
         doc = fs.read_json(layout.BUILD_STATE) or {}
         if doc.get("version") != STATE_VERSION:
             return cls()  # an older layout's state: planning reads manifests instead
         return cls(doc.get("sources", {}), doc.get("costs", {}), doc.get("catalog"))
 
-    def save(self, fs: LocalCacheFS) -> None:
+    def save(self, fs: CacheFS) -> None:
         fs.write_json(
             layout.BUILD_STATE,
             {"version": STATE_VERSION, "sources": self.sources, "costs": self.costs, "catalog": self.catalog},
@@ -56,7 +56,7 @@ class BuildState:
         self.costs[name] = [s + float(seconds), u + float(units)]
 
 
-def append_ledger(fs: LocalCacheFS, failures: list[dict]) -> None:
+def append_ledger(fs: CacheFS, failures: list[dict]) -> None:
     """One JSON line per failed (source, shard, stage) in ``ledger.jsonl``, with the error and message."""
     stamp = time.strftime("%Y-%m-%dT%H:%M:%S")
     for f in failures:
