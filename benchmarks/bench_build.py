@@ -332,11 +332,13 @@ def real_scene(tmp: Path, rounds: int, repeats: int, l5py: Path | None, agents: 
 
 
 # ---------------------------------------------------------------------------------------------------- 1b: CLI path
-CLI_SCALES = (4, 16)
+# Both sizes span at least two shards (8 scenes each), so both runs start every embedded worker and the start-up
+# cancels out of the marginal (at 4 scenes a single shard would start one worker of two).
+CLI_SCALES = (16, 48)
 
 
 def cli_path(tmp: Path, rounds: int, worker_counts: tuple[int, ...] = (2, 1)) -> dict:
-    """``lyftprep build --noise none`` as users run it: fresh processes, the real scene repeated 4× and 16×
+    """``lyftprep build --noise none`` as users run it: fresh processes, the real scene repeated 16× and 48×
     (shards of the default size), marginal CPU (user + system of the whole process tree) per frame between the
     two sizes, so start-up (interpreter, imports, cluster, map raster) cancels out."""
     from lyftprep.synth.repeat import repeat_store
