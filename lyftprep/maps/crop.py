@@ -1,14 +1,23 @@
 """Per-frame crops of a built global map raster: one affine warp, traffic lights applied without re-rendering.
 
-:class:`MapRaster` opens a raster built by :mod:`lyftprep.maps.raster` lazily, keeps an LRU of decoded tiles
-and, per layer, one assembled window around the last request (consecutive frames of a scene sample nearly the
-same pixels, so most crops copy nothing). It pickles as its path and settings only: a Dask or DataLoader worker
-reopens it on first use, with no state shared between processes.
+:class:`MapRaster` opens a raster built by :mod:`lyftprep.maps.raster` lazily and keeps an LRU of decoded tiles:
+rgb tiles and, per light tile, the sparse list of its controlled-line pixels (made once, when its ``coverage``
+and ``label`` chunks are decoded; a window's lit pixels are gathered from those lists, never scanned for). It
+pickles as its path and settings only: a Dask or DataLoader worker reopens it on first use, with no state
+shared between processes.
+
+The warp reads one *window* of rgb source pixels around the request, kept while the next requests fall inside
+it. A request near the previous window (frames in order) gets a window with a margin, assembled into a
+contiguous buffer: it is reused for many crops, and the warp reads it from cache. A request elsewhere (random
+access: a new window for nearly every crop) gets a window that is a strided view of the *mosaic*, an array of
+tile slots where tiles stay placed between crops, so nothing is copied; its one warp reading colder memory costs
+less than a copy would. Both hold the same pixels, so the image does not depend on which was used.
 
 Light recolouring reproduces l5kit's draw order: l5kit draws lane lines one colour at a time, in the order each
 colour first appears among the lanes it selects (map order); at a pixel where the lines of several groups
 meet, the colour drawn last shows. The raster keeps up to two groups per pixel (``label``) and the frame's
 colour order is computed from the same lane selection l5kit makes (bounds grown by half the raster diagonal).
+Lit pixels are recoloured in the window's source pixels and put back when the colours or the window change.
 """
 
 from __future__ import annotations
@@ -16,6 +25,7 @@ from __future__ import annotations
 import math
 from collections import OrderedDict
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -27,36 +37,154 @@ from lyftprep.maps.raster import SCHEMA, SCHEMA_VERSION, RasterParams, build_or_
 
 # layer -> (fill value, channels, dtype)
 _LAYERS = {"rgb": (255, 3, np.uint8), "coverage": (0, 1, np.uint8), "label": (0, 2, np.uint16)}
+# a lit pixel's colour change, row coverage × 4 + colour code: round(coverage/255 · (C − LANE_NOTL)), int16
 _DELTA_RGB = CODE_RGB.astype(np.int32) - np.array(LANE_NOTL_RGB, dtype=np.int32)
+_DELTA_LUT = ((np.arange(256, dtype=np.int32)[:, None, None] * _DELTA_RGB + 127) // 255).reshape(-1, 3).astype(np.int16)
+_PIXEL = np.dtype("V3")  # one rgb pixel as an opaque 3-byte item
 _NEVER = np.iinfo(np.int64).max
 RANK_REUSE_M = 2.0
 # "linear" (bilinear: l5kit's anti-aliased lines at their exact sub-pixel place, slightly softened) or "nearest"
 # (~2.5× cheaper warp; lines keep their AA profile but snap by up to half a pixel)
 _INTERPOLATION = {"linear": cv2.INTER_LINEAR, "nearest": cv2.INTER_NEAREST}
+# The mosaic: a torus of tile slots _MOSAIC_PX a side (the area whose tiles stay placed) plus an apron of
+# _APRON_PX, so that any window up to _APRON_PX + 1 px a side is contiguous in it (a 512² crop's source region
+# at any angle is ≤ 730 px). 3072² rgb pixels: 28 MB, allocated on the first random-access crop.
+_MOSAIC_PX = 2048
+_APRON_PX = 1024
+_WHITE = "white"  # the owner of a mosaic slot filled with the rgb fill value (an empty tile)
+
+
+class _TileLights(NamedTuple):
+    """One light tile's controlled-line pixels (coverage > 0), in global coordinates: what windows gather from.
+
+    ``mosaic_idx`` is each pixel's row × the mosaic's stride + col: a window of the mosaic, contiguous there,
+    addresses all its pixels as that plus one constant, so a window's gather is a concatenation and one mask.
+    """
+
+    rows: np.ndarray  # (n,) intp, global
+    cols: np.ndarray  # (n,) intp, global
+    mosaic_idx: np.ndarray  # (n,) intp: rows * mosaic stride + cols
+    top: np.ndarray  # (n,) intp: the group of the last controlled lane drawn there (``label`` channel 0)
+    low: np.ndarray  # (n,) intp: the group it displaced, 0 if none (channel 1)
+    alpha4: np.ndarray  # (n,) intp: coverage × 4, a row of _DELTA_LUT once the colour code is added
+
+
+def _tile_lights(coverage: np.ndarray, label: np.ndarray, row0: int, col0: int, stride: int) -> _TileLights:
+    """The sparse form of a light tile's ``coverage`` (h, w) and ``label`` (h, w, 2) chunks; (row0, col0): its
+    first pixel's global position; ``stride``: the mosaic's."""
+    flat = np.flatnonzero(coverage)
+    rows, cols = np.divmod(flat, coverage.shape[1])
+    rows += row0
+    cols += col0
+    labels = label.reshape(-1, 2).take(flat, axis=0).astype(np.intp)
+    alpha4 = coverage.reshape(-1).take(flat).astype(np.intp) * 4
+    return _TileLights(rows, cols, rows * stride + cols, labels[:, 0].copy(), labels[:, 1].copy(), alpha4)
+
+
+class _Lights(NamedTuple):
+    """A window's controlled-line pixels: where they are in the window's pixel array, and what is drawn there."""
+
+    idx: np.ndarray  # (n,) index into the window's ``px`` array
+    top: np.ndarray  # (n,) intp: the last drawn group
+    alpha4: np.ndarray  # (n,) intp: coverage × 4
+    groups: np.ndarray  # the groups present (> 0), ascending
+    two: np.ndarray  # positions (into idx) of the pixels where two groups meet
+    low: np.ndarray  # (len(two),) intp: the displaced group there
+
+
+class _Window(NamedTuple):
+    """The rgb source pixels of global rows [r0, r1) × cols [c0, c1), as a view, and how to address them one by one.
+
+    Global pixel (row, col) of the window is ``px[offset + row * stride + col]``; ``px`` is a 1-D array of 3-byte
+    pixels (numpy's ``take``/``put`` on it are ~4× faster than fancy indexing an (n, 3) array).
+    """
+
+    r0: int
+    r1: int
+    c0: int
+    c1: int
+    rgb: np.ndarray  # (r1 − r0, c1 − c0, 3) uint8 view into ``px``'s memory
+    px: np.ndarray  # (n,) "V3": the pixel array ``rgb`` views (recolouring writes there)
+    offset: int
+    stride: int
+    in_mosaic: bool  # shared with later windows: recoloured pixels are put back before the window changes
 
 
 class _TileCache:
-    """An LRU of decoded tiles, keyed by (layer, tile row, tile col)."""
+    """An LRU of decoded tiles (rgb arrays, light tiles' pixel lists), keyed by (kind, tile row, tile col)."""
 
     def __init__(self, capacity: int) -> None:
         self.capacity = capacity
-        self._d: OrderedDict[tuple[str, int, int], np.ndarray] = OrderedDict()
+        self._d: OrderedDict[tuple[str, int, int], object] = OrderedDict()
         self.misses = 0
 
-    def __contains__(self, key) -> bool:
-        return key in self._d
-
-    def get(self, key) -> np.ndarray | None:
-        arr = self._d.get(key)
-        if arr is not None:
+    def get(self, key):
+        item = self._d.get(key)
+        if item is not None:
             self._d.move_to_end(key)
-        return arr
+        return item
 
-    def put(self, key, arr: np.ndarray) -> None:
-        self._d[key] = arr
+    def put(self, key, item) -> None:
+        self._d[key] = item
         self._d.move_to_end(key)
         while len(self._d) > self.capacity:
             self._d.popitem(last=False)
+
+
+class _Mosaic:
+    """rgb tiles placed side by side in one array, so that a window is a strided view of it instead of a copy.
+
+    Slots form a torus of ``period`` × ``period`` tiles plus ``apron`` more slot rows and columns: a window whose
+    tiles start at (ty0, tx0) gets tile (ty0 + i, tx0 + j) in slot (ty0 mod period + i, tx0 mod period + j),
+    so a window of up to ``apron + 1`` tiles a side is contiguous wherever it starts. A slot keeps its tile (and
+    records which) until a window needs that slot for another tile; placing one copies it (~20 µs for 256²).
+    Invariant, kept by :class:`MapRaster`: every slot holds its tile's pristine pixels whenever :meth:`place` runs.
+    """
+
+    def __init__(self, tile_px: int) -> None:
+        self.tile_px = tile_px
+        self.period = -(-_MOSAIC_PX // tile_px)
+        self.apron = -(-_APRON_PX // tile_px)
+        self.stride = _mosaic_stride(tile_px)
+        self.pixels = np.empty((self.stride, self.stride, 3), dtype=np.uint8)
+        self.px = self.pixels.reshape(-1).view(_PIXEL)
+        n = self.period + self.apron
+        self._owner: list[list[object]] = [[None] * n for _ in range(n)]
+
+    def fits(self, n_rows: int, n_cols: int) -> bool:
+        """Whether a window spanning that many tiles a side can be placed."""
+        return max(n_rows, n_cols) <= self.apron + 1
+
+    def place(self, ty0: int, ty1: int, tx0: int, tx1: int, nonempty: np.ndarray, load) -> tuple[int, int]:
+        """Put tiles [ty0, ty1) × [tx0, tx1) in their slots; returns the mosaic pixel (row, col) of (ty0, tx0).
+
+        ``nonempty`` (ty1 − ty0, tx1 − tx0) bool: False for a tile that is all fill (white, nothing to load);
+        ``load(keys)`` gives the decoded tiles of a list of (ty, tx), asked only for those not in place.
+        """
+        t, by, bx = self.tile_px, ty0 % self.period, tx0 % self.period
+        stale = []
+        for i in range(ty1 - ty0):
+            owners = self._owner[by + i]
+            for j in range(tx1 - tx0):
+                key = (ty0 + i, tx0 + j) if nonempty[i, j] else _WHITE
+                if owners[bx + j] != key:
+                    stale.append((by + i, bx + j, key))
+        if stale:
+            tiles = load([key for _, _, key in stale if key is not _WHITE])
+            for sy, sx, key in stale:
+                dst = self.pixels[sy * t : (sy + 1) * t, sx * t : (sx + 1) * t]
+                if key is _WHITE:
+                    dst[...] = 255
+                else:
+                    tile = tiles[key]  # smaller than a slot at the raster's far edges (zarr path): the rest is unread
+                    dst[: tile.shape[0], : tile.shape[1]] = tile
+                self._owner[sy][sx] = key
+        return by * t, bx * t
+
+
+def _mosaic_stride(tile_px: int) -> int:
+    """The mosaic's width in pixels (its row stride in pixels) for a tile size."""
+    return (-(-_MOSAIC_PX // tile_px) + -(-_APRON_PX // tile_px)) * tile_px
 
 
 def _translation(dx: float, dy: float) -> np.ndarray:
@@ -174,15 +302,16 @@ class MapRaster:
         self.shape_hw = tuple(self._arrays["rgb"].shape[:2])
         self._encoder = LightStateEncoder(self.groups)
         self._cache = _TileCache(self.cache_tiles)
-        self._buf: dict[str, np.ndarray] = {}
-        self._windows: dict[str, tuple] = {}
+        self._mosaic: _Mosaic | None = None  # allocated on the first random-access crop
+        self._buf: np.ndarray | None = None  # the pixels of an assembled window
+        self._win: _Window | None = None
         self._window_gen = 0  # counts window rebuilds: recolouring state belongs to one window
         self._lights_key: int | None = None  # the window whose lit-line pixels are in _lights
-        self._lights: dict | None = None
+        self._lights: _Lights | None = None
         self._applied: tuple | None = None  # (flat indices, original rgb) of the recoloured window pixels
         self._applied_key: tuple | None = None
-        self._applied_window: int | None = None
         self._rank_cache: tuple | None = None
+        self._mosaic_stride = _mosaic_stride(self.params.tile_px)
         self._opened = True
 
     def _ensure(self) -> None:
@@ -209,82 +338,126 @@ class MapRaster:
         """How many tiles were decoded so far (for benchmarks)."""
         return self._cache.misses if self._opened else 0
 
-    # -- tiles and windows
-    def _fetch(self, layer: str, mask: np.ndarray, ty0: int, ty1: int, tx0: int, tx1: int) -> None:
-        """Decode the missing non-empty tiles of a tile rectangle (chunk files directly, else one zarr read)."""
-        want = [
-            (ty, tx)
-            for ty in range(ty0, ty1)
-            for tx in range(tx0, tx1)
-            if mask[ty, tx] and (layer, ty, tx) not in self._cache
-        ]
-        if not want:
-            return
+    # -- tiles
+    def _decode(self, layer: str, want: list[tuple[int, int]]) -> dict[tuple[int, int], np.ndarray]:
+        """Decode tiles (ty, tx) of a layer: their chunk files directly, else one zarr read of their rectangle."""
         self._cache.misses += len(want)
+        if not want:
+            return {}
         t = self.params.tile_px
         direct = self._direct.get(layer)
         if direct is not None:
             fill, channels, dtype = _LAYERS[layer]
             shape = (t, t, channels) if channels > 1 else (t, t)
             suffix = "/0" if channels > 1 else ""
+            got = {}
             for ty, tx in want:
                 try:
                     data = (self.path / layer / "c" / f"{ty}/{tx}{suffix}").read_bytes()
                     tile = np.frombuffer(direct.decode(data), dtype=np.dtype(dtype).newbyteorder("<")).reshape(shape)
                 except FileNotFoundError:  # an all-fill chunk of a tile whose other layer is not empty
                     tile = np.full(shape, fill, dtype=dtype)
-                self._cache.put((layer, ty, tx), tile)
-            return
+                got[ty, tx] = tile
+            return got
         a0, a1 = min(w[0] for w in want), max(w[0] for w in want) + 1
         b0, b1 = min(w[1] for w in want), max(w[1] for w in want) + 1
         region = np.asarray(self._arrays[layer][a0 * t : a1 * t, b0 * t : b1 * t])
-        for ty, tx in want:
-            piece = region[(ty - a0) * t : (ty - a0 + 1) * t, (tx - b0) * t : (tx - b0 + 1) * t]
-            self._cache.put((layer, ty, tx), np.ascontiguousarray(piece))
+        return {
+            (ty, tx): np.ascontiguousarray(region[(ty - a0) * t : (ty - a0 + 1) * t, (tx - b0) * t : (tx - b0 + 1) * t])
+            for ty, tx in want
+        }
 
-    def _assemble(self, layer: str, r0: int, r1: int, c0: int, c1: int) -> np.ndarray:
-        """Global pixels [r0, r1) × [c0, c1) of a layer, copied from cached tiles into the layer's buffer."""
-        fill, channels, dtype = _LAYERS[layer]
-        mask = self._tiles_rgb if layer == "rgb" else self._tiles_light
+    def _cached(self, kind: str, keys: list[tuple[int, int]], load) -> dict[tuple[int, int], object]:
+        """Tiles (ty, tx) of one kind from the LRU; ``load(missing keys)`` makes the others, which are cached."""
+        got, want = {}, []
+        for key in keys:
+            item = self._cache.get((kind, *key))
+            if item is None:
+                want.append(key)
+            else:
+                got[key] = item
+        if want:
+            for key, item in load(want).items():
+                self._cache.put((kind, *key), item)
+                got[key] = item
+        return got
+
+    def _rgb_tiles(self, keys: list[tuple[int, int]]) -> dict[tuple[int, int], np.ndarray]:
+        return self._cached("rgb", keys, lambda want: self._decode("rgb", want))
+
+    def _light_tiles(self, keys: list[tuple[int, int]]) -> dict[tuple[int, int], _TileLights]:
+        """The sparse controlled-line pixels of light tiles (decoded from ``coverage`` and ``label`` once)."""
+
+        def load(want):
+            cov, lab = self._decode("coverage", want), self._decode("label", want)
+            t, stride = self.params.tile_px, self._mosaic_stride
+            return {(ty, tx): _tile_lights(cov[ty, tx], lab[ty, tx], ty * t, tx * t, stride) for ty, tx in want}
+
+        return self._cached("lights", keys, load)
+
+    # -- windows
+    def _span(self, r0: int, r1: int, c0: int, c1: int) -> tuple[int, int, int, int]:
+        """Tile rows [ty0, ty1) × cols [tx0, tx1) that global pixels [r0, r1) × [c0, c1) lie on."""
         t = self.params.tile_px
-        ty0, ty1, tx0, tx1 = r0 // t, -(-r1 // t), c0 // t, -(-c1 // t)
-        self._fetch(layer, mask, ty0, ty1, tx0, tx1)
-        shape = (r1 - r0, c1 - c0, channels) if channels > 1 else (r1 - r0, c1 - c0)
-        n = math.prod(shape) * np.dtype(dtype).itemsize
-        buf = self._buf.get(layer)
-        if buf is None or buf.nbytes < n:  # reused: a layer's new window replaces its previous one
-            buf = self._buf[layer] = np.empty(max(n, 1 << 20), dtype=np.uint8)
-        out = buf[:n].view(dtype).reshape(shape)
+        return r0 // t, -(-r1 // t), c0 // t, -(-c1 // t)
+
+    def _window_for(self, r0: int, r1: int, c0: int, c1: int) -> _Window:
+        """The window holding global pixels [r0, r1) × [c0, c1): the current one, or a new one around them.
+
+        A margin pays off when the next crop falls inside it: a request near the previous window (frames in
+        order) gets one and an assembled window (reused, read from cache); a request that jumps elsewhere
+        (random access) gets 2 px and a mosaic view (read by one warp: copying it would cost more).
+        """
+        win = self._win
+        if win is not None and win.r0 <= r0 and r1 <= win.r1 and win.c0 <= c0 and c1 <= win.c1:
+            return win
+        height, width = self.shape_hw
+        mg = self.window_margin_px
+        near = win is None or max(win.r0 - r0, r1 - win.r1, win.c0 - c0, c1 - win.c1) <= mg
+        if not near:
+            mg = 2
+        wr0, wr1, wc0, wc1 = max(r0 - mg, 0), min(r1 + mg, height), max(c0 - mg, 0), min(c1 + mg, width)
+        self._restore(write=win is not None and win.in_mosaic)  # its slots may be handed to other tiles now
+        self._win = (not near and self._placed(wr0, wr1, wc0, wc1)) or self._assembled(wr0, wr1, wc0, wc1)
+        self._window_gen += 1
+        return self._win
+
+    def _placed(self, r0: int, r1: int, c0: int, c1: int) -> _Window | None:
+        """The window as a view of the mosaic (its tiles placed there first), or None when it does not fit."""
+        ty0, ty1, tx0, tx1 = self._span(r0, r1, c0, c1)
+        if self._mosaic is None:
+            self._mosaic = _Mosaic(self.params.tile_px)
+        mosaic = self._mosaic
+        if not mosaic.fits(ty1 - ty0, tx1 - tx0):
+            return None
+        y, x = mosaic.place(ty0, ty1, tx0, tx1, self._tiles_rgb[ty0:ty1, tx0:tx1], self._rgb_tiles)
+        t = self.params.tile_px
+        y, x = y + r0 - ty0 * t, x + c0 - tx0 * t  # the window's first pixel in the mosaic
+        view = mosaic.pixels[y : y + r1 - r0, x : x + c1 - c0]
+        offset = (y - r0) * mosaic.stride + x - c0
+        return _Window(r0, r1, c0, c1, view, mosaic.px, offset, mosaic.stride, True)
+
+    def _assembled(self, r0: int, r1: int, c0: int, c1: int) -> _Window:
+        """The window copied from its tiles into a reused buffer."""
+        t = self.params.tile_px
+        ty0, ty1, tx0, tx1 = self._span(r0, r1, c0, c1)
+        mask = self._tiles_rgb
+        tiles = self._rgb_tiles([(ty, tx) for ty in range(ty0, ty1) for tx in range(tx0, tx1) if mask[ty, tx]])
+        n = (r1 - r0) * (c1 - c0) * 3
+        if self._buf is None or self._buf.nbytes < n:
+            self._buf = np.empty(max(n, 1 << 20), dtype=np.uint8)
+        out = self._buf[:n].reshape(r1 - r0, c1 - c0, 3)
         for ty in range(ty0, ty1):
             gr0, gr1 = max(ty * t, r0), min((ty + 1) * t, r1)
             for tx in range(tx0, tx1):
                 gc0, gc1 = max(tx * t, c0), min((tx + 1) * t, c1)
                 dst = out[gr0 - r0 : gr1 - r0, gc0 - c0 : gc1 - c0]
-                src = self._cache.get((layer, ty, tx)) if mask[ty, tx] else None
+                src = tiles.get((ty, tx))
                 if src is None:
-                    dst[...] = fill
+                    dst[...] = 255
                 else:
                     dst[...] = src[gr0 - ty * t : gr1 - ty * t, gc0 - tx * t : gc1 - tx * t]
-        return out
-
-    def _region(self, layer: str, r0: int, r1: int, c0: int, c1: int) -> np.ndarray:
-        """Global pixels [r0, r1) × [c0, c1) of a layer: a view into its window (rebuilt, grown, on a miss)."""
-        win = self._windows.get(layer)
-        if win is None or not (win[0] <= r0 and r1 <= win[1] and win[2] <= c0 and c1 <= win[3]):
-            height, width = self.shape_hw
-            # a margin pays off when the next crop falls inside it: keep one when this request is near the
-            # previous window (frames in order), not when it jumps elsewhere (random access)
-            mg = self.window_margin_px
-            if win is not None:
-                gap = max(win[0] - r0, r1 - win[1], win[2] - c0, c1 - win[3])
-                if gap > mg:
-                    mg = 2
-            wr0, wr1, wc0, wc1 = max(r0 - mg, 0), min(r1 + mg, height), max(c0 - mg, 0), min(c1 + mg, width)
-            win = (wr0, wr1, wc0, wc1, self._assemble(layer, wr0, wr1, wc0, wc1))
-            self._windows[layer] = win
-            self._window_gen += 1
-        wr0, _, wc0, _, arr = win
-        return arr[r0 - wr0 : r1 - wr0, c0 - wc0 : c1 - wc0]
+        return _Window(r0, r1, c0, c1, out, self._buf[:n].view(_PIXEL), -r0 * (c1 - c0) - c0, c1 - c0, False)
 
     def _source_region(self, m: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> tuple[int, int, int, int]:
         """Global rows/cols [r0, r1) × [c0, c1) that destination pixels [x0, x1) × [y0, y1) sample (bilinear)."""
@@ -322,39 +495,56 @@ class MapRaster:
         if r1 <= r0 or c1 <= c0:
             out[...] = 255
             return out
-        rgb = self._region("rgb", r0, r1, c0, c1)
+        win = self._window_for(r0, r1, c0, c1)
         lit = light_state is not None and len(light_state) > 0
         if lit or self._applied is not None:
             self._apply_lights(light_state if lit else None, raster_from_world, w, h)
+        rgb = win.rgb[r0 - win.r0 : r1 - win.r0, c0 - win.c0 : c1 - win.c0]
         m_src = (m @ _translation(c0, r0))[:2]
         flags = _INTERPOLATION[self.interpolation]
         cv2.warpAffine(rgb, m_src, (w, h), dst=out, flags=flags, borderValue=(255, 255, 255))
         return out
 
-    # -- traffic lights, applied to the rgb window before the warp
-    def _window_lights(self) -> dict | None:
-        """The controlled-line pixels of the current rgb window: flat index, both labels, coverage (once per window)."""
-        wr0, wr1, wc0, wc1, _ = self._windows["rgb"]
+    # -- traffic lights, applied to the window's source pixels before the warp
+    def _window_lights(self) -> _Lights | None:
+        """The controlled-line pixels of the current window, gathered from its light tiles' lists (once per window)."""
         key = self._window_gen
         if self._lights_key == key:
             return self._lights
         self._lights_key, self._lights = key, None
-        t = self.params.tile_px
-        if self._tiles_light[wr0 // t : -(-wr1 // t), wc0 // t : -(-wc1 // t)].any():
-            cov = self._assemble("coverage", wr0, wr1, wc0, wc1)
-            pts = cv2.findNonZero(cov)
-            if pts is not None:
-                pts = pts.reshape(-1, 2)
-                idx = pts[:, 1].astype(np.int64) * (wc1 - wc0) + pts[:, 0]
-                labels = self._assemble("label", wr0, wr1, wc0, wc1).reshape(-1, 2).take(idx, axis=0)
-                self._lights = {
-                    "idx": idx,
-                    "labels": labels,
-                    "alpha": cov.reshape(-1).take(idx).astype(np.int32)[:, None],
-                    "groups": np.unique(labels[labels > 0]),
-                    "two": np.flatnonzero(labels[:, 1]),
-                }
+        win = self._win
+        ty0, ty1, tx0, tx1 = self._span(win.r0, win.r1, win.c0, win.c1)
+        mask = self._tiles_light
+        keys = [(ty, tx) for ty in range(ty0, ty1) for tx in range(tx0, tx1) if mask[ty, tx]]
+        if not keys:
+            return None
+        tiles = list(self._light_tiles(keys).values())
+        rows, cols = np.concatenate([tl.rows for tl in tiles]), np.concatenate([tl.cols for tl in tiles])
+        inside = np.flatnonzero((rows >= win.r0) & (rows < win.r1) & (cols >= win.c0) & (cols < win.c1))
+        if not len(inside):
+            return None
+        if win.stride == self._mosaic_stride:
+            idx = np.concatenate([tl.mosaic_idx for tl in tiles]).take(inside)
+        else:
+            idx = rows.take(inside) * win.stride + cols.take(inside)
+        top = np.concatenate([tl.top for tl in tiles]).take(inside)
+        low = np.concatenate([tl.low for tl in tiles]).take(inside)
+        two = np.flatnonzero(low)
+        low = low.take(two)
+        seen = np.zeros(self.groups.n_groups + 1, dtype=bool)
+        seen[top] = True
+        seen[low] = True
+        seen[0] = False
+        alpha4 = np.concatenate([tl.alpha4 for tl in tiles]).take(inside)
+        self._lights = _Lights(idx + win.offset, top, alpha4, np.flatnonzero(seen), two, low)
         return self._lights
+
+    def _restore(self, write: bool = True) -> None:
+        """Forget the recoloured pixels, putting their base colours back first when ``write``."""
+        if write and self._applied is not None:
+            idx, orig = self._applied
+            self._win.px.put(idx, orig)
+        self._applied = self._applied_key = None
 
     def _apply_lights(self, light_state, raster_from_world: np.ndarray, w: int, h: int) -> None:
         """Recolour the window's lit lines: ``rgb += coverage/255 · (C − LANE_NOTL)``; undo the previous frame's.
@@ -362,40 +552,30 @@ class MapRaster:
         Done on the source pixels (exact labels, no resampling), so one warp then gives the frame's image.
         Consecutive frames mostly share window and light colours: then nothing is redone.
         """
-        rgb_flat = self._windows["rgb"][4].reshape(-1, 3)
-        gen = self._window_gen
         new_key = codes = rank = None
         lights = self._window_lights() if light_state is not None else None
         if lights is not None:
             codes = group_codes(light_state, self.groups.n_groups)
-            present = codes.take(lights["groups"])
+            present = codes.take(lights.groups)
             if present.any():
-                rank = self._color_rank(raster_from_world, codes, w, h) if len(lights["two"]) else None
+                rank = self._color_rank(raster_from_world, codes, w, h) if len(lights.two) else None
                 new_key = (present.tobytes(), None if rank is None else np.argsort(rank, kind="stable").tobytes())
-        if self._applied_window == gen:
-            if new_key is not None and new_key == self._applied_key:
-                return  # same window, same colours: already applied
-            if self._applied is not None:
-                idx, orig = self._applied
-                rgb_flat[idx] = orig  # restore the base colours
-        self._applied, self._applied_key, self._applied_window = None, None, gen
+        if new_key is not None and new_key == self._applied_key:
+            return  # same window, same colours: already applied
+        self._restore()
         if new_key is None:
             return
-        labels = lights["labels"]
-        gc = codes.take(labels)  # (n, 2) colour codes of the last drawn / displaced group (0: unlit, none)
-        code = gc[:, 0]
-        two = lights["two"]
+        code = codes.take(lights.top)  # the last drawn group's colour code (0: unlit)
+        two = lights.two
         if len(two):  # where two groups' lines meet, the colour l5kit draws last wins (unlit: LANE_NOTL, code 0)
-            c_top, c_low = code[two], gc[two, 1]
-            code = code.copy()
+            c_top, c_low = code[two], codes.take(lights.low)
             code[two] = np.where(rank.take(c_low) > rank.take(c_top), c_low, c_top)
-        keep = np.flatnonzero(code)
-        if not len(keep):
-            return
-        idx = lights["idx"].take(keep)
-        orig = rgb_flat.take(idx, axis=0)
-        delta = (lights["alpha"].take(keep, axis=0) * _DELTA_RGB.take(code.take(keep), axis=0) + 127) // 255
-        rgb_flat[idx] = np.clip(orig.astype(np.int32) + delta, 0, 255).astype(np.uint8)
+        # every lit-line pixel is rewritten: where the code is 0 (unlit) the change is 0, so no selection is needed
+        px, idx = self._win.px, lights.idx
+        orig = px.take(idx)
+        delta = _DELTA_LUT.take(lights.alpha4 + code, axis=0)
+        new = np.clip(orig.view(np.uint8).reshape(-1, 3) + delta, 0, 255).astype(np.uint8)
+        px.put(idx, new.view(_PIXEL).reshape(-1))
         self._applied, self._applied_key = (idx, orig), new_key
 
     def _color_rank(self, raster_from_world: np.ndarray, codes: np.ndarray, w: int, h: int) -> np.ndarray:
