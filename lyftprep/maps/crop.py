@@ -7,11 +7,11 @@ pickles as its path and settings only: a Dask or DataLoader worker reopens it on
 shared between processes.
 
 The warp reads one *window* of rgb source pixels around the request, kept while the next requests fall inside
-it. A request near the previous window (frames in order) gets a window with a margin, assembled into a
-contiguous buffer: it is reused for many crops, and the warp reads it from cache. A request elsewhere (random
-access: a new window for nearly every crop) gets a window that is a strided view of the *mosaic*, an array of
-tile slots where tiles stay placed between crops, so nothing is copied; its one warp reading colder memory costs
-less than a copy would. Both hold the same pixels, so the image does not depend on which was used.
+it. When windows serve several crops each (frames in order), a new one is assembled into a contiguous buffer,
+which the warp then reads from cache crop after crop. When nearly every crop needs a new window (random access),
+the window is a strided view of the *mosaic*, an array of tile slots where tiles stay placed between crops, so
+nothing is copied: one warp reading colder memory costs less than a copy and a warp. Both hold the same pixels,
+so the image does not depend on which was used.
 
 Light recolouring reproduces l5kit's draw order: l5kit draws lane lines one colour at a time, in the order each
 colour first appears among the lanes it selects (map order); at a pixel where the lines of several groups
@@ -305,6 +305,7 @@ class MapRaster:
         self._mosaic: _Mosaic | None = None  # allocated on the first random-access crop
         self._buf: np.ndarray | None = None  # the pixels of an assembled window
         self._win: _Window | None = None
+        self._win_uses = 0  # crops served by the current window
         self._window_gen = 0  # counts window rebuilds: recolouring state belongs to one window
         self._lights_key: int | None = None  # the window whose lit-line pixels are in _lights
         self._lights: _Lights | None = None
@@ -404,21 +405,25 @@ class MapRaster:
     def _window_for(self, r0: int, r1: int, c0: int, c1: int) -> _Window:
         """The window holding global pixels [r0, r1) × [c0, c1): the current one, or a new one around them.
 
-        A margin pays off when the next crop falls inside it: a request near the previous window (frames in
-        order) gets one and an assembled window (reused, read from cache); a request that jumps elsewhere
-        (random access) gets 2 px and a mosaic view (read by one warp: copying it would cost more).
+        Its bounds: a margin pays off when the next crop falls inside it, so a request near the previous window
+        (frames in order) gets one, a request that jumps elsewhere gets 2 px (the recolouring state, and so the
+        images, follow these bounds exactly as before). Its storage: an assembled copy when the previous window
+        served several crops (frames in order: this one will too, and the warp then reads it from cache), else
+        a view of the mosaic (random access: read by one warp, for which copying it first costs more).
         """
         win = self._win
         if win is not None and win.r0 <= r0 and r1 <= win.r1 and win.c0 <= c0 and c1 <= win.c1:
+            self._win_uses += 1
             return win
         height, width = self.shape_hw
         mg = self.window_margin_px
-        near = win is None or max(win.r0 - r0, r1 - win.r1, win.c0 - c0, c1 - win.c1) <= mg
-        if not near:
+        if win is not None and max(win.r0 - r0, r1 - win.r1, win.c0 - c0, c1 - win.c1) > mg:
             mg = 2
         wr0, wr1, wc0, wc1 = max(r0 - mg, 0), min(r1 + mg, height), max(c0 - mg, 0), min(c1 + mg, width)
         self._restore(write=win is not None and win.in_mosaic)  # its slots may be handed to other tiles now
-        self._win = (not near and self._placed(wr0, wr1, wc0, wc1)) or self._assembled(wr0, wr1, wc0, wc1)
+        sequential = win is None or self._win_uses > 1
+        self._win = (not sequential and self._placed(wr0, wr1, wc0, wc1)) or self._assembled(wr0, wr1, wc0, wc1)
+        self._win_uses = 1
         self._window_gen += 1
         return self._win
 
