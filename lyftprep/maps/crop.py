@@ -512,12 +512,13 @@ class MapRaster:
 
     # -- traffic lights, applied to the window's source pixels before the warp
     def _window_lights(self) -> _Lights | None:
-        """The controlled-line pixels of the current window, gathered from its light tiles' lists (once per window)."""
-        key = self._window_gen
-        if self._lights_key == key:
-            return self._lights
-        self._lights_key, self._lights = key, None
-        win = self._win
+        """The controlled-line pixels of the current window (gathered once per window; None: there are none)."""
+        if self._lights_key != self._window_gen:
+            self._lights_key, self._lights = self._window_gen, self._gather_lights(self._win)
+        return self._lights
+
+    def _gather_lights(self, win: _Window) -> _Lights | None:
+        """A window's controlled-line pixels, from its light tiles' lists: concatenated, then cut to the window."""
         ty0, ty1, tx0, tx1 = self._span(win.r0, win.r1, win.c0, win.c1)
         mask = self._tiles_light
         keys = [(ty, tx) for ty in range(ty0, ty1) for tx in range(tx0, tx1) if mask[ty, tx]]
@@ -541,8 +542,7 @@ class MapRaster:
         seen[low] = True
         seen[0] = False
         alpha4 = np.concatenate([tl.alpha4 for tl in tiles]).take(inside)
-        self._lights = _Lights(idx + win.offset, top, alpha4, np.flatnonzero(seen), two, low)
-        return self._lights
+        return _Lights(idx + win.offset, top, alpha4, np.flatnonzero(seen), two, low)
 
     def _restore(self, write: bool = True) -> None:
         """Forget the recoloured pixels, putting their base colours back first when ``write``."""
