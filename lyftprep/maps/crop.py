@@ -430,6 +430,8 @@ class MapRaster:
     def _placed(self, r0: int, r1: int, c0: int, c1: int) -> _Window | None:
         """The window as a view of the mosaic (its tiles placed there first), or None when it does not fit."""
         ty0, ty1, tx0, tx1 = self._span(r0, r1, c0, c1)
+        if self.params.tile_px > _APRON_PX:  # a mosaic of such tiles would be hundreds of MB
+            return None
         if self._mosaic is None:
             self._mosaic = _Mosaic(self.params.tile_px)
         mosaic = self._mosaic

@@ -20,6 +20,7 @@ from lyftprep.io import open_store
 from lyftprep.maps import crop as crop_module
 from lyftprep.maps.crop import MapRaster
 from lyftprep.maps.dense import generate_dense_map, light_cycle_faces
+from lyftprep.maps.raster import RasterParams, build_or_reuse
 from lyftprep.maps.writer import write_semantic_map
 from lyftprep.synth import generate_dataset
 from tests.maps import reference_crop
@@ -95,7 +96,7 @@ def synth(tmp_path_factory) -> dict:
     paths = generate_dataset(out, n_scenes=1, seed=3, n_frames=60)
     w2e = np.array(json.loads(paths["meta"].read_text())["world_to_ecef"])
     raster = MapRaster.build_or_open(paths["map"], w2e, out / "cache")
-    return {"raster": raster, "scene": open_store(paths["scenes"]).read_scene(0)}
+    return {"raster": raster, "scene": open_store(paths["scenes"]).read_scene(0), "map": paths["map"], "w2e": w2e}
 
 
 def synth_requests(raster: MapRaster, scene, seed: int) -> list[tuple]:
@@ -137,6 +138,16 @@ def test_synthetic_map_random_poses_and_lights(synth, interpolation):
     requests = synth_requests(synth["raster"], synth["scene"], seed=11)
     seen = assert_same_crops(synth["raster"].path, requests, interpolation)
     assert seen["mosaic"]
+
+
+@pytest.mark.parametrize("tile_px", [128, 2048])
+def test_synthetic_map_other_tile_sizes(synth, tile_px, tmp_path):
+    """Smaller tiles (more of them per window and in the mosaic) and tiles too large for a mosaic. The LRU holds
+    every tile: a zoomed-out window of 128² tiles needs more than the default, which the reference mishandles."""
+    path = build_or_reuse(synth["map"], synth["w2e"], tmp_path, RasterParams(tile_px=tile_px))
+    requests = synth_requests(MapRaster(path), synth["scene"], seed=14)[::2]
+    seen = assert_same_crops(path, requests, "nearest", cache_tiles=4096)
+    assert seen["mosaic"] == (tile_px <= 1024)
 
 
 def test_synthetic_map_through_zarr_reads(synth, monkeypatch):
