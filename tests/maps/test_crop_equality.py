@@ -37,8 +37,9 @@ def raster_from_world(xy, yaw: float, px_per_m: float = 4.0, size_px=(512, 512))
     return raster_from_ego @ np.linalg.inv(world_from_ego)
 
 
-def assert_same_crops(path: Path, requests: list[tuple], interpolation: str, **kwargs) -> dict:
-    """Crop every request ``(raster_from_world, light_state, size_px)`` with both implementations, in order."""
+def assert_same_crops(path: Path, requests: list[tuple], interpolation: str, **kwargs) -> bool:
+    """Crop every request ``(raster_from_world, light_state, size_px)`` with both implementations, in order;
+    returns whether the new one used its mosaic (the random-access path)."""
     ref = reference_crop.MapRaster(path, interpolation=interpolation, **kwargs)
     new = MapRaster(path, interpolation=interpolation, **kwargs)
     buffers: dict[tuple, np.ndarray] = {}
@@ -49,7 +50,7 @@ def assert_same_crops(path: Path, requests: list[tuple], interpolation: str, **k
         if not np.array_equal(got, want):
             bad = np.argwhere((got != want).any(axis=-1))
             pytest.fail(f"request {i} (size {size}): {len(bad)} pixels differ, first at (row, col) {bad[0].tolist()}")
-    return {"windows": new._window_gen, "mosaic": new._mosaic is not None}
+    return new._mosaic is not None
 
 
 def random_state(rng: np.random.Generator, n_groups: int) -> np.ndarray | None:
@@ -85,8 +86,7 @@ def test_real_scene_on_map_a_in_order_and_shuffled(map_a_raster, real_scene, int
         for f in order
     ]
     assert sum(len(s) > 0 for _, s, _ in requests) > len(requests) // 4  # real lights are lit in many frames
-    seen = assert_same_crops(map_a_raster.path, requests, interpolation)
-    assert seen["mosaic"]  # shuffled frames took the random-access path
+    assert assert_same_crops(map_a_raster.path, requests, interpolation)  # shuffled: the random-access path
 
 
 # -- a synthetic map with traffic lights
@@ -136,8 +136,7 @@ def synth_requests(raster: MapRaster, scene, seed: int) -> list[tuple]:
 @pytest.mark.parametrize("interpolation", INTERPOLATIONS)
 def test_synthetic_map_random_poses_and_lights(synth, interpolation):
     requests = synth_requests(synth["raster"], synth["scene"], seed=11)
-    seen = assert_same_crops(synth["raster"].path, requests, interpolation)
-    assert seen["mosaic"]
+    assert assert_same_crops(synth["raster"].path, requests, interpolation)
 
 
 @pytest.mark.parametrize("tile_px", [128, 2048])
@@ -146,8 +145,7 @@ def test_synthetic_map_other_tile_sizes(synth, tile_px, tmp_path):
     every tile: a zoomed-out window of 128² tiles needs more than the default, which the reference mishandles."""
     path = build_or_reuse(synth["map"], synth["w2e"], tmp_path, RasterParams(tile_px=tile_px))
     requests = synth_requests(MapRaster(path), synth["scene"], seed=14)[::2]
-    seen = assert_same_crops(path, requests, "nearest", cache_tiles=4096)
-    assert seen["mosaic"] == (tile_px <= 1024)
+    assert assert_same_crops(path, requests, "nearest", cache_tiles=4096) == (tile_px <= 1024)
 
 
 def test_synthetic_map_through_zarr_reads(synth, monkeypatch):
