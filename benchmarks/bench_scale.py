@@ -369,8 +369,11 @@ def _real_spec(store: Path) -> dict:
 # ---------------------------------------------------------------------------------------------------- projection
 def projection(rows: list[dict], full: dict) -> dict:
     """train_full at the study's config (stride 1, 14 settings) from this run's largest N and the cost model."""
-    from lyftprep.pipeline.config import DEFAULT_SAMPLES_PER_SHARD
+    import numpy as np
+
+    from lyftprep.pipeline.config import ShardConfig
     from lyftprep.pipeline.costs import DEFAULTS
+    from lyftprep.pipeline.plan import scenes_per_shard
 
     real = [r for r in rows if r["label"] == "real"]
     samples = full["frames"] - 2 * full["scenes"]  # ≥ 1 past and ≥ 1 future frame
@@ -382,7 +385,9 @@ def projection(rows: list[dict], full: dict) -> dict:
                                            + n_tracker * c["tracks:tracker"])
         + samples * (c["static"] + full["settings"] * c["identity"])
     )  # fmt: skip
-    shards = -(-samples // DEFAULT_SAMPLES_PER_SHARD)
+    per_scene_samples = samples / full["scenes"]
+    block = scenes_per_shard(ShardConfig(), np.array([per_scene_samples]), np.array([per_scene_rows]))
+    shards = -(-full["scenes"] // block)  # blocks of consecutive scenes, as the planner cuts them
     cpu += shards * c["task"]
     files_per_shard = 4 + 5 * full["settings"]
     bytes_ = samples * (c["bytes:static"] + full["settings"] * c["bytes:identity"]) + full[
@@ -390,6 +395,7 @@ def projection(rows: list[dict], full: dict) -> dict:
     ] * per_scene_rows * (full["settings"] * c["bytes:tracks"])
     out = {
         "samples": samples,
+        "scenes_per_shard": int(block),
         "shards": shards,
         "cpu_hours": cpu / 3600,
         "hours_on_64_cores": cpu / 3600 / 64,
@@ -469,8 +475,8 @@ def targets(res: dict) -> list[dict]:
         ]  # fmt: skip
     t += [
         {"target": f"≤ {GOALS['files_per_scene']} files + folders per scene at 14 settings, full-length scenes",
-         "value": f"{pj['files_per_scene']:.1f} (train_full projection: 4 + 5 × 14 files per shard of "
-                  f"{2048} samples)", "met": pj["files_per_scene"] <= GOALS["files_per_scene"]},
+         "value": f"{pj['files_per_scene']:.2f} (train_full projection: 4 + 5 × 14 files per shard of "
+                  f"{pj['scenes_per_shard']} scenes)", "met": pj["files_per_scene"] <= GOALS["files_per_scene"]},
         {"target": "train_full cache ≤ 1.5 M inodes", "value": f"{pj['inodes'] / 1e6:.2f} M",
          "met": pj["inodes"] <= GOALS["train_full_inodes"]},
     ]  # fmt: skip
