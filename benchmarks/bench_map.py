@@ -221,13 +221,14 @@ def main() -> int:
         rows.append(row)
         shutil.rmtree(cache, ignore_errors=True)
     result = {"rows": rows, "cpu_count": os.cpu_count(), "cv2_threads": cv2.getNumThreads(), "opencv": cv2.__version__}
-    print(markdown(rows))
+    print(markdown(result))
     if args.out:
         args.out.write_text(json.dumps(result, indent=1))
     return 0
 
 
-def markdown(rows: list[dict]) -> str:
+def markdown(result: dict) -> str:
+    rows = result["rows"]
     lines = [
         "| case | frames | crop | lyftprep ms/frame (p50 / p95) | l5kit rasterize ms/frame | l5kit render_semantic_map"
         " ms/frame | speed-up vs rasterize | vs render | raster build s | raster MB (tiles stored/total) |",

@@ -105,7 +105,14 @@ def main() -> None:
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-objstore-"))
     catalog = write_catalog(tmp / "catalog.yaml", scenes, features)
-    result: dict = {"scenes": scenes, "features": features, "repeats": repeats, "passes": passes}
+    result: dict = {
+        "scenes": scenes,
+        "features": features,
+        "repeats": repeats,
+        "passes": passes,
+        "workers": args.workers,
+        "batch_size": args.batch_size,
+    }
     try:
         with moto_server() as endpoint:
             os.environ.update(DUMMY_ENV)
@@ -132,12 +139,13 @@ def main() -> None:
             result["loader"] = rows
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    print(markdown(result, args.workers, args.batch_size))
+    print(markdown(result))
     if args.out:
         args.out.write_text(json.dumps(result, indent=1))
 
 
-def markdown(res: dict, workers: int, batch: int) -> str:
+def markdown(res: dict) -> str:
+    workers, batch = res["workers"], res["batch_size"]
     b_local, b_bucket = (statistics.median(res["build_s"][k]) for k in ("local", "bucket"))
     f = res["features"]
     lines = [

@@ -92,25 +92,36 @@ def main(argv: list[str] | None = None) -> int:
             r = score_scene(scene, ident.track_id, ident.confirmed)
             scores.append({"noise": name, **r, **{f"stat_{k}": v for k, v in ident.stats.items()}})
 
-    print(f"## Speed (one core, median of {args.repeats})\n")
-    print("| scene | what | agent rows | detections | ms | agent rows/s | detections/s |")
-    print("|---|---|---:|---:|---:|---:|---:|")
-    for r in speed:
-        print(f"| {r['scene']} | {r['what']} | {r['rows']} | {r['detections']} | {r['seconds'] * 1e3:.1f} | "
-              f"{r['rows_per_s']:,.0f} | {r['detections_per_s']:,.0f} |")  # fmt: skip
-    if scores:
-        print("\n## Scores on the real scene against dataset identities (2 m gate)\n")
-        print("| noise | IDSW | MOTA | IDF1 | frag | mostly tracked | misses | objects |")
-        print("|---|---:|---:|---:|---:|---:|---:|---:|")
-        for r in scores:
-            print(f"| {r['noise']} | {r['num_switches']} | {r['mota']:.4f} | {r['idf1']:.4f} | "
-                  f"{r['num_fragmentations']} | {r['mostly_tracked']}/{r['num_unique_objects']} | {r['num_misses']} | "
-                  f"{r['num_objects']} |")  # fmt: skip
+    meta = {"python": platform.python_version(), "numpy": np.__version__, "machine": platform.machine(),
+            "processor": platform.processor(), "cpus": os.cpu_count(), "repeats": args.repeats}  # fmt: skip
+    result = {"meta": meta, "speed": speed, "scores": scores}
+    print(markdown(result))
     if args.out:
-        meta = {"python": platform.python_version(), "numpy": np.__version__, "machine": platform.machine(),
-                "processor": platform.processor(), "cpus": os.cpu_count(), "repeats": args.repeats}  # fmt: skip
-        args.out.write_text(json.dumps({"meta": meta, "speed": speed, "scores": scores}, indent=2))
+        args.out.write_text(json.dumps(result, indent=2))
     return 0
+
+
+def markdown(result: dict) -> str:
+    """The speed table and, with the real scene, its tracking scores (also re-rendered from a saved JSON)."""
+    speed, scores = result["speed"], result["scores"]
+    lines = [
+        f"## Speed (one core, median of {result['meta']['repeats']})",
+        "",
+        "| scene | what | agent rows | detections | ms | agent rows/s | detections/s |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in speed:
+        lines.append(f"| {r['scene']} | {r['what']} | {r['rows']} | {r['detections']} | {r['seconds'] * 1e3:.1f} | "
+                     f"{r['rows_per_s']:,.0f} | {r['detections_per_s']:,.0f} |")  # fmt: skip
+    if scores:
+        lines += ["", "## Scores on the real scene against dataset identities (2 m gate)", "",
+                  "| noise | IDSW | MOTA | IDF1 | frag | mostly tracked | misses | objects |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+        for r in scores:
+            lines.append(f"| {r['noise']} | {r['num_switches']} | {r['mota']:.4f} | {r['idf1']:.4f} | "
+                         f"{r['num_fragmentations']} | {r['mostly_tracked']}/{r['num_unique_objects']} | "
+                         f"{r['num_misses']} | {r['num_objects']} |")  # fmt: skip
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
