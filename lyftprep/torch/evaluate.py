@@ -77,29 +77,37 @@ def agent_table(
     batch_size: int = 8,
     workers: int = 0,
     device: torch.device | str = "cpu",
+    catalog=None,
 ) -> pl.DataFrame:
     """One row per real agent: sample_id, agent_index, status (scored | shared_cell | short_future),
-    future_steps, steps, at, ct, ade, fde (null unless scored), and one bool per subset."""
+    future_steps, steps, at, ct, ade, fde (null unless scored), and one bool per subset. ``catalog`` (``ds``'s):
+    on an object-store cache, the shards are fetched ahead of the readers in the order they are read."""
+    from lyftprep.cache.prefetch import PrefetchSampler
     from lyftprep.torch.train import make_loader
 
     model.eval()
     subset_cols = [f"subset_{n}" for n in ds.subset_names]
     keys = ("sample_id", "agent_index", "status", "future_steps", *METRICS, "steps", *subset_cols)
     cols: dict[str, list[np.ndarray]] = {k: [] for k in keys}
-    loader = make_loader(ds, batch_size, None, workers)
-    for batch in loader:
-        batch = to_device(batch, device)
-        pred = gather_agents(model(batch), batch["agents_cell"])
-        rows = score_batch(pred[..., :2], batch, protocol)
-        bi, ai = rows.pop("batch_index"), rows.pop("agent_index")
-        cols["sample_id"].append(batch["sample_id"][bi].cpu().numpy())
-        cols["agent_index"].append(ai.cpu().numpy())
-        for k, v in rows.items():
-            cols[k].append(v.cpu().numpy())
-        for c in subset_cols:
-            cols[c].append(batch[c][bi, ai].cpu().numpy())
-    if hasattr(loader, "close"):
-        loader.close()
+    order = range(len(ds)) if catalog is None else PrefetchSampler(range(len(ds)), ds, catalog)
+    loader = make_loader(ds, batch_size, order, workers)
+    try:
+        for batch in loader:
+            batch = to_device(batch, device)
+            pred = gather_agents(model(batch), batch["agents_cell"])
+            rows = score_batch(pred[..., :2], batch, protocol)
+            bi, ai = rows.pop("batch_index"), rows.pop("agent_index")
+            cols["sample_id"].append(batch["sample_id"][bi].cpu().numpy())
+            cols["agent_index"].append(ai.cpu().numpy())
+            for k, v in rows.items():
+                cols[k].append(v.cpu().numpy())
+            for c in subset_cols:
+                cols[c].append(batch[c][bi, ai].cpu().numpy())
+    finally:
+        if isinstance(order, PrefetchSampler):
+            order.stop()
+        if hasattr(loader, "close"):
+            loader.close()
     return _agent_frame(cols, subset_cols)
 
 
@@ -191,7 +199,7 @@ def evaluate(
     for setting in noise:
         t0 = time.perf_counter()
         ds = ShardDataset(cat, source, setting, inputs=spec.inputs, compact=compact, subsets=queries)
-        agents = agent_table(model, ds, protocol, batch_size, workers, dev)
+        agents = agent_table(model, ds, protocol, batch_size, workers, dev, catalog=cat)
         if per_agent_dir:
             os.makedirs(per_agent_dir, exist_ok=True)
             agents.write_parquet(os.path.join(per_agent_dir, f"{setting}.parquet"))

@@ -18,6 +18,7 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader
 
+from lyftprep.cache.prefetch import PrefetchSampler
 from lyftprep.errors import BadInputError
 from lyftprep.torch.config import TrainConfig
 from lyftprep.torch.dataset import ShardDataset, collate
@@ -277,8 +278,11 @@ def train(cfg: TrainConfig, log=print) -> TrainSummary:
     model.train()
     # One loader for the whole run (workers persist across epochs); each pass asks the sampler for its indices in
     # this process, so set_epoch and a resumed position take effect at the next pass.
+    # On an object-store cache the shards of each pass's order are fetched ahead of the readers (a pass-through on
+    # a local one); the checkpoint's position still comes from `sampler` and the batches counted here.
+    order = PrefetchSampler(sampler, ds, cat)
     loader = make_loader(
-        ds, cfg.batch_size, sampler, cfg.workers, pin=device.type == "cuda", persistent=True, kind=cfg.loader
+        ds, cfg.batch_size, order, cfg.workers, pin=device.type == "cuda", persistent=True, kind=cfg.loader
     )
     try:
         while epoch < cfg.epochs and step < limit:
@@ -325,6 +329,7 @@ def train(cfg: TrainConfig, log=print) -> TrainSummary:
             checkpoint(done=done)
     finally:
         log_fh.close()
+        order.stop()  # the prefetch thread, if one runs
         if hasattr(loader, "close"):
             loader.close()  # stops the workers
     seconds = time.perf_counter() - t0

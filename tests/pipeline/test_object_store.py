@@ -273,6 +273,43 @@ def test_a_loader_epoch_from_the_bucket_equals_one_from_a_local_cache(built, tmp
     assert prefetching.fetched > 0
 
 
+def test_training_and_scoring_from_the_bucket_prefetch_the_shards(built, tmp_path, monkeypatch):
+    """``train`` and ``evaluate`` (what ``lyftprep train`` / ``evaluate`` run) read the bucket through a cold local
+    cache with the shards of each pass fetched ahead of the readers, and train as a local cache does."""
+    pytest.importorskip("torch")
+    from lyftprep.cache import prefetch
+    from lyftprep.torch import evaluate as evaluate_module
+    from lyftprep.torch import train as train_module
+    from lyftprep.torch.config import TrainConfig
+
+    catalog, local, s3 = built
+    monkeypatch.setenv("LYFTPREP_LOCAL_CACHE", str(tmp_path / "cold"))
+    fetched: list[int] = []
+
+    class Counting(prefetch.PrefetchSampler):
+        def stop(self) -> None:
+            super().stop()
+            fetched.append(self.fetched)
+
+    monkeypatch.setattr(prefetch, "PrefetchSampler", Counting)
+    monkeypatch.setattr(train_module, "PrefetchSampler", Counting)
+    cfg = dict(catalog=str(catalog), source="syn", backbone="tiny", width=8, blocks=1, head_channels=16,
+               batch_size=4, epochs=1, max_steps=3, checkpoint_every=0, log_every=0, threads=1)  # fmt: skip
+    remote = train_module.train(TrainConfig(out=str(tmp_path / "remote"), cache=s3.url(), **cfg), log=quiet)
+    assert fetched and fetched[-1] > 0  # the training pass's shards came through the prefetch thread
+    here = train_module.train(TrainConfig(out=str(tmp_path / "local"), cache=str(local), **cfg), log=quiet)
+    assert fetched[-1] == 0  # a local cache: a pass-through
+    assert remote.last_loss == here.last_loss and remote.steps == here.steps
+
+    fetched.clear()
+    monkeypatch.setenv("LYFTPREP_LOCAL_CACHE", str(tmp_path / "cold-again"))
+    table = evaluate_module.evaluate(
+        str(tmp_path / "remote" / train_module.CHECKPOINT), noise=["none"], source="syn", allow_train_source=True,
+        log=quiet,
+    )  # fmt: skip
+    assert table.height > 0 and fetched and fetched[-1] > 0
+
+
 def test_gc_on_the_bucket_removes_what_no_fingerprint_references(built, tmp_path):
     """Last in this module: it removes the second noise setting's objects from the shared bucket."""
     from lyftprep.pipeline.gc import collect_garbage
