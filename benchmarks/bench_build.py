@@ -177,7 +177,7 @@ def _light_crops(job, cfg) -> list[tuple]:
     import polars as pl
 
     from lyftprep.cache import layout
-    from lyftprep.cache.fs import open_cache_fs
+    from lyftprep.cache.storage import open_cache_fs
     from lyftprep.features.geometry import invert_rigid
     from lyftprep.shards.arrays import ArrayGroupReader
 
@@ -202,7 +202,7 @@ def real_scene(tmp: Path, rounds: int, repeats: int, l5py: Path | None, agents: 
     lyftprep builds one shard of the default size: the real scene repeated 8 times (1,968 samples), so per-task
     fixed costs count as they do in a real build; l5kit's samples are the real scene's same frames.
     """
-    from lyftprep.cache.fs import open_cache_fs
+    from lyftprep.cache.storage import open_cache_fs
     from lyftprep.features.selection import sample_frames
     from lyftprep.io import open_store
     from lyftprep.maps.crop import MapRaster

@@ -277,7 +277,7 @@ def fixed_costs(tmp: Path, repeats: int = 3) -> dict:
 
     import numpy as np
 
-    from lyftprep.cache.fs import open_cache_fs
+    from lyftprep.cache.storage import open_cache_fs
     from lyftprep.features.selection import sample_frames
     from lyftprep.pipeline.config import ShardConfig, load_catalog
     from lyftprep.pipeline.plan import plan_build, scenes_per_shard

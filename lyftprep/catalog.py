@@ -23,7 +23,7 @@ from pathlib import Path
 import polars as pl
 
 from lyftprep.cache import layout
-from lyftprep.cache.fs import open_cache_fs
+from lyftprep.cache.storage import open_cache_fs
 from lyftprep.errors import CacheError, CatalogError
 from lyftprep.pipeline.config import CatalogConfig, load_catalog
 

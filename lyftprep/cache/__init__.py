@@ -4,6 +4,7 @@ build's exclusive lock (``lock``). Every writer and reader of the cache goes thr
 
 A cache root is a local or shared-filesystem folder (``fs.LocalCacheFS``) or any fsspec URL (``remote``: an
 object store, with ``objlock`` for its lock, ``mirror`` for the readers' size-bounded local copies and
-``prefetch`` to fetch them ahead of a sampler); ``fs.open_cache_fs`` picks, and ``options`` holds the storage
-options (credentials) that are never shown or written.
+``prefetch`` to fetch them ahead of a sampler); ``storage.open_cache_fs`` picks, ``paths`` reads and hashes
+local paths and URLs alike, and ``options`` holds the storage options (credentials) that are never shown or
+written. Imports go one way: storage → remote → fs → folder → manifest → paths / layout.
 """

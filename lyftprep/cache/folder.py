@@ -16,8 +16,9 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-from lyftprep.cache.fs import sha256_path as sha256_file
 from lyftprep.cache.layout import FOLDER_MANIFEST
+from lyftprep.cache.manifest import seal, seal_intact
+from lyftprep.cache.paths import sha256_path as sha256_file
 
 MANIFEST = FOLDER_MANIFEST
 STAGING_PREFIX = ".staging-"
@@ -44,8 +45,6 @@ def _files(root: Path) -> list[str]:
 
 
 def write_manifest(tmp: str, stage: str, fingerprint: str, rows: dict[str, int], extra: dict | None = None) -> dict:
-    from lyftprep.cache.manifest import seal
-
     root = Path(tmp)
     files = {rel: {"bytes": (root / rel).stat().st_size, "sha256": sha256_file(root / rel)} for rel in _files(root)}
     manifest = {
@@ -104,8 +103,6 @@ def verify_folder(folder: str | os.PathLike[str], deep: bool = True) -> list[Ver
     folder = Path(folder)
     if not folder.is_dir():
         return [VerifyProblem(str(folder), "missing folder")]
-    from lyftprep.cache.manifest import seal_intact
-
     manifest = read_manifest(folder)
     if manifest is None:
         return [VerifyProblem(str(folder), f"missing or unreadable {MANIFEST}")]

@@ -5,7 +5,7 @@ the output's fingerprint, then write the manifest that names those files (their 
 reader trusts a file only through a manifest whose fingerprint it expects, so nothing needs an atomic folder
 rename, and a killed build leaves at most files that no manifest names.
 
-Two storages implement one interface (:class:`CacheFS`), and this module is the one place that picks:
+Two storages implement one interface (:class:`CacheFS`); :func:`lyftprep.cache.storage.open_cache_fs` picks:
 
 * :class:`LocalCacheFS`, a local or shared filesystem: a file is written to a temporary name beside its final
   one, flushed and renamed into place; readers open the files themselves.
@@ -17,51 +17,19 @@ Two storages implement one interface (:class:`CacheFS`), and this module is the 
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
 import shutil
 import uuid
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 from lyftprep.cache import layout
+from lyftprep.cache.folder import clean_staging, is_current, publish, read_manifest, staging_dir
+from lyftprep.cache.paths import sha256_path
 
 TMP_PREFIX = ".tmp-"
 REMOTE_CONCURRENCY = 16  # requests in flight when a remote cache is read object by object (verify)
-
-
-def is_url(path: str) -> bool:
-    """An fsspec URL other than ``file://`` (those are local paths)."""
-    return "://" in str(path) and not str(path).startswith("file://")
-
-
-def read_path_bytes(path: str | os.PathLike[str]) -> bytes:
-    """The bytes of a local file or an fsspec URL (the maps and metadata a remote cache holds)."""
-    path = str(path)
-    if is_url(path):
-        import fsspec
-
-        with fsspec.open(path, "rb") as fh:
-            return fh.read()
-    with open(path.removeprefix("file://"), "rb") as fh:
-        return fh.read()
-
-
-def sha256_path(path: str | os.PathLike[str]) -> str:
-    """sha256 of a local file or an fsspec URL, streamed."""
-    path = str(path)
-    h = hashlib.sha256()
-    if is_url(path):
-        import fsspec
-
-        opener = fsspec.open(path, "rb")
-    else:
-        opener = open(path.removeprefix("file://"), "rb")
-    with opener as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 class CacheFS:
@@ -242,15 +210,11 @@ class LocalCacheFS(CacheFS):
             fh.write(line.rstrip("\n") + "\n")
 
     def staging_folder(self, prefix: str) -> str:
-        from lyftprep.cache.folder import staging_dir
-
         return staging_dir(self.path(prefix))
 
     def publish_folder(self, staged: str, prefix: str) -> None:
         """Rename into place, replacing an older version; when another process finished the same output first
         (same fingerprint), keep theirs."""
-        from lyftprep.cache.folder import is_current, publish, read_manifest
-
         final = self.path(prefix)
         fingerprint = (read_manifest(staged) or {}).get("fingerprint")
         try:
@@ -328,8 +292,6 @@ class LocalCacheFS(CacheFS):
 
     def remove_staging_leftovers(self) -> int:
         """Staged (``.tmp-``) files under the sources, staging folders of maps and inputs."""
-        from lyftprep.cache.folder import clean_staging
-
         n = 0
         for key, _ in list(self.walk(layout.SOURCES)):
             if key.rsplit("/", 1)[-1].startswith(TMP_PREFIX):
@@ -343,19 +305,3 @@ class LocalCacheFS(CacheFS):
         from lyftprep.cache.lock import file_lock
 
         return file_lock(self.root, log, timeout_s, wait)
-
-
-def open_cache_fs(
-    root: str,
-    storage_options: Mapping[str, Any] | None = None,
-    local_cache: str | None = None,
-    local_cache_bytes: int | None = None,
-) -> CacheFS:
-    """The storage of a cache root: a local or shared-filesystem path (or ``file://``), or any fsspec URL, whose
-    credentials and endpoint come from ``storage_options`` or the environment (fsspec's way, e.g.
-    ``AWS_ENDPOINT_URL``); ``local_cache`` is where a remote cache's readers keep their local copies."""
-    if is_url(root):
-        from lyftprep.cache.remote import RemoteCacheFS
-
-        return RemoteCacheFS(root, storage_options, local_cache, local_cache_bytes)
-    return LocalCacheFS(root.removeprefix("file://"))

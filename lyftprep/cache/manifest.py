@@ -13,9 +13,13 @@ import json
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from lyftprep.cache import layout
-from lyftprep.cache.fs import CacheFS, sha256_path
+from lyftprep.cache.paths import sha256_path
+
+if TYPE_CHECKING:  # the storages use the manifests: only their type is needed here
+    from lyftprep.cache.fs import CacheFS
 
 MANIFEST_VERSION = 2
 SEAL = "manifest_sha256"

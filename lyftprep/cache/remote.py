@@ -29,9 +29,11 @@ from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
 from lyftprep.cache import layout
+from lyftprep.cache.folder import is_current
 from lyftprep.cache.fs import CacheFS
 from lyftprep.cache.mirror import LocalMirror
 from lyftprep.cache.options import StorageOptions
+from lyftprep.cache.paths import sha256_path
 from lyftprep.errors import CacheError
 
 STAGING_PREFIX = "lyftprep-staging-"
@@ -261,8 +263,6 @@ class RemoteCacheFS(CacheFS):
     def local_folder(self, prefix: str) -> str:
         """Every file of the folder output at ``prefix`` (a map raster), fetched once and checked against its
         MANIFEST.json, which is written last locally too (a local copy is complete exactly when it has one)."""
-        from lyftprep.cache.folder import is_current
-
         final = self.reader_path(prefix)
         manifest = self.read_json(f"{prefix}/{layout.FOLDER_MANIFEST}")
         if manifest is None or not isinstance(manifest.get("files"), dict):
@@ -334,8 +334,6 @@ def _local_size(path: str) -> int | None:
 
 def _check_copy(where: str, tmp: str, info: dict) -> None:
     """A downloaded file must be what its manifest recorded (else nothing is kept: the caller removes ``tmp``)."""
-    from lyftprep.cache.fs import sha256_path
-
     size = os.path.getsize(tmp)
     if size != info["bytes"]:
         raise CacheError(f"cache object '{where}'", f"size {size} != manifest {info['bytes']}; run `lyftprep verify`")

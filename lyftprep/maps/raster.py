@@ -263,7 +263,7 @@ def build_map_raster(
 def raster_name(pb_path: str | Path, world_to_ecef: np.ndarray, params: RasterParams) -> str:
     """The cache folder name of the raster of this map file (a local path or a URL), ``world_to_ecef`` and
     parameters: ``map_raster_<fingerprint>.zarr``."""
-    from lyftprep.cache.fs import read_path_bytes
+    from lyftprep.cache.paths import read_path_bytes
     from lyftprep.errors import MapError
 
     try:

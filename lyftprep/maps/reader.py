@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from google.protobuf.message import DecodeError
 
-from lyftprep.cache.fs import read_path_bytes
+from lyftprep.cache.paths import read_path_bytes
 from lyftprep.errors import MapError
 from lyftprep.maps import proto
 from lyftprep.maps.geo import deltas_cm_to_world

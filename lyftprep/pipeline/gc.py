@@ -15,8 +15,9 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 from lyftprep.cache import layout
-from lyftprep.cache.fs import CacheFS, open_cache_fs
+from lyftprep.cache.fs import CacheFS
 from lyftprep.cache.lock import cache_lock
+from lyftprep.cache.storage import open_cache_fs
 from lyftprep.pipeline.config import CatalogConfig
 from lyftprep.pipeline.inputs import resolve_inputs, synthetic_key
 from lyftprep.pipeline.plan import map_fingerprint, plan_source_shards

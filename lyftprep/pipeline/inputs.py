@@ -13,7 +13,9 @@ from pathlib import Path
 
 from lyftprep.cache import layout
 from lyftprep.cache.folder import write_manifest
-from lyftprep.cache.fs import CacheFS, is_url, open_cache_fs
+from lyftprep.cache.fs import CacheFS
+from lyftprep.cache.paths import is_url
+from lyftprep.cache.storage import open_cache_fs
 from lyftprep.errors import CatalogError
 from lyftprep.pipeline.config import SourceConfig, SyntheticSpec
 from lyftprep.pipeline.fingerprint import digest

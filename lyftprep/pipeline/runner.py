@@ -15,8 +15,9 @@ from collections import Counter
 from dataclasses import dataclass
 
 from lyftprep.cache import layout
-from lyftprep.cache.fs import CacheFS, open_cache_fs
+from lyftprep.cache.fs import CacheFS
 from lyftprep.cache.lock import cache_lock
+from lyftprep.cache.storage import open_cache_fs
 from lyftprep.pipeline.config import CatalogConfig
 from lyftprep.pipeline.costs import record_costs
 from lyftprep.pipeline.execute import run_jobs

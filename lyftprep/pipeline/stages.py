@@ -17,8 +17,8 @@ import numpy as np
 import polars as pl
 
 from lyftprep.cache import layout
-from lyftprep.cache.fs import open_cache_fs
 from lyftprep.cache.manifest import StageOutput
+from lyftprep.cache.storage import open_cache_fs
 from lyftprep.errors import BadInputError, CacheError
 from lyftprep.io import open_store
 from lyftprep.pipeline.faults import fault_point

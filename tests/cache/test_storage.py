@@ -12,10 +12,11 @@ import uuid
 import pytest
 
 from lyftprep.cache.folder import write_manifest
-from lyftprep.cache.fs import LocalCacheFS, open_cache_fs
+from lyftprep.cache.fs import LocalCacheFS
 from lyftprep.cache.manifest import StageOutput, seal, seal_intact, verify_folder_output, verify_manifest
 from lyftprep.cache.options import StorageOptions
 from lyftprep.cache.remote import RemoteCacheFS
+from lyftprep.cache.storage import open_cache_fs
 from lyftprep.errors import CacheError, CatalogError
 from lyftprep.pipeline.config import load_catalog
 from tests.pipeline.conftest import write_catalog

@@ -66,8 +66,8 @@ def _assert_recovered(catalog: Path, s3, expect: dict, again: bool = False) -> s
 
 def _nothing_complete_looking_is_partial(catalog: Path, s3) -> None:
     """Every manifest in the bucket verifies against its objects: a kill never leaves a manifest ahead of them."""
-    from lyftprep.cache.fs import open_cache_fs
     from lyftprep.cache.manifest import verify_manifest
+    from lyftprep.cache.storage import open_cache_fs
 
     fs = open_cache_fs(s3.url())
     for key in s3.keys():
