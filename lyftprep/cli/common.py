@@ -50,8 +50,7 @@ def add_catalog_options(p: argparse.ArgumentParser, nested: bool = False) -> Non
     """``--catalog`` (default ./catalog.yaml) and ``--cache``; ``nested``: a subcommand's subcommand (its parent
     already set the defaults)."""
     if nested:
-        for name in SHARED:
-            _declare(p, name)
+        add_top_level_options(p)
         return
     add_shared_option(p, "catalog", "catalog.yaml")
     add_shared_option(p, "cache", None)

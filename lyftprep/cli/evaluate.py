@@ -87,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
     if noise == ["all"]:
         state = load_checkpoint(ckpt)
         noise = open_catalog(args.catalog or state["data"]["catalog"], args.cache).noise_settings
-    compact = False if args.dense else None
+    compact = not args.dense  # by default the compact form: the same image, composed on the model's device
     df = evaluate(
         ckpt,
         noise,

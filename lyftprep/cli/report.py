@@ -35,7 +35,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from lyftprep.torch.evaluate import markdown_table
-    from lyftprep.torch.report import load_results, tracking_scores, write_json, write_report
+    from lyftprep.torch.report import TRACKING_COLUMNS, load_results, tracking_scores, write_json, write_report
 
     df = load_results(args.results)
     text, pngs = write_report(df, args.out_dir, prefix=args.prefix, title=args.title, modes_p=args.modes_p)
@@ -45,8 +45,8 @@ def run(args: argparse.Namespace) -> int:
         cat = Catalog.open(args.catalog, cache=args.cache)
         settings = [n for n in df["noise"].unique().to_list() if n != "none"]
         scores = tracking_scores(cat, args.source, settings)
-        cols = [c for c in ("noise", "num_objects", "num_switches", "num_fragmentations", "mota", "idf1")]
-        text += "\n## Tracking scores of the noise settings\n\n" + markdown_table(scores.select(cols)) + "\n"
+        table = markdown_table(scores.select(list(TRACKING_COLUMNS)))
+        text += "\n## Tracking scores of the noise settings\n\n" + table + "\n"
     print(text)
     if args.json:
         write_json(df, args.json)

@@ -156,7 +156,7 @@ def evaluate(
     batch_size: int = 8,
     workers: int = 0,
     device: str = "auto",
-    compact: bool | None = None,
+    compact: bool = True,
     model_name: str | None = None,
     per_agent_dir: str | None = None,
     protocol: str = DEFAULT_PROTOCOL,
@@ -194,7 +194,6 @@ def evaluate(
     }
     subsets = dict(STUDY_SUBSETS if subsets is None else subsets)
     queries = {k: v for k, v in subsets.items() if v}
-    compact = True if compact is None else compact  # by default: the same image, composed on the model's device
     rows = []
     for setting in noise:
         t0 = time.perf_counter()

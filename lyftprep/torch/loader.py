@@ -93,16 +93,11 @@ def _batch_tensor(storage: np.ndarray, key: str) -> torch.Tensor:
 
 # ---- the worker ------------------------------------------------------------------------------------------------
 def _direct_keys(dataset, layout: dict) -> list[str]:
-    """Slot keys the dataset can write straight into caller buffers (``get(i, buffers=...)``)."""
-    layout_of = getattr(dataset, "buffer_layout", None)
-    if layout_of is None or not hasattr(dataset, "get"):
+    """Slot keys the dataset can write straight into caller buffers (``get(i, buffers=...)``): all of them when
+    the slots were laid out from its own ``buffer_layout`` (:func:`_sample_arrays`), none otherwise."""
+    if not (hasattr(dataset, "buffer_layout") and hasattr(dataset, "get")):
         return []
-    own = layout_of()
-    return [
-        k
-        for k, (_, shape, dt) in layout.items()
-        if k in own and (tuple(own[k][0]), np.dtype(own[k][1]).str) == (shape, dt)
-    ]
+    return list(layout)
 
 
 def _fits(value: torch.Tensor, shape: tuple[int, ...], dt: str) -> bool:

@@ -384,6 +384,9 @@ def write_results(df: pl.DataFrame, path: str) -> None:
         df.write_csv(path)
 
 
+TRACKING_COLUMNS = ("noise", "num_objects", "num_switches", "num_fragmentations", "mota", "idf1")  # the reports'
+
+
 def tracking_scores(cat, source: str | None, settings: Sequence[str]) -> pl.DataFrame:
     """CLEAR-MOT / IDF1 of each setting's cached identities against the dataset's (``score_settings``)."""
     import numpy as np

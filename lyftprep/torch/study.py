@@ -164,14 +164,16 @@ def catalog_path(study: Study) -> str:
     return path
 
 
-def model_config(study: Study, name: str, catalog: str) -> TrainConfig:
+def model_config(study: Study, name: str, catalog: str, source: str) -> TrainConfig:
+    """Model ``name``'s training run: the study's training settings, the model's own, trained on ``source`` (the
+    study's train source as resolved against its catalog, :func:`study_sources`)."""
     where = _where(study.path, f"models.{name}")
     cfg = config_from_mapping(study.training, _where(study.path, "training"))
     cfg = config_from_mapping(study.models[name], where, base=cfg)
     return cfg.replace(
         catalog=catalog,
         out=os.path.join(study.out, name),
-        source=study.train_source,
+        source=source,
         noise=study.train_noise,
     )
 
@@ -223,14 +225,13 @@ def _tracking_section(cat_path: str, source: str, noise: list[str]) -> str:
     """The tracking scores of the evaluated noise settings (or why they are missing)."""
     from lyftprep.catalog import Catalog
     from lyftprep.torch.evaluate import markdown_table
-    from lyftprep.torch.report import tracking_scores
+    from lyftprep.torch.report import TRACKING_COLUMNS, tracking_scores
 
     try:
         scores = tracking_scores(Catalog.open(cat_path), source, [n for n in noise if n != "none"])
     except Exception as exc:  # the tables above stand on their own; say why this one is missing
         return f"\n(tracking scores not computed: {exc})\n"
-    cols = ("noise", "num_objects", "num_switches", "num_fragmentations", "mota", "idf1")
-    keep = [c for c in cols if c in scores.columns]
+    keep = [c for c in TRACKING_COLUMNS if c in scores.columns]
     table = scores.select(keep or scores.columns[:8])
     return "\n## Tracking scores of the noise settings (eval source)\n\n" + markdown_table(table) + "\n"
 
@@ -267,7 +268,7 @@ def run_study(study: Study, log=print) -> str:
 
     results = []
     for i, name in enumerate(study.models, 1):
-        mcfg = model_config(study, name, cat_path).replace(source=train_source)
+        mcfg = model_config(study, name, cat_path, train_source)
         log(f"[study {study.name}] 2/4 train {name} ({i}/{len(study.models)}): {mcfg.inputs}, {mcfg.backbone}")
         t = time.perf_counter()
         summary = train(mcfg, log=log)
