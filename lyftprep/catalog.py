@@ -15,6 +15,7 @@ manifest (:mod:`lyftprep.cache.remote`).
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 from functools import cached_property
@@ -26,8 +27,6 @@ from lyftprep.cache import layout
 from lyftprep.cache.storage import open_cache_fs
 from lyftprep.errors import CacheError, CatalogError
 from lyftprep.pipeline.config import CatalogConfig, load_catalog
-
-INDEX_VERSION = 2  # the index.json layout these readers understand (lyftprep.pipeline.index writes it)
 
 DEFAULT_CATALOG = "catalog.yaml"
 AGENT_KEY = ["sample_id", "agent_index"]  # one agent row; also the order of every agent table
@@ -150,23 +149,22 @@ class Catalog:
 
     def _index_json(self, prefix: str, what: str, fix: str) -> dict:
         key = f"{prefix}/{layout.INDEX_MANIFEST}"
-        raw = self.fs.read_bytes(key)
+        raw = self.fs.read_bytes(key)  # one read: absent is "not built", unparsable is damaged
         if raw is None:
             raise CacheError(what, f"not built yet: run {fix}")
-        info = self.fs.read_json(key)
-        if info is None or "fingerprint" not in info or not isinstance(info.get("shards"), list):
+        try:
+            info = json.loads(raw)
+        except ValueError:
+            info = None
+        if not isinstance(info, dict) or "fingerprint" not in info or not isinstance(info.get("shards"), list):
             raise CacheError(f"index file '{self.fs.path(key)}'", f"unreadable; {self.repair_hint(key)}")
-        if info.get("index_version") != INDEX_VERSION:
+        if info.get("index_version") != layout.INDEX_VERSION:
             raise CacheError(what, f"built by another lyftprep version (index layout); run {fix}")
         return info
 
     def repair_hint(self, key: str) -> str:
         """What to run about a damaged cache file: remove the manifest that vouches for it, then rebuild."""
         return f"remove '{self.fs.path(key)}' and run {self.config.command()}"
-
-    @property
-    def maps_dir(self) -> str:
-        return self.fs.path(layout.MAPS)
 
     def _map_raster(self, source: str | None):
         """(key of the map raster a built source's readers crop from, its map file, meta, parameters), or None."""

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from lyftprep.cache.layout import FOLDER_MANIFEST
 from lyftprep.cache.manifest import seal, seal_intact
-from lyftprep.cache.paths import sha256_path as sha256_file
+from lyftprep.cache.paths import sha256_path
 
 MANIFEST = FOLDER_MANIFEST
 STAGING_PREFIX = ".staging-"
@@ -46,7 +46,7 @@ def _files(root: Path) -> list[str]:
 
 def write_manifest(tmp: str, stage: str, fingerprint: str, rows: dict[str, int], extra: dict | None = None) -> dict:
     root = Path(tmp)
-    files = {rel: {"bytes": (root / rel).stat().st_size, "sha256": sha256_file(root / rel)} for rel in _files(root)}
+    files = {rel: {"bytes": (root / rel).stat().st_size, "sha256": sha256_path(root / rel)} for rel in _files(root)}
     manifest = {
         "stage": stage,
         "fingerprint": fingerprint,
@@ -119,7 +119,7 @@ def verify_folder(folder: str | os.PathLike[str], deep: bool = True) -> list[Ver
         size = p.stat().st_size
         if size != info["bytes"]:
             problems.append(VerifyProblem(str(p), f"size {size} != manifest {info['bytes']}"))
-        elif deep and sha256_file(p) != info["sha256"]:
+        elif deep and sha256_path(p) != info["sha256"]:
             problems.append(VerifyProblem(str(p), "sha256 differs from the manifest"))
     for rel in sorted(present - set(listed)):
         problems.append(VerifyProblem(str(folder / rel), "not listed in the manifest"))

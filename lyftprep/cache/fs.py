@@ -154,16 +154,6 @@ class CacheFS:
             return None
         return obj if isinstance(obj, dict) else None
 
-    def key_of(self, path: str) -> str:
-        """The key of a path or URL under this root (inverse of :meth:`path`)."""
-        root = self.root.rstrip("/")
-        path = str(path)
-        if path == root:
-            return ""
-        if not path.startswith(root + ("/" if self.is_remote else os.sep)):
-            raise ValueError(f"{path!r} is not under the cache root {self.root!r}")
-        return path[len(root) + 1 :].replace(os.sep, "/")
-
 
 class LocalCacheFS(CacheFS):
     """A cache root on a local or shared filesystem."""

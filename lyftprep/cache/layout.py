@@ -18,10 +18,8 @@ TRACKS_PARTS = ("tracks.parquet",)
 IDENTITY_PARTS = ("identity.zarr.zip", "agents_noise.parquet")
 STAGE_PARTS = {"static": STATIC_PARTS, "tracks": TRACKS_PARTS, "identity": IDENTITY_PARTS}
 
-# parts of the source-level indices
-INDEX_PARTS = ("samples.parquet", "agents.parquet", "readers.npy")
-NOISE_INDEX_PARTS = ("agents_noise.parquet",)
-INDEX_MANIFEST = "index.json"
+INDEX_MANIFEST = "index.json"  # a source-level index's manifest
+INDEX_VERSION = 2  # the index.json layout (lyftprep.pipeline.index writes it, lyftprep.catalog reads it)
 
 BUILD_STATE = "BUILD.json"
 LEDGER = "ledger.jsonl"
@@ -34,10 +32,6 @@ SOURCES = "sources"
 FOLDER_MANIFEST = "MANIFEST.json"  # the manifest of a folder output (the map raster, the synthetic inputs)
 
 _PART_STAGE = {part: stage for stage, parts in STAGE_PARTS.items() for part in parts}
-
-
-def source_prefix(source: str) -> str:
-    return f"{SOURCES}/{source}"
 
 
 def stage_prefix(source: str, stage: str, setting: str | None = None) -> str:

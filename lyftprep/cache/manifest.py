@@ -25,9 +25,6 @@ MANIFEST_VERSION = 2
 SEAL = "manifest_sha256"
 
 
-sha256_file = sha256_path  # of a local file or an fsspec URL (the map files a remote cache holds)
-
-
 def seal(manifest: dict) -> dict:
     """The manifest with the sha256 of its own canonical JSON (without this field), so a changed byte in a
     manifest is found like one in the files it names."""
@@ -66,7 +63,7 @@ class StageOutput:
     def add(self, part: str, staging: str) -> None:
         """Commit a written part (its size and hash go into the manifest)."""
         name = layout.part_name(self.shard, self.fingerprint, part)
-        self.files[name] = {"bytes": os.path.getsize(staging), "sha256": sha256_file(staging)}
+        self.files[name] = {"bytes": os.path.getsize(staging), "sha256": sha256_path(staging)}
         self.fs.commit(staging, self.key(part))
 
     def publish(self, rows: dict[str, int], extra: dict | None = None) -> dict:
@@ -148,8 +145,8 @@ def verify_folder_output(fs: CacheFS, prefix: str, deep: bool = True) -> list[Pr
     present = {k[len(prefix) + 1 :]: size for k, size in fs.walk(prefix)}
     if not present:
         return [Problem(fs.path(prefix), "missing folder")]
-    m = fs.read_json(key)
-    if m is None or "fingerprint" not in m or not isinstance(m.get("files"), dict):
+    m = read_manifest(fs, key)
+    if m is None:
         return [Problem(fs.path(prefix), f"missing or unreadable {layout.FOLDER_MANIFEST}")]
     if not seal_intact(m):
         return [Problem(fs.path(key), "the manifest was altered (its own sha256 differs)")]

@@ -160,12 +160,11 @@ class LocalMirror:
                     rel = os.path.relpath(p, self.directory).replace(os.sep, "/").split("/", 1)[-1]
                     yield Entry(p, st.st_size, st.st_mtime), rel
 
-    def evict(self, keep: str | None = None, evictable: Callable[[str], bool] | None = None) -> int:
-        """Remove least recently used evictable files until the mirror holds at most 90 % of its bound (when it
-        holds more than the bound); returns the bytes removed."""
+    def evict(self, keep: str | None = None) -> int:
+        """Remove least recently used shard parts (the only evictable files) until the mirror holds at most 90 %
+        of its bound (when it holds more than the bound); returns the bytes removed."""
         from lyftprep.cache.layout import is_shard_part
 
-        evictable = evictable or is_shard_part
         now = time.time()
         with self._locked("evict"):
             total, candidates = 0, []
@@ -176,7 +175,7 @@ class LocalMirror:
                         os.remove(entry.path)
                     continue
                 total += entry.size
-                if entry.path != keep and not name.startswith(TMP) and evictable(rel):
+                if entry.path != keep and not name.startswith(TMP) and is_shard_part(rel):
                     candidates.append(entry)
             if total <= self.max_bytes:
                 return 0
@@ -191,6 +190,3 @@ class LocalMirror:
                     total -= entry.size
                     removed += entry.size
             return removed
-
-    def usage(self) -> int:
-        return sum(e.size for e, _ in self.entries())

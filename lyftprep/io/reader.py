@@ -17,6 +17,7 @@ import numpy as np
 import zarr
 from zarr.storage import FsspecStore, LocalStore, WrapperStore
 
+from lyftprep.cache.paths import is_url
 from lyftprep.errors import StoreError, location
 from lyftprep.io.format import ARRAY_CHUNKS, ARRAY_DTYPES, dtype_from_zarr_descr
 from lyftprep.io.validate import check_intervals, check_scene
@@ -53,12 +54,8 @@ class _VoidDtypeStore(WrapperStore):
         return buf
 
 
-def _is_url(path: str) -> bool:
-    return "://" in path and not path.startswith("file://")
-
-
 def _base_store(path: str) -> Any:
-    if _is_url(path):
+    if is_url(path):
         return FsspecStore.from_url(path, read_only=True)
     local = path.removeprefix("file://")
     if not os.path.isdir(local):
@@ -256,7 +253,7 @@ class L5KitStore:
         """{chunk index: byte size} of array ``name``'s chunk files (one directory listing for local stores)."""
         cache = self.__dict__.setdefault("_chunk_sizes", {})
         if name not in cache:
-            local = None if _is_url(self.path) else os.path.join(self.path.removeprefix("file://"), name)
+            local = None if is_url(self.path) else os.path.join(self.path.removeprefix("file://"), name)
             sizes = {}
             if local is not None:
                 with os.scandir(local) as it:

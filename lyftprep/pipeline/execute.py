@@ -13,7 +13,7 @@ import sys
 from collections.abc import Callable, Iterator
 
 from lyftprep.pipeline.plan import ShardJob
-from lyftprep.pipeline.stages import ShardResult, run_shard
+from lyftprep.pipeline.stages import ShardResult, failure_record, run_shard
 
 TASKS_PER_WORKER = 4  # in flight per worker: enough to hide the driver's round trips, few enough to bound memory
 
@@ -54,23 +54,7 @@ def dask_client(scheduler: str | None, n_jobs: int, workers: int | None = None) 
 
 def _task_failure(job: ShardJob, exc: BaseException) -> ShardResult:
     """A task that failed even after retries (its worker died, say), as a failed result."""
-    return ShardResult(
-        shard=job.shard.key,
-        source=job.source,
-        failures=[
-            {
-                "source": job.source,
-                "shard": job.shard.key,
-                "store": job.shard.store,
-                "scenes": [job.shard.scenes[0], job.shard.scenes[-1]],
-                "stage": "task",
-                "error": type(exc).__name__,
-                "bad_input": False,
-                "message": str(exc),
-                "traceback": "",
-            }
-        ],
-    )
+    return ShardResult(shard=job.shard.key, source=job.source, failures=[failure_record(job, "task", exc)])
 
 
 def run_jobs(

@@ -29,7 +29,6 @@ if TYPE_CHECKING:
     from lyftprep.pipeline.config import CatalogConfig
     from lyftprep.pipeline.plan import ShardSpec, SourcePlan
 
-INDEX_VERSION = 2
 READER_DTYPE = np.dtype(list(READER_RECORD))
 
 
@@ -133,7 +132,7 @@ def write_index(cfg: CatalogConfig, fs: CacheFS, sp: SourcePlan) -> None:
     out.publish(
         {"samples": n_samples, "agents": n_agents},
         {
-            "index_version": INDEX_VERSION,
+            "index_version": layout.INDEX_VERSION,
             "reader_version": READER_VERSION,
             "source": sp.name,
             "split": sp.split,
@@ -179,7 +178,7 @@ def write_noise_index(cfg: CatalogConfig, fs: CacheFS, sp: SourcePlan, setting: 
     out.publish(
         {"agents": n},
         {
-            "index_version": INDEX_VERSION,
+            "index_version": layout.INDEX_VERSION,
             "setting": name,
             "setting_fingerprint": setting.fingerprint(),
             "index_fingerprint": sp.index_fp,  # the source index these rows extend, row for row

@@ -16,8 +16,9 @@ import numpy as np
 
 from lyftprep.cache import layout
 from lyftprep.cache.fs import CacheFS
-from lyftprep.cache.manifest import read_manifest, sha256_file
+from lyftprep.cache.manifest import read_manifest
 from lyftprep.cache.options import StorageOptions
+from lyftprep.cache.paths import sha256_path
 from lyftprep.errors import CatalogError, StoreError, location
 from lyftprep.features.config import FeatureParams
 from lyftprep.features.selection import sample_frames
@@ -121,7 +122,7 @@ def _stamp(path: str) -> tuple[int, int] | None:
 
 @functools.lru_cache(maxsize=16)
 def _file_digest(map_pb: str, meta: str, *_stamps) -> str:
-    return digest("map", sha256_file(map_pb), sha256_file(meta))
+    return digest("map", sha256_path(map_pb), sha256_path(meta))
 
 
 def select_settings(cfg: CatalogConfig, noise: list[str] | None) -> tuple[NoiseSetting, ...]:
@@ -313,7 +314,7 @@ def _plan_ungenerated(cfg, plan: BuildPlan, name: str, source: SourceConfig, set
     spec = source.synthetic
     assert spec is not None
     per_scene = _samples_for(spec.frames, cfg.features)
-    per = cfg.shards.scenes_per_shard or max(1, round(cfg.shards.samples_per_shard / max(per_scene, 1)))
+    per = scenes_per_shard(cfg.shards, np.array([per_scene]), np.zeros(0))  # the generated store's block size
     n_shards = -(-spec.scenes // per)
     plan.sources[name] = SourcePlan(name, None, source.split, [], None)
     plan.stale["static"] += n_shards

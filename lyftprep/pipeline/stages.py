@@ -38,7 +38,6 @@ class ShardResult:
     failures: list[dict] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)  # per stage, "scenes" (reading), "task" (wall)
     bytes: dict[str, int] = field(default_factory=dict)  # per stage output written
-    samples: int = 0
 
 
 @functools.lru_cache(maxsize=8)
@@ -150,7 +149,7 @@ class ShardTask:
         self.tracks[setting.name] = df
         return int(m["bytes"])
 
-    def build_static(self) -> tuple[int, int]:
+    def build_static(self) -> int:
         j = self.job
         out = self.output("static", None, j.shard.static_fp)
         plan, truth = self.structure()
@@ -169,7 +168,7 @@ class ShardTask:
             {"samples": samples.height, "agents": agents.height},
             {"dims": plan.dims, "scenes": list(j.shard.scenes), "store_index": j.shard.store_index},
         )
-        return samples.height, int(m["bytes"])
+        return int(m["bytes"])
 
     def tracks_of(self, setting: str) -> pl.DataFrame:
         if setting in self.tracks:
@@ -209,6 +208,21 @@ class ShardTask:
         return int(m["bytes"])
 
 
+def failure_record(job: ShardJob, stage: str, exc: BaseException, trace: str = "") -> dict:
+    """One failed stage of a shard job, as the ledger and the build report record it."""
+    return {
+        "source": job.source,
+        "shard": job.shard.key,
+        "store": job.shard.store,
+        "scenes": [job.shard.scenes[0], job.shard.scenes[-1]],
+        "stage": stage,
+        "error": type(exc).__name__,
+        "bad_input": isinstance(exc, BadInputError),
+        "message": str(exc),
+        "traceback": trace,
+    }
+
+
 def run_shard(job: ShardJob) -> ShardResult:
     """Build the job's stale stages in DAG order; failures are recorded per stage, never raised."""
     prepare_worker()
@@ -217,19 +231,8 @@ def run_shard(job: ShardJob) -> ShardResult:
     result = ShardResult(shard=job.shard.key, source=job.source)
 
     def fail(stage: str, exc: BaseException) -> None:
-        result.failures.append(
-            {
-                "source": job.source,
-                "shard": job.shard.key,
-                "store": job.shard.store,
-                "scenes": [job.shard.scenes[0], job.shard.scenes[-1]],
-                "stage": stage,
-                "error": type(exc).__name__,
-                "bad_input": isinstance(exc, BadInputError),
-                "message": str(exc),
-                "traceback": "" if isinstance(exc, BadInputError) else traceback.format_exc(limit=6),
-            }
-        )
+        trace = "" if isinstance(exc, BadInputError) else traceback.format_exc(limit=6)
+        result.failures.append(failure_record(job, stage, exc, trace))
 
     def timed(stage: str, fn, *args):
         t = time.perf_counter()
@@ -256,9 +259,9 @@ def run_shard(job: ShardJob) -> ShardResult:
             result.bytes[f"tracks:{setting.name}"] = written
         fault_point("between-stages")
     if job.static:
-        built = timed("static", task.build_static)
-        if built is not None:
-            result.samples, result.bytes["static"] = built
+        written = timed("static", task.build_static)
+        if written is not None:
+            result.bytes["static"] = written
         fault_point("between-stages")
     failed = {f["stage"] for f in result.failures}
     for setting in job.identity:

@@ -97,7 +97,6 @@ class OpenFileCache:
             self._parsed.move_to_end(path)
             while len(self._parsed) > PARSED_LIMIT:
                 self._parsed.popitem(last=False)
-        with self._lock:
             self._after_fork()
             existing = self._files.get(path)
             if existing is not None:  # another thread opened it meanwhile: keep one
