@@ -103,6 +103,9 @@ class BuildPlan:
     index_stale: list[str] = field(default_factory=list)  # "source" or "source/setting"
     estimate: Estimate = field(default_factory=Estimate)
     costs_calibrated: bool = False
+    # BUILD.json as planning read it, with every output planning found current recorded (so the next plan reads
+    # none of their manifests); the build saves it
+    state: BuildState = field(default_factory=BuildState)
 
 
 def map_fingerprint(inputs: SourceInputs | None) -> str | None:
@@ -258,7 +261,7 @@ def plan_build(
     state = BuildState.load(fs)
     costs = CostModel.from_state(state)
     contents = CacheContents(fs, state)
-    plan = BuildPlan(sources={}, settings=settings, jobs=[], costs_calibrated=costs.calibrated)
+    plan = BuildPlan(sources={}, settings=settings, jobs=[], costs_calibrated=costs.calibrated, state=state)
     for name, source in cfg.sources.items():
         inputs = resolve_inputs(fs, source, generate=generate, log=log)
         if inputs is None:  # a synthetic source a dry run does not generate: count it from its spec
@@ -270,15 +273,22 @@ def plan_build(
         plan.sources[name] = sp
         for spec in shards:
             static = not contents.current(name, "static", None, spec.key, spec.static_fp)
+            if not static:
+                state.record(name, spec.key, "static", None, spec.static_fp)
             tracks, identity = [], []
             for s in settings:
                 t_stale = not contents.current(name, "tracks", s.name, spec.key, spec.tracks_fp[s.name])
                 i_stale = t_stale or not contents.current(name, "identity", s.name, spec.key, spec.identity_fp[s.name])
                 tracks += [s] if t_stale else []
                 identity += [s] if i_stale else []
-                for stage, stale in (("tracks", t_stale), ("identity", i_stale)):
+                for stage, stale, fp in (
+                    ("tracks", t_stale, spec.tracks_fp[s.name]),
+                    ("identity", i_stale, spec.identity_fp[s.name]),
+                ):
                     plan.total[f"{stage}:{s.name}"] += 1
                     plan.stale[f"{stage}:{s.name}"] += int(stale)
+                    if not stale:
+                        state.record(name, spec.key, stage, s.name, fp)
             plan.total["static"] += 1
             plan.stale["static"] += int(static)
             if static or tracks or identity:

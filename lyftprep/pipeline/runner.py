@@ -101,23 +101,6 @@ class _Recorder:
             self.state.save(self.fs)
 
 
-def _record_current(state: BuildState, plan: BuildPlan) -> None:
-    """Record the outputs planning found current (so the next plan reads none of their manifests)."""
-    jobs = {(j.source, j.shard.key): j for j in plan.jobs}
-    for name, sp in plan.sources.items():
-        for spec in sp.shards:
-            job = jobs.get((name, spec.key))
-            if job is None or not job.static:
-                state.record(name, spec.key, "static", None, spec.static_fp)
-            stale_tracks = {s.name for s in job.tracks} if job else set()
-            stale_identity = {s.name for s in job.identity} if job else set()
-            for s in plan.settings:
-                if s.name not in stale_tracks:
-                    state.record(name, spec.key, "tracks", s.name, spec.tracks_fp[s.name])
-                if s.name not in stale_identity:
-                    state.record(name, spec.key, "identity", s.name, spec.identity_fp[s.name])
-
-
 def run_build(
     cfg: CatalogConfig,
     noise: list[str] | None = None,
@@ -142,9 +125,8 @@ def run_build(
         for line in describe_plan(plan, workers):
             log(line)
         map_rasters(cfg, fs, plan, log)
-        state = BuildState.load(fs)
+        state = plan.state  # BUILD.json as planned, the current outputs recorded
         state.catalog = cfg.path
-        _record_current(state, plan)
         results = run_jobs(plan.jobs, scheduler, workers, progress, on_result=_Recorder(fs, state))
         ran: Counter = Counter()
         failures: list[dict] = []
