@@ -13,11 +13,10 @@ import json
 import os
 import shutil
 import uuid
-from dataclasses import dataclass
 from pathlib import Path
 
 from lyftprep.cache.layout import FOLDER_MANIFEST
-from lyftprep.cache.manifest import seal, seal_intact
+from lyftprep.cache.manifest import seal
 from lyftprep.cache.paths import sha256_path
 
 MANIFEST = FOLDER_MANIFEST
@@ -90,40 +89,6 @@ def read_manifest(folder: str | os.PathLike[str]) -> dict | None:
 def is_current(folder: str | os.PathLike[str], fingerprint: str) -> bool:
     m = read_manifest(folder)
     return m is not None and m.get("fingerprint") == fingerprint
-
-
-@dataclass
-class VerifyProblem:
-    folder: str
-    problem: str
-
-
-def verify_folder(folder: str | os.PathLike[str], deep: bool = True) -> list[VerifyProblem]:
-    """Files against the manifest: every listed file present with its size (and hash when ``deep``), no extras."""
-    folder = Path(folder)
-    if not folder.is_dir():
-        return [VerifyProblem(str(folder), "missing folder")]
-    manifest = read_manifest(folder)
-    if manifest is None:
-        return [VerifyProblem(str(folder), f"missing or unreadable {MANIFEST}")]
-    if not seal_intact(manifest):
-        return [VerifyProblem(str(folder / MANIFEST), "the manifest was altered (its own sha256 differs)")]
-    problems = []
-    listed = manifest.get("files", {})
-    present = set(_files(folder))
-    for rel, info in sorted(listed.items()):
-        p = folder / rel
-        if rel not in present:
-            problems.append(VerifyProblem(str(p), "listed in the manifest but missing"))
-            continue
-        size = p.stat().st_size
-        if size != info["bytes"]:
-            problems.append(VerifyProblem(str(p), f"size {size} != manifest {info['bytes']}"))
-        elif deep and sha256_path(p) != info["sha256"]:
-            problems.append(VerifyProblem(str(p), "sha256 differs from the manifest"))
-    for rel in sorted(present - set(listed)):
-        problems.append(VerifyProblem(str(folder / rel), "not listed in the manifest"))
-    return problems
 
 
 def clean_staging(root: str | os.PathLike[str]) -> int:

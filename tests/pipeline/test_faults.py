@@ -71,13 +71,14 @@ def _assert_recovered(small_catalog, cache: Path, clean_digest) -> None:
 
 def _no_complete_looking_partial(cache: Path) -> None:
     """Every folder with a manifest verifies; everything else is a staging leftover or has no manifest."""
-    from lyftprep.cache.folder import verify_folder
+    from lyftprep.cache.fs import LocalCacheFS
+    from lyftprep.cache.manifest import verify_folder_output
 
     for manifest in cache.rglob(MANIFEST):
         folder = manifest.parent
         if any(part.startswith((".staging-", ".retired-")) for part in folder.parts):
             continue
-        assert verify_folder(folder) == [], folder
+        assert verify_folder_output(LocalCacheFS(str(folder.parent)), folder.name) == [], folder
 
 
 @pytest.mark.slow

@@ -8,7 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from lyftprep.cache.folder import MANIFEST, verify_folder
+from lyftprep.cache.folder import MANIFEST
+from lyftprep.cache.fs import LocalCacheFS
+from lyftprep.cache.manifest import verify_folder_output
 from lyftprep.catalog import Catalog
 from lyftprep.cli import main
 from lyftprep.pipeline.config import load_catalog
@@ -102,7 +104,7 @@ def test_a_raster_without_a_manifest_is_reported_then_rebuilt(cache_copy, capsys
     code, out = _verify(capsys, cache_copy)
     assert code == 2 and f"FAULT {raster}: missing or unreadable {MANIFEST}" in out
     run_build(load_catalog(cache_copy), noise=["none"], workers=0, progress=False, log=lambda *_: None)
-    assert verify_folder(raster) == []
+    assert verify_folder_output(LocalCacheFS(str(raster.parent)), raster.name) == []
     assert _verify(capsys, cache_copy, "--noise", "none")[0] == 0
 
 
@@ -141,7 +143,7 @@ def test_help_documents_the_exit_codes(capsys):
 
 
 def test_verify_folder_names_a_missing_folder(tmp_path):
-    assert [p.problem for p in verify_folder(tmp_path / "nope")] == ["missing folder"]
+    assert [p.problem for p in verify_folder_output(LocalCacheFS(str(tmp_path)), "nope")] == ["missing folder"]
 
 
 def test_a_map_file_gone_is_named(tmp_path, capsys):
