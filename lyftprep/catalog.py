@@ -200,7 +200,8 @@ class Catalog:
             return self.fs.local_folder(key)
         from lyftprep.maps.raster import build_raster_in
 
-        return self.fs.path(build_raster_in(self.fs, layout.MAPS, pb, w2e, params))
+        name = key.rsplit("/", 1)[-1]  # raster_name's, as _map_raster made it: the map file is not hashed again
+        return self.fs.path(build_raster_in(self.fs, layout.MAPS, pb, w2e, params, name=name))
 
     def shard_paths(self, source: str, noise: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
         """Local paths of every shard's feature files, by ``shard_index``: (identity-free, the setting's). From an

@@ -281,9 +281,10 @@ def cached_raster_path(
 
 
 def build_raster_in(fs, prefix: str, pb_path: str | Path, world_to_ecef: np.ndarray,
-                    params: RasterParams | None = None) -> str:  # fmt: skip
+                    params: RasterParams | None = None, name: str | None = None) -> str:  # fmt: skip
     """The key of the raster under ``prefix`` of a cache's storage (``fs``: a
-    :class:`~lyftprep.cache.fs.CacheFS`), built first when absent or incomplete.
+    :class:`~lyftprep.cache.fs.CacheFS`), built first when absent or incomplete. ``name``: its
+    :func:`raster_name` when the caller has it already (it reads and hashes the whole map file).
 
     Built like every stage output: drawn into a local staging folder, ``MANIFEST.json`` (every file's size and
     sha256) written last, then published through the storage (renamed into place on a filesystem, uploaded
@@ -294,7 +295,7 @@ def build_raster_in(fs, prefix: str, pb_path: str | Path, world_to_ecef: np.ndar
     from lyftprep.maps.reader import read_semantic_map
 
     params = params or RasterParams()
-    name = raster_name(pb_path, world_to_ecef, params)
+    name = name or raster_name(pb_path, world_to_ecef, params)
     key = f"{prefix}/{name}" if prefix else name
     fingerprint = name.removeprefix("map_raster_").removesuffix(".zarr")
     current = fs.read_json(f"{key}/MANIFEST.json")
