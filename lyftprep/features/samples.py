@@ -101,11 +101,11 @@ def _pool(scene: Scene, t: int, p: int) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(offsets, dtype=np.int64), np.concatenate(rows).astype(np.int64)
 
 
-def _pool_index(scene: Scene, pool_offsets: np.ndarray, t: int, k: np.ndarray, row: np.ndarray) -> np.ndarray:
-    """Pool index of scene ``row`` at step ``k`` (row must be in frame t − k), −1 where row < 0."""
-    f = t - k
-    local = row - scene.agent_offsets[np.clip(f, 0, scene.n_frames - 1)]
-    return np.where(row >= 0, pool_offsets[k] + local, NO_LINK).astype(np.int64)
+def _pool_index(scene: Scene, base: np.ndarray | int, frame: np.ndarray, row: np.ndarray) -> np.ndarray:
+    """Pool index of scene ``row`` (a row of ``frame``): ``base`` (where its step's rows start in the pool) + its
+    place in the frame; −1 (``NO_LINK``) where row < 0. Broadcasts over any shape."""
+    local = row - scene.agent_offsets[np.clip(frame, 0, scene.n_frames - 1)]
+    return np.where(row >= 0, base + local, NO_LINK).astype(np.int64)
 
 
 def select_sample_agents(scene: Scene, t: int, params: FeatureParams, raster_from_world: np.ndarray) -> np.ndarray:
@@ -195,7 +195,7 @@ def static_samples(scene: Scene, params: FeatureParams, frames: np.ndarray | Non
         ego_avail = ego_frames >= 0
         ego_xy = np.zeros((p, 2))
         ego_xy[ego_avail] = transform_points(scene.ego_translation_m[ego_frames[ego_avail], :2], bfw)
-        box_pool = _pool_index(scene, pool_offsets, t, boxes.step, boxes.row)
+        box_pool = _pool_index(scene, pool_offsets[boxes.step], t - boxes.step, boxes.row)
         box_pool = np.where(boxes.row < 0, AV_LINK, box_pool)
         yield StaticSample(
             frame_index=t,
@@ -283,15 +283,14 @@ def identity_block(scene: Scene, track_id: np.ndarray, params: FeatureParams,
     agent_t = np.repeat(t, n_agents)
     frames = agent_t[:, None] - ks[None, :]
     hist_rows = lookup.rows(track_id[rows][:, None], frames)
-    local = hist_rows - scene.agent_offsets[np.clip(frames, 0, scene.n_frames - 1)]
-    history_index = np.where(hist_rows >= 0, np.repeat(pool_offsets[:, :p], n_agents, axis=0) + local, NO_LINK)
+    history_index = _pool_index(scene, np.repeat(pool_offsets[:, :p], n_agents, axis=0), frames, hist_rows)
     box_row = np.concatenate([st.boxes.row for st in structures] or [empty]).astype(np.int64)
     box_t = np.repeat(t, n_boxes)
     is_av = box_row < 0
     present = lookup.rows(np.where(is_av, -1, track_id[np.maximum(box_row, 0)]), box_t)
     present = np.where(is_av, -1, present)
-    link = np.where(present >= 0, present - scene.agent_offsets[np.clip(box_t, 0, scene.n_frames - 1)], NO_LINK)
-    link = np.where(is_av, AV_LINK, link)  # pool_offsets[0] == 0: step 0's rows come first in the pool
+    link = _pool_index(scene, 0, box_t, present)  # pool_offsets[0] == 0: step 0's rows come first in the pool
+    link = np.where(is_av, AV_LINK, link)
     return IdentityBlock(
         history_index=history_index.astype(np.int32),
         box_link=link.astype(np.int32),
