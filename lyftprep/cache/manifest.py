@@ -85,6 +85,12 @@ class StageOutput:
         return manifest
 
 
+def has_fingerprint(fs: CacheFS, key: str, fingerprint: str) -> bool:
+    """Whether the manifest (or index.json) at ``key`` exists and records ``fingerprint``: an output is current."""
+    m = fs.read_json(key)
+    return m is not None and m.get("fingerprint") == fingerprint
+
+
 def read_manifest(fs: CacheFS, key: str) -> dict | None:
     """A manifest, or None when missing, unreadable or not a manifest (then its output is not complete)."""
     m = fs.read_json(key)

@@ -292,14 +292,14 @@ def build_raster_in(fs, prefix: str, pb_path: str | Path, world_to_ecef: np.ndar
     a current manifest (a killed build's, or one written before rasters had manifests) is rebuilt.
     """
     from lyftprep.cache.folder import write_manifest
+    from lyftprep.cache.manifest import has_fingerprint
     from lyftprep.maps.reader import read_semantic_map
 
     params = params or RasterParams()
     name = name or raster_name(pb_path, world_to_ecef, params)
     key = f"{prefix}/{name}" if prefix else name
     fingerprint = name.removeprefix("map_raster_").removesuffix(".zarr")
-    current = fs.read_json(f"{key}/MANIFEST.json")
-    if current is not None and current.get("fingerprint") == fingerprint:
+    if has_fingerprint(fs, f"{key}/MANIFEST.json", fingerprint):
         return key
     vmap = read_semantic_map(pb_path, world_to_ecef)
     geom = MapGeometry.from_vector_map(vmap, params.interpolation_points)

@@ -14,6 +14,7 @@ from pathlib import Path
 from lyftprep.cache import layout
 from lyftprep.cache.folder import write_manifest
 from lyftprep.cache.fs import CacheFS
+from lyftprep.cache.manifest import has_fingerprint
 from lyftprep.cache.paths import is_url
 from lyftprep.cache.storage import open_cache_fs
 from lyftprep.errors import CatalogError
@@ -54,8 +55,7 @@ def synthetic_dir(cache: str | CacheFS, spec: SyntheticSpec) -> str:
 
 
 def _is_complete(fs: CacheFS, key: str, fingerprint: str) -> bool:
-    m = fs.read_json(f"{key}/{layout.FOLDER_MANIFEST}")
-    return m is not None and m.get("fingerprint") == fingerprint
+    return has_fingerprint(fs, f"{key}/{layout.FOLDER_MANIFEST}", fingerprint)
 
 
 def ensure_synthetic(cache: str | CacheFS, spec: SyntheticSpec, log=print) -> str:

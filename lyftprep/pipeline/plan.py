@@ -16,7 +16,7 @@ import numpy as np
 
 from lyftprep.cache import layout
 from lyftprep.cache.fs import CacheFS
-from lyftprep.cache.manifest import read_manifest
+from lyftprep.cache.manifest import has_fingerprint, read_manifest
 from lyftprep.cache.options import StorageOptions
 from lyftprep.cache.paths import sha256_path
 from lyftprep.errors import CatalogError, StoreError, location
@@ -316,8 +316,7 @@ def plan_build(
 
 
 def _index_stale(fs: CacheFS, prefix: str, fp: str) -> bool:
-    m = fs.read_json(f"{prefix}/{layout.INDEX_MANIFEST}")
-    return m is None or m.get("fingerprint") != fp
+    return not has_fingerprint(fs, f"{prefix}/{layout.INDEX_MANIFEST}", fp)
 
 
 def _plan_ungenerated(cfg, plan: BuildPlan, name: str, source: SourceConfig, settings, costs: CostModel) -> None:
