@@ -124,7 +124,7 @@ def per_core(ds, passes: int) -> dict:
 
 PARTS = {  # reader step → what it does (the breakdown's rows)
     "_map_into": "map crop (light state read, tile window, lights, warp)",
-    "_read_labels": "labels decode (zstd, P × H × W)",
+    "_label_blocks": "label blocks decode (zstd, the stack's non-empty 16² blocks)",
     "_agents_part": "agents, targets, pool, history (5 reads + gathers)",
     "agent_states": "LSTM states (hybrid)",
     "_box_vectors": "box vectors (3 reads + compose; track-based)",

@@ -4,8 +4,9 @@ A per-sample tensor is a zarr 3 array of shape ``(n_samples, *inner)``: one inne
 the chunks of a shard's samples in one zarr shard (the sharding codec), and all the arrays of a group in one
 uncompressed zip file (a zarr 3 group that ``zarr.storage.ZipStore`` opens), so a shard of thousands of samples
 is one file per group and a sample is one ranged read per array. Ragged dimensions (agents ``A``, pool rows
-``R``, boxes ``B``, slots ``S``, lit light groups ``T``) are padded to the shard's maximum; the true counts are
-columns of the sample index. Tables are Parquet (zstd).
+``R``, boxes ``B``, slots ``S``, lit light groups ``T``, label blocks ``L``) are padded to the shard's maximum;
+the true counts are columns of the sample index (``L``'s: the non-zero ``label_block_numbers``). Tables are
+Parquet (zstd).
 See ``README.md`` here for the layout in words; bump a group's ``version`` whenever its bytes change meaning.
 """
 
@@ -82,15 +83,23 @@ EGO_COLUMNS = ("x_m", "y_m", "avail")
 # Identity-free tensors of every sample of a shard (written once per source, whatever the noise settings).
 STATIC = ArrayGroup(
     name="static",
-    version=2,
+    version=3,
     doc="identity-free per-sample tensors",
     arrays=(
         ArrayField(
-            "labels",
+            "label_blocks",
             "label",  # uint8, or uint16 when a shard has a sample with more than 255 slots
-            ("P", "H", "W"),
-            "per history step k (frame t-k), the slot of the box covering each pixel (0: none); occupancy is "
-            "labels > 0; drawn with the present frame's raster_from_world",
+            ("L", 16, 16),
+            "the non-empty 16 x 16 blocks of the (P, H, W) label stack: per history step k (frame t-k), the slot "
+            "of the box covering each pixel (0: none); occupancy is labels > 0; drawn with the present frame's "
+            "raster_from_world; blocks not stored are all 0 (lyftprep.features.label_blocks)",
+        ),
+        ArrayField(
+            "label_block_numbers",
+            "int32",
+            ("L",),
+            "1 + each stored block's number, k * Hb * Wb + block row * Wb + block col (Hb, Wb = ceil(H / 16), "
+            "ceil(W / 16)), ascending; 0 pads the shard's L",
         ),
         ArrayField(
             "agents",

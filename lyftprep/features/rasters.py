@@ -90,16 +90,24 @@ def label_dtype(n_slots: int) -> np.dtype:
     return np.dtype(np.uint8) if n_slots <= 255 else np.dtype(np.uint16)
 
 
+def box_fixed_corners(corners_world: np.ndarray, raster_from_world: np.ndarray) -> np.ndarray:
+    """(B, 4, 2) int32 raster corners in 1/2^SUBPIXEL_SHIFT pixels, truncated toward zero as l5kit does: what
+    ``fillConvexPoly`` draws, and what :func:`lyftprep.features.label_blocks.candidate_blocks` bounds."""
+    px = transform_points(np.asarray(corners_world).reshape(-1, 2), raster_from_world).reshape(-1, 4, 2)
+    fixed = (px * (1 << SUBPIXEL_SHIFT)).astype(np.int64)
+    return np.clip(fixed, -(1 << 30), (1 << 30)).astype(np.int32)
+
+
 def draw_label_rasters(
-    corners_world: np.ndarray,
+    fixed: np.ndarray,
     boxes: SampleBoxes,
-    raster_from_world: np.ndarray,
     params: FeatureParams,
     area_m2: np.ndarray,
     out: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(P, H, W) label rasters: slot numbers of the boxes, 0 where no box is. One ``fillConvexPoly`` per box;
-    larger boxes first (``area_m2``), so a smaller box drawn over a larger one keeps its pixels."""
+    """(P, H, W) label rasters: slot numbers of the boxes (``fixed``: :func:`box_fixed_corners`), 0 where no box
+    is. One ``fillConvexPoly`` per box; larger boxes first (``area_m2``), so a smaller box drawn over a larger
+    one keeps its pixels."""
     w, h = params.raster_size_px
     dtype = label_dtype(boxes.n_slots)
     if out is None:
@@ -108,10 +116,7 @@ def draw_label_rasters(
         out[...] = 0
     if boxes.step.size == 0:
         return out
-    px = transform_points(corners_world.reshape(-1, 2), raster_from_world).reshape(-1, 4, 2)
-    fixed = (px * (1 << SUBPIXEL_SHIFT)).astype(np.int64)  # truncation toward zero, as l5kit
     order = np.lexsort((boxes.slot, -np.asarray(area_m2)))
-    fixed = np.clip(fixed, -(1 << 30), (1 << 30)).astype(np.int32)
     for b in order:
         cv2.fillConvexPoly(out[boxes.step[b]], fixed[b], int(boxes.slot[b]), lineType=cv2.LINE_8, shift=SUBPIXEL_SHIFT)
     return out

@@ -18,7 +18,16 @@ import numpy as np
 
 from lyftprep.features.config import FeatureParams
 from lyftprep.features.geometry import angular_distance, invert_rigid, pose_matrices, transform_points
-from lyftprep.features.rasters import SampleBoxes, box_areas, box_corners_for, draw_label_rasters, sample_boxes
+from lyftprep.features.label_blocks import candidate_blocks, to_blocks
+from lyftprep.features.rasters import (
+    SUBPIXEL_SHIFT,
+    SampleBoxes,
+    box_areas,
+    box_corners_for,
+    box_fixed_corners,
+    draw_label_rasters,
+    sample_boxes,
+)
 from lyftprep.features.selection import l5kit_agents_mask, sample_frames
 from lyftprep.features.trajectories import TrackLookup, gather_headings, gather_relative
 from lyftprep.scene import Scene
@@ -66,6 +75,8 @@ class StaticSample:
     targets_yaw: np.ndarray  # (A, H) float32, BEV heading
     # rasters
     labels: np.ndarray  # (P, H, W) uint8 | uint16 slot numbers
+    label_block_numbers: np.ndarray  # (n,) int32: the stack's non-empty 16 × 16 blocks (features.label_blocks)
+    label_blocks: np.ndarray  # (n, 16, 16), the labels' dtype
     n_slots: int
     # history pool: every agent row of frames t-k, k = 0..P-1 (step-major)
     pool_offsets: np.ndarray  # (P + 1,) int64
@@ -187,9 +198,9 @@ def static_samples(scene: Scene, params: FeatureParams, frames: np.ndarray | Non
         targets, targets_avail = gather_relative(future, scene.centroid_m, scene.centroid_m[rows], rot)
         ego_yaw = float(scene.ego_yaw_rad[t])
         boxes = sample_boxes(scene, t, params)
-        labels = draw_label_rasters(
-            box_corners_for(scene, boxes, t), boxes, geo.raster_from_world[t], params, box_areas(scene, boxes)
-        )
+        fixed = box_fixed_corners(box_corners_for(scene, boxes, t), geo.raster_from_world[t])
+        labels = draw_label_rasters(fixed, boxes, params, box_areas(scene, boxes))
+        block_numbers, blocks = to_blocks(labels, candidate_blocks(fixed, boxes.step, SUBPIXEL_SHIFT, labels.shape))
         pool_offsets, pool_row = _pool(scene, t, p)
         ego_frames = t - np.arange(p)
         ego_avail = ego_frames >= 0
@@ -216,6 +227,8 @@ def static_samples(scene: Scene, params: FeatureParams, frames: np.ndarray | Non
             targets_avail=targets_avail,
             targets_yaw=gather_headings(future, scene.yaw_rad, ego_yaw),
             labels=labels,
+            label_block_numbers=block_numbers,
+            label_blocks=blocks,
             n_slots=boxes.n_slots,
             pool_offsets=pool_offsets,
             pool_row=pool_row,

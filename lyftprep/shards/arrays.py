@@ -125,8 +125,19 @@ class ArrayGroupWriter:
         self.group = group
         self.n_samples = int(n_samples)
         self.dims = {k: int(v) for k, v in dims.items()}
-        self._shapes = {f.name: resolve_shape(group, f.name, dims) for f in group.arrays}
+        # a leading dim missing from ``dims`` is *late*: known only once every sample is made (the label blocks,
+        # counted after drawing); such arrays are encoded unpadded and padded to the shard's maximum at finish
+        self._late: dict[str, str] = {}
+        for f in group.arrays:
+            missing = [d for d in f.dims if isinstance(d, str) and d not in self.dims]
+            if missing and (missing != [f.dims[0]] or len(missing) != 1):
+                raise ValueError(f"group {group.name}, array {f.name}: only a leading dim may be late, not {missing}")
+            if missing:
+                self._late[f.name] = missing[0]
+        self._shapes = {f.name: resolve_shape(group, f.name, dims) for f in group.arrays if f.name not in self._late}
         self._dtypes = {f.name: resolve_dtype(group, f.name, dims) for f in group.arrays}
+        self._rest = {name: resolve_shape(group, name, {**self.dims, sym: 0})[1:] for name, sym in self._late.items()}
+        self._counts: dict[str, list[int]] = {name: [] for name in self._late}
         # one reused compression context: numcodecs makes a new one per call, ~20 µs more per small array
         self._zstd = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
         self._chunks: dict[str, list[bytes]] = {f.name: [] for f in group.arrays}
@@ -140,14 +151,36 @@ class ArrayGroupWriter:
         if self._added >= self.n_samples:
             raise ValueError(f"group {self.group.name}: more than the declared {self.n_samples} samples")
         for name, chunks in self._chunks.items():
-            data = pad_to(np.asarray(sample[name]), self._shapes[name], self._dtypes[name])
+            if name in self._late:
+                data = np.ascontiguousarray(sample[name], dtype=self._dtypes[name])
+                if data.shape[1:] != self._rest[name]:
+                    raise ValueError(f"array {name}: inner shape {data.shape[1:]}, expected {self._rest[name]}")
+                self._counts[name].append(int(data.shape[0]))
+            else:
+                data = pad_to(np.asarray(sample[name]), self._shapes[name], self._dtypes[name])
             chunks.append(self._zstd.compress(np.ascontiguousarray(data)))
         self._added += 1
+
+    def _pad_late(self) -> None:
+        """Resolve the late dims (the shard's maximum, at least 1) and re-encode the shorter chunks padded."""
+        for name, sym in self._late.items():
+            self.dims[sym] = max(self.dims.get(sym, 1), max(self._counts[name], default=1), 1)
+        unzstd = zstandard.ZstdDecompressor()
+        for name, sym in self._late.items():
+            n = self.dims[sym]
+            self._shapes[name] = (n, *self._rest[name])
+            row = int(np.prod(self._rest[name], dtype=np.int64)) * self._dtypes[name].itemsize
+            chunks = self._chunks[name]
+            for i, count in enumerate(self._counts[name]):
+                if count < n:
+                    raw = unzstd.decompress(chunks[i], max_output_size=count * row) if count else b""
+                    chunks[i] = self._zstd.compress(raw + bytes((n - count) * row))
 
     def finish(self, path: str) -> None:
         """Write the zip to ``path`` (every declared sample must have been added)."""
         if self._added != self.n_samples:
             raise ValueError(f"group {self.group.name}: {self._added} samples added, {self.n_samples} declared")
+        self._pad_late()
         n = max(self.n_samples, 1)
         metadata = group_metadata(self.group, self.n_samples, self.dims)
         arrays: dict[str, dict] = {}
@@ -177,6 +210,7 @@ class ArrayGroupWriter:
                 separators=(",", ":"),
             ).encode()
         self._chunks = {name: [] for name in self._chunks}
+        self._counts = {name: [] for name in self._late}
 
 
 _LOCAL = threading.local()

@@ -122,7 +122,8 @@ def _static_arrays(s: StaticSample, tl_state: np.ndarray) -> dict[str, np.ndarra
     boxes = np.column_stack([s.box_step.astype(np.int32), s.box_slot, s.box_pool]).astype(np.int32)
     ego = np.column_stack([s.ego_xy, s.ego_avail.astype(np.float32)]).astype(np.float32)
     return {
-        "labels": s.labels,
+        "label_blocks": s.label_blocks,
+        "label_block_numbers": s.label_block_numbers.astype(np.int32) + 1,  # 0 pads
         "agents": agents.reshape(-1, 7),
         "agent_ids": ids.reshape(-1, 6),
         "targets": targets,

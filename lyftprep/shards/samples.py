@@ -1,8 +1,9 @@
 """Random access to built samples as numpy dicts with CONTRACT.md's keys (torch-free; the Dataset wraps it).
 
 Per sample: one ranged read + zstd decode per array of the identity-free group and of the noise setting's
-group that the inputs need, the map crop from the global raster (one warp), then composition: occupancy =
-labels > 0 (dense forms; the compact forms leave it to the model's device); history, LSTM states and
+group that the inputs need, the map crop from the global raster (one warp), then composition: the label
+stack from its stored 16 × 16 blocks and occupancy = labels > 0 (dense forms; the compact forms ship the blocks
+and leave both to the model's device); history, LSTM states and
 displacement vectors from the setting's pool indices. Readers open lazily and per process,
 so an instance can be pickled into DataLoader workers.
 """
@@ -17,6 +18,7 @@ import numpy as np
 from lyftprep.errors import CacheError, CatalogError
 from lyftprep.features.compose import compose_box_vectors, compose_displacement, compose_history
 from lyftprep.features.geometry import invert_rigid, pose_matrices
+from lyftprep.features.label_blocks import from_blocks
 from lyftprep.features.trajectories import agent_states
 from lyftprep.schemas.shards import AGENT_FLOAT_COLUMNS, AGENT_INT_COLUMNS
 from lyftprep.shards.arrays import ArrayGroupReader
@@ -32,10 +34,12 @@ class SampleReader:
     ``inputs``: ``trackfree`` | ``hybrid`` give a uint8 image (map RGB, then occupancy at t, t−1, … as 0/255);
     ``trackbased`` a float32 image (map RGB / 255, occupancy at t as 0/1, then (dx, dy) metres for t−1 … t−(P−1)).
     ``compact=True`` (every input kind) returns, instead of the dense ``image``, what it is composed from: the
-    uint8 ``map`` crop (3, H, W; a channel-first view of channels-last memory), the identity-free ``labels``
-    (P, H, W) and, track-based, the per-slot ``box_vectors``; the model composes the image on its device
-    (:class:`lyftprep.torch.models.InputComposer`), equal to the dense one bit for bit. It ships ~3.6 MB a
-    sample at 512² (P = 11) against 3.7 MB (track-free) or 25 MB (track-based) and saves the thresholding.
+    uint8 ``map`` crop (3, H, W; a channel-first view of channels-last memory), the identity-free label stack
+    as its non-empty 16 × 16 blocks (``label_blocks`` (n, 16, 16) and their ``label_block_numbers`` (n,),
+    :mod:`lyftprep.features.label_blocks`) and, track-based, the per-slot ``box_vectors``; the model composes
+    the image on its device (:class:`lyftprep.torch.models.InputComposer`), equal to the dense one bit for bit.
+    It ships ~0.95 MB a sample at 512² (P = 11; the map 0.79, the blocks ~0.15 on the real scene) against
+    3.7 MB (track-free) or 25 MB (track-based), and never writes the 2.9 MB label stack on the loader's core.
     ``with_map=False`` leaves the map channels white (255) — for sources without a map.
     ``map_interpolation``: the crop's warp, ``"nearest"`` (default: ≥ 5× faster than l5kit's rasteriser on a
     map of the real one's density, ≥ 96 % of pixels within 40 of l5kit's) or ``"linear"`` (closer to l5kit's
@@ -154,7 +158,7 @@ class SampleReader:
 
     def _labels_u8(self, reader: ArrayGroupReader) -> bool:
         """Whether a shard stores uint8 labels (only shards with > 255 slots in a sample use uint16)."""
-        return reader.dtype("labels") == np.uint8
+        return reader.dtype("label_blocks") == np.uint8
 
     def map_chw(self, i: int, out: np.ndarray) -> np.ndarray:
         """The map crop of sample ``i`` written channel-first into ``out`` (3, H, W) uint8."""
@@ -193,14 +197,14 @@ class SampleReader:
         return (3 + p, h, w), np.dtype(np.uint8)
 
     def buffer_layout(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
-        """The big arrays :meth:`read` writes into caller buffers (``buffers=``), with shapes and dtypes: ``image``
-        (dense) or ``map`` and ``labels`` (compact). A ``map`` buffer is fastest as the channel-first view of an
-        (H, W, 3) array (``hwc.transpose(2, 0, 1)``): the crop is then warped straight into it."""
+        """The big fixed-shape arrays :meth:`read` writes into caller buffers (``buffers=``), with shapes and
+        dtypes: ``image`` (dense) or ``map`` (compact; the label blocks vary in number and come by value). A
+        ``map`` buffer is fastest as the channel-first view of an (H, W, 3) array (``hwc.transpose(2, 0, 1)``):
+        the crop is then warped straight into it."""
         if not self.compact:
             return {"image": self.image_shape()}
         w, h = self.params.raster_size_px
-        u8 = np.dtype(np.uint8)
-        return {"map": ((3, h, w), u8), "labels": ((self.params.history_steps, h, w), u8)}
+        return {"map": ((3, h, w), np.dtype(np.uint8))}
 
     def __getitem__(self, i: int) -> dict:
         return self.read(i)
@@ -209,10 +213,9 @@ class SampleReader:
         self, i: int, image_out: np.ndarray | None = None, buffers: Mapping[str, np.ndarray] | None = None
     ) -> dict:
         """Sample ``i``. Big arrays go into caller buffers where given (a loader's shared-memory slot: no fresh
-        allocation to fault in, no copy): ``image_out`` (= ``buffers["image"]``, dense; see :meth:`image_shape`),
-        ``buffers["map"]`` and ``buffers["labels"]`` (compact; see :meth:`buffer_layout`; the labels of a shard
-        whose dtype is not the buffer's, uint16 ones, come in a fresh array). Every array returned is writable
-        and the caller's."""
+        allocation to fault in, no copy): ``image_out`` (= ``buffers["image"]``, dense; see :meth:`image_shape`)
+        or ``buffers["map"]`` (compact; see :meth:`buffer_layout`). Every array returned is writable and the
+        caller's."""
         i = int(i)
         if not 0 <= i < len(self):
             raise IndexError(i)
@@ -231,7 +234,7 @@ class SampleReader:
         vectors = self._box_vectors(rec, st, ident, off, pool_xy) if self.inputs == "trackbased" else None
         if self.compact:
             sample["map"] = self._map_into(sid, wfb, bufs.get("map"))
-            sample["labels"] = self._read_labels(st, off, bufs.get("labels"))
+            sample["label_block_numbers"], sample["label_blocks"] = self._label_blocks(st, off)
             if vectors is not None:
                 sample["box_vectors"] = vectors
         elif vectors is None:
@@ -243,9 +246,9 @@ class SampleReader:
     def _buffers(self, image_out: np.ndarray | None, buffers: Mapping[str, np.ndarray] | None) -> dict:
         """The caller's buffers by key (``image`` checked here; the compact ones where they are used)."""
         bufs = dict(buffers or {})
-        unknown = set(bufs) - {"image", "map", "labels"}
+        unknown = set(bufs) - {"image", "map"}
         if unknown:
-            raise ValueError(f"buffers: unknown key(s) {sorted(unknown)}; expected image, map or labels")
+            raise ValueError(f"buffers: unknown key(s) {sorted(unknown)}; expected image or map")
         if image_out is not None:
             bufs["image"] = image_out
         image = bufs.get("image")
@@ -306,17 +309,27 @@ class SampleReader:
         p, n_slots = self.params.history_steps, int(rec["n_slots"])
         return compose_box_vectors(p, n_slots, pool_xy, ego[:, :2], boxes[:, 0], boxes[:, 1], boxes[:, 2], box_link)
 
-    def _read_labels(self, st: ArrayGroupReader, off: int, out: np.ndarray | None) -> np.ndarray:
-        """The (P, H, W) label rasters, decoded into ``out`` when it has the shard's dtype."""
-        if out is not None and out.dtype == st.dtype("labels") and out.flags.c_contiguous:
-            return st.read("labels", off, out=out)
-        return st.read("labels", off)
+    def _label_blocks(self, st: ArrayGroupReader, off: int) -> tuple[np.ndarray, np.ndarray]:
+        """(block numbers (n,) int32, blocks (n, 16, 16)) of a sample's label stack: its stored blocks, the
+        shard's padding cut (stored numbers are 1-based, 0 pads)."""
+        numbers = st.read("label_block_numbers", off)
+        n = int(np.count_nonzero(numbers))
+        blocks = st.read("label_blocks", off)
+        numbers = numbers[:n]
+        numbers -= 1
+        return numbers, blocks[:n]
+
+    def _labels(self, st: ArrayGroupReader, off: int, out: np.ndarray | None = None) -> np.ndarray:
+        """The dense (P, H, W) label stack, composed from its blocks (into ``out`` when given)."""
+        numbers, blocks = self._label_blocks(st, off)
+        w, h = self.params.raster_size_px
+        return from_blocks(numbers, blocks, (self.params.history_steps, h, w), out=out)
 
     def _occupancy_image(self, sid: int, st: ArrayGroupReader, off: int, wfb: np.ndarray, out) -> np.ndarray:
-        """Dense track-free/hybrid image: map RGB, then occupancy 0/255 (uint8 labels are decoded straight into
+        """Dense track-free/hybrid image: map RGB, then occupancy 0/255 (uint8 labels are composed straight into
         the image and thresholded in place)."""
         image = self._new_image(out)
-        labels = st.read("labels", off, out=image[3:]) if self._labels_u8(st) else st.read("labels", off)
+        labels = self._labels(st, off, out=image[3:] if self._labels_u8(st) else None)
         self._map_chw(sid, image[:3], wfb)
         occupancy_u8(labels, image[3:])
         return image
@@ -324,7 +337,7 @@ class SampleReader:
     def _displacement_image(self, sid: int, st, off: int, wfb: np.ndarray, vectors: np.ndarray, out) -> np.ndarray:
         """Dense track-based image: map / 255, occupancy at t as 0/1, then the (dx, dy) channels."""
         image = self._new_image(out)
-        labels = st.read("labels", off)
+        labels = self._labels(st, off)
         np.multiply(self._map_into(sid, wfb, None), np.float32(1 / 255), out=image[:3])
         np.not_equal(labels[0], 0, out=image[3], casting="unsafe")
         compose_displacement(labels, vectors, out=image[4:])

@@ -14,6 +14,7 @@ from lyftprep.torch.models import (
     ModelSpec,
     MotionModel,
     build_model,
+    compose_labels,
     gather_agents,
 )
 from lyftprep.torch.sampler import EpochSampler
@@ -29,6 +30,7 @@ __all__ = [
     "agent_errors",
     "build_model",
     "collate",
+    "compose_labels",
     "gather_agents",
     "laplace_kl",
     "prediction_loss",

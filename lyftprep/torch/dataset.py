@@ -77,7 +77,8 @@ class ShardDataset(torch.utils.data.Dataset):
     """Map-style dataset over one source and noise setting of a built catalog.
 
     ``inputs``: ``trackfree`` | ``trackbased`` | ``hybrid`` (CONTRACT.md); ``compact=True`` (any of them) returns
-    ``map`` and ``labels`` (uint8; uint16 labels as int32) and, track-based, ``box_vectors`` instead of the dense
+    ``map``, the label stack's ``label_blocks`` (uint8; uint16 ones as int32) with their ``label_block_numbers``
+    and, track-based, ``box_vectors`` instead of the dense
     ``image``, for :class:`lyftprep.torch.models.InputComposer` to compose on the model's device (the models do it
     when a batch has no ``image``). ``sample_ids`` restricts to given samples (intersected with ``query``).
     """
@@ -129,7 +130,7 @@ class ShardDataset(torch.utils.data.Dataset):
 
     def buffer_layout(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
         """key → (shape, dtype) of the big arrays :meth:`get` can write into caller buffers (``image``, or
-        ``map`` and ``labels`` in the compact form; :meth:`SampleReader.buffer_layout`)."""
+        ``map`` in the compact form; :meth:`SampleReader.buffer_layout`)."""
         return self.reader.buffer_layout()
 
     def get(self, i: int, image_out: np.ndarray | None = None, buffers: Mapping[str, np.ndarray] | None = None) -> dict:
@@ -138,7 +139,7 @@ class ShardDataset(torch.utils.data.Dataset):
         s = self.reader.read(i, image_out=image_out, buffers=buffers)
         out: dict = {}
         for k, v in s.items():
-            if k == "labels" and v.dtype == np.uint16:
+            if k == "label_blocks" and v.dtype == np.uint16:
                 v = v.astype(np.int32)  # torch's uint16 support is partial; int32 gathers everywhere
             elif isinstance(v, np.ndarray) and not v.flags.writeable:
                 v = v.copy()  # views of a decode buffer; torch wants writable memory
@@ -160,10 +161,25 @@ def _pad_agents(values: list[torch.Tensor], n: int) -> torch.Tensor:
     return out
 
 
+# compact label blocks: (n, 16, 16) blocks and their (n,) numbers, padded to the batch's largest n; a padding
+# number of -1 tells compose_labels to drop the (zero) block there
+_BLOCK_PADDING = {"label_blocks": 0, "label_block_numbers": -1}
+
+
+def _pad_blocks(values: list[torch.Tensor], fill: int) -> torch.Tensor:
+    dtype = values[0].dtype if len({v.dtype for v in values}) == 1 else torch.int32  # uint8 with int32 (uint16)
+    n = max(int(v.shape[0]) for v in values)
+    out = torch.full((len(values), n, *values[0].shape[1:]), fill, dtype=dtype)
+    for b, v in enumerate(values):
+        out[b, : v.shape[0]] = v
+    return out
+
+
 def collate(batch: list[dict]) -> dict:
     """Stack a list of samples: fixed-shape tensors stacked, agent-axis tensors zero-padded to the batch's
     largest ``A`` with ``agents_mask`` (B, A) marking real agents; compact ``box_vectors`` padded on the slot axis
-    (slot numbers beyond a sample's own never occur in its labels, so the padding is never gathered)."""
+    (slot numbers beyond a sample's own never occur in its labels, so the padding is never gathered), compact
+    ``label_blocks`` / ``label_block_numbers`` to the batch's most blocks (numbers -1: padding)."""
     if not batch:
         raise ValueError("collate: empty batch")
     n_agents = [int(s["agents_xy"].shape[0]) for s in batch]
@@ -180,9 +196,8 @@ def collate(batch: list[dict]) -> dict:
             for b, v in enumerate(values):
                 padded[b, :, : v.shape[1]] = v
             out[key] = padded
-        elif key == "labels":
-            dtypes = {v.dtype for v in values}
-            out[key] = torch.stack(values if len(dtypes) == 1 else [v.to(torch.int32) for v in values])
+        elif key in _BLOCK_PADDING:
+            out[key] = _pad_blocks(values, _BLOCK_PADDING[key])
         else:
             out[key] = torch.stack(values)
     mask = torch.zeros((len(batch), a_max), dtype=torch.bool)

@@ -1,12 +1,13 @@
 """``ShardLoader``: batches from worker processes through a ring of preallocated shared-memory slots.
 
-Why not ``torch.utils.data.DataLoader``: a study sample is big (3.6 MB compact or 3.7 MB dense track-free, 25 MB
+Why not ``torch.utils.data.DataLoader``: a study sample is big (~1 MB compact, 3.7 MB dense track-free, 25 MB
 dense track-based) and a DataLoader worker hands every batch over in a fresh shared-memory segment (allocate,
 fault every page in, copy, pass a descriptor, map, unmap). On this 2-core machine that caps a 512² track-free
 batch stream at ~300-380 samples/s whatever the decode speed, and two workers are no faster than one. Here each
 worker owns ``slots`` fixed buffers of one batch each, mapped once by both sides: a worker writes a batch's big
-arrays (``image``, or ``map`` and ``labels``) straight into a free slot (the reader decodes and warps into it),
-and only the small per-agent arrays travel by pickle (as numpy, by value).
+arrays (``image``, or the compact ``map``) straight into a free slot (the reader composes or warps into it),
+and the rest travels by pickle (as numpy, by value): the per-agent arrays and the compact form's label blocks,
+~150 kB a sample, whose number varies.
 
 Batches stay valid as long as the caller holds them, as a DataLoader's do: a batch's big tensors view its slot,
 and the slot goes back to its worker only when every tensor viewing it has been dropped (a finalizer on the
@@ -42,7 +43,7 @@ import torch
 
 from lyftprep.torch.dataset import collate
 
-SLOT_KEYS = ("image", "map", "labels")  # the large fixed-shape arrays that go through the slots
+SLOT_KEYS = ("image", "map")  # the large fixed-shape arrays that go through the slots
 CHANNELS_LAST = ("map",)  # (3, H, W) per sample, stored (H, W, 3): the map crop's own layout
 
 
@@ -122,7 +123,7 @@ def _fill_batch(dataset, views: dict, layout: dict, direct: list[str], slot: int
     if slot is not None:
         for key, (_off, shape, dt) in layout.items():
             if not all(key in s and _fits(s[key], shape, dt) for s in samples):
-                continue  # e.g. uint16 labels (int32 tensors) in a uint8 slot: collated, by value
+                continue  # a sample whose array is not the slot's shape or dtype: collated, by value
             for j, s in enumerate(samples):
                 dst = _sample_view(views[key][slot, j], key)
                 value = s.pop(key)

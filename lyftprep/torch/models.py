@@ -12,7 +12,8 @@ them the Laplace diversities b̂ > 0).
   concatenated with the CNN features before the head.
 
 With compact samples (any of the three inputs) the :class:`InputComposer` builds the image on the model's
-device from ``map``, ``labels`` (and ``box_vectors``), equal to the dense image the reader would have shipped.
+device from ``map``, the label stack's blocks (and ``box_vectors``), equal to the dense image the reader
+would have shipped.
 """
 
 from __future__ import annotations
@@ -132,10 +133,33 @@ class TinyBackbone(nn.Module):
 
 
 # ---- compact → dense --------------------------------------------------------------------------------------
+BLOCK_PX = 16  # lyftprep.features.label_blocks.BLOCK_PX (torch-free; the two are checked equal in the tests)
+
+
+def compose_labels(label_blocks: torch.Tensor, label_block_numbers: torch.Tensor, shape: tuple[int, int, int]):
+    """(B, P, H, W) label stacks from their 16 × 16 blocks, on the blocks' device: ``label_blocks`` (B, n, 16, 16)
+    at block ``label_block_numbers`` (B, n) (``k × Hb × Wb + block row × Wb + block col``; -1: padding, dropped),
+    zero elsewhere. One zero fill and one scatter, straight into the (B, P, H, W) layout (no permuting copy)."""
+    p, h, w = shape
+    b, n = label_block_numbers.shape
+    hb, wb = -(-h // BLOCK_PX), -(-w // BLOCK_PX)
+    rows = b * p * hb  # block rows of the batch; one more is the padding's scratch row
+    canvas = torch.zeros((rows + 1, BLOCK_PX, wb, BLOCK_PX), dtype=label_blocks.dtype, device=label_blocks.device)
+    if n:
+        numbers = label_block_numbers.to(torch.int64)
+        pad = numbers < 0
+        base = torch.arange(b, device=numbers.device).unsqueeze(1) * (p * hb * wb)
+        flat = torch.where(pad, rows * wb, numbers + base)  # the scratch row's first block for padding
+        row, col = torch.div(flat, wb, rounding_mode="floor"), torch.remainder(flat, wb)
+        canvas[row.reshape(-1), :, col.reshape(-1)] = label_blocks.reshape(b * n, BLOCK_PX, BLOCK_PX)
+    return canvas[:rows].view(b, p, hb * BLOCK_PX, wb * BLOCK_PX)[..., :h, :w]
+
+
 class InputComposer(nn.Module):
     """The reader's dense ``image`` from the compact form, on the tensors' device, for all three inputs: the
-    loader ships the uint8 ``map`` (B, 3, H, W) and ``labels`` (B, P, H, W) (plus ``box_vectors`` track-based),
-    ~1 byte a pixel and channel, and the occupancy (``labels > 0``) and displacement channels are made here.
+    loader ships the uint8 ``map`` (B, 3, H, W) and the label stacks' non-empty 16 × 16 blocks (``label_blocks``
+    (B, n, 16, 16), ``label_block_numbers`` (B, n); plus ``box_vectors`` track-based), ~1 MB a sample, and the
+    label stack (:func:`compose_labels`), the occupancy (``labels > 0``) and displacement channels are made here.
 
     - track-free / hybrid: uint8 (B, 3 + P, H, W): the map, then occupancy at t, t − 1, … as 0/255;
     - track-based: float32 (B, 4 + 2 (P − 1), H, W): map / 255, occupancy at t as 0/1, then for k = 1 … P − 1
@@ -144,18 +168,27 @@ class InputComposer(nn.Module):
     Equal, bit for bit, to the reader's dense ``image`` on uint8 and wider labels (tests/torch/test_models.py).
     """
 
-    def __init__(self, inputs: str = "trackbased") -> None:
+    def __init__(self, inputs: str = "trackbased", history_steps: int = 11) -> None:
         super().__init__()
         if inputs not in INPUT_KINDS:
             raise ValueError(f"inputs={inputs!r}: expected one of {', '.join(INPUT_KINDS)}")
         self.inputs = inputs
+        self.history_steps = int(history_steps)
 
     def forward(
-        self, map_u8: torch.Tensor, labels: torch.Tensor, box_vectors: torch.Tensor | None = None
+        self,
+        map_u8: torch.Tensor,
+        label_blocks: torch.Tensor,
+        label_block_numbers: torch.Tensor,
+        box_vectors: torch.Tensor | None = None,
     ) -> torch.Tensor:
+        h, w = map_u8.shape[-2:]
+        labels = compose_labels(label_blocks, label_block_numbers, (self.history_steps, h, w))
         if self.inputs == "trackbased":
             if box_vectors is None:
                 raise ValueError("the track-based image needs box_vectors")
+            if box_vectors.shape[1] != self.history_steps:
+                raise ValueError(f"box_vectors have {box_vectors.shape[1]} steps, the composer {self.history_steps}")
             return _displacement_image(map_u8, labels, box_vectors)
         return _occupancy_image(map_u8, labels)
 
@@ -186,8 +219,8 @@ def _displacement_image(map_u8: torch.Tensor, labels: torch.Tensor, box_vectors:
 class DisplacementComposer(InputComposer):
     """The track-based :class:`InputComposer` (the name older code imports)."""
 
-    def __init__(self) -> None:
-        super().__init__("trackbased")
+    def __init__(self, history_steps: int = 11) -> None:
+        super().__init__("trackbased", history_steps)
 
 
 # ---- the models -------------------------------------------------------------------------------------------
@@ -229,7 +262,7 @@ class MotionModel(nn.Module):
         else:
             self.backbone = TinyBackbone(in_ch, spec.width, spec.blocks)
         feat = self.backbone.out_channels
-        self.composer = InputComposer(spec.inputs)
+        self.composer = InputComposer(spec.inputs, spec.history_steps)
         self.lstm = None
         if spec.inputs == "hybrid":
             self.state_in = nn.Linear(spec.state_features + 1, spec.lstm_hidden)
@@ -249,7 +282,9 @@ class MotionModel(nn.Module):
         if "image" in batch:
             img = batch["image"]
         else:
-            img = self.composer(batch["map"], batch["labels"], batch.get("box_vectors"))
+            img = self.composer(
+                batch["map"], batch["label_blocks"], batch["label_block_numbers"], batch.get("box_vectors")
+            )
         if img.dtype == torch.uint8:
             return img.to(torch.float32) * torch.tensor(_INV_255, device=img.device)
         return img.to(torch.float32)

@@ -58,6 +58,58 @@ def test_fast_reads_equal_zarr(tmp_path, s_max):
     assert reader.read("lab", 4, out=out) is out
 
 
+LATE = ArrayGroup(
+    name="late",
+    version=1,
+    doc="test",
+    arrays=(
+        ArrayField("blk", "label", ("L", 4, 4), "blocks, their count known only once every sample is made"),
+        ArrayField("num", "int32", ("L",), "their numbers"),
+        ArrayField("vec", "float32", ("A", 3), "vectors"),
+    ),
+)
+
+
+@pytest.mark.parametrize("s_max", [10, 300])
+def test_a_late_dim_is_the_shards_maximum_and_shorter_samples_are_zero_padded(tmp_path, s_max):
+    """``L`` is not in the writer's dims: each sample brings its own count; the file holds them padded to the
+    largest (at least 1), as zarr reads it too."""
+    rng = np.random.default_rng(1)
+    counts = [3, 0, 7, 1, 7, 2]
+    w = ArrayGroupWriter(LATE, len(counts), {"A": 2, "S": s_max})
+    dtype = w.dtype("blk")
+    samples = []
+    for c in counts:
+        blk = rng.integers(1, s_max, size=(c, 4, 4)).astype(np.int64)  # cast to the label dtype by the writer
+        num = rng.integers(1, 1000, size=c).astype(np.int32)
+        samples.append((blk, num))
+        w.add({"blk": blk, "num": num, "vec": rng.normal(size=(2, 3)).astype(np.float32)})
+    with pytest.raises(ValueError, match="inner shape"):
+        ArrayGroupWriter(LATE, 1, {"A": 2, "S": s_max}).add({"blk": np.zeros((2, 4, 5)), "num": [1, 2], "vec": []})
+    w.finish(str(tmp_path / "g.zip"))
+    reader = ArrayGroupReader(str(tmp_path / "g.zip"))
+    z = zarr.open_group(ZipStore(str(tmp_path / "g.zip"), mode="r"), mode="r")
+    assert reader.attrs["dims"]["L"] == 7 and z["blk"].shape == (6, 7, 4, 4) and z["num"].shape == (6, 7)
+    for i, (blk, num) in enumerate(samples):
+        got_blk, got_num = reader.read("blk", i), reader.read("num", i)
+        assert got_blk.dtype == dtype and got_blk.shape == (7, 4, 4)
+        np.testing.assert_array_equal(got_blk[: len(blk)], blk)
+        np.testing.assert_array_equal(got_num[: len(num)], num)
+        assert not got_blk[len(blk) :].any() and not got_num[len(num) :].any()
+        np.testing.assert_array_equal(z["blk"][i], got_blk)
+        np.testing.assert_array_equal(z["num"][i], got_num)
+    empty = ArrayGroupWriter(LATE, 1, {"A": 2, "S": 3})
+    empty.add({"blk": np.zeros((0, 4, 4)), "num": np.zeros(0), "vec": np.zeros((0, 3))})
+    empty.finish(str(tmp_path / "e.zip"))
+    assert ArrayGroupReader(str(tmp_path / "e.zip")).attrs["dims"]["L"] == 1
+
+
+def test_only_a_leading_dim_may_be_late():
+    bad = ArrayGroup("bad", 1, (ArrayField("x", "int32", (4, "L"), "late inner dim"),), "test")
+    with pytest.raises(ValueError, match="only a leading dim"):
+        ArrayGroupWriter(bad, 1, {})
+
+
 def test_one_file_per_group_and_equal_inputs_give_equal_bytes(tmp_path):
     _write(tmp_path / "a.zip", 6)
     _write(tmp_path / "b.zip", 6)

@@ -11,6 +11,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from lyftprep.errors import CatalogError
+from lyftprep.features.label_blocks import BLOCK_PX, from_blocks
 from lyftprep.shards.samples import SampleReader
 from lyftprep.torch import ShardDataset, collate
 from tests.torch.conftest import NOISY
@@ -61,8 +62,9 @@ def test_items_are_the_readers_arrays_as_tensors(small_catalog, inputs):
 
 @pytest.mark.parametrize("inputs", ["trackfree", "trackbased", "hybrid"])
 def test_compact_items_and_caller_buffers(small_catalog, inputs):
-    """The compact form of every input: ``map`` and ``labels`` instead of ``image`` (plus ``box_vectors``
-    track-based), the same map as the dense image's; written into caller buffers when given."""
+    """The compact form of every input: ``map`` and the label stack's blocks instead of ``image`` (plus
+    ``box_vectors`` track-based), the same map as the dense image's and blocks that give the dense image's label
+    stack back; the map written into a caller buffer when given."""
     reader = SampleReader(small_catalog, "syn", NOISY, inputs=inputs, compact=True)
     s = reader[7]
     assert (
@@ -71,22 +73,29 @@ def test_compact_items_and_caller_buffers(small_catalog, inputs):
         and ("states" in s) == (inputs == "hybrid")
     )
     layout = reader.buffer_layout()
+    assert set(layout) == {"map"}
     assert {k: (v.shape, v.dtype) for k, v in s.items() if k in layout} == layout
     chw = np.empty(layout["map"][0], dtype=np.uint8)
     np.testing.assert_array_equal(s["map"], SampleReader(small_catalog, "syn", NOISY, inputs=inputs).map_chw(7, chw))
+    numbers, blocks = s["label_block_numbers"], s["label_blocks"]
+    assert numbers.dtype == np.int32 and len(numbers) > 0 and np.all(np.diff(numbers) > 0)
+    assert blocks.shape == (len(numbers), BLOCK_PX, BLOCK_PX) and all(b.any() for b in blocks)
+    p, (w, h) = small_catalog.config.features.history_steps, small_catalog.config.features.raster_size_px
+    dense = SampleReader(small_catalog, "syn", NOISY, inputs="trackfree")[7]["image"]
+    np.testing.assert_array_equal(from_blocks(numbers, blocks, (p, h, w)) > 0, dense[3:] > 0)
     hwc = np.full((*layout["map"][0][1:], 3), 7, dtype=np.uint8)
-    labels = np.full(layout["labels"][0], 7, dtype=layout["labels"][1])
-    got = reader.read(7, buffers={"map": hwc.transpose(2, 0, 1), "labels": labels})
-    assert got["labels"] is labels and np.shares_memory(got["map"], hwc)  # warped straight into the buffer
+    got = reader.read(7, buffers={"map": hwc.transpose(2, 0, 1)})
+    assert np.shares_memory(got["map"], hwc)  # warped straight into the buffer
     planar = np.zeros(layout["map"][0], dtype=np.uint8)  # a channel-first buffer works too (one more copy)
     assert reader.read(7, buffers={"map": planar})["map"] is planar
-    for key in ("map", "labels"):
+    for key in ("map", "label_blocks", "label_block_numbers"):
         np.testing.assert_array_equal(got[key], s[key])
     np.testing.assert_array_equal(planar, s["map"])
     item = ShardDataset(small_catalog, "syn", NOISY, inputs=inputs, compact=True)[7]
-    assert item["labels"].dtype == torch.uint8 and item["map"].shape == layout["map"][0]
-    with pytest.raises(ValueError, match="unknown"):
-        reader.read(7, buffers={"img": chw})
+    assert item["label_blocks"].dtype == torch.uint8 and item["map"].shape == layout["map"][0]
+    for bad in ({"img": chw}, {"labels": np.zeros((p, h, w), np.uint8)}):
+        with pytest.raises(ValueError, match="unknown"):
+            reader.read(7, buffers=bad)
 
 
 def test_query_keeps_samples_with_a_matching_agent_and_marks_them(small_catalog):
@@ -147,7 +156,13 @@ def test_collate_pads_compact_slots(small_catalog):
     for j, x in enumerate(items):
         assert torch.equal(b["box_vectors"][j, :, : slots[j]], x["box_vectors"])
         assert not b["box_vectors"][j, :, slots[j] :].any()
-        assert int(x["labels"].max()) < slots[j]
+        assert int(x["label_blocks"].max()) < slots[j]
+    n = [int(x["label_block_numbers"].shape[0]) for x in items]
+    assert len(set(n)) > 1 and b["label_blocks"].shape[1] == b["label_block_numbers"].shape[1] == max(n)
+    for j, x in enumerate(items):  # blocks padded with zeros, their numbers with -1
+        assert torch.equal(b["label_blocks"][j, : n[j]], x["label_blocks"])
+        assert torch.equal(b["label_block_numbers"][j, : n[j]], x["label_block_numbers"])
+        assert not b["label_blocks"][j, n[j] :].any() and bool((b["label_block_numbers"][j, n[j] :] == -1).all())
 
 
 def test_pickles_without_handles(small_catalog):

@@ -54,21 +54,20 @@ def test_held_batches_stay_valid_and_their_slots_come_back_when_dropped(small_ca
     with ShardLoader(ds, 4, None, workers=1, slots=2) as loader:
         it = iter(loader)
         b0, b1 = next(it), next(it)  # two consecutive batches kept: both slots held
-        slots = _slot_memory(loader, "labels")
-        assert sorted([b0["labels"].data_ptr(), b1["labels"].data_ptr()]) == sorted(slots)
+        slots = _slot_memory(loader, "map")
+        assert sorted([b0["map"].data_ptr(), b1["map"].data_ptr()]) == sorted(slots)
         assert loader.free_slots() == [0]
         b2 = next(it)  # every slot held: fresh memory, no waiting
-        assert b2["labels"].data_ptr() not in slots
+        assert b2["map"].data_ptr() not in slots
         for b, r in zip((b0, b1, b2), ref):
             assert _same(b, r)  # nothing overwritten while held
         keep = {k: v.clone() for k, v in b0.items()}
         del b0, b1
         assert loader.free_slots() == [2]  # both slots back as soon as the batches are dropped
         b3, b4 = next(it), next(it)
-        assert {b3["labels"].data_ptr(), b4["labels"].data_ptr()} == set(slots)  # the same slots, reused
-        assert b3["map"].data_ptr() in _slot_memory(loader, "map")
+        assert {b3["map"].data_ptr(), b4["map"].data_ptr()} == set(slots)  # the same slots, reused
         assert _same(b3, ref[3]) and _same(b4, ref[4]) and _same(keep, ref[0])
-        view = b4["labels"][1]  # a view of a batch tensor holds the slot too
+        view = b4["map"][1]  # a view of a batch tensor holds the slot too
         del b3, b4
         assert loader.free_slots() == [1]
         del view
@@ -92,11 +91,11 @@ def test_copy_and_pin_memory_return_the_slot_at_once(small_catalog):
     with ShardLoader(ds, 4, None, workers=1, slots=2, copy=True) as loader:
         held = list(loader)
         assert loader.free_slots() == [2]
-        assert all(b["labels"].data_ptr() not in _slot_memory(loader, "labels") for b in held)
+        assert all(b["map"].data_ptr() not in _slot_memory(loader, "map") for b in held)
     with ShardLoader(ds, 4, None, workers=1, pin_memory=True) as loader:
         assert loader.pin_memory == torch.cuda.is_available()
         b = next(iter(loader))
-        assert b["labels"].is_pinned() == torch.cuda.is_available()
+        assert b["map"].is_pinned() == torch.cuda.is_available()
         assert _same(b, collate([ds[i] for i in range(4)]))
 
 

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from lyftprep.features.compose import compose_displacement
+from lyftprep.features.label_blocks import to_blocks
 from lyftprep.shards.samples import occupancy_u8
 from lyftprep.torch import (
     DisplacementComposer,
@@ -45,19 +46,29 @@ def test_compact_composition_equals_the_dense_image(small_catalog, inputs, noise
     idx = list(range(0, len(dense), 3))
     bd = collate([dense[i] for i in idx])
     bc = collate([compact[i] for i in idx])
-    assert "image" not in bc and bc["labels"].dtype == torch.uint8 and bc["map"].dtype == torch.uint8
+    assert "image" not in bc and bc["label_blocks"].dtype == torch.uint8 and bc["map"].dtype == torch.uint8
     assert ("box_vectors" in bc) == (inputs == "trackbased")
-    img = InputComposer(inputs)(bc["map"], bc["labels"], bc.get("box_vectors"))
+    p = small_catalog.config.features.history_steps
+    blocks, numbers = bc["label_blocks"], bc["label_block_numbers"]
+    img = InputComposer(inputs, p)(bc["map"], blocks, numbers, bc.get("box_vectors"))
     assert img.dtype == bd["image"].dtype and img.shape == bd["image"].shape
     assert torch.equal(img, bd["image"])  # bit for bit
     if inputs == "trackbased":
         assert bool(bd["image"][:, 4:].abs().sum() > 0), "the samples should hold some displacement"
-        assert torch.equal(DisplacementComposer()(bc["map"], bc["labels"], bc["box_vectors"]), img)  # the old name
+        old_name = DisplacementComposer(p)(bc["map"], blocks, numbers, bc["box_vectors"])
+        assert torch.equal(old_name, img)
     else:
         assert bool((bd["image"][:, 3:] == 255).any()), "the samples should hold some occupancy"
     # and through the model: both forms give the same network input
     model = build_model(_spec(small_catalog, inputs))
     assert torch.equal(model.image(bc), model.image(bd))
+
+
+def _shipped(labels: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """A stack as ShardDataset ships it: (1, n, 16, 16) blocks (int32 for uint16 labels) and (1, n) numbers."""
+    numbers, blocks = to_blocks(labels)
+    wide = labels.dtype == np.uint16
+    return torch.from_numpy(blocks.astype(np.int32) if wide else blocks)[None], torch.from_numpy(numbers)[None]
 
 
 def _wide_labels(p: int, h: int, w: int) -> np.ndarray:
@@ -72,7 +83,7 @@ def _wide_labels(p: int, h: int, w: int) -> np.ndarray:
 @pytest.mark.parametrize("inputs", ["trackfree", "trackbased", "hybrid"])
 def test_compact_composition_with_uint16_labels(inputs):
     """The reader's own dense composition of uint16 labels (occupancy_u8, compose_displacement, map / 255) equals
-    the composer's on the int32 labels ShardDataset ships for them."""
+    the composer's on the int32 label blocks ShardDataset ships for them."""
     p, h, w = 4, 6, 5
     labels = _wide_labels(p, h, w)
     rng = np.random.default_rng(4)
@@ -88,20 +99,21 @@ def test_compact_composition_with_uint16_labels(inputs):
         dense = np.empty((3 + p, h, w), dtype=np.uint8)
         dense[:3] = rgb
         occupancy_u8(labels, dense[3:])
-    shipped = torch.from_numpy(labels.astype(np.int32))[None]  # ShardDataset's dtype for uint16 labels
+    blocks, numbers = _shipped(labels)
+    assert blocks.dtype == torch.int32  # ShardDataset's dtype for uint16 label blocks
     vec = torch.from_numpy(vectors)[None] if inputs == "trackbased" else None
-    img = InputComposer(inputs)(torch.from_numpy(rgb)[None], shipped, vec)
+    img = InputComposer(inputs, p)(torch.from_numpy(rgb)[None], blocks, numbers, vec)
     assert img.dtype == torch.from_numpy(dense).dtype
     assert torch.equal(img[0], torch.from_numpy(dense))
 
 
 def test_displacement_composer_with_uint16_labels():
-    labels = torch.tensor([[[[0, 300], [2, 1]], [[300, 0], [1, 2]]]], dtype=torch.int32)  # (1, P=2, 2, 2)
+    labels = np.array([[[0, 300], [2, 1]], [[300, 0], [1, 2]]], dtype=np.uint16)  # (P=2, 2, 2)
     vec = torch.zeros(1, 2, 301, 2)
     vec[0, 1, 300] = torch.tensor([1.5, -2.0])
     vec[0, 1, 1] = torch.tensor([0.25, 0.5])
     vec[0, 1, 2] = torch.tensor([-1.0, 3.0])
-    img = DisplacementComposer()(torch.zeros(1, 3, 2, 2, dtype=torch.uint8), labels, vec)
+    img = DisplacementComposer(2)(torch.zeros(1, 3, 2, 2, dtype=torch.uint8), *_shipped(labels), vec)
     assert img[0, 3].tolist() == [[0.0, 1.0], [1.0, 1.0]]
     assert img[0, 4].tolist() == [[1.5, 0.0], [0.25, -1.0]]
     assert img[0, 5].tolist() == [[-2.0, 0.0], [0.5, 3.0]]
