@@ -25,6 +25,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from lyftprep.features.label_blocks import BLOCK_PX
+
 INPUT_KINDS = ("trackfree", "trackbased", "hybrid")
 BACKBONES = ("resnet50", "tiny")
 OUTPUT_STRIDE = 4
@@ -133,10 +135,9 @@ class TinyBackbone(nn.Module):
 
 
 # ---- compact → dense --------------------------------------------------------------------------------------
-BLOCK_PX = 16  # lyftprep.features.label_blocks.BLOCK_PX (torch-free; the two are checked equal in the tests)
-
-
-def compose_labels(label_blocks: torch.Tensor, label_block_numbers: torch.Tensor, shape: tuple[int, int, int]):
+def compose_labels(
+    label_blocks: torch.Tensor, label_block_numbers: torch.Tensor, shape: tuple[int, int, int]
+) -> torch.Tensor:
     """(B, P, H, W) label stacks from their 16 × 16 blocks, on the blocks' device: ``label_blocks`` (B, n, 16, 16)
     at block ``label_block_numbers`` (B, n) (``k × Hb × Wb + block row × Wb + block col``; -1: padding, dropped),
     zero elsewhere. One zero fill and one scatter, straight into the (B, P, H, W) layout (no permuting copy)."""

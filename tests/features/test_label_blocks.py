@@ -20,7 +20,6 @@ from lyftprep.features.label_blocks import (
 )
 from lyftprep.features.rasters import SUBPIXEL_SHIFT, SampleBoxes, box_fixed_corners, draw_label_rasters
 from lyftprep.features.samples import static_samples
-from lyftprep.torch.models import BLOCK_PX as TORCH_BLOCK_PX
 from lyftprep.torch.models import compose_labels
 from tests.factories import make_scene
 
@@ -75,8 +74,7 @@ def test_candidate_blocks_hold_every_drawn_pixel_and_the_blocks_give_the_stack_b
     assert np.array_equal(torch_labels[0].numpy(), labels)
 
 
-def test_torch_and_numpy_block_sizes_agree():
-    assert TORCH_BLOCK_PX == BLOCK_PX
+def test_block_grid_rounds_up():
     assert block_grid(512, 512) == (32, 32) and block_grid(50, 17) == (4, 2)
 
 
