@@ -123,11 +123,12 @@ def per_core(ds, passes: int) -> dict:
 
 
 PARTS = {  # reader step → what it does (the breakdown's rows)
-    "_map_into": "map crop (light state read, tile window, lights, warp)",
-    "_label_blocks": "label blocks decode (zstd, the stack's non-empty 16² blocks)",
-    "_agents_part": "agents, targets, pool, history (5 reads + gathers)",
+    "_read_arrays": "shard reads (one open per group file; a ranged read + zstd decode per array)",
+    "_map_into": "map crop (tile window, traffic lights, warp)",
+    "_label_blocks": "label blocks (cut to the sample's own)",
+    "_agents_part": "agents, targets, history (gathers, copies)",
     "agent_states": "LSTM states (hybrid)",
-    "_box_vectors": "box vectors (3 reads + compose; track-based)",
+    "_box_vectors": "box vectors (compose; track-based)",
 }
 
 

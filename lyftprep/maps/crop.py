@@ -57,28 +57,54 @@ _WHITE = "white"  # the owner of a mosaic slot filled with the rgb fill value (a
 class _TileLights(NamedTuple):
     """One light tile's controlled-line pixels (coverage > 0), in global coordinates: what windows gather from.
 
-    ``mosaic_idx`` is each pixel's row × the mosaic's stride + col: a window of the mosaic, contiguous there,
-    addresses all its pixels as that plus one constant, so a window's gather is a concatenation and one mask.
+    ``idx`` is each pixel's row × the mosaic's stride + col: a window of the mosaic holds its tiles whole and
+    contiguous, so it addresses all their pixels as that plus one constant, and its gather is a concatenation.
     """
 
-    rows: np.ndarray  # (n,) intp, global
-    cols: np.ndarray  # (n,) intp, global
-    mosaic_idx: np.ndarray  # (n,) intp: rows * mosaic stride + cols
+    idx: np.ndarray  # (n,) intp: global row × the mosaic's stride + global col
+    rows: np.ndarray  # (n,) intp: global row (for assembled windows, which are cut to their bounds)
+    cols: np.ndarray  # (n,) intp: global col
     top: np.ndarray  # (n,) intp: the group of the last controlled lane drawn there (``label`` channel 0)
     low: np.ndarray  # (n,) intp: the group it displaced, 0 if none (channel 1)
-    alpha4: np.ndarray  # (n,) intp: coverage × 4, a row of _DELTA_LUT once the colour code is added
+    colors: np.ndarray  # (4 n,) "V3": pixel i's rgb recoloured for colour code c at 4 i + c
+    base: np.ndarray  # (n,) "V3": its unlit rgb (code 0)
+    groups: np.ndarray  # the groups drawn in the tile (> 0)
 
 
-def _tile_lights(coverage: np.ndarray, label: np.ndarray, row0: int, col0: int, stride: int) -> _TileLights:
-    """The sparse form of a light tile's ``coverage`` (h, w) and ``label`` (h, w, 2) chunks; (row0, col0): its
-    first pixel's global position; ``stride``: the mosaic's."""
+def _tile_lights(
+    coverage: np.ndarray, label: np.ndarray, rgb: np.ndarray | None, row0: int, col0: int, stride: int
+) -> _TileLights:
+    """The sparse form of a light tile's ``coverage`` (h, w) and ``label`` (h, w, 2) chunks and its ``rgb``
+    (h, w, 3) base pixels (None: an all-fill rgb tile); (row0, col0): its first pixel's global position;
+    ``stride``: the mosaic's.
+
+    A lit pixel's new colour, ``clip(base + round(coverage/255 · (C − LANE_NOTL)))``, depends only on the pixel
+    and its colour code, so the four candidates are computed here, once per tile, and a crop picks one by code.
+    """
     flat = np.flatnonzero(coverage)
     rows, cols = np.divmod(flat, coverage.shape[1])
+    labels = label.reshape(-1, 2).take(flat, axis=0).astype(np.intp)
+    if rgb is None:
+        base = np.full((flat.size, 3), 255, dtype=np.int16)
+    else:
+        base = rgb[rows, cols].astype(np.int16)
+    alpha4 = coverage.reshape(-1).take(flat).astype(np.intp) * 4
+    delta = _DELTA_LUT.take(alpha4[:, None] + np.arange(len(CODE_RGB)), axis=0)  # (n, 4, 3)
+    colors = np.ascontiguousarray(np.clip(base[:, None, :] + delta, 0, 255).astype(np.uint8))
+    top, low = labels[:, 0].copy(), labels[:, 1].copy()
+    groups = np.setdiff1d(np.union1d(top, low), [0])
     rows += row0
     cols += col0
-    labels = label.reshape(-1, 2).take(flat, axis=0).astype(np.intp)
-    alpha4 = coverage.reshape(-1).take(flat).astype(np.intp) * 4
-    return _TileLights(rows, cols, rows * stride + cols, labels[:, 0].copy(), labels[:, 1].copy(), alpha4)
+    return _TileLights(
+        rows * stride + cols,
+        rows,
+        cols,
+        top,
+        low,
+        colors.reshape(-1, 3).view(_PIXEL).reshape(-1),
+        np.ascontiguousarray(colors[:, 0]).view(_PIXEL).reshape(-1),
+        groups,
+    )
 
 
 class _Lights(NamedTuple):
@@ -86,7 +112,9 @@ class _Lights(NamedTuple):
 
     idx: np.ndarray  # (n,) index into the window's ``px`` array
     top: np.ndarray  # (n,) intp: the last drawn group
-    alpha4: np.ndarray  # (n,) intp: coverage × 4
+    colors: np.ndarray  # (4 n,) "V3": pixel i's colour for code c at 4 i + c
+    base: np.ndarray  # (n,) "V3": the pixels' unlit colours (what the window holds before recolouring)
+    first4: np.ndarray  # (n,) intp: 4 i, pixel i's first entry in ``colors``
     groups: np.ndarray  # the groups present (> 0), ascending
     two: np.ndarray  # positions (into idx) of the pixels where two groups meet
     low: np.ndarray  # (len(two),) intp: the displaced group there
@@ -391,8 +419,12 @@ class MapRaster:
 
         def load(want):
             cov, lab = self._decode("coverage", want), self._decode("label", want)
+            rgb = self._rgb_tiles([key for key in want if self._tiles_rgb[key]])
             t, stride = self.params.tile_px, self._mosaic_stride
-            return {(ty, tx): _tile_lights(cov[ty, tx], lab[ty, tx], ty * t, tx * t, stride) for ty, tx in want}
+            return {
+                (ty, tx): _tile_lights(cov[ty, tx], lab[ty, tx], rgb.get((ty, tx)), ty * t, tx * t, stride)
+                for ty, tx in want
+            }
 
         return self._cached("lights", keys, load)
 
@@ -520,31 +552,48 @@ class MapRaster:
         return self._lights
 
     def _gather_lights(self, win: _Window) -> _Lights | None:
-        """A window's controlled-line pixels, from its light tiles' lists: concatenated, then cut to the window."""
+        """A window's controlled-line pixels, from its light tiles' lists.
+
+        A mosaic window holds its tiles whole (their slots are placed), so their lists are taken whole: pixels
+        outside the window's bounds but in its tiles' slots are recoloured and restored with the rest, and the
+        warp never reads them. An assembled window holds only its bounds: the lists are cut to them.
+        """
         ty0, ty1, tx0, tx1 = self._span(win.r0, win.r1, win.c0, win.c1)
         mask = self._tiles_light
         keys = [(ty, tx) for ty in range(ty0, ty1) for tx in range(tx0, tx1) if mask[ty, tx]]
         if not keys:
             return None
         tiles = list(self._light_tiles(keys).values())
-        rows, cols = np.concatenate([tl.rows for tl in tiles]), np.concatenate([tl.cols for tl in tiles])
-        inside = np.flatnonzero((rows >= win.r0) & (rows < win.r1) & (cols >= win.c0) & (cols < win.c1))
-        if not len(inside):
-            return None
-        if win.stride == self._mosaic_stride:
-            idx = np.concatenate([tl.mosaic_idx for tl in tiles]).take(inside)
-        else:
-            idx = rows.take(inside) * win.stride + cols.take(inside)
-        top = np.concatenate([tl.top for tl in tiles]).take(inside)
-        low = np.concatenate([tl.low for tl in tiles]).take(inside)
-        two = np.flatnonzero(low)
-        low = low.take(two)
+        idx = np.concatenate([tl.idx for tl in tiles])
+        top = np.concatenate([tl.top for tl in tiles])
+        low = np.concatenate([tl.low for tl in tiles])
+        colors = np.concatenate([tl.colors for tl in tiles])
+        base = np.concatenate([tl.base for tl in tiles])
         seen = np.zeros(self.groups.n_groups + 1, dtype=bool)
-        seen[top] = True
-        seen[low] = True
-        seen[0] = False
-        alpha4 = np.concatenate([tl.alpha4 for tl in tiles]).take(inside)
-        return _Lights(idx + win.offset, top, alpha4, np.flatnonzero(seen), two, low)
+        seen[np.concatenate([tl.groups for tl in tiles])] = True
+        if win.in_mosaic:
+            idx += win.offset
+        else:
+            rows = np.concatenate([tl.rows for tl in tiles])
+            cols = np.concatenate([tl.cols for tl in tiles])
+            # r0 <= row < r1 as one unsigned compare of row − r0 (and the same for columns)
+            inside = (rows - win.r0).view(np.uintp) < win.r1 - win.r0
+            inside &= (cols - win.c0).view(np.uintp) < win.c1 - win.c0
+            if not inside.any():
+                return None
+            idx = rows.compress(inside) * win.stride + cols.compress(inside) + win.offset
+            top, low, base = top.compress(inside), low.compress(inside), base.compress(inside)
+            colors = colors.reshape(-1, 4).compress(inside, axis=0).reshape(-1)
+            seen[:] = False
+            seen[top] = True
+            seen[low] = True
+            seen[0] = False
+        n = idx.shape[0]
+        if not n:
+            return None
+        two = np.flatnonzero(low)
+        first4 = np.arange(0, 4 * n, 4, dtype=np.intp)
+        return _Lights(idx, top, colors, base, first4, np.flatnonzero(seen), two, low.take(two))
 
     def _restore(self, write: bool = True) -> None:
         """Forget the recoloured pixels, putting their base colours back first when ``write``."""
@@ -577,13 +626,9 @@ class MapRaster:
         if len(two):  # where two groups' lines meet, the colour l5kit draws last wins (unlit: LANE_NOTL, code 0)
             c_top, c_low = code[two], codes.take(lights.low)
             code[two] = np.where(rank.take(c_low) > rank.take(c_top), c_low, c_top)
-        # every lit-line pixel is rewritten: where the code is 0 (unlit) the change is 0, so no selection is needed
-        px, idx = self._win.px, lights.idx
-        orig = px.take(idx)
-        delta = _DELTA_LUT.take(lights.alpha4 + code, axis=0)
-        new = np.clip(orig.view(np.uint8).reshape(-1, 3) + delta, 0, 255).astype(np.uint8)
-        px.put(idx, new.view(_PIXEL).reshape(-1))
-        self._applied, self._applied_key = (idx, orig), new_key
+        # every lit-line pixel is rewritten (code 0, unlit, gives its base colour), so no selection is needed
+        self._win.px.put(lights.idx, lights.colors.take(lights.first4 + code))
+        self._applied, self._applied_key = (lights.idx, lights.base), new_key
 
     def _color_rank(self, raster_from_world: np.ndarray, codes: np.ndarray, w: int, h: int) -> np.ndarray:
         """(4,) per colour code: l5kit's draw position (first selected lane of that colour), ``_NEVER`` if absent.
@@ -603,8 +648,7 @@ class MapRaster:
         half_extent = math.hypot(w * pixel_size_m, h * pixel_size_m) / 2
         sel = indices_in_bounds(center, self._lane_bounds, half_extent)
         lane_codes = codes[self._lane_group[sel]]
-        rank = np.full(len(CODE_RGB), _NEVER, dtype=np.int64)
-        uniq, first = np.unique(lane_codes, return_index=True)
-        rank[uniq] = first
+        hits = lane_codes[:, None] == np.arange(len(CODE_RGB), dtype=lane_codes.dtype)  # (lanes, codes)
+        rank = np.where(hits.any(axis=0), hits.argmax(axis=0), _NEVER)  # (np.unique costs ~5× more here)
         self._rank_cache = (center, codes.tobytes(), rank)
         return rank

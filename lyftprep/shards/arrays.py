@@ -41,6 +41,7 @@ ZSTD_LEVEL = 1
 LAYOUT_FORMAT = "lyftprep-zarr-zip"
 LAYOUT_VERSION = 1
 _MAX_U64 = np.uint64(2**64 - 1)
+_EMPTY_CHUNK = 2**64 - 1  # an index entry's offset for a chunk never written (as a Python int: compared per read)
 _EOCD = b"PK\x05\x06"
 _LOCAL_HEADER = 30  # bytes of a zip local file header before the name
 
@@ -218,7 +219,7 @@ _STREAM_AT = 64 << 10  # bytes of output from which streaming into the caller's 
 
 
 def decode_into(raw: bytes, out: memoryview | np.ndarray) -> int:
-    """Decode one zstd frame into ``out`` (a writable uint8 buffer); returns the bytes it produced.
+    """Decode one zstd frame into ``out`` (a writable C-contiguous buffer); returns the bytes it produced.
 
     Through one reused decompression context per thread: numcodecs makes a new one per call, which costs
     ~25-60 µs on each of a sample's small arrays (BENCHMARKS.md, loader breakdown); a large chunk is streamed
@@ -227,7 +228,9 @@ def decode_into(raw: bytes, out: memoryview | np.ndarray) -> int:
     dctx = getattr(_LOCAL, "dctx", None)
     if dctx is None:
         dctx = _LOCAL.dctx = zstandard.ZstdDecompressor()
-    view = memoryview(out).cast("B")
+    view = memoryview(out)
+    if view.format != "B" or view.ndim != 1:
+        view = view.cast("B") if view.nbytes else memoryview(bytearray())  # (cast refuses zero-size shapes)
     if view.nbytes < _STREAM_AT:
         data = dctx.decompress(raw, max_output_size=view.nbytes)
         view[: len(data)] = data
@@ -339,18 +342,30 @@ class ArrayGroupReader:
     def read(self, name: str, sample: int, out: np.ndarray | None = None) -> np.ndarray:
         """Sample ``sample`` of array ``name``, decoded into ``out`` (C-contiguous, right shape and dtype) or a new
         writable array."""
+        return self.read_many((name,), sample, {name: out} if out is not None else None)[name]
+
+    def read_many(
+        self, names: tuple[str, ...] | list[str], sample: int, out: Mapping[str, np.ndarray] | None = None
+    ) -> dict[str, np.ndarray]:
+        """Sample ``sample`` of several arrays (name → array), the file opened and pinned once for all of them: a
+        loader reads ~10 small arrays a sample, and the open-file cache's lookup would otherwise be paid per
+        array. ``out`` may give some of them a buffer (as :meth:`read`)."""
+        sample = int(sample)
+        out = out or {}
         try:
             with shard_files().open(self.path, parse_layout, self.fetch) as entry:
                 if entry.parsed is None:
-                    return self._read_zarr(name, sample, out)
-                return self._read_fast(entry, name, int(sample), out)
+                    return {name: self._read_zarr(name, sample, out.get(name)) for name in names}
+                return {name: self._read_fast(entry, name, sample, out.get(name)) for name in names}
         except FileNotFoundError:
             raise CacheError(f"shard file '{self.path}'", "missing (rerun `lyftprep build`)") from None
 
     def _read_fast(self, entry: OpenFile, name: str, sample: int, out: np.ndarray | None) -> np.ndarray:
         layout: GroupLayout = entry.parsed
-        a = self._array_layout(layout, name)
-        n = max(layout.n_samples, 1)
+        a = layout.arrays.get(name)
+        if a is None:
+            a = self._array_layout(layout, name)  # raises, naming the array
+        n = layout.n_samples or 1
         if not 0 <= sample < n:
             raise IndexError(f"sample {sample} of a shard of {layout.n_samples}")
         if out is None:
@@ -363,17 +378,16 @@ class ArrayGroupReader:
             if crc32c_value(raw[:-4]) != int.from_bytes(raw[-4:], "little"):
                 raise CacheError(f"shard file '{self.path}', array '{name}'", "index checksum mismatch (corrupt file)")
             entry.checked.add(name)
-        offset, nbytes = np.frombuffer(
-            read_exact(entry, 16, index_at + 16 * sample, f"array '{name}' index entry"), dtype="<u8"
-        )
-        if offset == _MAX_U64:
+        raw = read_exact(entry, 16, index_at + 16 * sample, f"array '{name}' index entry")
+        offset, nbytes = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:], "little")
+        if offset == _EMPTY_CHUNK:
             out.fill(0)
             return out
-        if int(offset) + int(nbytes) > a.size - 16 * n - 4:
+        if offset + nbytes > a.size - 16 * n - 4:
             raise CacheError(f"shard file '{self.path}', array '{name}'", f"chunk {sample} lies outside its shard")
-        raw = read_exact(entry, int(nbytes), a.offset + int(offset), f"array '{name}' chunk {sample}")
+        raw = read_exact(entry, nbytes, a.offset + offset, f"array '{name}' chunk {sample}")
         try:
-            got = decode_into(raw, out.reshape(-1).view(np.uint8))
+            got = decode_into(raw, out)
         except zstandard.ZstdError as exc:
             raise CacheError(f"shard file '{self.path}', array '{name}'", f"undecodable chunk {sample}: {exc}") from exc
         if got != out.nbytes:

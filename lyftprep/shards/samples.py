@@ -1,7 +1,8 @@
 """Random access to built samples as numpy dicts with CONTRACT.md's keys (torch-free; the Dataset wraps it).
 
 Per sample: one ranged read + zstd decode per array of the identity-free group and of the noise setting's
-group that the inputs need, the map crop from the global raster (one warp), then composition: the label
+group that the inputs need (each group file looked up once for all of its arrays), the map crop from the global
+raster (one warp), then composition: the label
 stack from its stored 16 × 16 blocks and occupancy = labels > 0 (dense forms; the compact forms ship the blocks
 and leave both to the model's device); history, LSTM states and
 displacement vectors from the setting's pool indices. Readers open lazily and per process,
@@ -24,7 +25,12 @@ from lyftprep.schemas.shards import AGENT_FLOAT_COLUMNS, AGENT_INT_COLUMNS
 from lyftprep.shards.arrays import ArrayGroupReader
 
 INPUTS = ("trackfree", "trackbased", "hybrid")
+# what a sample reads from each group (one read_many per group file: one open-file lookup for all of them)
+_AGENT_ARRAYS = ("agents", "agent_ids", "targets", "targets_avail", "pool_xy")
+_BLOCK_ARRAYS = ("label_block_numbers", "label_blocks")
+_BOX_ARRAYS = ("boxes", "ego")  # track-based inputs only
 _F = {name: i for i, name in enumerate(AGENT_FLOAT_COLUMNS)}
+_NO_LIGHTS = np.zeros(0, dtype=np.int32)
 _I = {name: i for i, name in enumerate(AGENT_INT_COLUMNS)}
 
 
@@ -140,8 +146,11 @@ class SampleReader:
         """(H, W, 3) uint8 RGB map crop of sample ``i`` (white where the source has no map)."""
         return self._map_image(self.sample_id(int(i)), out)
 
-    def _map_image(self, sid: int, out: np.ndarray | None = None, wfb: np.ndarray | None = None) -> np.ndarray:
-        """The crop warped straight into ``out`` (H, W, 3) uint8, C-contiguous (white where there is no map)."""
+    def _map_image(
+        self, sid: int, out: np.ndarray | None = None, wfb: np.ndarray | None = None, tl: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The crop warped straight into ``out`` (H, W, 3) uint8, C-contiguous (white where there is no map);
+        ``tl``: the sample's light state when already read."""
         w, h = self.params.raster_size_px
         if out is None:
             out = np.empty((h, w, 3), dtype=np.uint8)
@@ -151,41 +160,38 @@ class SampleReader:
         if m is None:
             out.fill(255)
             return out
-        r = self._records[sid]
-        tl = self._light_state(sid, self._reader(self._static_paths[int(r["shard_index"])]), int(r["n_lights"]))
+        if tl is None:
+            r = self._records[sid]
+            tl = self._light_state(sid, self._reader(self._static_paths[int(r["shard_index"])]), int(r["n_lights"]))
         wfb = self.world_from_bev(sid) if wfb is None else wfb
         return m.crop(self._raster_from_bev @ invert_rigid(wfb), tl, size_px=(w, h), out=out)
-
-    def _labels_u8(self, reader: ArrayGroupReader) -> bool:
-        """Whether a shard stores uint8 labels (only shards with > 255 slots in a sample use uint16)."""
-        return reader.dtype("label_blocks") == np.uint8
 
     def map_chw(self, i: int, out: np.ndarray) -> np.ndarray:
         """The map crop of sample ``i`` written channel-first into ``out`` (3, H, W) uint8."""
         return self._map_chw(self.sample_id(int(i)), out)
 
-    def _map_chw(self, sid: int, out: np.ndarray, wfb: np.ndarray | None = None) -> np.ndarray:
+    def _map_chw(self, sid: int, out: np.ndarray, wfb: np.ndarray | None = None, tl: np.ndarray | None = None):
         if self._map_args is None:
             out.fill(255)
             return out
-        hwc = self._map_image(sid, wfb=wfb)
+        hwc = self._map_image(sid, wfb=wfb, tl=tl)
         for c in range(3):
             cv2.extractChannel(hwc, c, dst=out[c])
         return out
 
-    def _map_into(self, sid: int, wfb: np.ndarray, out: np.ndarray | None) -> np.ndarray:
+    def _map_into(self, sid: int, wfb: np.ndarray, out: np.ndarray | None, tl: np.ndarray | None = None) -> np.ndarray:
         """The (3, H, W) map of the compact form: a channel-first view of the (H, W, 3) crop (no transposing
         copy: ~0.2 ms a sample), warped into ``out`` when that views channels-last memory, else copied there."""
         if out is None:
-            return self._map_image(sid, wfb=wfb).transpose(2, 0, 1)
+            return self._map_image(sid, wfb=wfb, tl=tl).transpose(2, 0, 1)
         w, h = self.params.raster_size_px
         if out.shape != (3, h, w) or out.dtype != np.uint8:
             raise ValueError(f"buffers['map'] must be a uint8 array of shape {(3, h, w)}")
         hwc = out.transpose(1, 2, 0)
         if hwc.flags.c_contiguous:
-            self._map_image(sid, hwc, wfb)
+            self._map_image(sid, hwc, wfb, tl)
         else:
-            self._map_chw(sid, out, wfb)
+            self._map_chw(sid, out, wfb, tl)
         return out
 
     def image_shape(self) -> tuple[tuple[int, int, int], np.dtype]:
@@ -222,26 +228,39 @@ class SampleReader:
         bufs = self._buffers(image_out, buffers)
         sid = self.sample_id(i)
         rec = self._records[sid]
-        shard, off = int(rec["shard_index"]), int(rec["offset"])
-        st = self._reader(self._static_paths[shard])
-        ident = self._reader(self._identity_paths[shard])
+        shard = int(rec["shard_index"])
+        arrays, ident = self._read_arrays(rec, self._reader(self._static_paths[shard]),
+                                          self._reader(self._identity_paths[shard]))  # fmt: skip
         wfb = self.world_from_bev(sid)
-        sample, pool_xy = self._agents_part(sid, rec, st, ident, off, wfb)
+        sample, pool_xy = self._agents_part(sid, rec, arrays, ident, wfb)
         if self.inputs == "hybrid":
             sample["states"], sample["states_avail"] = agent_states(
                 sample["history"], sample["history_avail"], self.params.step_time_s
             )
-        vectors = self._box_vectors(rec, st, ident, off, pool_xy) if self.inputs == "trackbased" else None
+        vectors = self._box_vectors(rec, arrays, ident, pool_xy) if self.inputs == "trackbased" else None
+        tl = arrays.get("tl_state", _NO_LIGHTS)[: int(rec["n_lights"])]
         if self.compact:
-            sample["map"] = self._map_into(sid, wfb, bufs.get("map"))
-            sample["label_block_numbers"], sample["label_blocks"] = self._label_blocks(st, off)
+            sample["map"] = self._map_into(sid, wfb, bufs.get("map"), tl)
+            sample["label_block_numbers"], sample["label_blocks"] = self._label_blocks(arrays)
             if vectors is not None:
                 sample["box_vectors"] = vectors
         elif vectors is None:
-            sample["image"] = self._occupancy_image(sid, st, off, wfb, bufs.get("image"))
+            sample["image"] = self._occupancy_image(sid, arrays, wfb, tl, bufs.get("image"))
         else:
-            sample["image"] = self._displacement_image(sid, st, off, wfb, vectors, bufs.get("image"))
+            sample["image"] = self._displacement_image(sid, arrays, wfb, tl, vectors, bufs.get("image"))
         return sample
+
+    def _read_arrays(self, rec, st: ArrayGroupReader, ident: ArrayGroupReader) -> tuple[dict, dict]:
+        """Every array the sample needs from its static group file and its setting's, one ``read_many`` each."""
+        names = _AGENT_ARRAYS + _BLOCK_ARRAYS
+        ident_names: tuple[str, ...] = ("history_index",)
+        if self.inputs == "trackbased":
+            names += _BOX_ARRAYS
+            ident_names += ("box_link",)
+        if self._map_args is not None and int(rec["n_lights"]):
+            names += ("tl_state",)
+        off = int(rec["offset"])
+        return st.read_many(names, off), ident.read_many(ident_names, off)
 
     def _buffers(self, image_out: np.ndarray | None, buffers: Mapping[str, np.ndarray] | None) -> dict:
         """The caller's buffers by key (``image`` checked here; the compact ones where they are used)."""
@@ -266,17 +285,16 @@ class SampleReader:
         shape, dtype = self.image_shape()
         return np.empty(shape, dtype=dtype)
 
-    def _agents_part(self, sid: int, rec, st: ArrayGroupReader, ident: ArrayGroupReader, off: int, wfb: np.ndarray):
+    def _agents_part(self, sid: int, rec, arrays: dict, ident: dict, wfb: np.ndarray):
         """Keys, transforms and the per-agent arrays (history composed from the setting's pool indices); and the
         pool, which the displacement vectors also need."""
         a, r = int(rec["n_agents"]), int(rec["n_pool"])
-        agents = st.read("agents", off)[:a]
-        ids = st.read("agent_ids", off)[:a]
-        targets = st.read("targets", off)[:a]
-        pool_xy = st.read("pool_xy", off)[:r]
-        history_index = ident.read("history_index", off)[:a]
+        agents = arrays["agents"][:a]
+        ids = arrays["agent_ids"][:a]
+        targets = arrays["targets"][:a]
+        pool_xy = arrays["pool_xy"][:r]
         xy = agents[:, [_F["x_m"], _F["y_m"]]]
-        history, history_avail = compose_history(xy, pool_xy, history_index)
+        history, history_avail = compose_history(xy, pool_xy, ident["history_index"][:a])
         sample = {
             "sample_id": sid,
             "scene_index": int(rec["scene_index"]),
@@ -296,49 +314,48 @@ class SampleReader:
             "history_avail": history_avail,
             "targets": np.ascontiguousarray(targets[..., :2]),
             "targets_yaw": np.ascontiguousarray(targets[..., 2]),
-            "targets_avail": st.read("targets_avail", off)[:a].copy(),
+            "targets_avail": arrays["targets_avail"][:a].copy(),
         }
         return sample, pool_xy
 
-    def _box_vectors(self, rec, st: ArrayGroupReader, ident: ArrayGroupReader, off: int, pool_xy: np.ndarray):
-        """(P, slots + 1, 2) displacement vectors per step and slot (track-based inputs only: 3 more reads)."""
+    def _box_vectors(self, rec, arrays: dict, ident: dict, pool_xy: np.ndarray):
+        """(P, slots + 1, 2) displacement vectors per step and slot (track-based inputs only)."""
         b = int(rec["n_boxes"])
-        boxes = st.read("boxes", off)[:b]
-        ego = st.read("ego", off)
-        box_link = ident.read("box_link", off)[:b]
+        boxes, ego, box_link = arrays["boxes"][:b], arrays["ego"], ident["box_link"][:b]
         p, n_slots = self.params.history_steps, int(rec["n_slots"])
         return compose_box_vectors(p, n_slots, pool_xy, ego[:, :2], boxes[:, 0], boxes[:, 1], boxes[:, 2], box_link)
 
-    def _label_blocks(self, st: ArrayGroupReader, off: int) -> tuple[np.ndarray, np.ndarray]:
+    def _label_blocks(self, arrays: dict) -> tuple[np.ndarray, np.ndarray]:
         """(block numbers (n,) int32, blocks (n, 16, 16)) of a sample's label stack: its stored blocks, the
         shard's padding cut (stored numbers are 1-based, 0 pads)."""
-        numbers = st.read("label_block_numbers", off)
+        numbers = arrays["label_block_numbers"]
         n = int(np.count_nonzero(numbers))
-        blocks = st.read("label_blocks", off)
         numbers = numbers[:n]
         numbers -= 1
-        return numbers, blocks[:n]
+        return numbers, arrays["label_blocks"][:n]
 
-    def _labels(self, st: ArrayGroupReader, off: int, out: np.ndarray | None = None) -> np.ndarray:
+    def _labels(self, arrays: dict, out: np.ndarray | None = None) -> np.ndarray:
         """The dense (P, H, W) label stack, composed from its blocks (into ``out`` when given)."""
-        numbers, blocks = self._label_blocks(st, off)
+        numbers, blocks = self._label_blocks(arrays)
         w, h = self.params.raster_size_px
         return from_blocks(numbers, blocks, (self.params.history_steps, h, w), out=out)
 
-    def _occupancy_image(self, sid: int, st: ArrayGroupReader, off: int, wfb: np.ndarray, out) -> np.ndarray:
+    def _occupancy_image(self, sid: int, arrays: dict, wfb: np.ndarray, tl: np.ndarray, out) -> np.ndarray:
         """Dense track-free/hybrid image: map RGB, then occupancy 0/255 (uint8 labels are composed straight into
         the image and thresholded in place)."""
         image = self._new_image(out)
-        labels = self._labels(st, off, out=image[3:] if self._labels_u8(st) else None)
-        self._map_chw(sid, image[:3], wfb)
+        u8 = arrays["label_blocks"].dtype == np.uint8
+        labels = self._labels(arrays, out=image[3:] if u8 else None)
+        self._map_chw(sid, image[:3], wfb, tl)
         occupancy_u8(labels, image[3:])
         return image
 
-    def _displacement_image(self, sid: int, st, off: int, wfb: np.ndarray, vectors: np.ndarray, out) -> np.ndarray:
+    def _displacement_image(self, sid: int, arrays: dict, wfb: np.ndarray, tl: np.ndarray, vectors: np.ndarray,
+                            out) -> np.ndarray:  # fmt: skip
         """Dense track-based image: map / 255, occupancy at t as 0/1, then the (dx, dy) channels."""
         image = self._new_image(out)
-        labels = self._labels(st, off)
-        np.multiply(self._map_into(sid, wfb, None), np.float32(1 / 255), out=image[:3])
+        labels = self._labels(arrays)
+        np.multiply(self._map_into(sid, wfb, None, tl), np.float32(1 / 255), out=image[:3])
         np.not_equal(labels[0], 0, out=image[3], casting="unsafe")
         compose_displacement(labels, vectors, out=image[4:])
         return image
