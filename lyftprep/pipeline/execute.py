@@ -16,6 +16,17 @@ from lyftprep.pipeline.plan import ShardJob
 from lyftprep.pipeline.stages import ShardResult, failure_record, run_shard
 
 TASKS_PER_WORKER = 4  # in flight per worker: enough to hide the driver's round trips, few enough to bound memory
+# The embedded cluster's housekeeping, which runs for the whole build: with Dask's defaults (a statistical profiler
+# sampling each worker's stack every 10 ms, event-loop health ticks every 20 ms, system and memory monitors) an
+# idle 2-worker cluster here spent 0.085 CPU-s per second, with these 0.027, and `lyftprep build`'s marginal CPU
+# per frame fell ~7 % (benchmarks/bench_build.py, CLI path). The profiler and the monitors feed only a dashboard,
+# which the embedded cluster does not start; memory limits are still checked twice a second.
+EMBEDDED_CLUSTER_CONFIG = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "500ms",
+    "distributed.admin.system-monitor.interval": "2s",
+    "distributed.worker.memory.monitor-interval": "500ms",
+}
 
 
 @contextlib.contextmanager
@@ -35,15 +46,16 @@ def dask_client(scheduler: str | None, n_jobs: int, workers: int | None = None) 
                 client.close()
             return
         n = max(1, min(workers or (os.cpu_count() or 1), max(n_jobs, 1)))
-        cluster = LocalCluster(
-            n_workers=n,
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=None,
-            silence_logs=40,
-            host="127.0.0.1",
-            env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
-        )
+        with dask.config.set(EMBEDDED_CLUSTER_CONFIG):  # read by the scheduler and passed to workers at their start
+            cluster = LocalCluster(
+                n_workers=n,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=None,
+                silence_logs=40,
+                host="127.0.0.1",
+                env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
+            )
         client = Client(cluster)
         try:
             yield client
