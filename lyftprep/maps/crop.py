@@ -500,11 +500,11 @@ class MapRaster:
 
     def _source_region(self, m: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> tuple[int, int, int, int]:
         """Global rows/cols [r0, r1) × [c0, c1) that destination pixels [x0, x1) × [y0, y1) sample (bilinear)."""
-        inv = _inv_affine(m)
+        (a, b, c), (d, e, f) = _inv_affine(m)[:2].tolist()  # Python floats: numpy scalars cost ~10× more here
         xs = (x0 - 0.5, x1 - 0.5, x0 - 0.5, x1 - 0.5)
         ys = (y0 - 0.5, y0 - 0.5, y1 - 0.5, y1 - 0.5)
-        gc = [inv[0, 0] * x + inv[0, 1] * y + inv[0, 2] for x, y in zip(xs, ys)]
-        gr = [inv[1, 0] * x + inv[1, 1] * y + inv[1, 2] for x, y in zip(xs, ys)]
+        gc = [a * x + b * y + c for x, y in zip(xs, ys)]
+        gr = [d * x + e * y + f for x, y in zip(xs, ys)]
         height, width = self.shape_hw
         c0, c1 = max(math.floor(min(gc)) - 2, 0), min(math.ceil(max(gc)) + 3, width)
         r0, r1 = max(math.floor(min(gr)) - 2, 0), min(math.ceil(max(gr)) + 3, height)

@@ -108,3 +108,19 @@ def test_embedded_cluster_one_and_two_workers_agree(small_catalog, tmp_path):
     )
     assert one.failures == [] and two.failures == []
     assert cache_digest(tmp_path / "one") == cache_digest(tmp_path / "two")
+
+
+def test_embedded_cluster_workers_skip_dashboard_housekeeping():
+    """The embedded cluster's workers start with the profiler off and slow ticks (EMBEDDED_CLUSTER_CONFIG reaches
+    the worker processes, not only the driver), and the driver's own config is left as it was."""
+    import dask
+    import distributed  # noqa: F401  (registers its config defaults)
+
+    from lyftprep.pipeline.execute import EMBEDDED_CLUSTER_CONFIG, dask_client
+
+    keys = sorted(EMBEDDED_CLUSTER_CONFIG)
+    before = [dask.config.get(k) for k in keys]
+    with dask_client(None, n_jobs=1, workers=1) as client:
+        seen = client.run(lambda: [dask.config.get(k) for k in keys])
+    assert list(seen.values()) == [[EMBEDDED_CLUSTER_CONFIG[k] for k in keys]]
+    assert [dask.config.get(k) for k in keys] == before

@@ -58,6 +58,40 @@ def test_fast_reads_equal_zarr(tmp_path, s_max):
     assert reader.read("lab", 4, out=out) is out
 
 
+def test_read_many_equals_single_reads_through_one_lookup(tmp_path):
+    """A sample's arrays in one call: the same values as one read each, the file looked up once, buffers used
+    where given, an unknown name refused by name; the zarr path (a file without our layout) answers the same."""
+    lab, vec = _write(tmp_path / "g.zip", 6)
+    reader = ArrayGroupReader(str(tmp_path / "g.zip"))
+    reader.read("lab", 0)  # opened and parsed
+    cache = shard_files()
+    acquire = cache._acquire
+    calls = []
+
+    def counting(*args, **kwargs):
+        calls.append(args[0])
+        return acquire(*args, **kwargs)
+
+    cache._acquire = counting
+    try:
+        out = np.empty((5, 3), dtype=np.float32)
+        got = reader.read_many(("lab", "vec"), 4, {"vec": out})
+    finally:
+        cache._acquire = acquire
+    assert calls == [str(tmp_path / "g.zip")]
+    assert got["vec"] is out
+    np.testing.assert_array_equal(got["lab"], lab[4])
+    np.testing.assert_array_equal(got["vec"], vec[4])
+    with pytest.raises(CacheError, match="no array 'nope'"):
+        reader.read_many(("lab", "nope"), 0)
+    with zipfile.ZipFile(tmp_path / "g.zip") as src, zipfile.ZipFile(tmp_path / "plain.zip", "w") as dst:
+        for info in src.infolist():
+            dst.writestr(info.filename, src.read(info))
+    plain = ArrayGroupReader(str(tmp_path / "plain.zip")).read_many(("vec", "lab"), 2)
+    np.testing.assert_array_equal(plain["lab"], lab[2])
+    np.testing.assert_array_equal(plain["vec"], vec[2])
+
+
 LATE = ArrayGroup(
     name="late",
     version=1,
