@@ -73,6 +73,37 @@ def encode_shard(chunks: list[bytes], n_chunks: int) -> bytes:
     return b"".join(chunks) + raw_index + crc32c_value(raw_index).to_bytes(4, "little")
 
 
+# zstd frame format (RFC 8878, 3.1.1.2): a block is a 3-byte little-endian header (bit 0: last block, bits 1-2:
+# type, bits 3-23: size) and its content; an RLE block repeats its one content byte `size` times, up to the
+# frame's block maximum, min(window, 128 KiB)
+_RLE_BLOCK = 1
+_MAX_BLOCK = 128 << 10
+_LAST_EMPTY_BLOCK = b"\x01\x00\x00"  # a raw block of 0 bytes that ends the frame
+
+
+def _open_frame(zstd: zstandard.ZstdCompressor, data: np.ndarray) -> bytes:
+    """``data`` compressed as a zstd frame left open for more blocks: no content size in its header, every block
+    flushed, none marked last (:func:`_zero_blocks` closes it). ``zstd`` must not write content sizes."""
+    frame = zstd.compressobj()
+    head = frame.compress(memoryview(data).cast("B"))
+    out = head + frame.flush(zstandard.COMPRESSOBJ_FLUSH_BLOCK)
+    if zstandard.get_frame_parameters(out).window_size < _MAX_BLOCK:  # the level's window is 512 KiB; never here
+        raise ValueError("zstd window smaller than a block: cannot append padding blocks")
+    return out
+
+
+def _zero_blocks(nbytes: int) -> bytes:
+    """RLE blocks of ``nbytes`` zeros, the last one closing the frame (or an empty last block)."""
+    if nbytes <= 0:
+        return _LAST_EMPTY_BLOCK
+    full, rest = divmod(nbytes, _MAX_BLOCK)
+    sizes = [_MAX_BLOCK] * full + ([rest] if rest else [])
+    return b"".join(
+        ((k == len(sizes) - 1) | (_RLE_BLOCK << 1) | (size << 3)).to_bytes(3, "little") + b"\x00"
+        for k, size in enumerate(sizes)
+    )
+
+
 def pad_to(values: np.ndarray, shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
     """Zero-pad ``values`` to ``shape`` (the shard's padded inner shape); no copy when it already fits."""
     if values.shape == shape and values.dtype == dtype:
@@ -141,6 +172,9 @@ class ArrayGroupWriter:
         self._counts: dict[str, list[int]] = {name: [] for name in self._late}
         # one reused compression context: numcodecs makes a new one per call, ~20 µs more per small array
         self._zstd = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
+        # late arrays' chunks are left as open frames (no content size, no last block) that finish() pads by
+        # appending blocks of zeros, instead of decoding and re-encoding every chunk
+        self._zstd_open = zstandard.ZstdCompressor(level=ZSTD_LEVEL, write_content_size=False)
         self._chunks: dict[str, list[bytes]] = {f.name: [] for f in group.arrays}
         self._added = 0
 
@@ -157,25 +191,27 @@ class ArrayGroupWriter:
                 if data.shape[1:] != self._rest[name]:
                     raise ValueError(f"array {name}: inner shape {data.shape[1:]}, expected {self._rest[name]}")
                 self._counts[name].append(int(data.shape[0]))
-            else:
-                data = pad_to(np.asarray(sample[name]), self._shapes[name], self._dtypes[name])
+                chunks.append(_open_frame(self._zstd_open, data) if data.size else b"")
+                continue
+            data = pad_to(np.asarray(sample[name]), self._shapes[name], self._dtypes[name])
             chunks.append(self._zstd.compress(np.ascontiguousarray(data)))
         self._added += 1
 
     def _pad_late(self) -> None:
-        """Resolve the late dims (the shard's maximum, at least 1) and re-encode the shorter chunks padded."""
+        """Resolve the late dims (the shard's maximum, at least 1) and close every late chunk's frame with the
+        zeros that pad it to that size (an empty sample's chunk is a frame of zeros)."""
         for name, sym in self._late.items():
             self.dims[sym] = max(self.dims.get(sym, 1), max(self._counts[name], default=1), 1)
-        unzstd = zstandard.ZstdDecompressor()
         for name, sym in self._late.items():
             n = self.dims[sym]
             self._shapes[name] = (n, *self._rest[name])
             row = int(np.prod(self._rest[name], dtype=np.int64)) * self._dtypes[name].itemsize
             chunks = self._chunks[name]
             for i, count in enumerate(self._counts[name]):
-                if count < n:
-                    raw = unzstd.decompress(chunks[i], max_output_size=count * row) if count else b""
-                    chunks[i] = self._zstd.compress(raw + bytes((n - count) * row))
+                if count:
+                    chunks[i] += _zero_blocks((n - count) * row)
+                else:
+                    chunks[i] = self._zstd.compress(bytes(n * row))
 
     def finish(self, path: str) -> None:
         """Write the zip to ``path`` (every declared sample must have been added)."""

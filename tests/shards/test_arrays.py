@@ -138,6 +138,26 @@ def test_a_late_dim_is_the_shards_maximum_and_shorter_samples_are_zero_padded(tm
     assert ArrayGroupReader(str(tmp_path / "e.zip")).attrs["dims"]["L"] == 1
 
 
+def test_late_chunks_padded_by_appended_zero_blocks_past_the_zstd_block_size(tmp_path):
+    """A late chunk's frame is closed by appending zero blocks (RLE, ≤ 128 KiB each): samples whose own data and
+    whose padding both span several zstd blocks read back exactly, through our reader and through zarr."""
+    rng = np.random.default_rng(2)
+    counts = [20_000, 10, 0, 9_000]  # × 16 B a row: 320 kB of data, ~312 kB of padding
+    w = ArrayGroupWriter(LATE, len(counts), {"A": 2, "S": 200})
+    blks = [rng.integers(0, 200, size=(c, 4, 4)).astype(np.uint8) for c in counts]
+    for blk in blks:
+        w.add({"blk": blk, "num": np.arange(1, len(blk) + 1, dtype=np.int32), "vec": np.zeros((2, 3), np.float32)})
+    w.finish(str(tmp_path / "g.zip"))
+    reader = ArrayGroupReader(str(tmp_path / "g.zip"))
+    z = zarr.open_group(ZipStore(str(tmp_path / "g.zip"), mode="r"), mode="r")
+    for i, blk in enumerate(blks):
+        want = np.zeros((20_000, 4, 4), dtype=np.uint8)
+        want[: len(blk)] = blk
+        np.testing.assert_array_equal(reader.read("blk", i), want)
+        np.testing.assert_array_equal(z["blk"][i], want)
+        assert int(np.count_nonzero(reader.read("num", i))) == len(blk)
+
+
 def test_only_a_leading_dim_may_be_late():
     bad = ArrayGroup("bad", 1, (ArrayField("x", "int32", (4, "L"), "late inner dim"),), "test")
     with pytest.raises(ValueError, match="only a leading dim"):
