@@ -117,6 +117,9 @@ def draw_label_rasters(
     if boxes.step.size == 0:
         return out
     order = np.lexsort((boxes.slot, -np.asarray(area_m2)))
-    for b in order:
-        cv2.fillConvexPoly(out[boxes.step[b]], fixed[b], int(boxes.slot[b]), lineType=cv2.LINE_8, shift=SUBPIXEL_SHIFT)
+    # the loop runs ~300 times a sample: planes, polygons and slots prepared as Python objects first (numpy
+    # indexing per box cost ~0.15 ms a sample here)
+    planes = list(out)
+    for step, poly, slot in zip(boxes.step[order].tolist(), list(fixed[order]), boxes.slot[order].tolist()):
+        cv2.fillConvexPoly(planes[step], poly, slot, cv2.LINE_8, SUBPIXEL_SHIFT)
     return out
