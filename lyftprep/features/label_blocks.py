@@ -39,6 +39,14 @@ def _padded(labels: np.ndarray) -> np.ndarray:
     return out
 
 
+def _block_rows(stack: np.ndarray) -> np.ndarray:
+    """A block-aligned, C-contiguous (P, Hp, Wp) stack as (P · Hb, 16, Wb) items of one block row each (16
+    pixels as one opaque item): gathering or scattering blocks moves 16 such items a block instead of 256
+    pixels (~5× faster for ~600 blocks than indexing the pixels)."""
+    p, hp, _ = stack.shape
+    return stack.view(np.dtype(f"V{BLOCK_PX * stack.dtype.itemsize}")).reshape(p * (hp // BLOCK_PX), BLOCK_PX, -1)
+
+
 def candidate_blocks(fixed: np.ndarray, step: np.ndarray, shift: int, shape: tuple[int, int, int]) -> np.ndarray:
     """Sorted block numbers that boxes may have drawn on: ``fixed`` (B, 4, 2) int corners in 1/2^shift pixels
     (column, row), ``step`` (B,) their history steps, ``shape`` (P, H, W). A superset of the non-empty blocks:
@@ -80,9 +88,8 @@ def to_blocks(labels: np.ndarray, candidates: np.ndarray | None = None) -> tuple
     p, hp, wp = padded.shape
     wb = wp // BLOCK_PX
     numbers = np.arange(p * (hp // BLOCK_PX) * wb) if candidates is None else np.asarray(candidates, np.int64)
-    grid = padded.reshape(p * (hp // BLOCK_PX), BLOCK_PX, wb, BLOCK_PX)
     row, col = np.divmod(numbers, wb)
-    blocks = grid[row, :, col]  # (n, 16, 16)
+    blocks = _block_rows(padded)[row, :, col].view(padded.dtype).reshape(len(numbers), BLOCK_PX, BLOCK_PX)
     keep = blocks.reshape(len(numbers), BLOCK_PX * BLOCK_PX).any(axis=1)
     return numbers[keep].astype(np.int32), np.ascontiguousarray(blocks[keep])
 
@@ -100,7 +107,8 @@ def from_blocks(
     canvas = out if whole else np.empty((p, hb * BLOCK_PX, wb * BLOCK_PX), dtype=dtype)
     canvas.fill(0)
     row, col = np.divmod(np.asarray(numbers, dtype=np.int64), wb)
-    canvas.reshape(p * hb, BLOCK_PX, wb, BLOCK_PX)[row, :, col] = blocks
+    items = np.ascontiguousarray(blocks, dtype=dtype).view(_block_rows(canvas).dtype).reshape(-1, BLOCK_PX)
+    _block_rows(canvas)[row, :, col] = items
     if not whole:
         out[...] = canvas[:, :h, :w]
     return out
