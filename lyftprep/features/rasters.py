@@ -43,23 +43,25 @@ class SampleBoxes:
 
 
 def sample_boxes(scene: Scene, t: int, params: FeatureParams) -> SampleBoxes:
-    """Which boxes sample ``t``'s label rasters hold, and their slots (no drawing)."""
-    p = params.history_steps
-    steps, rows = [], []
-    passes = scene.label_pass(params.filter_threshold)
-    for k in range(p):
-        f = t - k
-        if f < 0:
-            break
-        r = np.arange(*scene.frame_rows(f).indices(scene.n_agents))
-        r = r[passes[r]]
-        if params.render_ego_history or k == 0:
-            steps.append(np.array([k]))
-            rows.append(np.array([-1]))
-        steps.append(np.full(r.size, k))
-        rows.append(r)
-    step = np.concatenate(steps).astype(np.int64) if steps else np.zeros(0, np.int64)
-    row = np.concatenate(rows).astype(np.int64) if rows else np.zeros(0, np.int64)
+    """Which boxes sample ``t``'s label rasters hold, and their slots (no drawing).
+
+    Per history step k (frames t, t − 1, … ≥ 0): the AV's box (every step with ``render_ego_history``, else at
+    k = 0 only), then the rows of frame t − k that pass the label filter, in row order. Built for all steps at
+    once (it runs twice a sample: a per-step loop cost ~0.1 ms)."""
+    ks = np.arange(min(params.history_steps, t + 1), dtype=np.int64)
+    offsets = scene.agent_offsets
+    starts, counts = offsets[t - ks], offsets[t - ks + 1] - offsets[t - ks]
+    av = np.ones(ks.size, dtype=np.int64) if params.render_ego_history else (ks == 0).astype(np.int64)
+    per_step = av + counts  # boxes of each step before filtering: the AV's (if drawn), then the frame's rows
+    first = np.cumsum(per_step) - per_step
+    pos = np.arange(int(per_step.sum()), dtype=np.int64) - np.repeat(first, per_step)  # position within its step
+    step = np.repeat(ks, per_step)
+    row = np.repeat(starts - av, per_step) + pos  # row − 1 at position 0 where the AV comes first
+    is_av = pos < np.repeat(av, per_step)
+    row[is_av] = -1
+    keep = is_av.copy()
+    keep[~is_av] = scene.label_pass(params.filter_threshold)[row[~is_av]]
+    step, row = step[keep], row[keep]
     tid = np.where(row >= 0, scene.track_id[np.maximum(row, 0)], -1)
     agent_ids = np.unique(tid[row >= 0])
     slot = np.where(row >= 0, np.searchsorted(agent_ids, tid) + 2, AV_SLOT).astype(np.int64)

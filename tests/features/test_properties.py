@@ -141,3 +141,38 @@ def test_vectorised_identity_pass_equals_the_per_sample_reference(real_scene):
         for i, ref in enumerate(reference_identity(real_scene, ids, SMALL.history_steps, structures)):
             np.testing.assert_array_equal(block.sample(i).history_index, ref.history_index)
             np.testing.assert_array_equal(block.sample(i).box_link, ref.box_link)
+
+
+def _boxes_step_by_step(scene, t: int, params: FeatureParams) -> tuple[np.ndarray, np.ndarray]:
+    """The (step, row) of every box, one history step at a time: the AV's box first (each step with
+    ``render_ego_history``, else the present only), then the frame's rows that pass the label filter."""
+    steps, rows = [], []
+    passes = scene.label_pass(params.filter_threshold)
+    for k in range(params.history_steps):
+        if t - k < 0:
+            break
+        r = np.arange(*scene.frame_rows(t - k).indices(scene.n_agents))
+        r = r[passes[r]]
+        if params.render_ego_history or k == 0:
+            steps.append([k])
+            rows.append([-1])
+        steps.append(np.full(r.size, k))
+        rows.append(r)
+    return np.concatenate(steps).astype(np.int64), np.concatenate(rows).astype(np.int64)
+
+
+@pytest.mark.parametrize("ego_history", [True, False])
+def test_vectorised_sample_boxes_equal_the_step_by_step_rule(real_scene, ego_history):
+    """Every frame of the real scene (the first ones with fewer than P past frames) and a synthetic scene with
+    empty frames: the same boxes in the same order."""
+    from lyftprep.features.rasters import sample_boxes
+
+    params = dataclasses.replace(FeatureParams(), render_ego_history=ego_history)
+    scenes = [real_scene, make_scene(n_frames=30, n_tracks=4, seed=5, drop_prob=0.6)]
+    for scene in scenes:
+        for t in range(scene.n_frames):
+            got = sample_boxes(scene, t, params)
+            step, row = _boxes_step_by_step(scene, t, params)
+            np.testing.assert_array_equal(got.step, step)
+            np.testing.assert_array_equal(got.row, row)
+            assert got.n_slots == len(np.unique(scene.track_id[row[row >= 0]])) + 1
