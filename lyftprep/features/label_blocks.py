@@ -94,6 +94,21 @@ def to_blocks(labels: np.ndarray, candidates: np.ndarray | None = None) -> tuple
     return numbers[keep].astype(np.int32), np.ascontiguousarray(blocks[keep])
 
 
+def clear_blocks(labels: np.ndarray, numbers: np.ndarray) -> np.ndarray:
+    """Zero blocks ``numbers`` of ``labels`` in place: a canvas whose drawn pixels all lie in those blocks (its
+    :func:`to_blocks` numbers) is all zero again after ~0.02 ms, against ~0.1 ms to zero 11 × 512² (a stack
+    whose sides are not whole blocks is zeroed whole)."""
+    _, h, w = labels.shape
+    hb, wb = block_grid(h, w)
+    if (h, w) != (hb * BLOCK_PX, wb * BLOCK_PX) or not labels.flags.c_contiguous:
+        labels[...] = 0
+        return labels
+    row, col = np.divmod(np.asarray(numbers, dtype=np.int64), wb)
+    rows = _block_rows(labels)
+    rows[row, :, col] = np.zeros(1, dtype=rows.dtype)
+    return labels
+
+
 def from_blocks(
     numbers: np.ndarray, blocks: np.ndarray, shape: tuple[int, int, int], out: np.ndarray | None = None
 ) -> np.ndarray:

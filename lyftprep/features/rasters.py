@@ -106,15 +106,16 @@ def draw_label_rasters(
     params: FeatureParams,
     area_m2: np.ndarray,
     out: np.ndarray | None = None,
+    out_is_zero: bool = False,
 ) -> np.ndarray:
     """(P, H, W) label rasters: slot numbers of the boxes (``fixed``: :func:`box_fixed_corners`), 0 where no box
     is. One ``fillConvexPoly`` per box; larger boxes first (``area_m2``), so a smaller box drawn over a larger
-    one keeps its pixels."""
+    one keeps its pixels. ``out`` (of :func:`label_dtype`) is zeroed first unless ``out_is_zero``."""
     w, h = params.raster_size_px
     dtype = label_dtype(boxes.n_slots)
     if out is None:
         out = np.zeros((params.history_steps, h, w), dtype=dtype)
-    else:
+    elif not out_is_zero:
         out[...] = 0
     if boxes.step.size == 0:
         return out

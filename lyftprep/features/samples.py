@@ -18,7 +18,7 @@ import numpy as np
 
 from lyftprep.features.config import FeatureParams
 from lyftprep.features.geometry import angular_distance, invert_rigid, pose_matrices, transform_points
-from lyftprep.features.label_blocks import candidate_blocks, to_blocks
+from lyftprep.features.label_blocks import candidate_blocks, clear_blocks, to_blocks
 from lyftprep.features.rasters import (
     SUBPIXEL_SHIFT,
     SampleBoxes,
@@ -26,6 +26,7 @@ from lyftprep.features.rasters import (
     box_corners_for,
     box_fixed_corners,
     draw_label_rasters,
+    label_dtype,
     sample_boxes,
 )
 from lyftprep.features.selection import l5kit_agents_mask, sample_frames
@@ -178,8 +179,15 @@ def _nearest_neighbour(scene: Scene, rows: np.ndarray, t: int, params: FeaturePa
     return np.where(np.isfinite(nn), nn, np.nan).astype(np.float32)
 
 
-def static_samples(scene: Scene, params: FeatureParams, frames: np.ndarray | None = None) -> Iterator[StaticSample]:
-    """Yield the identity-free sample of every sample frame (memory stays at one sample's rasters)."""
+def static_samples(
+    scene: Scene, params: FeatureParams, frames: np.ndarray | None = None, reuse_labels: bool = False
+) -> Iterator[StaticSample]:
+    """Yield the identity-free sample of every sample frame (memory stays at one sample's rasters).
+
+    ``reuse_labels``: every sample's dense ``labels`` is drawn on one canvas (per label dtype), valid only until
+    the next sample is asked for; the canvas is cleared block by block (:func:`clear_blocks`) instead of a fresh
+    zeroed 2.9 MB stack a sample. For consumers that keep only the blocks (the shard writer)."""
+    canvases: dict[np.dtype, tuple[np.ndarray, np.ndarray]] = {}  # dtype -> (canvas, its drawn blocks)
     geo = SceneGeometry.of(scene, params)
     frames = sample_frames(scene.n_frames, params) if frames is None else np.asarray(frames, dtype=np.int64)
     true_lookup = TrackLookup(scene.track_id, scene.agent_frame, scene.n_frames)
@@ -199,8 +207,17 @@ def static_samples(scene: Scene, params: FeatureParams, frames: np.ndarray | Non
         ego_yaw = float(scene.ego_yaw_rad[t])
         boxes = sample_boxes(scene, t, params)
         fixed = box_fixed_corners(box_corners_for(scene, boxes, t), geo.raster_from_world[t])
-        labels = draw_label_rasters(fixed, boxes, params, box_areas(scene, boxes))
+        canvas = None
+        if reuse_labels:
+            dtype = label_dtype(boxes.n_slots)
+            if dtype in canvases:
+                canvas = clear_blocks(*canvases[dtype])
+            else:
+                canvas = np.zeros((p, params.raster_size_px[1], params.raster_size_px[0]), dtype=dtype)
+        labels = draw_label_rasters(fixed, boxes, params, box_areas(scene, boxes), out=canvas, out_is_zero=True)
         block_numbers, blocks = to_blocks(labels, candidate_blocks(fixed, boxes.step, SUBPIXEL_SHIFT, labels.shape))
+        if reuse_labels:
+            canvases[labels.dtype] = (labels, block_numbers)
         pool_offsets, pool_row = _pool(scene, t, p)
         ego_frames = t - np.arange(p)
         ego_avail = ego_frames >= 0

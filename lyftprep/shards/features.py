@@ -156,7 +156,7 @@ def write_static_shard(
     agents["offset"] = []
     offset = 0
     for scene, frames, lights in zip(scenes, plan.frames, plan.light_states):
-        for s, tl in zip(static_samples(scene, params, frames), lights):
+        for s, tl in zip(static_samples(scene, params, frames, reuse_labels=True), lights):
             writer.add(_static_arrays(s, tl))
             t = s.frame_index
             a = s.agent_row.size

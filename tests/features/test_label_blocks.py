@@ -109,3 +109,27 @@ def test_built_samples_carry_the_blocks_of_their_label_stack(size):
     for s in static_samples(scene, params):
         assert np.array_equal(s.label_block_numbers, nonempty_blocks(s.labels))
         assert np.array_equal(from_blocks(s.label_block_numbers, s.label_blocks, s.labels.shape), s.labels)
+
+
+def test_a_reused_canvas_gives_the_blocks_of_fresh_ones(real_scene):
+    """The shard writer's path (one canvas, cleared block by block between samples) yields exactly the blocks of
+    a fresh zeroed stack a sample, for every frame of the real scene and a synthetic scene whose slot count
+    crosses 255 (uint8 and uint16 canvases in turn)."""
+    import dataclasses
+
+    from lyftprep.features.config import FeatureParams
+    from lyftprep.features.samples import static_samples
+    from tests.factories import make_scene
+
+    crowd = make_scene(n_frames=14, n_tracks=270, drop_prob=0.1, seed=3)  # early frames ≤ 255 slots, later more
+    dtypes = set()
+    for scene, stride in ((real_scene, 3), (crowd, 1)):
+        params = dataclasses.replace(FeatureParams(), frame_stride=stride)
+        fresh = static_samples(scene, params)
+        for reused in static_samples(scene, params, reuse_labels=True):
+            want = next(fresh)
+            dtypes.add(want.labels.dtype)
+            for field in dataclasses.fields(want):  # every field, the blocks and the dense stack included
+                a, b = getattr(reused, field.name), getattr(want, field.name)
+                assert np.array_equal(a, b, equal_nan=a.dtype.kind == "f") if isinstance(b, np.ndarray) else a == b
+    assert dtypes == {np.dtype(np.uint8), np.dtype(np.uint16)}
