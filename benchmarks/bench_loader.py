@@ -4,7 +4,7 @@
 frames of the real scene; and where a sample's time goes.
 
     .venv/bin/python benchmarks/bench_loader.py [--out result.json] [--cache DIR] [--workers 1 2]
-        [--kinds ...] [--passes 3] [--batch-size 4] [--l5kit-python PY] [--no-l5kit] [--no-dataloader]
+        [--kinds ...] [--passes 3] [--core-passes 9] [--batch-size 4] [--l5kit-python PY] [--no-l5kit] [--no-dataloader]
         [--profile]
 
 Builds a catalog for ``../shared/data/lyft-sample/single_scene.zarr`` (map ``maps/map_a.pb``, ``meta.json``) with
@@ -13,7 +13,7 @@ the study's features (512², 0.25 m/px, P = 11, H = 50) and the ``none`` setting
 
 - **per core**: ``ShardDataset[i]`` over every sample in a fresh seeded random order per pass, in this process,
   OpenCV, BLAS/OpenMP, torch and zarr at one thread; CPU time (``time.process_time``) per sample, median of
-  ``--passes`` passes after a warm-up pass. This is the issue's measure, and what one loader core delivers.
+  ``--core-passes`` passes after a warm-up pass. This is the issue's measure, and what one loader core delivers.
 - **workers**: wall-clock samples/s of full collated passes (the study's batch of 4, seeded random order, workers
   kept between passes, one warm-up pass; median pass) through ``ShardLoader`` and ``DataLoader``.
 - **where the time goes** (per core, compact forms): ``ShardDataset[i]`` in a random order with each of the
@@ -366,10 +366,10 @@ def measure_kinds(cat, args, result: dict) -> None:
     for kind in args.kinds:
         inputs, compact = KINDS[kind]
         ds = ShardDataset(cat, "real", "none", inputs=inputs, compact=compact)
-        row = {"per core": per_core(ds, args.passes)}
+        row = {"per core": per_core(ds, args.core_passes)}
         print(f"{kind:20s} per core: {row['per core']['cpu_ms_per_sample']:.3f} CPU ms/sample", file=sys.stderr)
         if compact:
-            result["breakdown"][kind] = breakdown(ds, args.passes)
+            result["breakdown"][kind] = breakdown(ds, args.core_passes)
         for col, loader_kind, w in loader_columns(args.workers, not args.no_dataloader):
             row[col] = time_loader(ds, w, args.batch_size, args.passes, loader_kind)
             print(f"{kind:20s} {col:16s}: {row[col]['samples_per_s']:7.1f} samples/s", file=sys.stderr)
@@ -386,7 +386,12 @@ def main() -> int:
     ap.add_argument("--cache", type=Path, default=None, help="keep the built catalog here (default: a temp dir)")
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="worker counts for the loaders")
     ap.add_argument("--kinds", nargs="+", default=list(KINDS), choices=list(KINDS))
-    ap.add_argument("--passes", type=int, default=3)
+    ap.add_argument("--passes", type=int, default=3, help="passes per loader column (after a warm-up pass)")
+    ap.add_argument(
+        "--core-passes", type=int, default=9,
+        help="passes of the per-core measure and the breakdown (~0.3 s each: more of them, so that one noisy "
+        "second on a shared machine moves the median less)",
+    )  # fmt: skip
     ap.add_argument("--batch-size", type=int, default=4)
     default_l5 = benchmarks.find_l5kit_python()
     ap.add_argument("--l5kit-python", default=str(default_l5) if default_l5 else None)

@@ -30,8 +30,8 @@ _AGENT_ARRAYS = ("agents", "agent_ids", "targets", "targets_avail", "pool_xy")
 _BLOCK_ARRAYS = ("label_block_numbers", "label_blocks")
 _BOX_ARRAYS = ("boxes", "ego")  # track-based inputs only
 _F = {name: i for i, name in enumerate(AGENT_FLOAT_COLUMNS)}
-_NO_LIGHTS = np.zeros(0, dtype=np.int32)
 _I = {name: i for i, name in enumerate(AGENT_INT_COLUMNS)}
+_NO_LIGHTS = np.zeros(0, dtype=np.int32)
 
 
 class SampleReader:
@@ -228,9 +228,7 @@ class SampleReader:
         bufs = self._buffers(image_out, buffers)
         sid = self.sample_id(i)
         rec = self._records[sid]
-        shard = int(rec["shard_index"])
-        arrays, ident = self._read_arrays(rec, self._reader(self._static_paths[shard]),
-                                          self._reader(self._identity_paths[shard]))  # fmt: skip
+        arrays, ident = self._read_arrays(rec)
         wfb = self.world_from_bev(sid)
         sample, pool_xy = self._agents_part(sid, rec, arrays, ident, wfb)
         if self.inputs == "hybrid":
@@ -250,8 +248,10 @@ class SampleReader:
             sample["image"] = self._displacement_image(sid, arrays, wfb, tl, vectors, bufs.get("image"))
         return sample
 
-    def _read_arrays(self, rec, st: ArrayGroupReader, ident: ArrayGroupReader) -> tuple[dict, dict]:
+    def _read_arrays(self, rec) -> tuple[dict, dict]:
         """Every array the sample needs from its static group file and its setting's, one ``read_many`` each."""
+        shard = int(rec["shard_index"])
+        st, ident = self._reader(self._static_paths[shard]), self._reader(self._identity_paths[shard])
         names = _AGENT_ARRAYS + _BLOCK_ARRAYS
         ident_names: tuple[str, ...] = ("history_index",)
         if self.inputs == "trackbased":
