@@ -13,7 +13,8 @@ the study's features (512², 0.25 m/px, P = 11, H = 50) and the ``none`` setting
 
 - **per core**: ``ShardDataset[i]`` over every sample in a fresh seeded random order per pass, in this process,
   OpenCV, BLAS/OpenMP, torch and zarr at one thread; CPU time (``time.process_time``) per sample, median of
-  ``--core-passes`` passes after a warm-up pass. This is the issue's measure, and what one loader core delivers.
+  ``--core-passes`` passes after a warm-up pass, the forms' passes taken in turn, between two l5kit runs. This
+  is the issue's measure, and what one loader core delivers.
 - **workers**: wall-clock samples/s of full collated passes (the study's batch of 4, seeded random order, workers
   kept between passes, one warm-up pass; median pass) through ``ShardLoader`` and ``DataLoader``.
 - **where the time goes** (per core, compact forms): ``ShardDataset[i]`` in a random order with each of the
@@ -103,23 +104,30 @@ def _orders(n: int, passes: int, seed: int = 0) -> list:
     return [rng.permutation(n).tolist() for _ in range(passes + 1)]
 
 
-def cpu_ms_per_item(fn, orders: list) -> dict:
-    """Median CPU ms per call of ``fn(i)`` over passes in the given orders (the first pass warms up)."""
-    per_pass = []
+def per_core_interleaved(datasets: dict, passes: int) -> dict[str, dict]:
+    """``ds[i]`` in shuffled order, one process, every pool at one thread: CPU ms per sample of every form, their
+    passes taken in turn (pass 1 of each form, then pass 2 of each, …): a slow spell of the shared machine
+    (seconds to a minute, ±30 % here) then hits every form alike instead of whichever was being measured, and
+    all of them lie between the two l5kit runs."""
+    n = len(next(iter(datasets.values())))
+    orders = _orders(n, passes)
+    per_pass: dict[str, list[float]] = {kind: [] for kind in datasets}
     for p, order in enumerate(orders):
-        t0 = time.process_time()
-        for i in order:
-            fn(i)
-        if p:
-            per_pass.append((time.process_time() - t0) / len(order) * 1e3)
-    ms = statistics.median(per_pass)
-    passes_ms = [round(x, 4) for x in per_pass]
-    return {"cpu_ms_per_sample": round(ms, 4), "samples_per_s": round(1e3 / ms, 1), "passes_ms": passes_ms}
-
-
-def per_core(ds, passes: int) -> dict:
-    """``ds[i]`` in shuffled order, one process, every pool at one thread: CPU ms per sample."""
-    return cpu_ms_per_item(ds.__getitem__, _orders(len(ds), passes))
+        for kind, ds in datasets.items():
+            t0 = time.process_time()
+            for i in order:
+                ds[i]
+            if p:  # the first pass warms up
+                per_pass[kind].append((time.process_time() - t0) / len(order) * 1e3)
+    out = {}
+    for kind, values in per_pass.items():
+        ms = statistics.median(values)
+        out[kind] = {
+            "cpu_ms_per_sample": round(ms, 4),
+            "samples_per_s": round(1e3 / ms, 1),
+            "passes_ms": [round(x, 4) for x in values],
+        }
+    return out
 
 
 PARTS = {  # reader step → what it does (the breakdown's rows)
@@ -359,21 +367,28 @@ def l5kit_run(args, frames: list[int], result: dict) -> list[dict]:
     return [l5]
 
 
-def measure_kinds(cat, args, result: dict) -> None:
-    """Per core, the breakdown (compact forms) and each loader column, for every input form asked for."""
+def datasets_for(cat, kinds) -> dict:
     from lyftprep.torch import ShardDataset
 
-    for kind in args.kinds:
-        inputs, compact = KINDS[kind]
-        ds = ShardDataset(cat, "real", "none", inputs=inputs, compact=compact)
-        row = {"per core": per_core(ds, args.core_passes)}
-        print(f"{kind:20s} per core: {row['per core']['cpu_ms_per_sample']:.3f} CPU ms/sample", file=sys.stderr)
-        if compact:
+    return {kind: ShardDataset(cat, "real", "none", inputs=KINDS[kind][0], compact=KINDS[kind][1]) for kind in kinds}
+
+
+def measure_per_core(cat, args, result: dict) -> None:
+    """The per-core measure of every input form, interleaved (the issue's measure: kept between l5kit's runs)."""
+    for kind, row in per_core_interleaved(datasets_for(cat, args.kinds), args.core_passes).items():
+        result["rows"][kind] = {"per core": row}
+        print(f"{kind:20s} per core: {row['cpu_ms_per_sample']:.3f} CPU ms/sample", file=sys.stderr)
+
+
+def measure_rest(cat, args, result: dict) -> None:
+    """The breakdown (compact forms) and each loader column, form by form."""
+    for kind, ds in datasets_for(cat, args.kinds).items():
+        row = result["rows"][kind]
+        if KINDS[kind][1]:
             result["breakdown"][kind] = breakdown(ds, args.core_passes)
         for col, loader_kind, w in loader_columns(args.workers, not args.no_dataloader):
             row[col] = time_loader(ds, w, args.batch_size, args.passes, loader_kind)
             print(f"{kind:20s} {col:16s}: {row[col]['samples_per_s']:7.1f} samples/s", file=sys.stderr)
-        result["rows"][kind] = row
         if args.profile:
             print(f"--- ShardDataset[i] profile, {kind}\n{profile_reader(ds)}", file=sys.stderr)
 
@@ -419,9 +434,10 @@ def main() -> int:
         cat = Catalog.open(cat_path)
         frames = cat.samples("real")["frame_index"].to_list()
         result["frames"], result["samples"] = frames_spec(frames), len(frames)
-        l5_runs += l5kit_run(args, frames, result)  # before lyftprep's and after: the machine drifts
-        measure_kinds(cat, args, result)
+        l5_runs += l5kit_run(args, frames, result)  # right before lyftprep's per-core measure and right after:
+        measure_per_core(cat, args, result)  # the machine drifts
         l5_runs += l5kit_run(args, frames, result)
+        measure_rest(cat, args, result)
     result["loadavg_end"] = os.getloadavg()
     if l5_runs:
         result["l5kit"] = l5_runs
