@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from lyftprep.features.label_blocks import BLOCK_PX
+from lyftprep.features.label_blocks import BLOCK_PX, block_grid
 
 INPUT_KINDS = ("trackfree", "trackbased", "hybrid")
 BACKBONES = ("resnet50", "tiny")
@@ -143,7 +143,7 @@ def compose_labels(
     zero elsewhere. One zero fill and one scatter, straight into the (B, P, H, W) layout (no permuting copy)."""
     p, h, w = shape
     b, n = label_block_numbers.shape
-    hb, wb = -(-h // BLOCK_PX), -(-w // BLOCK_PX)
+    hb, wb = block_grid(h, w)
     rows = b * p * hb  # block rows of the batch; one more is the padding's scratch row
     canvas = torch.zeros((rows + 1, BLOCK_PX, wb, BLOCK_PX), dtype=label_blocks.dtype, device=label_blocks.device)
     if n:
