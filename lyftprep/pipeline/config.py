@@ -51,6 +51,10 @@ class SourceConfig:
     synthetic: SyntheticSpec | None = None
     exclude_scenes: tuple[tuple[int, ...], ...] = ()  # per store
     max_scenes: int | None = None  # build only the first N scenes (quick looks at a big store)
+    # l5kit's evaluation files: ``mask`` a ``mask.npz`` (one bool per agent row of the source's single store: the
+    # agents to predict, as the test set's ``scenes/mask.npz`` and a chopped set's), ``ground_truth`` its ``gt.csv``
+    mask: str | None = None
+    ground_truth: str | None = None
 
     @property
     def store(self) -> str | None:
@@ -224,7 +228,12 @@ def _sources(path: str, base: Path, obj: Any) -> dict[str, SourceConfig]:
         if not isinstance(name, str) or not name.replace("-", "").replace("_", "").isalnum():
             raise _fail(path, key, "a source name must be letters, digits, '-' or '_'")
         spec = _mapping(path, key, spec)
-        _check_keys(path, key, spec, {"store", "map", "meta", "split", "synthetic", "exclude_scenes", "max_scenes"})
+        _check_keys(
+            path,
+            key,
+            spec,
+            {"store", "map", "meta", "split", "synthetic", "exclude_scenes", "max_scenes", "mask", "ground_truth"},
+        )
         has_store, has_synth = "store" in spec, "synthetic" in spec
         if has_store == has_synth:
             raise _fail(path, key, "give exactly one of 'store' (an l5kit zarr) or 'synthetic'")
@@ -232,11 +241,13 @@ def _sources(path: str, base: Path, obj: Any) -> dict[str, SourceConfig]:
         if split not in SPLITS:
             raise _fail(path, f"{key}.split", f"expected one of {', '.join(SPLITS)}, got {split!r}")
         stores = _stores(path, base, f"{key}.store", spec["store"]) if has_store else ()
-        for k in ("map", "meta"):
+        for k in ("map", "meta", "mask", "ground_truth"):
             if k in spec and not isinstance(spec[k], str):
                 raise _fail(path, f"{key}.{k}", f"expected a path, got {spec[k]!r}")
         if "map" in spec and "meta" not in spec:
             raise _fail(path, f"{key}.meta", "a map needs its meta.json (world_to_ecef)")
+        if ("mask" in spec or "ground_truth" in spec) and len(stores) != 1:
+            raise _fail(path, key, "'mask' and 'ground_truth' need a source of exactly one store")
         out[name] = SourceConfig(
             name=name,
             split=split,
@@ -246,6 +257,8 @@ def _sources(path: str, base: Path, obj: Any) -> dict[str, SourceConfig]:
             synthetic=_synthetic(path, f"{key}.synthetic", spec["synthetic"]) if has_synth else None,
             exclude_scenes=_exclude(path, f"{key}.exclude_scenes", spec.get("exclude_scenes", []), stores),
             max_scenes=_int(path, f"{key}.max_scenes", spec["max_scenes"], 1) if "max_scenes" in spec else None,
+            mask=_resolve(base, spec["mask"]) if "mask" in spec else None,
+            ground_truth=_resolve(base, spec["ground_truth"]) if "ground_truth" in spec else None,
         )
     return out
 
