@@ -1,14 +1,15 @@
 """The real tracker: a bird's-eye-view StanfordIPRL-TRI tracker (Chiu et al. 2020), vectorised over tracks.
 
-Per tracker class, a constant-velocity Kalman filter per track with state ``[x, y, yaw, l, w, vx, vy, yaw_rate]``
-(velocities per frame) and measurement ``[x, y, yaw, l, w]``; Mahalanobis distance with a heading-flip-tolerant
-yaw difference, gate 11, greedy matching; births from unmatched detections; deletion after ``max_age`` frames
-without a match; a track is confirmed (the published "reported" rule) when ``hits >= min_hits`` or in its
-class's first ``min_hits`` frames. See TRACKING.md §1-§2 and ``presets.py``.
+Per tracker class, a constant-velocity Kalman filter per track with state ``[x, y, yaw, l, w, h, vx, vy, yaw_rate]``
+(velocities per frame) and measurement ``[x, y, yaw, l, w, h]``; Mahalanobis distance with a heading-flip-tolerant yaw
+difference (over all six measured values, as the published 7-D distance with z = 0, or without h where a preset says
+so), gate 11, greedy matching; births from unmatched detections; deletion after ``max_age`` frames without a match; a
+track is confirmed (the published "reported" rule) when ``hits >= min_hits`` or in its class's first ``min_hits``
+frames. See TRACKING.md §1-§2 and ``presets.py``.
 
-The tracker reads only a row's centroid, extent (length, width), yaw and label probabilities — never
+The tracker reads only a row's centroid, extent (length, width, height), yaw and label probabilities — never
 ``track_id`` — and not the stored velocity (the published tracker starts every track at zero velocity and learns
-it from positions). Within a class the tracks live as arrays ``X (T, 8)`` and ``P (T, 8, 8)``: predict, the
+it from positions). Within a class the tracks live as arrays ``X (T, 9)`` and ``P (T, 9, 9)``: predict, the
 innovation covariances and their inverses, the detection × track distances (for the pairs an exact, cheap
 position bound lets through the gate) and the update are each one batched numpy call; only the greedy acceptance
 over the gated, sorted pairs is a short Python loop.
@@ -33,9 +34,9 @@ TWO_PI = 2.0 * np.pi
 
 # Constant velocity, dt = 1 frame: x += vx, y += vy, yaw += yaw_rate.
 F = np.eye(STATE_DIM)
-F[0, 5] = F[1, 6] = F[2, 7] = 1.0
+F[0, 6] = F[1, 7] = F[2, 8] = 1.0
 H = np.eye(MEAS_DIM, STATE_DIM)
-I8 = np.eye(STATE_DIM)
+I_STATE = np.eye(STATE_DIM)
 
 
 def wrap_pi(angle: np.ndarray) -> np.ndarray:
@@ -70,23 +71,25 @@ def align_yaw(trk_yaw: np.ndarray, det_yaw: np.ndarray) -> np.ndarray:
 
 
 def measurements(scene: Scene) -> np.ndarray:
-    """(N, 5) float64 ``[x_m, y_m, yaw_rad, length_m, width_m]`` per agent row (world frame, yaw in [-π, π))."""
+    """(N, 6) float64 ``[x_m, y_m, yaw_rad, length_m, width_m, height_m]`` per agent row (world frame, yaw in
+    [-π, π))."""
     z = np.empty((scene.n_agents, MEAS_DIM), dtype=np.float64)
     z[:, 0:2] = scene.centroid_m
     z[:, 2] = wrap_pi(np.asarray(scene.yaw_rad, dtype=np.float64))
-    z[:, 3:5] = scene.extent_m[:, 0:2]
+    z[:, 3:6] = scene.extent_m[:, 0:3]
     return z
 
 
 def gated_distances(z: np.ndarray, x: np.ndarray, s: np.ndarray, s_inv: np.ndarray, gate: float):
     """Mahalanobis distances of the (detection, track) pairs that can pass the gate, in row-major pair order.
 
-    ``z`` (D, 5) detections, ``x`` (T, 8) predicted states, ``s``/``s_inv`` (T, 5, 5) innovation covariances and
-    their inverses. A pair is skipped only when its position-only distance already exceeds the gate: for a
-    positive-definite S the full distance is at least ``dxy^T (S_xy)^-1 dxy`` (minimising the quadratic form over
-    the other components leaves the xy block's own inverse), so skipped pairs would be rejected anyway; a 1e-9
-    relative margin keeps rounding from skipping a pair the full distance would accept. Exact, and it keeps the
-    cost near O(D·T) cheap operations instead of a 5×5 quadratic form per pair.
+    ``z`` (D, M) detections, ``x`` (T, 9) predicted states, ``s``/``s_inv`` (T, M, M) innovation covariances and
+    their inverses, over the first M measurement components (M = 6, or 5 for a distance without h).
+    A pair is skipped only when its position-only distance already exceeds the gate: for a positive-definite S the full
+    distance is at least ``dxy^T (S_xy)^-1 dxy`` (minimising the quadratic form over the other components leaves the xy
+    block's own inverse), so skipped pairs would be rejected anyway; a 1e-9 relative margin keeps rounding from skipping
+    a pair the full distance would accept. Exact, and it keeps the cost near O(D·T) cheap operations instead of an M×M
+    quadratic form per pair.
     """
     a, b, c = s[:, 0, 0], s[:, 0, 1], s[:, 1, 1]
     det = a * c - b * b
@@ -94,7 +97,7 @@ def gated_distances(z: np.ndarray, x: np.ndarray, s: np.ndarray, s_inv: np.ndarr
     dy = z[:, None, 1] - x[None, :, 1]
     dxy2 = (c * dx * dx - 2.0 * b * dx * dy + a * dy * dy) / det
     di, ti = np.nonzero(dxy2 <= gate * gate * (1.0 + 1e-9))  # NaN never passes
-    diff = z[di] - x[ti, :MEAS_DIM]
+    diff = z[di] - x[ti, : z.shape[1]]
     diff[:, 2] = yaw_difference(z[di, 2], x[ti, 2])
     dist = np.sqrt(np.einsum("ki,kij,kj->k", diff, s_inv[ti], diff))
     return di, ti, dist
@@ -165,7 +168,7 @@ class TrackerResult:
     track_id: np.ndarray  # (N,) int64 per agent row
     confirmed: np.ndarray  # (N,) bool
     stats: dict
-    state: np.ndarray | None = None  # (N, 8) the row's track state after its frame's update (NaN: untracked)
+    state: np.ndarray | None = None  # (N, 9) the row's track state after its frame's update (NaN: untracked)
 
 
 def track_scene(
@@ -194,6 +197,7 @@ def track_scene(
     dropped_nan = 0
     offsets = scene.agent_offsets
     min_hits, max_age, gate = preset.min_hits_frames, preset.max_age_frames, preset.gate
+    n_dist = preset.distance_dim
 
     for f in range(scene.n_frames):
         lo, hi = int(offsets[f]), int(offsets[f + 1])
@@ -215,7 +219,11 @@ def track_scene(
             if n_trk:
                 s = st.p[:, :MEAS_DIM, :MEAS_DIM] + st.r
                 s_inv = np.linalg.inv(s)
-                di, ti, dist = gated_distances(z, st.x, s, s_inv, gate)
+                if n_dist == MEAS_DIM:
+                    di, ti, dist = gated_distances(z, st.x, s, s_inv, gate)
+                else:  # h is uncoupled from the other components, so its own block is S without h
+                    s_d = s[:, :n_dist, :n_dist]
+                    di, ti, dist = gated_distances(z[:, :n_dist], st.x, s_d, np.linalg.inv(s_d), gate)
                 md, mt = greedy_match(di, ti, dist, gate, n_det, n_trk)
             else:
                 md = mt = np.zeros(0, dtype=np.int64)
@@ -225,7 +233,7 @@ def track_scene(
                 pht = p[:, :, :MEAS_DIM]
                 k_gain = pht @ s_inv[mt]
                 x = x + np.einsum("tij,tj->ti", k_gain, zm - x[:, :MEAS_DIM])
-                i_kh = I8 - k_gain @ H
+                i_kh = I_STATE - k_gain @ H
                 p = i_kh @ p @ np.swapaxes(i_kh, 1, 2) + k_gain @ st.r @ np.swapaxes(k_gain, 1, 2)
                 x[:, 2] = wrap_pi(x[:, 2])
                 st.x[mt], st.p[mt] = x, p

@@ -2,16 +2,21 @@
 
 Published values (TRACKING.md §1, from ``covariance.py`` of eddyhkchiu/mahalanobis_3d_multi_object_tracking, at
 nuScenes' 2 Hz keyframes) are kept in their 3-D layout, ``[x y z yaw l w h vx vy vz yaw_rate]`` for P0 and Q and
-``[x y z yaw l w h]`` for R; the bird's-eye-view matrices take the rows and columns of ``[x y yaw l w vx vy
-yaw_rate]``, which is exact because every matrix is diagonal (TRACKING.md §2).
+``[x y z yaw l w h]`` for R; the bird's-eye-view matrices take the rows and columns of ``[x y yaw l w h vx vy
+yaw_rate]`` (measurement ``[x y yaw l w h]``), which is exact because every matrix is diagonal and Lyft boxes have
+no z (TRACKING.md §2). Whether the height residual enters the association distance is a preset field
+(``height_in_distance``): the published distance is 7-D and does use it.
 
 Presets:
-- ``nuscenes-verbatim`` (the default): everything as published and counted in frames (max_age 2, min_hits 3,
-  gate 11), with the published quirk that a class's tracker only advances in frames holding a detection of that
-  class. At 10 Hz a track then dies after 0.2 s without a match and is confirmed after 0.3 s. Default because it
-  is what the study ran ("the same parameters as suggested in their work") and because it tracks the real
-  sample better than ``lyft-10hz`` (IDSW 41 vs 124, MOTA 0.905 vs 0.746, IDF1 0.80 vs 0.59 against the dataset
-  identities; see ``benchmarks/bench_tracker.py``).
+- ``nuscenes-verbatim`` (the default): everything as published and counted in frames (max_age 2, min_hits 3, gate 11,
+  the height residual in the distance), with the published quirk that a class's tracker only advances in frames holding
+  a detection of that class. At 10 Hz a track then dies after 0.2 s without a match and is confirmed after 0.3 s.
+  Default because it is what the study ran ("the same parameters as suggested in their work") and because it tracks the
+  real sample better than ``lyft-10hz`` (IDSW 44 vs 124, MOTA 0.900 vs 0.746, IDF1 0.79 vs 0.59 against the dataset
+  identities; see ``benchmarks/bench_tracker.py``). On the real scene its tracks, confirmed rows and filtered states
+  equal the published code's run on the same boxes (``tests/tracking/test_published.py``). Until issue 26 it left h out
+  of the distance (5-D), which paired 12 % of the real scene's detection rows differently (307 tracks against the
+  published 326); the fix changed its output and its fingerprint, so its caches rebuild.
 - ``lyft-10hz``: Q re-estimated from Lyft ground truth at 10 Hz (``estimate_q.py``), R and P0 as published
   (they describe detector error, not the frame rate), max_age and min_hits scaled to the same seconds as
   published (1.0 s → 10 frames, 1.5 s → 15 frames), and every class's tracker advances every frame, so a track
@@ -20,7 +25,10 @@ Presets:
   Measured on the real sample, its 1 s coasting is what costs it: a coasting track's covariance grows with the
   per-frame Q (which the published recipe also uses for the velocities) until its Mahalanobis distance to
   another object's detection beats that object's own track, and 1.5 s to confirm leaves short tracks
-  unconfirmed (misses).
+  unconfirmed (misses). **No h in its distance** (``height_in_distance=False``), decided by measurement on the
+  real scene: with h it scores worse against the dataset identities (IDSW 128 vs 124, IDF1 0.570 vs 0.590, MOTA
+  0.7454 vs 0.7458, 190 vs 182 tracks), and without it the preset keeps its output and fingerprint bit for bit.
+  (Its h is still filtered; h is uncoupled from every other state, so that changes nothing else.)
 """
 
 from __future__ import annotations
@@ -32,10 +40,11 @@ import numpy as np
 
 from lyftprep.tracking.classes import TRACKER_CLASSES
 
-STATE_DIM = 8  # [x, y, yaw, l, w, vx, vy, yaw_rate]
-MEAS_DIM = 5  # [x, y, yaw, l, w]
-_BEV_STATE = [0, 1, 3, 4, 5, 7, 8, 10]  # from [x y z yaw l w h vx vy vz yaw_rate]
-_BEV_MEAS = [0, 1, 3, 4, 5]  # from [x y z yaw l w h]
+STATE_DIM = 9  # [x, y, yaw, l, w, h, vx, vy, yaw_rate]
+MEAS_DIM = 6  # [x, y, yaw, l, w, h]
+HEIGHT = 5  # the index of h in both
+_BEV_STATE = [0, 1, 3, 4, 5, 6, 7, 8, 10]  # from [x y z yaw l w h vx vy vz yaw_rate]
+_BEV_MEAS = [0, 1, 3, 4, 5, 6]  # from [x y z yaw l w h]
 
 # Published P0 (its first 7 entries are R) and Q, full precision, per class (trailer unused: no Lyft label).
 PUBLISHED_P0: dict[str, tuple[float, ...]] = {
@@ -89,9 +98,9 @@ LYFT_10HZ_Q: dict[str, tuple[float, float, float]] = {name: _lyft_q_xy_yaw(name)
 class ClassModel:
     """One class's diagonal covariances in the BEV layout (per-frame units)."""
 
-    p0: np.ndarray  # (8,) initial state variances
-    q: np.ndarray  # (8,) process noise
-    r: np.ndarray  # (5,) measurement noise
+    p0: np.ndarray  # (9,) initial state variances
+    q: np.ndarray  # (9,) process noise
+    r: np.ndarray  # (6,) measurement noise
 
 
 @dataclass(frozen=True)
@@ -104,19 +113,36 @@ class TrackerPreset:
     gate: float  # Mahalanobis gate on sqrt(d^T S^-1 d)
     advance_all_classes: bool  # False: the published quirk (a class advances only in frames with its detections)
     classes: dict[str, ClassModel]
+    height_in_distance: bool = True  # the h residual enters the Mahalanobis distance (published: yes)
+
+    @property
+    def distance_dim(self) -> int:
+        """How many leading measurement components the association distance uses (h is the last one)."""
+        return MEAS_DIM if self.height_in_distance else HEIGHT
 
     def fingerprint(self) -> str:
-        """Stable digest of every number in the preset (changes when any constant does)."""
+        """Stable digest of every number that can reach the output (changes when any such constant does).
+
+        The h entries (P0, Q and R of the height) only reach a row's ID and confirmed flag through the distance,
+        so a preset without h in the distance digests exactly what it did before h was tracked (``lyft-10hz``
+        keeps its fingerprint and its bytes); one with h adds them (``nuscenes-verbatim`` changed with that).
+        """
         h = hashlib.sha256()
         h.update(
             f"{self.name}|{self.max_age_frames}|{self.min_hits_frames}|{self.gate!r}|"
             f"{self.advance_all_classes}".encode()
         )
+        state_wo_h = [i for i in range(STATE_DIM) if i != HEIGHT]
         for name in TRACKER_CLASSES:
             m = self.classes[name]
             h.update(name.encode())
-            for a in (m.p0, m.q, m.r):
+            for a in (m.p0[state_wo_h], m.q[state_wo_h], m.r[:HEIGHT]):
                 h.update(np.ascontiguousarray(a, dtype="<f8").tobytes())
+        if self.height_in_distance:
+            h.update(b"|height_in_distance")
+            for name in TRACKER_CLASSES:
+                m = self.classes[name]
+                h.update(np.array([m.p0[HEIGHT], m.q[HEIGHT], m.r[HEIGHT]], dtype="<f8").tobytes())
         return h.hexdigest()[:16]
 
 
@@ -130,7 +156,7 @@ def _published_model(name: str) -> ClassModel:
 def _lyft_model(name: str) -> ClassModel:
     base = _published_model(name)
     qx, qy, qyaw = LYFT_10HZ_Q[name]
-    q = np.array([qx, qy, qyaw, 0.0, 0.0, qx, qy, qyaw], dtype=np.float64)
+    q = np.array([qx, qy, qyaw, 0.0, 0.0, 0.0, qx, qy, qyaw], dtype=np.float64)
     return ClassModel(p0=base.p0, q=q, r=base.r)
 
 
@@ -156,6 +182,7 @@ PRESETS: dict[str, TrackerPreset] = {
         gate=PUBLISHED_GATE,
         advance_all_classes=True,
         classes={name: _lyft_model(name) for name in TRACKER_CLASSES},
+        height_in_distance=False,  # measured: see the module docstring
     ),
 }
 DEFAULT_PRESET = "nuscenes-verbatim"

@@ -43,16 +43,17 @@ def _yaw_diff(det: float, trk: float) -> float:
 
 
 class RefTrack:
-    def __init__(self, z: np.ndarray, model, track_id: int) -> None:
-        kf = KalmanFilter(dim_x=8, dim_z=5)
-        kf.F = np.eye(8)
-        kf.F[0, 5] = kf.F[1, 6] = kf.F[2, 7] = 1.0
-        kf.H = np.eye(5, 8)
+    def __init__(self, z: np.ndarray, model, track_id: int, distance_dim: int) -> None:
+        kf = KalmanFilter(dim_x=9, dim_z=6)
+        kf.F = np.eye(9)
+        kf.F[0, 6] = kf.F[1, 7] = kf.F[2, 8] = 1.0
+        kf.H = np.eye(6, 9)
         kf.P = np.diag(model.p0).astype(float)
         kf.Q = np.diag(model.q).astype(float)
         kf.R = np.diag(model.r).astype(float)
-        kf.x[:5, 0] = z
+        kf.x[:6, 0] = z
         self.kf = kf
+        self.distance_dim = distance_dim  # 6: [x y yaw l w h] as published; 5: without h
         self.id = track_id
         self.hits = 1
         self.since_update = 0
@@ -76,7 +77,7 @@ class RefTrack:
                 x[2, 0] += 2 * math.pi
         if abs(theta - x[2, 0]) >= 1.5 * math.pi:
             x[2, 0] += 2 * math.pi if theta > 0 else -2 * math.pi
-        self.kf.update(np.asarray(z, dtype=float).reshape(5, 1))
+        self.kf.update(np.asarray(z, dtype=float).reshape(6, 1))
         self.kf.x[2, 0] = _wrap(float(self.kf.x[2, 0]))
 
     def distance(self, z: np.ndarray) -> float:
@@ -84,16 +85,17 @@ class RefTrack:
         s = kf.H @ kf.P @ kf.H.T + kf.R
         diff = (np.asarray(z, dtype=float) - (kf.H @ kf.x)[:, 0]).copy()
         diff[2] = _yaw_diff(float(z[2]), float(kf.x[2, 0]))
-        return math.sqrt(float(diff @ np.linalg.inv(s) @ diff))
+        m = self.distance_dim
+        return math.sqrt(float(diff[:m] @ np.linalg.inv(s[:m, :m]) @ diff[:m]))
 
 
 def reference_track(scene: Scene, preset: TrackerPreset, label_threshold: float = 0.5):
-    """(track_id (N,), confirmed (N,), state (N, 8)) per agent row, like ``track_scene(..., with_state=True)``."""
+    """(track_id (N,), confirmed (N,), state (N, 9)) per agent row, like ``track_scene(..., with_state=True)``."""
     cls = tracker_class(scene.label_probabilities, label_threshold)
     n = scene.n_agents
     out = np.zeros(n, dtype=np.int64)
     conf = np.zeros(n, dtype=bool)
-    state = np.full((n, 8), np.nan)
+    state = np.full((n, 9), np.nan)
     tracks: dict[str, list[RefTrack]] = {c: [] for c in TRACKER_CLASSES}
     frame_count = dict.fromkeys(TRACKER_CLASSES, 0)
     next_id = 1
@@ -119,6 +121,7 @@ def reference_track(scene: Scene, preset: TrackerPreset, label_threshold: float 
                             _wrap(yaw),
                             float(scene.extent_m[r, 0]),
                             float(scene.extent_m[r, 1]),
+                            float(scene.extent_m[r, 2]),
                         ]
                     )
                 )
@@ -140,7 +143,7 @@ def reference_track(scene: Scene, preset: TrackerPreset, label_threshold: float 
                 if d in matched:
                     trk = trks[matched[d]]
                 else:
-                    trk = RefTrack(zs[d], preset.classes[c], next_id)
+                    trk = RefTrack(zs[d], preset.classes[c], next_id, 6 if preset.height_in_distance else 5)
                     next_id += 1
                     trks.append(trk)
                 out[r] = trk.id

@@ -20,19 +20,22 @@ from lyftprep.tracking.presets import (
 from tests.tracking.conftest import scene_from_rows
 
 
-def test_bev_matrices_drop_z_h_vz_exactly():
+def test_bev_matrices_drop_z_vz_exactly():
     car = PRESETS["nuscenes-verbatim"].classes["car"]
-    np.testing.assert_allclose(car.r, [0.08900372, 0.09412005, 1.00535696, 0.10912802, 0.02359175])
+    np.testing.assert_allclose(car.r, [0.08900372, 0.09412005, 1.00535696, 0.10912802, 0.02359175, 0.02455134])
     np.testing.assert_allclose(
-        car.p0, [0.08900372, 0.09412005, 1.00535696, 0.10912802, 0.02359175, 0.08120681, 0.08224643, 0.99492726]
+        car.p0,
+        [0.08900372, 0.09412005, 1.00535696, 0.10912802, 0.02359175, 0.02455134, 0.08120681, 0.08224643, 0.99492726],
     )
     q = PUBLISHED_Q_POS["car"]
-    np.testing.assert_allclose(car.q, [q[0], q[1], q[3], 0, 0, q[0], q[1], q[3]])
+    np.testing.assert_allclose(car.q, [q[0], q[1], q[3], 0, 0, 0, q[0], q[1], q[3]])
     for name in TRACKER_CLASSES:
         m = PRESETS["nuscenes-verbatim"].classes[name]
-        assert m.p0.shape == (8,) and m.q.shape == (8,) and m.r.shape == (5,)
-        np.testing.assert_array_equal(m.p0[:5], m.r)  # R equals the first entries of P0
-        np.testing.assert_array_equal(m.r, np.asarray(PUBLISHED_P0[name])[[0, 1, 3, 4, 5]])
+        assert m.p0.shape == (9,) and m.q.shape == (9,) and m.r.shape == (6,)
+        np.testing.assert_array_equal(m.p0[:6], m.r)  # R equals the first entries of P0
+        np.testing.assert_array_equal(m.r, np.asarray(PUBLISHED_P0[name])[[0, 1, 3, 4, 5, 6]])
+    # the published distance is 7-D (h included); lyft-10hz leaves h out of its distance (measured, presets.py)
+    assert PRESETS["nuscenes-verbatim"].distance_dim == 6 and PRESETS["lyft-10hz"].distance_dim == 5
 
 
 def test_lyft_preset_scales_times_and_keeps_r_and_p0():
@@ -43,7 +46,7 @@ def test_lyft_preset_scales_times_and_keeps_r_and_p0():
         np.testing.assert_array_equal(ly.classes[name].r, v.classes[name].r)
         np.testing.assert_array_equal(ly.classes[name].p0, v.classes[name].p0)
         qx, qy, qyaw = LYFT_10HZ_Q[name]
-        np.testing.assert_array_equal(ly.classes[name].q, [qx, qy, qyaw, 0, 0, qx, qy, qyaw])
+        np.testing.assert_array_equal(ly.classes[name].q, [qx, qy, qyaw, 0, 0, 0, qx, qy, qyaw])
     # classes the sample lacks borrow the Lyft/published ratio of their proxy
     ratio = LYFT_10HZ_Q["car"][0] / PUBLISHED_Q_POS["car"][0]
     assert LYFT_10HZ_Q["bus"][0] == pytest.approx(PUBLISHED_Q_POS["bus"][0] * ratio)
@@ -57,6 +60,18 @@ def test_fingerprints_are_stable_and_sensitive():
     car = v.classes["car"]
     tweaked = dataclasses.replace(v, classes={**v.classes, "car": dataclasses.replace(car, q=car.q * 1.001)})
     assert tweaked.fingerprint() != v.fingerprint()
+    r_h = car.r.copy()
+    r_h[5] *= 2.0
+    tweaked_h = dataclasses.replace(v, classes={**v.classes, "car": dataclasses.replace(car, r=r_h)})
+    assert tweaked_h.fingerprint() != v.fingerprint()  # h's variances reach the output through the distance
+    assert dataclasses.replace(v, height_in_distance=False).fingerprint() != v.fingerprint()
+
+
+def test_fingerprints_of_the_shipped_presets():
+    """nuscenes-verbatim changed when h entered its distance (its caches rebuild); lyft-10hz, whose output did
+    not change, keeps the fingerprint it had before h was tracked (fd04a554d956349e / e3ff61a916288e53 then)."""
+    assert PRESETS["nuscenes-verbatim"].fingerprint() == "6f209873ff5726e7"
+    assert PRESETS["lyft-10hz"].fingerprint() == "e3ff61a916288e53"
 
 
 def test_committed_lyft_q_re_derives_from_the_real_scene(real_scene):
