@@ -384,7 +384,11 @@ def write_results(df: pl.DataFrame, path: str) -> None:
         df.write_csv(path)
 
 
-TRACKING_COLUMNS = ("noise", "num_objects", "num_switches", "num_fragmentations", "mota", "idf1")  # the reports'
+# the reports' tracking table (issue 26 added MOTP and HOTA with its detection / association parts)
+TRACKING_COLUMNS = (
+    *("noise", "num_objects", "num_switches", "num_fragmentations"),
+    *("mota", "motp_m", "idf1", "hota", "deta", "assa"),
+)
 
 
 def tracking_scores(cat, source: str | None, settings: Sequence[str]) -> pl.DataFrame:

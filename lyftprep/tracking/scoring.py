@@ -1,4 +1,5 @@
-"""Score any identities against the dataset's (TRACKING.md §3): IDSW, MOTA, IDF1, fragmentations, mostly tracked.
+"""Score any identities against the dataset's (TRACKING.md §3): IDSW, MOTA, MOTP, IDF1, fragmentations, mostly
+tracked, and HOTA with its detection and association parts (DetA, AssA, LocA).
 
 Ground truth: the rows passing the label filter, identified by dataset ``track_id``. Hypotheses: the same rows
 where the setting's ``confirmed`` flag holds, identified by the setting's ids. Both sit at the row's centroid;
@@ -10,6 +11,14 @@ assignment for the rest (most matches first, then least distance); a match of an
 than its last one is an ID switch. IDF1 comes from the global one-to-one object↔hypothesis assignment maximising
 the frames where the pair is within the gate. Computed directly (numpy + scipy) because it is ~100 times faster
 than building motmetrics' event tables, which matters when the report scores every setting on every scene.
+MOTP is motmetrics' (the mean centre distance of the matched pairs, in metres).
+
+HOTA (Luiten et al. 2021) follows TrackEval's ``HOTA`` metric exactly, with the similarity of a pair
+``max(0, 1 - distance / gate)`` (1 at the same centre, 0 at the 2 m gate and beyond), averaged over the 19 thresholds
+α = 0.05 ... 0.95: per frame a Hungarian assignment maximising global-alignment × similarity, then per α the pairs
+with similarity ≥ α are true positives; DetA = TP / (TP + FN + FP), AssA = the TP-weighted mean of each matched
+pair's TPA / (TPA + FNA + FPA), HOTA = sqrt(DetA · AssA). The sums it needs per α are summable over scenes, so
+``combine`` gives TrackEval's combined-sequence values. The tests check every number against TrackEval 1.3.0.
 """
 
 from __future__ import annotations
@@ -24,6 +33,8 @@ from lyftprep.labels import DEFAULT_FILTER_THRESHOLD
 from lyftprep.scene import Scene
 
 GATE_M = 2.0
+HOTA_ALPHAS = np.arange(0.05, 0.99, 0.05)  # TrackEval's 19 localisation thresholds
+_EPS = np.finfo(float).eps
 COUNT_KEYS = (
     "num_frames",
     "num_objects",
@@ -39,6 +50,8 @@ COUNT_KEYS = (
     "mostly_lost",
     "idtp",
 )
+# Float sums that combine over scenes by addition: MOTP's distance sum and HOTA's per-α parts.
+SUM_KEYS = ("match_distance_sum", "hota_tp", "hota_assoc_sum", "hota_loc_sum")
 
 
 def _assign(cost: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -66,29 +79,58 @@ def score_scene(
     gt_mask = scene.label_pass(label_threshold)
     hyp_mask = gt_mask if confirmed is None else gt_mask & np.asarray(confirmed, dtype=bool)
     xy = np.asarray(scene.centroid_m, dtype=np.float64)
-    gt_id_all = np.asarray(scene.track_id, dtype=np.int64)
-    offsets = scene.agent_offsets
+    frame = scene.agent_frame
+    return score_tracks(
+        scene.n_frames,
+        (frame[gt_mask], np.asarray(scene.track_id, dtype=np.int64)[gt_mask], xy[gt_mask]),
+        (frame[hyp_mask], track_id[hyp_mask], xy[hyp_mask]),
+        gate_m=gate_m,
+    )
+
+
+def score_tracks(
+    n_frames: int,
+    truth: tuple[np.ndarray, np.ndarray, np.ndarray],
+    hypotheses: tuple[np.ndarray, np.ndarray, np.ndarray],
+    gate_m: float = GATE_M,
+) -> dict:
+    """The metrics of hypotheses ``(frame, id, xy)`` per row against ground truth ``(frame, id, xy)`` per row.
+
+    Both sides are their own rows with their own positions, so detections that were dropped, added or moved
+    (``lyftprep.tracking.perception``) score against the clean scene. Rows must be sorted by frame.
+    """
+    g_frame, gt_id_all, g_xy = (np.asarray(a) for a in truth)
+    h_frame, h_id, h_xy = (np.asarray(a) for a in hypotheses)
+    g_xy, h_xy = g_xy.astype(np.float64, copy=False), h_xy.astype(np.float64, copy=False)
+    gt_id_all, h_id = gt_id_all.astype(np.int64, copy=False), h_id.astype(np.int64, copy=False)
+    for name, fr in (("ground truth", g_frame), ("hypotheses", h_frame)):
+        if fr.shape[0] and (np.any(np.diff(fr) < 0) or fr[0] < 0 or fr[-1] >= n_frames):
+            raise ValueError(f"{name} rows must be sorted by frame within [0, {n_frames})")
+    frames = np.arange(n_frames + 1)
+    g_off, h_off = np.searchsorted(g_frame, frames), np.searchsorted(h_frame, frames)
     gate2 = gate_m * gate_m
 
     last_match: dict[int, int] = {}  # object → hypothesis of its latest match (kept across gaps)
     n_match = n_switch = n_fp = n_miss = 0
+    dist_sum = 0.0
+    hota_frames: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # per frame: gt ids, hyp ids, similarity
     pair_o: list[np.ndarray] = []
     pair_h: list[np.ndarray] = []
     # Per object row of the ground truth: was it matched (MATCH or SWITCH) in its frame? For FRAG / MT.
-    gt_rows = np.flatnonzero(gt_mask)
-    gt_tracked = np.zeros(scene.n_agents, dtype=bool)
+    gt_tracked = np.zeros(g_frame.shape[0], dtype=bool)
 
-    for f in range(scene.n_frames):
-        lo, hi = int(offsets[f]), int(offsets[f + 1])
-        g_rows = np.flatnonzero(gt_mask[lo:hi]) + lo
-        h_rows = np.flatnonzero(hyp_mask[lo:hi]) + lo
+    for f in range(n_frames):
+        g_rows = np.arange(g_off[f], g_off[f + 1])
+        h_rows = np.arange(h_off[f], h_off[f + 1])
         n_g, n_h = g_rows.shape[0], h_rows.shape[0]
         if n_g == 0 or n_h == 0:
             n_miss += n_g
             n_fp += n_h
             continue
-        oids, hids = gt_id_all[g_rows], track_id[h_rows]
-        d2 = np.sum((xy[g_rows][:, None, :] - xy[h_rows][None, :, :]) ** 2, axis=2)
+        oids, hids = gt_id_all[g_rows], h_id[h_rows]
+        d2 = np.sum((g_xy[g_rows][:, None, :] - h_xy[h_rows][None, :, :]) ** 2, axis=2)
+        dist = np.sqrt(d2)
+        hota_frames.append((oids, hids, np.maximum(0.0, 1.0 - dist / gate_m)))
         valid = d2 <= gate2
         vi, vj = np.nonzero(valid)
         pair_o.append(oids[vi])
@@ -106,12 +148,14 @@ def score_scene(
             if j is not None and not h_done[j] and valid[i, j]:
                 g_done[i] = h_done[j] = True
                 n_match += 1
+                dist_sum += float(dist[i, j])
         # 2. Assign the rest.
         gi, hj = np.flatnonzero(~g_done), np.flatnonzero(~h_done)
         if gi.shape[0] and hj.shape[0]:
             sub_valid = valid[np.ix_(gi, hj)]
-            r, k = _assign(np.sqrt(d2[np.ix_(gi, hj)]), sub_valid)
+            r, k = _assign(dist[np.ix_(gi, hj)], sub_valid)
             for i, j in zip(gi[r].tolist(), hj[k].tolist()):
+                dist_sum += float(dist[i, j])
                 o, h = int(oids[i]), int(hids[j])
                 prev = last_match.get(o)
                 if prev is not None and prev != h:
@@ -124,15 +168,15 @@ def score_scene(
         n_fp += int(n_h - h_done.sum())
         gt_tracked[g_rows[g_done]] = True
 
-    n_obj = int(gt_rows.shape[0])
-    n_hyp = int(np.count_nonzero(hyp_mask))
-    frag, mt, pt, ml, n_unique = _track_quality(gt_id_all[gt_rows], scene.agent_frame[gt_rows], gt_tracked[gt_rows])
+    n_obj = int(g_frame.shape[0])
+    n_hyp = int(h_frame.shape[0])
+    frag, mt, pt, ml, n_unique = _track_quality(gt_id_all, g_frame, gt_tracked)
     idtp = _idtp(
         np.concatenate(pair_o) if pair_o else np.zeros(0, np.int64),
         np.concatenate(pair_h) if pair_h else np.zeros(0, np.int64),
     )
     counts = {
-        "num_frames": scene.n_frames,
+        "num_frames": n_frames,
         "num_objects": n_obj,
         "num_predictions": n_hyp,
         "num_unique_objects": n_unique,
@@ -145,8 +189,57 @@ def score_scene(
         "partially_tracked": pt,
         "mostly_lost": ml,
         "idtp": idtp,
+        "match_distance_sum": dist_sum,
+        **_hota_parts(hota_frames, gt_id_all, h_id),
     }
     return with_metrics(counts)
+
+
+def _hota_parts(frames: list[tuple[np.ndarray, np.ndarray, np.ndarray]], gt_ids: np.ndarray, hyp_ids: np.ndarray):
+    """HOTA's summable parts per α: true positives, Σ over TPs of their pair's association score, Σ of their
+    similarity. ``frames`` holds, per frame with both sides present, the object ids, hypothesis ids and their
+    (n_obj, n_hyp) similarity; ``gt_ids``/``hyp_ids`` every object / hypothesis row of the scene."""
+    n_a = HOTA_ALPHAS.shape[0]
+    zeros = {"hota_tp": np.zeros(n_a), "hota_assoc_sum": np.zeros(n_a), "hota_loc_sum": np.zeros(n_a)}
+    if not frames:
+        return {k: v.tolist() for k, v in zeros.items()}
+    uo, gt_count = np.unique(gt_ids, return_counts=True)
+    uh, hyp_count = np.unique(hyp_ids, return_counts=True)
+    n_uh = uh.shape[0]
+    # 1. Global alignment: per frame, each pair's similarity as a Jaccard share of its row's and column's sums.
+    keys, shares, per_frame = [], [], []
+    for oids, hids, sim in frames:
+        gi, hi = np.searchsorted(uo, oids), np.searchsorted(uh, hids)
+        denom = sim.sum(0)[None, :] + sim.sum(1)[:, None] - sim
+        ok = denom > _EPS
+        share = np.zeros_like(sim)
+        share[ok] = sim[ok] / denom[ok]
+        r, c = np.nonzero(share)
+        keys.append(gi[r] * n_uh + hi[c])
+        shares.append(share[r, c])
+        per_frame.append((gi, hi))
+    potential = np.bincount(np.concatenate(keys), np.concatenate(shares), minlength=uo.shape[0] * n_uh)
+    potential = potential.reshape(uo.shape[0], n_uh)
+    alignment = potential / (gt_count[:, None] + hyp_count[None, :] - potential)
+    # 2. Per frame, the assignment maximising alignment × similarity; keep its pairs with a positive similarity.
+    m_key, m_sim = [], []
+    for (_, _, sim), (gi, hi) in zip(frames, per_frame):
+        score = alignment[np.ix_(gi, hi)] * sim
+        r, c = linear_sum_assignment(-score)
+        pos = sim[r, c] > 0.0
+        m_key.append(gi[r[pos]] * n_uh + hi[c[pos]])
+        m_sim.append(sim[r[pos], c[pos]])
+    key, msim = np.concatenate(m_key), np.concatenate(m_sim)
+    # 3. Per α: TPs, and each matched (object, hypothesis) pair's TPA / (TPA + FNA + FPA).
+    out = {k: v.copy() for k, v in zeros.items()}
+    for a, alpha in enumerate(HOTA_ALPHAS):
+        take = msim >= alpha - _EPS
+        pair, tpa = np.unique(key[take], return_counts=True)
+        union = gt_count[pair // n_uh] + hyp_count[pair % n_uh] - tpa
+        out["hota_tp"][a] = take.sum()
+        out["hota_assoc_sum"][a] = np.sum(tpa * (tpa / np.maximum(1, union)))
+        out["hota_loc_sum"][a] = msim[take].sum()
+    return {k: v.tolist() for k, v in out.items()}  # plain lists: JSON- and table-friendly
 
 
 def _track_quality(oid: np.ndarray, frame: np.ndarray, tracked: np.ndarray) -> tuple[int, int, int, int, int]:
@@ -195,13 +288,29 @@ def with_metrics(counts: dict) -> dict:
     out["idf1"] = 2.0 * idtp / (n_obj + n_hyp) if n_obj + n_hyp else float("nan")
     out["idp"] = idtp / n_hyp if n_hyp else float("nan")
     out["idr"] = idtp / n_obj if n_obj else float("nan")
+    n_matched = counts["num_matches"] + counts["num_switches"]
+    out["motp_m"] = counts["match_distance_sum"] / n_matched if n_matched else float("nan")
+    tp = np.asarray(counts["hota_tp"], dtype=float)
+    det_a = tp / np.maximum(1.0, n_obj + n_hyp - tp)  # TP / (TP + FN + FP)
+    ass_a = np.asarray(counts["hota_assoc_sum"], dtype=float) / np.maximum(1.0, tp)
+    loc_a = np.maximum(1e-10, np.asarray(counts["hota_loc_sum"], dtype=float)) / np.maximum(1e-10, tp)
+    out["hota"] = float(np.mean(np.sqrt(det_a * ass_a)))
+    out["deta"] = float(np.mean(det_a))
+    out["assa"] = float(np.mean(ass_a))
+    out["loca"] = float(np.mean(loc_a))
     return out
 
 
 def combine(rows: Iterable[dict]) -> dict:
-    """Overall metrics of several scenes: counts summed, then the ratios recomputed (as motmetrics' overall)."""
+    """Overall metrics of several scenes: counts and sums added, then the ratios recomputed (as motmetrics'
+    overall and TrackEval's combined sequence)."""
     rows = list(rows)
-    return with_metrics({k: sum(int(r[k]) for r in rows) for k in COUNT_KEYS})
+    counts: dict = {k: sum(int(r[k]) for r in rows) for k in COUNT_KEYS}
+    counts["match_distance_sum"] = float(sum(r["match_distance_sum"] for r in rows))
+    n_a = HOTA_ALPHAS.shape[0]
+    for k in SUM_KEYS[1:]:
+        counts[k] = (np.sum([np.asarray(r[k], dtype=float) for r in rows], axis=0) if rows else np.zeros(n_a)).tolist()
+    return with_metrics(counts)
 
 
 def score_settings(

@@ -59,3 +59,30 @@ def test_results_from_before_protocols_read_as_available(tmp_path):
     text, _ = write_report(df, str(tmp_path))
     assert "Protocol `available` (horizon not recorded" in text
     assert noise_free_table(df)["dropped: shared cell"].to_list() == ["–", "–"]
+
+
+def test_tracking_scores_carry_hota_and_motp(small_catalog):
+    """``lyftprep report --tracking-scores`` and the study print these columns (issue 26): MOTA, MOTP, IDF1,
+    IDSW, fragmentations and HOTA with DetA / AssA, from the cached tracks tables."""
+    from lyftprep.torch.report import TRACKING_COLUMNS, tracking_scores
+    from lyftprep.tracking.scoring import score_settings
+    from tests.torch.conftest import NOISY
+
+    scores = tracking_scores(small_catalog, "syn", [NOISY])
+    assert {"hota", "deta", "assa", "motp_m", "mota", "idf1", "num_switches", "num_fragmentations"} <= set(
+        TRACKING_COLUMNS
+    )
+    row = scores.select(list(TRACKING_COLUMNS)).row(0, named=True)
+    assert row["noise"] == NOISY and row["num_switches"] > 0
+    assert 0.0 < row["assa"] < 1.0 and row["deta"] == 1.0  # switches hurt association only
+    assert row["hota"] == pytest.approx((row["deta"] * row["assa"]) ** 0.5, rel=0.05)
+    # the cached tables give what recomputing the setting gives
+    from lyftprep.io import open_store
+    from lyftprep.pipeline.inputs import resolve_inputs
+
+    inputs = resolve_inputs(small_catalog.cache, small_catalog.config.source("syn"), generate=False)
+    store = open_store(inputs.store)
+    scenes = [store.read_scene(i) for i in range(store.n_scenes)]
+    fresh = score_settings(scenes, [small_catalog.config.setting(NOISY)], per_scene=False).row(0, named=True)
+    for k in ("hota", "deta", "assa", "mota", "idf1", "motp_m"):
+        assert row[k] == pytest.approx(fresh[k], rel=1e-12), k

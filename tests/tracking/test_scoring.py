@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from lyftprep.tracking import NoiseSetting, assign_identities
-from lyftprep.tracking.scoring import combine, score_scene, score_settings
+from lyftprep.tracking.scoring import HOTA_ALPHAS, combine, score_scene, score_settings, score_tracks
 from tests.factories import make_scene
 from tests.tracking.conftest import mixed_scene, scene_from_rows
 
@@ -90,8 +90,47 @@ def motmetrics_counts(scene, hyp, conf, gate_m=2.0):
     ]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        df = mm.metrics.create().compute(acc, metrics=names)
-    return {k: int(df[k].iloc[0]) for k in names}
+        df = mm.metrics.create().compute(acc, metrics=[*names, "motp"])
+    return {**{k: int(df[k].iloc[0]) for k in names}, "motp_m": float(df["motp"].iloc[0])}
+
+
+def trackeval_data(scene, hyp, conf, gate_m=2.0):
+    """TrackEval's per-sequence input (contiguous ids per timestep, similarity 1 - d / gate clipped at 0)."""
+    gt_mask = scene.label_pass()
+    hyp_mask = gt_mask & conf
+    uo = np.unique(scene.track_id[gt_mask])
+    uh = np.unique(hyp[hyp_mask])
+    data = {"gt_ids": [], "tracker_ids": [], "similarity_scores": []}
+    for f in range(scene.n_frames):
+        rows = np.arange(scene.frame_rows(f).start, scene.frame_rows(f).stop)
+        g, h = rows[gt_mask[rows]], rows[hyp_mask[rows]]
+        d = np.sqrt(((scene.centroid_m[g][:, None] - scene.centroid_m[h][None]) ** 2).sum(-1)).reshape(len(g), len(h))
+        data["gt_ids"].append(np.searchsorted(uo, scene.track_id[g]))
+        data["tracker_ids"].append(np.searchsorted(uh, hyp[h]))
+        data["similarity_scores"].append(np.maximum(0.0, 1.0 - d / gate_m))
+    data.update(
+        num_gt_dets=int(gt_mask.sum()), num_tracker_dets=int(hyp_mask.sum()),
+        num_gt_ids=uo.shape[0], num_tracker_ids=uh.shape[0], num_timesteps=scene.n_frames,
+    )  # fmt: skip
+    return data
+
+
+HOTA_FIELDS = {"hota": "HOTA", "deta": "DetA", "assa": "AssA", "loca": "LocA"}
+
+
+def trackeval_hota(datas: list[dict]) -> dict:
+    """TrackEval 1.3.0's HOTA of one sequence, or of several combined, as the means over α it reports."""
+    te = pytest.importorskip("trackeval")
+    metric = te.metrics.HOTA()
+    per_seq = {str(i): metric.eval_sequence(d) for i, d in enumerate(datas)}
+    res = per_seq["0"] if len(datas) == 1 else metric.combine_sequences(per_seq)
+    assert len(res["HOTA"]) == HOTA_ALPHAS.shape[0]
+    return {mine: float(np.mean(res[theirs])) for mine, theirs in HOTA_FIELDS.items()}
+
+
+def assert_matches_trackeval(mine: dict, ref: dict) -> None:
+    for k, v in ref.items():
+        assert mine[k] == pytest.approx(v, rel=1e-12, abs=1e-12), k
 
 
 def crowded(seed):
@@ -112,16 +151,52 @@ def test_matches_motmetrics(seed):
         hyp = ident.track_id
         mine = score_scene(scene, hyp, conf)
         ref = motmetrics_counts(scene, hyp, conf)
+        assert mine["motp_m"] == pytest.approx(ref.pop("motp_m"), rel=1e-12)
         assert {k: mine[k] for k in ref} == ref, (seed, name)
+        assert_matches_trackeval(mine, trackeval_hota([trackeval_data(scene, hyp, conf)]))
 
 
 @pytest.mark.slow
-def test_matches_motmetrics_on_the_real_scene(real_scene):
-    for name in ("idswitch-p0.2-N", "tracker-nuscenes-verbatim", "tracker-lyft-10hz"):
+def test_matches_motmetrics_and_trackeval_on_the_real_scene(real_scene):
+    for name in ("none", "idswitch-p0.2-N", "tracker-nuscenes-verbatim", "tracker-lyft-10hz"):
         ident = assign_identities(real_scene, NoiseSetting.parse(name))
         mine = score_scene(real_scene, ident.track_id, ident.confirmed)
         ref = motmetrics_counts(real_scene, ident.track_id, ident.confirmed)
+        assert mine["motp_m"] == pytest.approx(ref.pop("motp_m"), rel=1e-12, abs=1e-12), name
         assert {k: mine[k] for k in ref} == ref, name
+        assert_matches_trackeval(mine, trackeval_hota([trackeval_data(real_scene, ident.track_id, ident.confirmed)]))
+        if name == "none":
+            assert mine["hota"] == mine["deta"] == mine["assa"] == 1.0
+
+
+def test_hota_combines_over_scenes_as_trackeval():
+    scenes = [crowded(s) for s in range(3)]
+    rows, datas = [], []
+    for scene in scenes:
+        ident = assign_identities(scene, NoiseSetting.parse("tracker-lyft-10hz"))
+        rows.append(score_scene(scene, ident.track_id, ident.confirmed))
+        datas.append(trackeval_data(scene, ident.track_id, ident.confirmed))
+    assert_matches_trackeval(combine(rows), trackeval_hota(datas))
+
+
+def test_hota_hand_worked():
+    """One object over two frames; one hypothesis 0.5 m off in frame 0 (similarity 1 - 0.5 / 2 = 0.75), none in
+    frame 1. For α ≤ 0.75 (15 of the 19 thresholds): TP 1, FN 1, FP 0, so DetA 1/2, and the pair's TPA 1 over
+    TPA + FNA + FPA = 1 + 1 + 0 gives AssA 1/2, HOTA 1/2; above 0.75 nothing matches (HOTA 0)."""
+    truth = (np.array([0, 1]), np.array([1, 1]), np.zeros((2, 2)))
+    hyp = (np.array([0]), np.array([7]), np.array([[0.5, 0.0]]))
+    r = score_tracks(2, truth, hyp)
+    n_ok = int(np.count_nonzero(HOTA_ALPHAS <= 0.75 + 1e-12))
+    assert n_ok == 15
+    assert r["hota"] == pytest.approx(0.5 * n_ok / 19)
+    assert r["deta"] == pytest.approx(0.5 * n_ok / 19) and r["assa"] == pytest.approx(0.5 * n_ok / 19)
+    assert r["loca"] == pytest.approx((0.75 * n_ok + 4) / 19)  # LocA is 1 where there is no TP (TrackEval)
+    assert r["motp_m"] == pytest.approx(0.5) and r["num_misses"] == 1 and r["mota"] == pytest.approx(0.5)
+    assert_matches_trackeval(r, trackeval_hota([{
+        "gt_ids": [np.array([0]), np.array([0])], "tracker_ids": [np.array([0]), np.array([], dtype=int)],
+        "similarity_scores": [np.array([[0.75]]), np.zeros((1, 0))],
+        "num_gt_dets": 2, "num_tracker_dets": 1, "num_gt_ids": 1, "num_tracker_ids": 1, "num_timesteps": 2,
+    }]))  # fmt: skip
 
 
 def test_score_settings_table_has_per_scene_and_overall_rows():
