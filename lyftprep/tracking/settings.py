@@ -19,6 +19,7 @@ from lyftprep.labels import DEFAULT_FILTER_THRESHOLD
 from lyftprep.scene import Scene
 from lyftprep.tracking.idswitch import MODES, apply_idswitch
 from lyftprep.tracking.kalman import track_scene
+from lyftprep.tracking.perception import NoisePart, is_detection_noise, parse_part
 from lyftprep.tracking.presets import PRESETS
 
 KINDS = ("none", "idswitch", "tracker")
@@ -64,6 +65,14 @@ class NoiseSetting:
         where = f"noise setting {name!r}"
         if not isinstance(name, str):
             raise CatalogError(where, "a noise setting name must be a string")
+        if is_detection_noise(name):
+            parse_detection_noise(name, seed)  # a bad part is named first
+            raise CatalogError(
+                where,
+                "detection-noise settings are not buildable yet: they change the occupancy and the other "
+                "identity-free features, whose storage waits for the cache-size schema bump (issue 24). Run them "
+                "directly with lyftprep.tracking.composition (noise -> identities -> tracking scores)",
+            )
         if name == "none":
             setting = cls(name=name, kind="none", seed=seed)
         elif m := _IDSWITCH.fullmatch(name):
@@ -119,6 +128,34 @@ class NoiseSetting:
         return (
             f"tracker/v{v}/preset={self.preset}:{preset.fingerprint()}/label_threshold={float(self.label_threshold)!r}"
         )
+
+
+def is_identity_source(text: str) -> bool:
+    """Whether ``text`` names an identity source (``none``, a switch setting or a tracker), well-formed or not."""
+    return text == "none" or text.startswith(("idswitch-", "tracker-"))
+
+
+def parse_detection_noise(name: str, seed: int = 0) -> tuple[list[NoisePart], NoiseSetting]:
+    """A composition ``<part>+<part>+...[+<identity source>]`` → its noise parts and its identity source
+    (``none`` when it names none). Every part is validated; an identity source anywhere but last, or a second
+    one, is an error naming it."""
+    where = f"noise setting {name!r}"
+    texts = name.split("+")
+    if any(not t for t in texts):
+        raise CatalogError(where, "an empty part (two '+' in a row, or one at an end)")
+    identity_text = texts[-1] if is_identity_source(texts[-1]) else "none"
+    noise_texts = texts[:-1] if is_identity_source(texts[-1]) else texts
+    for t in noise_texts:
+        if is_identity_source(t):
+            raise CatalogError(where, f"identity source {t!r} must be the last part")
+    if not noise_texts:
+        raise CatalogError(where, "a composition needs at least one detection-noise part before its identity source")
+    parts = [parse_part(t, where) for t in noise_texts]
+    try:
+        identity = NoiseSetting.parse(identity_text, seed=seed)
+    except CatalogError as exc:
+        raise CatalogError(where, f"identity source {identity_text!r}: {exc}") from exc
+    return parts, identity
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,78 @@
+"""Detection noise, then identities, then the tracker's errors: one composition run directly on a scene.
+
+``drop-p0.1+jitter-0.3m+tracker-lyft-10hz`` perturbs the scene's boxes (``perception``), gives the noisy boxes
+identities with the last part (the dataset's ids where the name has none, a switch setting, or a tracker run on
+the noisy boxes), and scores those identities against the clean scene's (``scoring.score_tracks``): ground truth
+are the clean rows that pass the label filter, at their true positions; hypotheses are the noisy rows that pass
+the filter (with their possibly confused labels) and are confirmed, at their noisy positions. No cache is
+involved: these settings are not buildable yet (issue 24).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from lyftprep.labels import DEFAULT_FILTER_THRESHOLD
+from lyftprep.scene import Scene
+from lyftprep.tracking.perception import Detections, NoisePart, apply_parts
+from lyftprep.tracking.scoring import combine, score_tracks
+from lyftprep.tracking.settings import Identities, NoiseSetting, assign_identities, parse_detection_noise
+
+
+@dataclass(frozen=True)
+class Composition:
+    """A parsed detection-noise setting: its noise parts in order and its identity source."""
+
+    name: str
+    parts: list[NoisePart]
+    identity: NoiseSetting
+    seed: int = 0
+
+    @classmethod
+    def parse(cls, name: str, seed: int = 0) -> Composition:
+        parts, identity = parse_detection_noise(name, seed)
+        return cls(name=name, parts=parts, identity=identity, seed=int(seed))
+
+    def fingerprint(self) -> str:
+        """Everything that decides the output: each part's family, version and parameters, the seed, and the
+        identity source's own fingerprint."""
+        noise = "+".join(p.fingerprint() for p in self.parts)
+        return f"detnoise/v1/{noise}/seed={self.seed}/identity={self.identity.fingerprint()}"
+
+
+def run_composition(scene: Scene, comp: Composition) -> tuple[Detections, Identities]:
+    """The noisy detections of ``scene`` and their identities under ``comp`` (pure, seeded)."""
+    det = apply_parts(scene, comp.parts, comp.seed)
+    return det, assign_identities(det.scene, comp.identity)
+
+
+def score_composition(
+    scene: Scene, det: Detections, ident: Identities, label_threshold: float = DEFAULT_FILTER_THRESHOLD
+) -> dict:
+    """Tracking metrics of noisy detections with identities against the clean scene's dataset identities."""
+    thr = label_threshold
+    gt = scene.label_pass(thr)
+    hyp = det.scene.label_pass(thr) & np.asarray(ident.confirmed, dtype=bool)
+    return score_tracks(
+        scene.n_frames,
+        (scene.agent_frame[gt], scene.track_id[gt], scene.centroid_m[gt]),
+        (det.scene.agent_frame[hyp], ident.track_id[hyp], det.scene.centroid_m[hyp]),
+    )
+
+
+def score_compositions(scenes: Sequence[Scene], names: Sequence[str], seed: int = 0) -> list[dict]:
+    """One overall row per name over ``scenes`` (counts summed, as ``scoring.combine``), with the noise stats."""
+    rows = []
+    for name in names:
+        comp = Composition.parse(name, seed)
+        per_scene, stats = [], {}
+        for scene in scenes:
+            det, ident = run_composition(scene, comp)
+            per_scene.append(score_composition(scene, det, ident))
+            for k, v in det.stats.items():
+                stats[k] = stats.get(k, 0) + v
+        rows.append({"noise": name, **combine(per_scene), **{f"stat_{k}": v for k, v in stats.items()}})
+    return rows
