@@ -1,4 +1,5 @@
-"""``lyftprep render``: a PNG of one sample (map crop, agents with fading history, the AV)."""
+"""``lyftprep render``: a PNG of one sample (map crop, agents with fading history, the AV); with ``--noise``, the
+ground truth beside a noise setting (a PNG, or an animated GIF with ``--animate``)."""
 
 from __future__ import annotations
 
@@ -36,7 +37,56 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "the catalog's cache root (overrides it); with --store: the map raster folder (default: temporary)",
     )
     p.add_argument("--history", type=int, default=11, help="history steps drawn, present included (default 11)")
+    # issue 26: seeing a noise setting
+    p.add_argument(
+        "--noise",
+        default=None,
+        metavar="SETTING",
+        help="draw the ground truth beside this noise setting (any setting name, or a detection-noise composition "
+        "such as drop-p0.1+jitter-0.3m+tracker-lyft-10hz): boxes coloured by identity, switches, false and missed "
+        "detections marked; a PNG of --frame, or with --animate a GIF",
+    )
+    p.add_argument("--animate", default=None, metavar="GIF", help="with --noise: write an animated GIF of the scene")
+    p.add_argument("--frames", default=None, metavar="A:B", help="with --animate: frames A..B-1 (default: all)")
+    p.add_argument("--step", type=int, default=1, help="with --animate: every STEP-th frame (default 1)")
+    p.add_argument("--fps", type=float, default=10.0, help="with --animate: frames per second (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="with --noise: the setting's seed (default 0)")
     return p
+
+
+def _run_noise(args: argparse.Namespace, store, scene) -> int:
+    """``--noise``: the side-by-side view of ``scene`` under a setting (one frame, or ``--animate``)."""
+    from lyftprep.render import write_png
+    from lyftprep.render_tracks import render_tracking_frame, tracking_marks, write_gif
+    from lyftprep.tracking.composition import Composition, run_composition
+    from lyftprep.tracking.perception import Detections, is_detection_noise
+    from lyftprep.tracking.settings import NoiseSetting, assign_identities
+
+    if is_detection_noise(args.noise):
+        det, ident = run_composition(scene, Composition.parse(args.noise, seed=args.seed))
+    else:
+        det = Detections.of(scene)
+        ident = assign_identities(scene, NoiseSetting.parse(args.noise, seed=args.seed))
+    marks = tracking_marks(scene, det, ident)
+    if args.animate is None:
+        out = write_png(Path(args.out), render_tracking_frame(scene, det, ident, marks, args.frame, args.noise))
+        print(out)
+        return 0
+    lo, hi = 0, scene.n_frames
+    if args.frames:
+        try:
+            a, b = args.frames.split(":")
+            lo, hi = int(a or 0), int(b or scene.n_frames)
+        except ValueError:
+            raise BadInputError("option --frames", f"expected A:B, got {args.frames!r}") from None
+    if not (0 <= lo < hi <= scene.n_frames) or args.step < 1:
+        raise BadInputError(
+            location(store=args.store, scene=args.scene),
+            f"--frames {lo}:{hi} / --step {args.step} do not fit the scene's {scene.n_frames} frames",
+        )
+    frames = [render_tracking_frame(scene, det, ident, marks, f, args.noise) for f in range(lo, hi, args.step)]
+    print(write_gif(args.animate, frames, fps=args.fps))
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
@@ -66,6 +116,10 @@ def run(args: argparse.Namespace) -> int:
             location(store=args.store, scene=args.scene, frame=args.frame),
             f"no such frame (the scene has {scene.n_frames})",
         )
+    if args.noise is not None:
+        return _run_noise(args, store, scene)
+    if args.animate is not None:
+        raise BadInputError("option --animate", "needs --noise (the setting to play)")
     style = RenderStyle(history=args.history)
     map_image = None
     if args.map_pb:
