@@ -31,7 +31,8 @@ so a scene's noise does not depend on which other scenes are processed or in wha
 
 A user-defined family is a function ``fn(detections: Detections, rng: numpy.random.Generator, **params) ->
 Detections`` that keeps ``source_row`` meaningful (-1 for rows it invents) and may set ``scene.track_id`` (the
-identities). Declare its version with the ``noise_hook(version=...)`` decorator; the fingerprint holds
+identities: they are the composition's when it names no identity source; a tracker or switch setting last
+replaces them). Declare its version with the ``noise_hook(version=...)`` decorator; the fingerprint holds
 ``module:function``, its parameters and that version, so a changed hook must bump its version.
 
 Not buildable yet: these settings change the occupancy and every other identity-free feature, which needs the

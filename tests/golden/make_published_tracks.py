@@ -8,11 +8,15 @@ greedy matching, angular velocity). ``tests/tracking/test_published.py`` compare
 ``tracker-nuscenes-verbatim`` with the saved file, so CI needs neither the published code nor its dependencies.
 
     REPO=$(mktemp -d) && git --git-dir=<bare clone of eddyhkchiu/mahalanobis_3d_multi_object_tracking> \\
-        archive HEAD | tar -x -C "$REPO"
-    .venv/bin/python tests/golden/make_published_tracks.py "$REPO" \\
-        ../shared/data/lyft-sample/single_scene.zarr tests/golden/published_tracks.npz
+        archive 293388853c70ab04b80a1d75bb69c5cd0e657f9b | tar -x -C "$REPO"
+    # step 1, lyftprep's venv: the boxes of the real scene and of tests/tracking/published_cases.py
+    .venv/bin/python tests/golden/make_published_tracks.py boxes \\
+        ../shared/data/lyft-sample/single_scene.zarr /tmp/boxes.npz
+    # step 2, any Python with numpy and filterpy (no lyftprep needed); run with numpy 1.26.4 and 2.4.6: identical
+    .venv/bin/python tests/golden/make_published_tracks.py run "$REPO" /tmp/boxes.npz tests/golden/published_tracks.npz
 
-What the driver supplies (the rest is the published code, unmodified):
+What the driver supplies (the rest is the published code; one line adapted as it is loaded, see
+``_NUMPY_COMPAT``):
 - The nuScenes-specific reading of ``track_nuscenes`` is replaced by the real scene: frame by frame, every row
   that passes the label filter and has a tracked class (``lyftprep.tracking.classes.tracker_class``, TRACKING.md
   §2's class map) becomes a detection ``[h, w, l, x, y, z, yaw]`` = ``[extent h, extent w, extent l, centroid x,
