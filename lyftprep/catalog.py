@@ -27,6 +27,7 @@ from lyftprep.cache import layout
 from lyftprep.cache.storage import open_cache_fs
 from lyftprep.errors import CacheError, CatalogError
 from lyftprep.pipeline.config import CatalogConfig, load_catalog
+from lyftprep.schemas.shards import GROUP_VERSIONS
 
 DEFAULT_CATALOG = "catalog.yaml"
 AGENT_KEY = ["sample_id", "agent_index"]  # one agent row; also the order of every agent table
@@ -160,6 +161,13 @@ class Catalog:
             raise CacheError(f"index file '{self.fs.path(key)}'", f"unreadable; {self.repair_hint(key)}")
         if info.get("index_version") != layout.INDEX_VERSION:
             raise CacheError(what, f"built by another lyftprep version (index layout); run {fix}")
+        if info.get("group_versions") != GROUP_VERSIONS:
+            built = info.get("group_versions") or "before versions were recorded"
+            raise CacheError(
+                what,
+                f"built with another shard layout ({built}; now {GROUP_VERSIONS}); run {fix} (`lyftprep gc` "
+                "then removes the old files)",
+            )
         return info
 
     def repair_hint(self, key: str) -> str:

@@ -83,7 +83,7 @@ EGO_COLUMNS = ("x_m", "y_m", "avail")
 # Identity-free tensors of every sample of a shard (written once per source, whatever the noise settings).
 STATIC = ArrayGroup(
     name="static",
-    version=3,
+    version=4,
     doc="identity-free per-sample tensors",
     arrays=(
         ArrayField(
@@ -144,6 +144,20 @@ STATIC = ArrayGroup(
             "ego", "float32", ("P", len(EGO_COLUMNS)), "the AV's BEV position at t-k and its availability", EGO_COLUMNS
         ),
         ArrayField(
+            "history_index",
+            "int32",
+            ("A", "P"),
+            "pool index of agent a's row at t-k under the dataset's identities (-1: absent): what every noise "
+            "setting's history_diff edits",
+        ),
+        ArrayField(
+            "box_link",
+            "int32",
+            ("B",),
+            "pool index (step 0) of the row at t holding the box's dataset identity (-1: absent at t, -2: the AV): "
+            "what every noise setting's box_link_diff edits",
+        ),
+        ArrayField(
             "tl_state",
             "int32",
             ("T",),
@@ -153,23 +167,31 @@ STATIC = ArrayGroup(
     ),
 )
 
-# Identity-dependent indices of every sample of a shard, one group per noise setting.
+DIFF_COLUMNS = ("position", "pool_index")
+
+# Identity-dependent indices of every sample of a shard, one group per noise setting: only where the setting's
+# identities give another pool row than the dataset's (the static group's history_index / box_link), so a setting
+# that switches a handful of tracks stores a handful of entries, not a copy of every index.
 IDENTITY = ArrayGroup(
     name="identity",
-    version=1,
-    doc="per noise setting: indices into the static pool",
+    version=2,
+    doc="per noise setting: where its pool indices differ from the dataset identities' (static group)",
     arrays=(
         ArrayField(
-            "history_index",
+            "history_diff",
             "int32",
-            ("A", "P"),
-            "pool index of agent a's row at t-k under the setting's identities (-1: absent)",
+            ("D", len(DIFF_COLUMNS)),
+            "(1 + a * P + k, pool index) of every (agent, step) whose row at t-k under the setting's identities "
+            "differs from the static history_index (-1: absent), ascending; (0, 0) pads the shard's D",
+            DIFF_COLUMNS,
         ),
         ArrayField(
-            "box_link",
+            "box_link_diff",
             "int32",
-            ("B",),
-            "pool index (step 0) of the row at t holding the box's identity (-1: absent at t, -2: the AV)",
+            ("E", len(DIFF_COLUMNS)),
+            "(1 + box, pool index) of every box whose identity's row at t under the setting differs from the static "
+            "box_link (-1: absent at t), ascending; (0, 0) pads the shard's E",
+            DIFF_COLUMNS,
         ),
     ),
 )
@@ -290,4 +312,6 @@ READER_RECORD = (
 READER_VERSION = 1
 
 ARRAY_GROUPS = {g.name: g for g in (STATIC, IDENTITY)}
+# recorded in every index.json: a reader refuses an index whose shards hold another layout (and names the rebuild)
+GROUP_VERSIONS = {g.name: g.version for g in ARRAY_GROUPS.values()}
 TABLES = {t.name: t for t in (SAMPLE_INDEX, AGENT_INDEX, AGENT_NOISE_INDEX, TRACKS)}

@@ -70,3 +70,20 @@ def compose_displacement(labels: np.ndarray, vectors: np.ndarray, out: np.ndarra
         np.take(vectors[k, :, 0], labels[k], out=out[2 * (k - 1)])
         np.take(vectors[k, :, 1], labels[k], out=out[2 * (k - 1) + 1])
     return out
+
+
+def identity_diff(setting: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """(D, 2) int32 ``(1 + flat position, setting's value)`` where ``setting`` differs from ``truth`` (same
+    shape), ascending: what a reader applies to the dataset identities' indices to get the setting's."""
+    at = np.flatnonzero(setting.reshape(-1) != truth.reshape(-1))
+    return np.column_stack([at + 1, setting.reshape(-1)[at]]).astype(np.int32).reshape(-1, 2)
+
+
+def apply_identity_diff(truth: np.ndarray, diff: np.ndarray) -> np.ndarray:
+    """``truth`` (a writable C-contiguous array, edited in place and returned) with a stored diff applied; the
+    diff's (0, 0) padding rows are skipped."""
+    pos = diff[:, 0]
+    keep = pos > 0
+    if keep.any():
+        truth.reshape(-1)[pos[keep] - 1] = diff[keep, 1]
+    return truth

@@ -22,7 +22,14 @@ from lyftprep.cache.fs import CacheFS
 from lyftprep.cache.manifest import StageOutput, read_manifest
 from lyftprep.errors import BuildError
 from lyftprep.pipeline.faults import fault_point
-from lyftprep.schemas.shards import AGENT_INDEX, AGENT_NOISE_INDEX, READER_RECORD, READER_VERSION, SAMPLE_INDEX
+from lyftprep.schemas.shards import (
+    AGENT_INDEX,
+    AGENT_NOISE_INDEX,
+    GROUP_VERSIONS,
+    READER_RECORD,
+    READER_VERSION,
+    SAMPLE_INDEX,
+)
 from lyftprep.tracking.settings import NoiseSetting
 
 if TYPE_CHECKING:
@@ -133,6 +140,7 @@ def write_index(cfg: CatalogConfig, fs: CacheFS, sp: SourcePlan) -> None:
         {"samples": n_samples, "agents": n_agents},
         {
             "index_version": layout.INDEX_VERSION,
+            "group_versions": GROUP_VERSIONS,  # the shards' layout (schemas/shards.py)
             "reader_version": READER_VERSION,
             "source": sp.name,
             "split": sp.split,
@@ -179,6 +187,7 @@ def write_noise_index(cfg: CatalogConfig, fs: CacheFS, sp: SourcePlan, setting: 
         {"agents": n},
         {
             "index_version": layout.INDEX_VERSION,
+            "group_versions": GROUP_VERSIONS,  # the shards' layout (schemas/shards.py)
             "setting": name,
             "setting_fingerprint": setting.fingerprint(),
             "index_fingerprint": sp.index_fp,  # the source index these rows extend, row for row

@@ -20,12 +20,13 @@ from lyftprep.cache import layout
 from lyftprep.cache.manifest import StageOutput
 from lyftprep.cache.storage import open_cache_fs
 from lyftprep.errors import BadInputError, CacheError
+from lyftprep.features.samples import IdentityBlock
 from lyftprep.io import open_store
 from lyftprep.pipeline.faults import fault_point
 from lyftprep.pipeline.plan import ShardJob
 from lyftprep.scene import Scene
 from lyftprep.schemas.shards import TRACKS
-from lyftprep.shards.features import ShardPlan, plan_shard, true_history_index, write_identity_shard, write_static_shard
+from lyftprep.shards.features import ShardPlan, plan_shard, true_identities, write_identity_shard, write_static_shard
 from lyftprep.tracking.settings import NoiseSetting, assign_identities
 from lyftprep.tracking.table import tracks_frame
 
@@ -109,14 +110,15 @@ class ShardTask:
         self.scenes: list[Scene] = []
         self.tracks: dict[str, pl.DataFrame] = {}  # tracks built by this task, by setting
         self._plan: ShardPlan | None = None
-        self._truth: np.ndarray | None = None
+        self._truth: IdentityBlock | None = None
 
     def output(self, stage: str, setting: str | None, fingerprint: str) -> StageOutput:
         j = self.job
         return StageOutput(self.fs, layout.stage_prefix(j.source, stage, setting), j.shard.key, stage, fingerprint)
 
-    def structure(self) -> tuple[ShardPlan, np.ndarray]:
-        """The shard's sample plan and true history, computed once and shared by the static and identity stages."""
+    def structure(self) -> tuple[ShardPlan, IdentityBlock]:
+        """The shard's sample plan and its dataset identities' indices, computed once and shared by the static and
+        identity stages."""
         if self._plan is None:
             light_state = None
             if self.job.map_pb is not None and self.job.meta is not None:
@@ -128,7 +130,7 @@ class ShardTask:
                     return light_state_for_frame(encoder, scene, frame)
 
             self._plan = plan_shard(self.scenes, self.job.params, light_state)
-            self._truth = true_history_index(self.scenes, self.job.params, self._plan)
+            self._truth = true_identities(self.scenes, self.job.params, self._plan)
         assert self._truth is not None
         return self._plan, self._truth
 

@@ -13,9 +13,11 @@ from dataclasses import dataclass
 import numpy as np
 import polars as pl
 
+from lyftprep.features.compose import identity_diff
 from lyftprep.features.config import FeatureParams
 from lyftprep.features.samples import (
     IdentityBlock,
+    IdentitySample,
     SampleStructure,
     StaticSample,
     identity_block,
@@ -107,13 +109,13 @@ def _join_offsets(parts: list[np.ndarray]) -> np.ndarray:
     return np.concatenate(out)
 
 
-def true_history_index(scenes: Sequence[Scene], params: FeatureParams, plan: ShardPlan) -> np.ndarray:
-    """(ΣA, P): every agent's history indices under the dataset's identities (what "switched" is measured
-    against), agents of all samples of the shard in order."""
-    return shard_identities(scenes, [s.track_id for s in scenes], params, plan).history_index
+def true_identities(scenes: Sequence[Scene], params: FeatureParams, plan: ShardPlan) -> IdentityBlock:
+    """Every sample's identity part under the dataset's identities: stored in the static group, and what each
+    noise setting's group stores its differences from (and "switched" is measured against)."""
+    return shard_identities(scenes, [s.track_id for s in scenes], params, plan)
 
 
-def _static_arrays(s: StaticSample, tl_state: np.ndarray) -> dict[str, np.ndarray]:
+def _static_arrays(s: StaticSample, tl_state: np.ndarray, truth: IdentitySample) -> dict[str, np.ndarray]:
     agents = np.column_stack([s.xy, s.yaw, s.extent, s.speed_mps, s.nn_dist_m]).astype(np.float32)
     ids = np.column_stack(
         [s.agent_row, s.track_id, s.label.astype(np.int64), s.cell.astype(np.int64), s.cell_rank.astype(np.int64)]
@@ -132,6 +134,8 @@ def _static_arrays(s: StaticSample, tl_state: np.ndarray) -> dict[str, np.ndarra
         "boxes": boxes.reshape(-1, 3),
         "ego": ego,
         "tl_state": tl_state,
+        "history_index": truth.history_index,
+        "box_link": truth.box_link,
     }
 
 
@@ -142,14 +146,15 @@ def write_static_shard(
     split: str,
     shard: str,
     plan: ShardPlan,
-    truth: np.ndarray | None = None,
+    truth: IdentityBlock | None = None,
     store_index: int = 0,
 ) -> tuple[pl.DataFrame, pl.DataFrame]:
     """Write the identity-free group to the zip file ``path``; return (sample rows, agent rows).
 
     ``plan`` comes from :func:`plan_shard` (with the light-state function); ``truth``
-    (:func:`true_history_index`) is computed when not given. Row ``offset`` is the sample's position in the shard.
+    (:func:`true_identities`) is computed when not given. Row ``offset`` is the sample's position in the shard.
     """
+    truth = truth if truth is not None else true_identities(scenes, params, plan)
     writer = ArrayGroupWriter(STATIC, plan.n_samples, plan.dims)
     samples: dict[str, list] = {c: [] for c in SAMPLE_INDEX.names if c not in _INDEX_ONLY}
     agents: dict[str, list] = {c: [] for c in AGENT_INDEX.names if c != "sample_id"}
@@ -157,7 +162,7 @@ def write_static_shard(
     offset = 0
     for scene, frames, lights in zip(scenes, plan.frames, plan.light_states):
         for s, tl in zip(static_samples(scene, params, frames, reuse_labels=True), lights):
-            writer.add(_static_arrays(s, tl))
+            writer.add(_static_arrays(s, tl, truth.sample(offset)))
             t = s.frame_index
             a = s.agent_row.size
             samples["store_index"].append(store_index)
@@ -209,8 +214,7 @@ def write_static_shard(
             agents["l5kit_agent"].extend(in_l5kit_population(s.l5kit_mask).tolist())
             offset += 1
     writer.finish(path)
-    truth = truth if truth is not None else true_history_index(scenes, params, plan)
-    agents["history_steps_true"] = (truth >= 0).sum(axis=1)
+    agents["history_steps_true"] = (truth.history_index >= 0).sum(axis=1)
     sample_schema = {k: v for k, v in SAMPLE_INDEX.polars_schema().items() if k not in _INDEX_ONLY}
     agent_schema = {k: v for k, v in AGENT_INDEX.polars_schema().items() if k != "sample_id"}
     agent_schema["offset"] = pl.Int32
@@ -227,18 +231,24 @@ def write_identity_shard(
     track_ids: Sequence[np.ndarray],
     params: FeatureParams,
     plan: ShardPlan,
-    truth: np.ndarray | None = None,
+    truth: IdentityBlock | None = None,
 ) -> pl.DataFrame:
-    """Write one noise setting's group to the zip file ``path``; return its per-agent index rows.
+    """Write one noise setting's group to the zip file ``path`` (its differences from the dataset identities);
+    return its per-agent index rows.
 
-    ``truth``: :func:`true_history_index` of the shard, computed once and shared by all settings.
+    ``truth``: :func:`true_identities` of the shard, computed once and shared by all settings.
     """
-    truth = truth if truth is not None else true_history_index(scenes, params, plan)
+    truth = truth if truth is not None else true_identities(scenes, params, plan)
     block = shard_identities(scenes, track_ids, params, plan)
     writer = ArrayGroupWriter(IDENTITY, plan.n_samples, plan.dims)
     for i in range(plan.n_samples):
-        ident = block.sample(i)
-        writer.add({"history_index": ident.history_index, "box_link": ident.box_link})
+        ident, true = block.sample(i), truth.sample(i)
+        writer.add(
+            {
+                "history_diff": identity_diff(ident.history_index, true.history_index),
+                "box_link_diff": identity_diff(ident.box_link, true.box_link),
+            }
+        )
     writer.finish(path)
     hi = block.history_index
     n_agents = np.diff(block.agent_offsets)
@@ -251,7 +261,7 @@ def write_identity_shard(
             "agent_index": (np.arange(hi.shape[0]) - first).astype(np.int32),
             "history_steps": (hi >= 0).sum(axis=1).astype(np.int16),
             # a different row (another track, or none) at any step than the dataset identities give
-            "history_switched": (hi != truth).any(axis=1),
+            "history_switched": (hi != truth.history_index).any(axis=1),
         },
         schema=schema,
     )

@@ -17,7 +17,12 @@ import cv2
 import numpy as np
 
 from lyftprep.errors import CacheError, CatalogError
-from lyftprep.features.compose import compose_box_vectors, compose_displacement, compose_history
+from lyftprep.features.compose import (
+    apply_identity_diff,
+    compose_box_vectors,
+    compose_displacement,
+    compose_history,
+)
 from lyftprep.features.geometry import invert_rigid, pose_matrices
 from lyftprep.features.label_blocks import from_blocks
 from lyftprep.features.trajectories import agent_states
@@ -26,9 +31,9 @@ from lyftprep.shards.arrays import ArrayGroupReader
 
 INPUTS = ("trackfree", "trackbased", "hybrid")
 # what a sample reads from each group (one read_many per group file: one open-file lookup for all of them)
-_AGENT_ARRAYS = ("agents", "agent_ids", "targets", "targets_avail", "pool_xy")
+_AGENT_ARRAYS = ("agents", "agent_ids", "targets", "targets_avail", "pool_xy", "history_index")
 _BLOCK_ARRAYS = ("label_block_numbers", "label_blocks")
-_BOX_ARRAYS = ("boxes", "ego")  # track-based inputs only
+_BOX_ARRAYS = ("boxes", "ego", "box_link")  # track-based inputs only
 _F = {name: i for i, name in enumerate(AGENT_FLOAT_COLUMNS)}
 _I = {name: i for i, name in enumerate(AGENT_INT_COLUMNS)}
 _NO_LIGHTS = np.zeros(0, dtype=np.int32)
@@ -253,10 +258,10 @@ class SampleReader:
         shard = int(rec["shard_index"])
         st, ident = self._reader(self._static_paths[shard]), self._reader(self._identity_paths[shard])
         names = _AGENT_ARRAYS + _BLOCK_ARRAYS
-        ident_names: tuple[str, ...] = ("history_index",)
+        ident_names: tuple[str, ...] = ("history_diff",)
         if self.inputs == "trackbased":
             names += _BOX_ARRAYS
-            ident_names += ("box_link",)
+            ident_names += ("box_link_diff",)
         if self._map_args is not None and int(rec["n_lights"]):
             names += ("tl_state",)
         off = int(rec["offset"])
@@ -294,7 +299,8 @@ class SampleReader:
         targets = arrays["targets"][:a]
         pool_xy = arrays["pool_xy"][:r]
         xy = agents[:, [_F["x_m"], _F["y_m"]]]
-        history, history_avail = compose_history(xy, pool_xy, ident["history_index"][:a])
+        history_index = apply_identity_diff(arrays["history_index"], ident["history_diff"])[:a]
+        history, history_avail = compose_history(xy, pool_xy, history_index)
         sample = {
             "sample_id": sid,
             "scene_index": int(rec["scene_index"]),
@@ -321,7 +327,8 @@ class SampleReader:
     def _box_vectors(self, rec, arrays: dict, ident: dict, pool_xy: np.ndarray):
         """(P, slots + 1, 2) displacement vectors per step and slot (track-based inputs only)."""
         b = int(rec["n_boxes"])
-        boxes, ego, box_link = arrays["boxes"][:b], arrays["ego"], ident["box_link"][:b]
+        box_link = apply_identity_diff(arrays["box_link"], ident["box_link_diff"])[:b]
+        boxes, ego = arrays["boxes"][:b], arrays["ego"]
         p, n_slots = self.params.history_steps, int(rec["n_slots"])
         return compose_box_vectors(p, n_slots, pool_xy, ego[:, :2], boxes[:, 0], boxes[:, 1], boxes[:, 2], box_link)
 
