@@ -41,6 +41,7 @@ STATUS_SCHEMA = {
     "shards": pl.Int64,
     "source_bytes": pl.Int64,
     "problem": pl.String,
+    "quarantined": pl.Int64,  # scenes the build left out (catalog describe lists them)
 }
 
 
@@ -56,6 +57,17 @@ class SourceIndex:
     def shards(self) -> list[dict]:
         """The shard table, in sample order (``shard_index`` is the position here)."""
         return self.info["shards"]
+
+    @property
+    def quarantined(self) -> list[dict]:
+        """The scenes of the source's stores its build left out (none is in any index or sample): store, scene,
+        frame/row and reason of each (lyftprep.pipeline.plan.quarantine_record)."""
+        return self.info.get("quarantined", [])
+
+    @property
+    def warnings(self) -> list[str]:
+        """What the source's stores lack and the build tolerated (a missing ``traffic_light_faces`` array)."""
+        return self.info.get("warnings", [])
 
     def part(self, name: str) -> str:
         """The key of one of the index's own files (``samples.parquet``, ``agents.parquet``, ``readers.npy``)."""
@@ -339,7 +351,7 @@ class Catalog:
             try:
                 idx = self.source_index(name)
             except CacheError as exc:
-                blank = dict.fromkeys(("samples", "agents", "shards", "source_bytes"))
+                blank = dict.fromkeys(("samples", "agents", "shards", "source_bytes", "quarantined"))
                 rows += [
                     {**base, "noise": n, "built": False, **blank, "problem": exc.problem} for n in self.noise_settings
                 ]
@@ -350,6 +362,7 @@ class Catalog:
                 agents=m.get("rows", {}).get("agents"),
                 shards=len(idx.shards),
                 source_bytes=m.get("bytes", 0) + sum(s.get("bytes") or 0 for s in idx.shards),
+                quarantined=len(idx.quarantined),
             )
             for noise in self.noise_settings:
                 try:

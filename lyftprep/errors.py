@@ -32,6 +32,36 @@ class StoreError(BadInputError):
     """A malformed l5kit-format zarr store."""
 
 
+class SceneError(StoreError):
+    """One scene whose values make no sense (a non-positive extent, time not moving forward, a track id twice in
+    a frame, too few frames for a sample, ...): a build quarantines it (leaves it out and records it) unless
+    strict; ``lyftprep inspect`` reports every one. Problems of the store's structure (intervals, dtypes, chunks)
+    are plain :class:`StoreError` s: no scene can be trusted then."""
+
+    def __init__(
+        self,
+        store: str,
+        scene: int,
+        problem: str,
+        array: str = "scenes",
+        frame: int | None = None,
+        row: int | None = None,
+    ) -> None:
+        self.store, self.scene, self.array, self.frame, self.row = store, int(scene), array, frame, row
+        super().__init__(location(store=store, array=array, scene=scene, frame=frame, row=row), problem)
+
+    def record(self) -> dict:
+        """The quarantine record of this scene (ledger, BUILD.json, index.json)."""
+        return {
+            "store": self.store,
+            "scene": self.scene,
+            "array": self.array,
+            "frame": self.frame,
+            "row": self.row,
+            "reason": self.problem,
+        }
+
+
 class MapError(BadInputError):
     """A malformed semantic map (``semantic_map.pb``) or ``meta.json``."""
 

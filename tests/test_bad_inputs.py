@@ -80,16 +80,17 @@ def test_nan_centroid(tmp_path, capsys):
     f = int(arrays.scenes["frame_index_interval"][1, 0]) + 6
     row = int(arrays.frames["agent_index_interval"][f, 0])
     arrays.agents["centroid"][row] = np.nan
-    code, out = _build(capsys, _catalog(tmp_path, _store(tmp_path, arrays)))
+    code, out = _build(capsys, _catalog(tmp_path, _store(tmp_path, arrays)), "--strict")
     assert code == 2
     assert "scene 1" in out and f"frame {f}" in out and f"row {row}" in out and "non-finite centroid" in out
     _nothing_complete_for(tmp_path / "cache", shard="s000001-000001")
 
 
 def _refused_by_inspect_and_build(tmp_path, capsys, arrays, shard: str, *fragments: str) -> None:
-    """``inspect`` and ``build`` both exit 2 naming every fragment; the bad shard is not marked complete."""
+    """``inspect`` and ``build --strict`` both exit 2 naming every fragment; the bad shard is not marked complete
+    (without --strict the scene is quarantined: tests/pipeline/test_quarantine.py)."""
     store = _store(tmp_path, arrays)
-    for code, out in (_run(capsys, "inspect", str(store)), _build(capsys, _catalog(tmp_path, store))):
+    for code, out in (_run(capsys, "inspect", str(store)), _build(capsys, _catalog(tmp_path, store), "--strict")):
         assert code == 2 and all(f in out for f in fragments), out
     _nothing_complete_for(tmp_path / "cache", shard=shard)
 
@@ -127,14 +128,14 @@ def test_empty_scene(tmp_path, capsys):
     sc[0] = arrays.scenes[0]
     sc[1]["frame_index_interval"] = (30, 30)
     arrays.scenes = sc
-    code, out = _build(capsys, _catalog(tmp_path, _store(tmp_path, arrays)))
+    code, out = _build(capsys, _catalog(tmp_path, _store(tmp_path, arrays)), "--strict")
     assert code == 2 and "scene 1" in out and "empty scene" in out
     _nothing_complete_for(tmp_path / "cache")
 
 
 def test_scene_shorter_than_a_sample(tmp_path, capsys):
     scenes = [make_scene(n_frames=30, seed=0, scene_index=0), make_scene(n_frames=2, seed=1, scene_index=1)]
-    code, out = _build(capsys, _catalog(tmp_path, _store(tmp_path, scenes_to_arrays(scenes))))
+    code, out = _build(capsys, _catalog(tmp_path, _store(tmp_path, scenes_to_arrays(scenes))), "--strict")
     assert code == 2 and "scene 1" in out and "2 frame(s)" in out and "exclude_scenes" in out
     _nothing_complete_for(tmp_path / "cache")
     # and excluding it, as the message says, builds the rest
@@ -154,7 +155,7 @@ def test_duplicate_track_id_in_a_frame(tmp_path, capsys):
     arrays = _arrays()
     a0 = int(arrays.frames["agent_index_interval"][12, 0])
     arrays.agents["track_id"][a0 + 2] = arrays.agents["track_id"][a0]
-    code, out = _build(capsys, _catalog(tmp_path, _store(tmp_path, arrays)))
+    code, out = _build(capsys, _catalog(tmp_path, _store(tmp_path, arrays)), "--strict")
     assert code == 2 and "scene 0" in out and "frame 12" in out and "appears more than once" in out
     _nothing_complete_for(tmp_path / "cache", shard="s000000-000000")
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 from lyftprep.cli.common import add_catalog_options, add_noise_option, noise_list
 from lyftprep.errors import BadInputError, BuildError, StoreError
@@ -16,6 +17,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=None, help="embedded cluster size (default: one per core)")
     p.add_argument("--dry-run", action="store_true", help="show the stages that would run and estimates; build nothing")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--strict",
+        action="store_true",
+        help="a scene that fails validation fails the build (exit 2, naming it) instead of being left out and "
+        "listed (quarantine); also `strict: true` in the catalog",
+    )
     return p
 
 
@@ -24,6 +31,8 @@ def run(args: argparse.Namespace) -> int:
     from lyftprep.pipeline.runner import describe_plan, run_build
 
     cfg = load_catalog(args.catalog, cache=args.cache)
+    if args.strict:
+        cfg = dataclasses.replace(cfg, strict=True)
     noise = noise_list(args.noise)
     if args.dry_run:
         report = run_build(cfg, noise=noise, dry_run=True)
@@ -42,6 +51,17 @@ def run(args: argparse.Namespace) -> int:
         if all(f["bad_input"] for f in report.failures):
             raise StoreError("build", f"{len(report.failures)} shard(s) have bad input (see above)")
         raise BuildError(f"{len(report.failures)} shard stage(s) failed")
+    if report.n_quarantined:
+        by_source = ", ".join(f"{s} {len(r)}" for s, r in report.quarantined.items() if r)
+        first = next(r for rs in report.quarantined.values() for r in rs)
+        print(
+            f"{report.n_quarantined} scene(s) quarantined (left out of every index and sample: {by_source}; the first: "
+            f"store '{first['store']}', scene {first['scene']}: {first['reason']})"
+        )
+        for source, records in report.quarantined.items():
+            if records:
+                shown = cfg.command("catalog describe").strip("`")
+                print(f"  the list of {source}'s: `{shown} --source {source}` (also in BUILD.json and the ledger)")
     if report.nothing_to_do:
         print(f"nothing to do: every shard is up to date ({report.seconds:.1f} s)")
     else:

@@ -64,7 +64,7 @@ def ls_table(status) -> str:
 
     sources = status.unique("source", keep="first", maintain_order=True).select(
         "source", "split", pl.col("samples").is_not_null().alias("built"), "samples", "agents", "shards",
-        pl.col("source_bytes").map_elements(human_bytes, return_dtype=pl.String).alias("size"),
+        pl.col("source_bytes").map_elements(human_bytes, return_dtype=pl.String).alias("size"), "quarantined",
     )  # fmt: skip
     settings = status.select("source", "noise", "built", pl.col("problem").fill_null(""))
     return format_table(sources) + "\n\n" + format_table(settings)
@@ -80,6 +80,11 @@ def _describe(cat, args: argparse.Namespace) -> int:
     )
     print("columns:", ", ".join(agents.columns))
     print()
+    idx = cat.source_index(args.source)
+    for line in quarantine_lines(idx.quarantined, idx.warnings):
+        print(line)
+    if idx.quarantined or idx.warnings:
+        print()
     labels = agents.group_by("label").len("agents").sort(["agents", "label"], descending=[True, False])
     print(format_table(labels.with_columns((pl.col("agents") / agents.height * 100).round(1).alias("percent"))))
     print()
@@ -97,6 +102,19 @@ def _describe(cat, args: argparse.Namespace) -> int:
     )
     print(format_table(subsets))
     return 0
+
+
+def quarantine_lines(quarantined: list[dict], warnings: list[str] = ()) -> list[str]:
+    """The scenes a build left out, one line each (``catalog describe``, ``verify``), and what it tolerated."""
+    lines = [f"warning: {w}" for w in warnings]
+    if quarantined:
+        lines.append(f"{len(quarantined)} scene(s) quarantined (left out of every index and sample):")
+    for r in quarantined:
+        where = ", ".join(
+            f"{k} {r[k]}" for k in ("scene", "frame", "row") if r.get(k) is not None
+        )  # the frame and row of the first bad value, where it has one
+        lines.append(f"  store '{r['store']}', {where} ({r['array']}): {r['reason']}")
+    return lines
 
 
 def _query(cat, args: argparse.Namespace) -> int:

@@ -36,6 +36,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from lyftprep.catalog import Catalog
+    from lyftprep.cli.catalog import quarantine_lines
     from lyftprep.pipeline.verify import verify_catalog
 
     cat = Catalog.open(args.catalog, cache=args.cache)
@@ -45,6 +46,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"FAULT {p.where}: {p.problem}")
     for nb in report.not_built:
         print(f"NOT BUILT {nb}")
+    for source, (quarantined, warnings) in report.left_out.items():
+        lines = quarantine_lines(quarantined, warnings)
+        if quarantined:  # not a fault: the build left them out on purpose and says so
+            lines[len(warnings)] = f"QUARANTINED source {source}: {len(quarantined)} scene(s) left out of its index:"
+        for line in lines:
+            print(line)
     print(f"checked {report.checked} output(s): {len(report.faults)} fault(s), {len(report.not_built)} not built")
     if report.faults:
         if report.damaged and cat.fs.is_remote:

@@ -18,10 +18,17 @@ import zarr
 from zarr.storage import FsspecStore, LocalStore, WrapperStore
 
 from lyftprep.cache.paths import is_url
-from lyftprep.errors import StoreError, location
+from lyftprep.errors import SceneError, StoreError, location
 from lyftprep.io.format import ARRAY_CHUNKS, ARRAY_DTYPES, dtype_from_zarr_descr
 from lyftprep.io.validate import check_intervals, check_scene
 from lyftprep.scene import Scene
+
+# Arrays a store may lack, and what that means: l5kit 1.5.0's ChunkedDataset opens a store without
+# ``traffic_light_faces`` (the first dataset release had none) with a warning and no faces, so do we.
+OPTIONAL_ARRAYS = {
+    "traffic_light_faces": "array 'traffic_light_faces' is missing: built with no traffic lights (every frame's "
+    "traffic_light_faces_index_interval is ignored), as l5kit reads it",
+}
 
 
 class _VoidDtypeStore(WrapperStore):
@@ -76,10 +83,14 @@ class L5KitStore:
         self.attrs: dict[str, Any] = dict(self._group.attrs)
         self._arrays: dict[str, Any] = {}
         self.dtypes: dict[str, np.dtype] = {}
+        self.warnings: list[str] = []  # what was tolerated (as l5kit tolerates it), for the build's report
         for name, expected in ARRAY_DTYPES.items():
             try:
                 arr = self._group[name]
             except KeyError:
+                if name in OPTIONAL_ARRAYS:
+                    self.warnings.append(f"store '{self.path}': {OPTIONAL_ARRAYS[name]}")
+                    continue
                 raise StoreError(location(store=self.path, array=name), "array is missing") from None
             except Exception as exc:
                 raise StoreError(
@@ -115,7 +126,12 @@ class L5KitStore:
 
     @property
     def n_tl_faces(self) -> int:
-        return int(self._arrays["traffic_light_faces"].shape[0])
+        return int(self._arrays["traffic_light_faces"].shape[0]) if self.has_tl_faces else 0
+
+    @property
+    def has_tl_faces(self) -> bool:
+        """False for a store without a ``traffic_light_faces`` array (see :data:`OPTIONAL_ARRAYS`)."""
+        return "traffic_light_faces" in self._arrays
 
     def chunk_rows(self, name: str) -> int:
         return int(self._arrays[name].chunks[0])
@@ -151,11 +167,7 @@ class L5KitStore:
         return raw.view(self.dtypes[name])
 
     def _chunk_exists(self, name: str, chunk: int) -> bool:
-        key = f"{name}/{chunk}"
-        cache = self.__dict__.setdefault("_chunk_keys", {})
-        if name not in cache:
-            cache[name] = _sync(self._store._store.list_prefix(f"{name}/"))
-        return key in cache[name]
+        return chunk in self.chunk_sizes(name)
 
     def read_frames(self, start: int, stop: int) -> np.ndarray:
         return self._read("frames", start, stop)
@@ -164,6 +176,8 @@ class L5KitStore:
         return self._read("agents", start, stop)
 
     def read_tl_faces(self, start: int, stop: int) -> np.ndarray:
+        if not self.has_tl_faces:
+            return np.zeros(0, dtype=ARRAY_DTYPES["traffic_light_faces"])
         return self._read("traffic_light_faces", start, stop)
 
     # ---- scenes ------------------------------------------------------------------------------------------
@@ -183,16 +197,19 @@ class L5KitStore:
         f0, f1 = self.scene_frame_range(scene_index)
         where = location(store=self.path, array="scenes", scene=scene_index)
         if f1 <= f0:
-            raise StoreError(where, f"empty scene (frame_index_interval [{f0}, {f1}))")
+            raise SceneError(self.path, scene_index, f"empty scene (frame_index_interval [{f0}, {f1}))")
         if f0 < 0 or f1 > self.n_frames:
             raise StoreError(where, f"frame_index_interval [{f0}, {f1}) is outside 'frames' (length {self.n_frames})")
         frames = self.read_frames(f0, f1)
         ai = frames["agent_index_interval"]
         ti = frames["traffic_light_faces_index_interval"]
+        if not self.has_tl_faces:
+            ti = np.zeros_like(ti)
         a0, a1 = int(ai[0, 0]), int(ai[-1, 1])
         t0, t1 = int(ti[0, 0]), int(ti[-1, 1])
         if validate:
             check_intervals(ai, self.n_agents, self.path, "frames", "agent_index_interval", scene_index, f0)
+        if validate and self.has_tl_faces:
             check_intervals(
                 ti,
                 self.n_tl_faces,
@@ -250,7 +267,8 @@ class L5KitStore:
         return self.__dict__["_metadata_digest"]
 
     def chunk_sizes(self, name: str) -> dict[int, int]:
-        """{chunk index: byte size} of array ``name``'s chunk files (one directory listing for local stores)."""
+        """{chunk index: byte size} of array ``name``'s chunk files: one listing of the array's folder (of its
+        prefix on an object store: the sizes come with the listing, never one request per chunk)."""
         cache = self.__dict__.setdefault("_chunk_sizes", {})
         if name not in cache:
             local = None if is_url(self.path) else os.path.join(self.path.removeprefix("file://"), name)
@@ -261,9 +279,12 @@ class L5KitStore:
                         if entry.name.isdigit() and entry.is_file():
                             sizes[int(entry.name)] = entry.stat().st_size
             else:
-                keys = [k for k in _sync(self._store._store.list_prefix(f"{name}/")) if k.rsplit("/", 1)[-1].isdigit()]
-                for key in sorted(keys):
-                    sizes[int(key.rsplit("/", 1)[-1])] = int(_sync(self._store._store.getsize(key)))
+                base = self._store._store
+                found = _sync(base.fs._find(f"{base.path}/{name}/", detail=True, maxdepth=None, withdirs=False))
+                for key, info in found.items():
+                    leaf = key.rstrip("/").rsplit("/", 1)[-1]
+                    if leaf.isdigit() and info.get("type", "file") == "file":
+                        sizes[int(leaf)] = int(info["size"])
             cache[name] = sizes
         return cache[name]
 
@@ -286,7 +307,8 @@ class L5KitStore:
                 if hit.any():
                     at = rows[hit] - start
                     agents[hit, col] = block["agent_index_interval"][at, col]
-                    faces[hit, col] = block["traffic_light_faces_index_interval"][at, col]
+                    if self.has_tl_faces:
+                        faces[hit, col] = block["traffic_light_faces_index_interval"][at, col]
         return {"frames": frames, "agents": agents, "traffic_light_faces": faces}
 
     def rows_digest(self, ranges: dict[str, tuple[int, int]], scenes: range | list[int]) -> str:
@@ -296,6 +318,8 @@ class L5KitStore:
         h = hashlib.sha256(self.metadata_digest().encode())
         h.update(self.scenes[list(scenes)].tobytes())
         for name, (r0, r1) in sorted(ranges.items()):
+            if name not in self._arrays:  # an optional array the store lacks
+                continue
             chunk = self.chunk_rows(name)
             sizes = self.chunk_sizes(name)
             chunks = range(r0 // chunk, (max(r1, r0 + 1) - 1) // chunk + 1)

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from lyftprep.errors import StoreError, location
+from lyftprep.errors import SceneError, StoreError, location
 
 if TYPE_CHECKING:
     from lyftprep.scene import Scene
@@ -62,49 +62,46 @@ def check_intervals(
 
 def check_scene(scene: Scene, store: str) -> None:
     """Values of one scene: time moving forward; finite poses, centroids and yaws; positive extents; at most one
-    row per track id per frame."""
+    row per track id per frame. A failure is a :class:`SceneError` (the scene alone is at fault: a build can
+    leave it out)."""
     s = scene.scene_index
     if scene.n_frames == 0:
-        raise StoreError(location(store=store, array="scenes", scene=s), "empty scene (no frames)")
+        raise SceneError(store, s, "empty scene (no frames)")
     global_frame = scene.frame0 + np.arange(scene.n_frames)
 
     def frame_of_row(row: int) -> int:
         return int(global_frame[scene.agent_frame[row]])
 
+    def agent_error(row: int, problem: str) -> SceneError:
+        return SceneError(store, s, problem, "agents", frame_of_row(row), scene.agent_row0 + row)
+
     pose_ok = np.isfinite(scene.ego_translation_m).all(axis=1) & np.isfinite(scene.ego_rotation).all(axis=(1, 2))
     if not pose_ok.all():
         f = int(np.flatnonzero(~pose_ok)[0])
-        raise StoreError(
-            location(store=store, array="frames", scene=s, frame=int(global_frame[f])), "non-finite ego pose"
-        )
+        raise SceneError(store, s, "non-finite ego pose", "frames", int(global_frame[f]))
     _check_time_moves_forward(scene, store, global_frame)
     for name, values in (("centroid", scene.centroid_m), ("yaw", scene.yaw_rad), ("extent", scene.extent_m)):
         v = values.reshape(values.shape[0], -1)
         ok = np.isfinite(v).all(axis=1)
         if not ok.all():
             row = int(np.flatnonzero(~ok)[0])
-            raise StoreError(
-                location(store=store, array="agents", scene=s, frame=frame_of_row(row), row=scene.agent_row0 + row),
-                f"non-finite {name} {values[row].tolist()}",
-            )
-    _check_extents(scene, store, frame_of_row)
+            raise agent_error(row, f"non-finite {name} {values[row].tolist()}")
+    ok = (scene.extent_m > 0).all(axis=1)
+    if not ok.all():  # all three dimensions: every row of the real Lyft sample has them > 0 (smallest height 4.7 mm)
+        row = int(np.flatnonzero(~ok)[0])
+        raise agent_error(
+            row, f"extent {scene.extent_m[row].tolist()} is not positive (length, width and height must be > 0 m)"
+        )
     probs_ok = np.isfinite(scene.label_probabilities).all(axis=1)
     if not probs_ok.all():
-        row = int(np.flatnonzero(~probs_ok)[0])
-        raise StoreError(
-            location(store=store, array="agents", scene=s, frame=frame_of_row(row), row=scene.agent_row0 + row),
-            "non-finite label_probabilities",
-        )
+        raise agent_error(int(np.flatnonzero(~probs_ok)[0]), "non-finite label_probabilities")
     if scene.n_agents:
         key = scene.agent_frame * (int(scene.track_id.max()) + 1) + scene.track_id
         order = np.argsort(key, kind="stable")
         dup = np.flatnonzero(key[order][1:] == key[order][:-1])
         if dup.size:
             row = int(order[dup[0] + 1])
-            raise StoreError(
-                location(store=store, array="agents", scene=s, frame=frame_of_row(row), row=scene.agent_row0 + row),
-                f"track_id {int(scene.track_id[row])} appears more than once in the frame",
-            )
+            raise agent_error(row, f"track_id {int(scene.track_id[row])} appears more than once in the frame")
 
 
 def _check_time_moves_forward(scene: Scene, store: str, global_frame: np.ndarray) -> None:
@@ -113,28 +110,10 @@ def _check_time_moves_forward(scene: Scene, store: str, global_frame: np.ndarray
     bad = np.flatnonzero(np.diff(ts) <= 0)
     if bad.size:
         f = int(bad[0]) + 1
-        raise StoreError(
-            location(store=store, array="frames", scene=scene.scene_index, frame=int(global_frame[f])),
+        raise SceneError(
+            store,
+            scene.scene_index,
             f"timestamp {ts[f]} ns is not after the previous frame's ({ts[f - 1]} ns): time must move forward",
-        )
-
-
-def _check_extents(scene: Scene, store: str, frame_of_row) -> None:
-    """Every box has a positive length, width and height (a box no sensor reports otherwise).
-
-    All three dimensions are checked: every row of the real Lyft sample has them > 0 (its smallest height is
-    4.7 mm), so real data never trips this.
-    """
-    ok = (scene.extent_m > 0).all(axis=1)
-    if not ok.all():
-        row = int(np.flatnonzero(~ok)[0])
-        raise StoreError(
-            location(
-                store=store,
-                array="agents",
-                scene=scene.scene_index,
-                frame=frame_of_row(row),
-                row=scene.agent_row0 + row,
-            ),
-            f"extent {scene.extent_m[row].tolist()} is not positive (length, width and height must be > 0 m)",
+            "frames",
+            int(global_frame[f]),
         )

@@ -94,6 +94,8 @@ class CatalogConfig:
     noise_seed: int = 0
     cache_given: bool = False  # the cache root came from --cache / cache=, not from the file
     storage_options: StorageOptions = field(default_factory=StorageOptions)  # fsspec kwargs of a URL cache
+    # a scene that fails validation fails the build (exit 2) instead of being quarantined (``--strict``)
+    strict: bool = False
 
     @property
     def cache_is_url(self) -> bool:
@@ -404,7 +406,12 @@ def load_catalog(
     except yaml.YAMLError as exc:
         raise CatalogError(f"catalog '{path}'", f"not valid YAML: {exc}") from None
     doc = _mapping(path, "(top level)", doc)
-    _check_keys(path, "", doc, {"version", "cache", "storage_options", "sources", "features", "noise", "shards"})
+    _check_keys(
+        path, "", doc, {"version", "cache", "storage_options", "sources", "features", "noise", "shards", "strict"}
+    )
+    strict = doc.get("strict", False)
+    if not isinstance(strict, bool):
+        raise _fail(path, "strict", f"expected true or false, got {strict!r}")
     version = doc.get("version", CATALOG_VERSION)
     if version != CATALOG_VERSION:
         raise _fail(path, "version", f"this lyftprep reads catalog version {CATALOG_VERSION}, got {version!r}")
@@ -439,4 +446,5 @@ def load_catalog(
         noise_seed=seed,
         cache_given=cache is not None,
         storage_options=StorageOptions(options),
+        strict=strict,
     )

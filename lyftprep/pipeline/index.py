@@ -76,14 +76,16 @@ def reader_records(samples: pl.DataFrame) -> np.ndarray:
     return rec
 
 
-def write_index(cfg: CatalogConfig, fs: CacheFS, sp: SourcePlan) -> None:
-    """The source's sample and agent indices, its reader records and ``index.json``."""
+def write_index(cfg: CatalogConfig, fs: CacheFS, sp: SourcePlan) -> list[dict]:
+    """The source's sample and agent indices, its reader records and ``index.json``; returns the source's
+    quarantined scenes (as ``index.json`` lists them)."""
     manifests = _manifests(fs, sp, "static", None, f"index of source {sp.name!r}")
     for spec, m in zip(sp.shards, manifests):
-        if int(m["rows"]["samples"]) != spec.n_samples:
-            raise BuildError(f"index of source {sp.name!r}: shard {spec.key} holds {m['rows']['samples']} samples, "
-                             f"the plan {spec.n_samples}")  # fmt: skip
-    bases = sample_bases(sp)
+        held = m.get("scenes", list(spec.scenes))
+        if not set(held) <= set(spec.scenes) or (held == list(spec.scenes) and m["rows"]["samples"] != spec.n_samples):
+            raise BuildError(f"index of source {sp.name!r}: shard {spec.key} holds {m['rows']['samples']} samples of "
+                             f"scenes {held}, the plan {spec.n_samples} of {list(spec.scenes)}")  # fmt: skip
+    bases = sample_bases(manifests)
     fp = sp.index_fp
     out = StageOutput(fs, layout.index_prefix(sp.name), "index", "index", fp, manifest=layout.INDEX_MANIFEST)
     records = np.zeros(int(bases[-1]), dtype=READER_DTYPE)
@@ -104,6 +106,7 @@ def write_index(cfg: CatalogConfig, fs: CacheFS, sp: SourcePlan) -> None:
             df = df.with_columns((pl.col("offset").cast(pl.Int64) + int(bases[i])).alias("sample_id"))
             yield df.select(AGENT_INDEX.names)
 
+    quarantined = source_quarantine(sp, manifests)
     staging = out.staging("samples.parquet")
     n_samples = _stream(staging, samples())
     out.add("samples.parquet", staging)
@@ -121,9 +124,10 @@ def write_index(cfg: CatalogConfig, fs: CacheFS, sp: SourcePlan) -> None:
             "fingerprint": spec.static_fp,
             "store_index": spec.store_index,
             "scenes": [spec.scenes[0], spec.scenes[-1]],
-            "n_scenes": len(spec.scenes),
+            "held": m.get("scenes", list(spec.scenes)),  # the scenes it holds (none quarantined)
+            "n_scenes": len(m.get("scenes", spec.scenes)),
             "sample_base": int(bases[i]),
-            "n_samples": spec.n_samples,
+            "n_samples": int(m["rows"]["samples"]),
             "dims": m.get("dims"),
             "bytes": m.get("bytes"),
         }
@@ -140,18 +144,21 @@ def write_index(cfg: CatalogConfig, fs: CacheFS, sp: SourcePlan) -> None:
             "map": sp.inputs.map_pb if sp.inputs else None,
             "meta": sp.inputs.meta if sp.inputs else None,
             "map_fingerprint": sp.map_fp,
+            "quarantined": quarantined,
+            "warnings": sp.warnings,
             "params": cfg.features.to_dict(),
             "params_fingerprint": cfg.features.fingerprint(),
             "shards": shards,
         },
     )
+    return quarantined
 
 
 def write_noise_index(cfg: CatalogConfig, fs: CacheFS, sp: SourcePlan, setting: NoiseSetting) -> None:
     """One setting's per-agent columns (history steps, switched) for the whole source, and its shard table."""
     name = setting.name
     manifests = _manifests(fs, sp, "identity", name, f"noise index {sp.name}/{name}")
-    bases = sample_bases(sp)
+    bases = sample_bases(_manifests(fs, sp, "static", None, f"noise index {sp.name}/{name}"))
     out = StageOutput(
         fs, layout.noise_index_prefix(sp.name, name), "index", "noise_index", sp.noise_index_fp(name),
         manifest=layout.INDEX_MANIFEST,
@@ -187,6 +194,15 @@ def write_noise_index(cfg: CatalogConfig, fs: CacheFS, sp: SourcePlan, setting: 
     )
 
 
-def sample_bases(sp: SourcePlan) -> np.ndarray:
-    """The first sample id of every shard, and the total at the end (cumulative planned sample counts)."""
-    return np.concatenate([[0], np.cumsum([s.n_samples for s in sp.shards])]).astype(np.int64)
+def sample_bases(static_manifests: list[dict]) -> np.ndarray:
+    """The first sample id of every shard, and the total at the end (cumulative sample counts of the shards'
+    static outputs: what they hold, quarantined scenes left out)."""
+    counts = [int(m["rows"]["samples"]) for m in static_manifests]
+    return np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+
+
+def source_quarantine(sp: SourcePlan, static_manifests: list[dict]) -> list[dict]:
+    """Every scene of the source left out, in (store, scene) order: those planning found too short and those
+    the shard tasks found bad (each static manifest records its own)."""
+    records = [*sp.quarantined, *(r for m in static_manifests for r in m.get("quarantined", []))]
+    return sorted(records, key=lambda r: (r["store_index"], r["scene"]))

@@ -19,7 +19,7 @@ from lyftprep.cache.fs import CacheFS
 from lyftprep.cache.manifest import has_fingerprint, read_manifest
 from lyftprep.cache.options import StorageOptions
 from lyftprep.cache.paths import sha256_path
-from lyftprep.errors import CatalogError, StoreError, location
+from lyftprep.errors import CatalogError, SceneError
 from lyftprep.features.config import FeatureParams
 from lyftprep.features.selection import sample_frames
 from lyftprep.io import open_store
@@ -63,6 +63,7 @@ class ShardJob:
     tracks: tuple[NoiseSetting, ...] = ()  # settings whose tracks are stale
     identity: tuple[NoiseSetting, ...] = ()  # settings whose identity output is stale
     storage_options: StorageOptions = field(default_factory=StorageOptions)  # a URL cache's fsspec options
+    strict: bool = False  # a bad scene fails the shard (``--strict``) instead of being quarantined
 
 
 @dataclass
@@ -72,6 +73,10 @@ class SourcePlan:
     split: str
     shards: list[ShardSpec]
     map_fp: str | None
+    # scenes planning left out (too short for a sample), as quarantine records; the shard tasks add the scenes
+    # whose values fail validation (recorded in their static manifests)
+    quarantined: list[dict] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)  # what its stores lack and the build tolerates
 
     @property
     def index_fp(self) -> str:
@@ -150,29 +155,41 @@ def scenes_per_shard(shards: ShardConfig, samples_per_scene: np.ndarray, rows_pe
     return int(max(1, min(by_samples, by_rows)))
 
 
-def check_scene_lengths(store_path: str, frames: np.ndarray, scenes: np.ndarray, params: FeatureParams,
-                        source: str) -> None:  # fmt: skip
-    """Every scene must hold at least one sample: past + present + future frames (a clear error otherwise)."""
+def short_scenes(store_path: str, frames: np.ndarray, scenes: np.ndarray, params: FeatureParams,
+                 source: str) -> list[SceneError]:  # fmt: skip
+    """The scenes too short for one sample (past + present + future frames), each as a :class:`SceneError`."""
     need = params.min_history_frames + 1 + params.min_future_frames
     n = frames[scenes, 1] - frames[scenes, 0]
-    bad = np.flatnonzero(n < need)
-    if bad.size:
-        s = int(scenes[bad[0]])
-        where = location(store=store_path, array="scenes", scene=s)
-        if n[bad[0]] <= 0:
-            raise StoreError(where, "empty scene (no frames)")
-        raise StoreError(
-            where,
-            f"scene has {int(n[bad[0]])} frame(s), shorter than one sample needs ({params.min_history_frames} past "
+    out = []
+    for i in np.flatnonzero(n < need):
+        s = int(scenes[i])
+        if n[i] <= 0:
+            out.append(SceneError(store_path, s, "empty scene (no frames)"))
+            continue
+        out.append(SceneError(store_path, s,
+            f"scene has {int(n[i])} frame(s), shorter than one sample needs ({params.min_history_frames} past "
             f"+ 1 + {params.min_future_frames} future); drop it with sources.{source}.exclude_scenes",
-        )
+        ))  # fmt: skip
+    return out
+
+
+def quarantine_record(error: SceneError, source: str, store_index: int, shard: str, fingerprint: str | None,
+                      stage: str) -> dict:  # fmt: skip
+    """A quarantined scene as the ledger, BUILD.json and ``index.json`` record it: where, why, and the shard
+    (with its static fingerprint) whose build left it out; ``stage`` is ``plan`` or ``scenes`` (a shard task)."""
+    return {"source": source, "store_index": store_index, **error.record(), "shard": shard,
+            "fingerprint": fingerprint, "stage": stage}  # fmt: skip
 
 
 def plan_source_shards(
     cfg: CatalogConfig, source: SourceConfig, inputs: SourceInputs, settings: tuple[NoiseSetting, ...],
-    map_fp: str | None,
+    map_fp: str | None, quarantined: list[dict] | None = None, warnings: list[str] | None = None,
 ) -> list[ShardSpec]:  # fmt: skip
-    """The shards of one source, store after store, each a block of consecutive scenes of its store."""
+    """The shards of one source, store after store, each a block of consecutive scenes of its store.
+
+    A scene too short for a sample is left out of its block (``quarantined`` gets its record) unless the catalog
+    is strict (the first one is the error). Its block keeps its key and every other scene its ``scene_index``;
+    the block's fingerprint covers the scenes it holds, so only that block's outputs change."""
     shards: list[ShardSpec] = []
     budget = source.max_scenes
     by_name = {s.name: s for s in settings}
@@ -187,15 +204,29 @@ def plan_source_shards(
         if budget is not None:
             scenes = scenes[:budget]
             budget -= scenes.size
+        if warnings is not None:
+            warnings += store.warnings
         if scenes.size == 0:
             continue
-        check_scene_lengths(store.path, frames, scenes, cfg.features, source.name)
+        short = short_scenes(store.path, frames, scenes, cfg.features, source.name)
+        if short and cfg.strict:
+            raise short[0]
+        if short:
+            scenes = np.setdiff1d(scenes, [e.scene for e in short])
+        if scenes.size == 0:
+            _quarantine_all(quarantined, short, source.name, store_index, path)
+            continue
         n_frames = frames[:, 1] - frames[:, 0]
         samples = np.array([_samples_for(int(n_frames[s]), cfg.features) for s in scenes], dtype=np.int64)
         rows = (ranges["agents"][:, 1] - ranges["agents"][:, 0])[scenes]
         per = scenes_per_shard(cfg.shards, samples, rows)
         tag = store_tag(path)
         block = scenes // per
+        if quarantined is not None:
+            for e in short:
+                b = e.scene // per
+                key = layout.shard_key(tag, b * per, b * per + per - 1)
+                quarantined.append(quarantine_record(e, source.name, store_index, key, None, "plan"))
         cuts = np.flatnonzero(np.diff(block)) + 1
         for part in np.split(np.arange(scenes.size), cuts):
             group = scenes[part]
@@ -222,8 +253,20 @@ def plan_source_shards(
                 )
             )
     if not shards:
-        raise CatalogError(f"source '{source.name}'", f"no scenes to build in {', '.join(inputs.stores)}")
+        left_out = f" ({len(quarantined)} quarantined: {quarantined[0]['reason']})" if quarantined else ""
+        raise CatalogError(f"source '{source.name}'", f"no scenes to build in {', '.join(inputs.stores)}{left_out}")
     return shards
+
+
+def _quarantine_all(quarantined: list[dict] | None, short: list[SceneError], source: str, store_index: int,
+                    path: str) -> None:  # fmt: skip
+    """A store none of whose scenes can give a sample: every one is quarantined (it has no shard)."""
+    if quarantined is not None:
+        tag = store_tag(path)
+        quarantined += [
+            quarantine_record(e, source, store_index, layout.shard_key(tag, e.scene, e.scene), None, "plan")
+            for e in short
+        ]
 
 
 class CacheContents:
@@ -268,13 +311,16 @@ def plan_build(
             _plan_ungenerated(cfg, plan, name, source, settings, costs)
             continue
         map_fp = map_fingerprint(inputs)
-        shards = plan_source_shards(cfg, source, inputs, settings, map_fp)
-        sp = SourcePlan(name, inputs, source.split, shards, map_fp)
+        quarantined, warnings = [], []
+        shards = plan_source_shards(cfg, source, inputs, settings, map_fp, quarantined, warnings)
+        sp = SourcePlan(name, inputs, source.split, shards, map_fp, quarantined, list(dict.fromkeys(warnings)))
         plan.sources[name] = sp
         for spec in shards:
             static = not contents.current(name, "static", None, spec.key, spec.static_fp)
             if not static:
                 state.record(name, spec.key, "static", None, spec.static_fp)
+                if cfg.strict:
+                    _refuse_quarantined(state, name, spec)
             tracks, identity = [], []
             for s in settings:
                 t_stale = not contents.current(name, "tracks", s.name, spec.key, spec.tracks_fp[s.name])
@@ -304,6 +350,7 @@ def plan_build(
                     tracks=tuple(tracks),
                     identity=tuple(identity),
                     storage_options=cfg.storage_options,
+                    strict=cfg.strict,
                 )
                 plan.jobs.append(job)
                 costs.add_job(plan.estimate, job)
@@ -313,6 +360,14 @@ def plan_build(
             if _index_stale(fs, layout.noise_index_prefix(name, s.name), sp.noise_index_fp(s.name)):
                 plan.index_stale.append(f"{name}/{s.name}")
     return plan
+
+
+def _refuse_quarantined(state: BuildState, source: str, spec: ShardSpec) -> None:
+    """A strict build of a shard built (complete) by a lenient one that left a scene out: that scene is the
+    error, as if the shard were built now (its output is current, so no task would meet the scene again)."""
+    for rec in state.quarantined(source).get(spec.key, []):
+        if rec.get("fingerprint") == spec.static_fp:
+            raise SceneError(rec["store"], rec["scene"], rec["reason"], rec["array"], rec["frame"], rec["row"])
 
 
 def _index_stale(fs: CacheFS, prefix: str, fp: str) -> bool:

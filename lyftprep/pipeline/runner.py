@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from lyftprep.cache import layout
 from lyftprep.cache.fs import CacheFS
@@ -35,6 +35,12 @@ class BuildReport:
     failures: list[dict]
     seconds: float
     indices_written: list[str]
+    quarantined: dict[str, list[dict]] = field(default_factory=dict)  # source -> scenes left out (all of them)
+    warnings: dict[str, list[str]] = field(default_factory=dict)  # source -> what its stores lack (tolerated)
+
+    @property
+    def n_quarantined(self) -> int:
+        return sum(len(v) for v in self.quarantined.values())
 
     @property
     def nothing_to_do(self) -> bool:
@@ -47,6 +53,11 @@ def describe_plan(plan: BuildPlan, workers: int | None = None) -> list[str]:
         lines.append(f"  {stage:32s} {plan.stale[stage]:7d} of {plan.total[stage]:7d} shards to build")
     if plan.index_stale:
         lines.append(f"  {'index':32s} {len(plan.index_stale):7d} indices to write")
+    short = sum(len(sp.quarantined) for sp in plan.sources.values())
+    if short:
+        lines.append(f"  {'quarantine':32s} {short:7d} scene(s) too short for a sample, left out")
+    for sp in plan.sources.values():
+        lines += [f"  warning: source {sp.name}: {w}" for w in sp.warnings]
     n = workers or max(1, os.cpu_count() or 1)
     est = plan.estimate
     basis = "this cache's measured costs" if plan.costs_calibrated else "reference costs (no build measured yet)"
@@ -144,12 +155,20 @@ def run_build(
         append_ledger(fs, failures)
         failed_sources = {f["source"] for f in failures}
         written = []
+        quarantined: dict[str, list[dict]] = {}
         for name, sp in plan.sources.items():
+            if sp.warnings:
+                state.warnings[name] = sp.warnings
+            else:
+                state.warnings.pop(name, None)
             if name in failed_sources:
                 continue
             if name in plan.index_stale:
-                write_index(cfg, fs, sp)
+                records = write_index(cfg, fs, sp)
+                state.set_quarantined(name, records)
+                append_ledger(fs, [{"kind": "quarantine", **r} for r in records])
                 written.append(name)
+            quarantined[name] = [r for rs in state.quarantined(name).values() for r in rs]
             for s in plan.settings:
                 if f"{name}/{s.name}" in plan.index_stale:
                     write_noise_index(cfg, fs, sp, s)
@@ -161,4 +180,5 @@ def run_build(
         if plan.jobs:
             remove_leftovers(fs)  # every task has ended: what is still staged belongs to one that died
         fs.delete(layout.RUNNING)  # a clean end: the next build need not look for leftovers
-        return BuildReport(plan, ran, failures, time.perf_counter() - t0, written)
+        warnings = {n: sp.warnings for n, sp in plan.sources.items() if sp.warnings}
+        return BuildReport(plan, ran, failures, time.perf_counter() - t0, written, quarantined, warnings)

@@ -19,10 +19,10 @@ import polars as pl
 from lyftprep.cache import layout
 from lyftprep.cache.manifest import StageOutput
 from lyftprep.cache.storage import open_cache_fs
-from lyftprep.errors import BadInputError, CacheError
+from lyftprep.errors import BadInputError, CacheError, SceneError
 from lyftprep.io import open_store
 from lyftprep.pipeline.faults import fault_point
-from lyftprep.pipeline.plan import ShardJob
+from lyftprep.pipeline.plan import ShardJob, quarantine_record
 from lyftprep.scene import Scene
 from lyftprep.schemas.shards import TRACKS
 from lyftprep.shards.features import ShardPlan, plan_shard, true_history_index, write_identity_shard, write_static_shard
@@ -38,6 +38,7 @@ class ShardResult:
     failures: list[dict] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)  # per stage, "scenes" (reading), "task" (wall)
     bytes: dict[str, int] = field(default_factory=dict)  # per stage output written
+    quarantined: list[dict] = field(default_factory=list)  # scenes left out (their values fail validation)
 
 
 @functools.lru_cache(maxsize=8)
@@ -91,9 +92,19 @@ def _keep_freed_memory(mmap_threshold: int = 64 << 20, trim_threshold: int = 256
         pass
 
 
-def read_scenes(store_path: str, scenes: tuple[int, ...]) -> list[Scene]:
+def read_scenes(store_path: str, scenes: tuple[int, ...], strict: bool = True) -> tuple[list[Scene], list[SceneError]]:
+    """The shard's scenes, validated; unless ``strict`` a scene whose values fail validation is left out and
+    returned as its error (a problem of the store's structure is raised either way)."""
     store = _store(store_path)
-    return [store.read_scene(s, validate=True) for s in scenes]
+    good, bad = [], []
+    for s in scenes:
+        try:
+            good.append(store.read_scene(s, validate=True))
+        except SceneError as exc:
+            if strict:
+                raise
+            bad.append(exc)
+    return good, bad
 
 
 def _write_parquet(df: pl.DataFrame, path: str) -> None:
@@ -108,6 +119,7 @@ class ShardTask:
         self.fs = open_cache_fs(job.cache, job.storage_options)
         self.scenes: list[Scene] = []
         self.tracks: dict[str, pl.DataFrame] = {}  # tracks built by this task, by setting
+        self.quarantined: list[dict] = []  # quarantine records of the scenes left out
         self._plan: ShardPlan | None = None
         self._truth: np.ndarray | None = None
 
@@ -166,7 +178,12 @@ class ShardTask:
         fault_point("static.before-publish")
         m = out.publish(
             {"samples": samples.height, "agents": agents.height},
-            {"dims": plan.dims, "scenes": list(j.shard.scenes), "store_index": j.shard.store_index},
+            {
+                "dims": plan.dims,
+                "scenes": [s.scene_index for s in self.scenes],  # the scenes it holds
+                "store_index": j.shard.store_index,
+                "quarantined": self.quarantined,  # the scenes of its block it left out, and why
+            },
         )
         return int(m["bytes"])
 
@@ -248,10 +265,15 @@ def run_shard(job: ShardJob) -> ShardResult:
 
     t = time.perf_counter()
     try:
-        task.scenes = read_scenes(job.shard.store, job.shard.scenes)
+        task.scenes, bad = read_scenes(job.shard.store, job.shard.scenes, strict=job.strict)
     except Exception as exc:
         fail("scenes", exc)
         return result
+    spec = job.shard
+    task.quarantined = [
+        quarantine_record(e, job.source, spec.store_index, spec.key, spec.static_fp, "scenes") for e in bad
+    ]
+    result.quarantined = task.quarantined
     result.seconds["scenes"] = time.perf_counter() - t
     for setting in job.tracks:
         written = timed(f"tracks:{setting.name}", task.build_tracks, setting)

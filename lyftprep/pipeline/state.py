@@ -21,19 +21,45 @@ class BuildState:
     sources: dict = field(default_factory=dict)  # source -> shard -> {"static": fp, "tracks": {}, "identity": {}}
     costs: dict = field(default_factory=dict)  # cost name -> [seconds, units] summed over builds
     catalog: str | None = None
+    # source -> shard -> quarantine records of the scenes its last build left out (lyftprep.pipeline.plan)
+    quarantine: dict = field(default_factory=dict)
+    warnings: dict = field(default_factory=dict)  # source -> what its stores lack and the build tolerated
 
     @classmethod
     def load(cls, fs: CacheFS) -> BuildState:
         doc = fs.read_json(layout.BUILD_STATE) or {}
         if doc.get("version") != STATE_VERSION:
             return cls()  # an older layout's state: planning reads manifests instead
-        return cls(doc.get("sources", {}), doc.get("costs", {}), doc.get("catalog"))
+        return cls(
+            doc.get("sources", {}),
+            doc.get("costs", {}),
+            doc.get("catalog"),
+            doc.get("quarantined", {}),
+            doc.get("warnings", {}),
+        )
 
     def save(self, fs: CacheFS) -> None:
         fs.write_json(
             layout.BUILD_STATE,
-            {"version": STATE_VERSION, "sources": self.sources, "costs": self.costs, "catalog": self.catalog},
+            {
+                "version": STATE_VERSION,
+                "sources": self.sources,
+                "costs": self.costs,
+                "catalog": self.catalog,
+                "quarantined": self.quarantine,
+                "warnings": self.warnings,
+            },
         )
+
+    def quarantined(self, source: str) -> dict[str, list[dict]]:
+        """{shard: its quarantined scenes' records} of a source's last build."""
+        return self.quarantine.get(source, {})
+
+    def set_quarantined(self, source: str, records: list[dict]) -> None:
+        by_shard: dict[str, list[dict]] = {}
+        for r in records:
+            by_shard.setdefault(r["shard"], []).append(r)
+        self.quarantine[source] = by_shard
 
     def _shard(self, source: str, shard: str) -> dict:
         return self.sources.setdefault(source, {}).setdefault(shard, {"tracks": {}, "identity": {}})
@@ -57,7 +83,8 @@ class BuildState:
 
 
 def append_ledger(fs: CacheFS, failures: list[dict]) -> None:
-    """One JSON line per failed (source, shard, stage) in ``ledger.jsonl``, with the error and message."""
+    """One JSON line per failed (source, shard, stage) in ``ledger.jsonl``, with the error and message (and
+    one per quarantined scene, ``"kind": "quarantine"``, each time a build publishes its source's index)."""
     stamp = time.strftime("%Y-%m-%dT%H:%M:%S")
     for f in failures:
         fs.append_line(layout.LEDGER, json.dumps({"time": stamp, **f}))

@@ -45,6 +45,8 @@ class VerifyReport:
     damaged: list[str] = field(default_factory=list)  # what to remove before rebuilding: manifests, folders
     not_built: list[NotBuilt] = field(default_factory=list)
     listings: dict[str, dict[str, int]] = field(default_factory=dict, repr=False)  # folder -> {name: bytes}
+    # source -> (scenes its build quarantined, warnings), from its index: not faults, listed
+    left_out: dict[str, tuple[list[dict], list[str]]] = field(default_factory=dict)
 
     def listing(self, fs, prefix: str) -> dict[str, int]:
         """One listing per folder per run (an object store answers a listing for the price of one file)."""
@@ -103,6 +105,8 @@ def verify_source(cat, source: str, noise: Sequence[str], report: VerifyReport, 
     )
     if idx is None:
         return
+    if idx.quarantined or idx.warnings:
+        report.left_out[source] = (idx.quarantined, idx.warnings)
     _outputs(cat, report, source, [("static", None, s["key"], s["fingerprint"]) for s in idx.shards], deep)
     _verify_inputs(cat, source, report, deep)
     _verify_map_raster(cat, source, report, deep)

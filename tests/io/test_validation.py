@@ -44,8 +44,20 @@ def test_valid_store_passes(tmp_path, arrays):
 
 def test_missing_array(tmp_path, arrays):
     path = write_store(tmp_path / "s.zarr", arrays)
+    shutil.rmtree(tmp_path / "s.zarr" / "frames")
+    _expect(path, "array 'frames'", "missing")
+
+
+def test_a_store_without_traffic_light_faces_opens_with_a_warning_and_no_lights(tmp_path, arrays):
+    """l5kit 1.5.0 opens such a store (the first dataset release) with a warning and no faces: so do we."""
+    path = write_store(tmp_path / "s.zarr", arrays)
     shutil.rmtree(tmp_path / "s.zarr" / "traffic_light_faces")
-    _expect(path, "array 'traffic_light_faces'", "missing")
+    store = _open_and_validate(path)
+    assert not store.has_tl_faces and store.n_tl_faces == 0
+    assert len(store.warnings) == 1 and "'traffic_light_faces' is missing" in store.warnings[0]
+    scene = store.read_scene(1)
+    assert scene.tl_face_id.size == 0 and np.all(scene.tl_offsets == 0)
+    assert scene.n_agents == open_store(write_store(tmp_path / "full.zarr", arrays)).read_scene(1).n_agents
 
 
 def test_not_a_store(tmp_path):

@@ -107,9 +107,10 @@ def test_ls_is_a_plain_table_with_human_sizes(built, capsys):
     text = _out(capsys, "catalog", "ls", "--catalog", str(built))
     assert not any(mark in text for mark in POLARS_REPR), text
     sources, settings = text.strip().split("\n\n")
-    assert sources.splitlines()[0].split() == ["source", "split", "built", "samples", "agents", "shards", "size"]
+    header = ["source", "split", "built", "samples", "agents", "shards", "size", "quarantined"]
+    assert sources.splitlines()[0].split() == header
     row = sources.splitlines()[1].split()
-    assert row[:3] == ["toy", "train", "yes"] and row[-1] in ("kB", "MB")
+    assert row[:3] == ["toy", "train", "yes"] and row[-2] in ("kB", "MB") and row[-1] == "0"
     assert settings.splitlines()[0].split() == ["source", "noise", "built", "problem"]
     assert _aligned(settings.splitlines()[:3]) and f"toy     {NOISY}" in settings
     csv = pl.read_csv(_out(capsys, "catalog", "ls", "--catalog", str(built), "--format", "csv").encode())
