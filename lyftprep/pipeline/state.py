@@ -86,5 +86,5 @@ def append_ledger(fs: CacheFS, failures: list[dict]) -> None:
     """One JSON line per failed (source, shard, stage) in ``ledger.jsonl``, with the error and message (and
     one per quarantined scene, ``"kind": "quarantine"``, each time a build publishes its source's index)."""
     stamp = time.strftime("%Y-%m-%dT%H:%M:%S")
-    for f in failures:
-        fs.append_line(layout.LEDGER, json.dumps({"time": stamp, **f}))
+    if failures:  # one append: on an object store each is a read and a write of the whole ledger
+        fs.append_line(layout.LEDGER, "\n".join(json.dumps({"time": stamp, **f}) for f in failures))

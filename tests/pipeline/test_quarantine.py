@@ -180,3 +180,30 @@ def test_a_store_without_traffic_light_faces_builds_with_a_warning(tmp_path, cap
     state = json.loads((tmp_path / "cache-catalog.yaml" / "BUILD.json").read_text())
     assert "'traffic_light_faces' is missing" in state["warnings"]["toy"][0]
     assert Catalog.open(catalog).samples("toy").height > 0
+
+
+def test_quarantine_shifts_no_scene_and_fingerprints_as_an_exclusion_would(built, tmp_path):
+    """A scene left out keeps every other scene's index and shard key; its block's fingerprint is that of the
+    block without it (as ``exclude_scenes`` would plan it), every other block's is unchanged by it."""
+    from lyftprep.pipeline.config import load_catalog
+    from lyftprep.pipeline.inputs import SourceInputs
+    from lyftprep.pipeline.plan import plan_source_shards
+
+    def plan(catalog: Path, quarantined: list | None = None):
+        cfg = load_catalog(catalog)
+        inputs = SourceInputs(stores=(str(built.store),), map_pb=None, meta=None)
+        return plan_source_shards(cfg, cfg.sources["toy"], inputs, cfg.noise, None, quarantined)
+
+    records: list[dict] = []
+    lenient = plan(built.catalog, records)
+    excluded = plan(_catalog(tmp_path, built.store, "x.yaml", extra={"exclude_scenes": [4]}))
+    assert [(s.key, s.scenes, s.static_fp) for s in lenient] == [(s.key, s.scenes, s.static_fp) for s in excluded]
+    keys = ["scenes.s000000-000001", "scenes.s000002-000003", "scenes.s000004-000005", "scenes.s000006-000007"]
+    assert [s.key for s in lenient] == keys
+    assert [s.scenes for s in lenient] == [(0, 1), (2, 3), (5,), (6,)]
+    assert [(r["scene"], r["shard"], r["stage"]) for r in records] == [(4, keys[2], "plan")]
+
+
+def test_a_dry_run_counts_the_scenes_too_short_for_a_sample(built, tmp_path, capsys):
+    code, out = _run(capsys, "build", "--catalog", _catalog(tmp_path, built.store, "dry.yaml"), "--dry-run")
+    assert code == 0 and "1 scene(s) too short for a sample, left out" in out, out
