@@ -50,6 +50,8 @@ BENCHES = (
           ["--png", "docs/img/scale.png"], ["--quick"]),
     Bench("object_store", "bench_object_store.py", "Caches on object storage: bucket vs local disk (issue 13)", [],
           ["--quick"]),
+    Bench("inspect", "bench_inspect.py", "inspect at full size: peak memory against store length (issue 21)", [],
+          ["--quick"]),
 )  # fmt: skip
 MAP_TARGET_MS = 1.0
 MAP_TARGET_SPEEDUP = 5.0
