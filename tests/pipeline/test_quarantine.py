@@ -151,8 +151,13 @@ def test_strict_refuses_naming_the_first_bad_scene(built, tmp_path, capsys):
         first = out.index("FAILED")
         assert f"scene 1, frame {built.frames[1]}" in out[first:].splitlines()[0] and "is not positive" in out, out
         assert not (tmp_path / f"cache-{name}" / "sources" / "toy" / "index" / "index.json").exists()
-    # a lenient rerun of the strictly refused catalog builds it
-    assert _build(capsys, _catalog(tmp_path, built.store, "a.yaml", extra={"exclude_scenes": [4]}))[0] == 0
+    # a lenient rerun of the strictly refused catalog builds it; a strict one over that cache, every output
+    # current (no task meets the bad scenes again), refuses on what the lenient build recorded
+    cat = _catalog(tmp_path, built.store, "a.yaml", extra={"exclude_scenes": [4]})
+    assert _build(capsys, cat)[0] == 0
+    code, out = _build(capsys, cat, "--strict")
+    assert code == 2 and f"scene 1, frame {built.frames[1]}" in out and "is not positive" in out, out
+    assert _build(capsys, cat)[0] == 0  # and the cache is as the lenient build left it
 
 
 def test_inspect_stays_strict_and_lists_every_bad_scene(built, capsys):
@@ -207,3 +212,45 @@ def test_quarantine_shifts_no_scene_and_fingerprints_as_an_exclusion_would(built
 def test_a_dry_run_counts_the_scenes_too_short_for_a_sample(built, tmp_path, capsys):
     code, out = _run(capsys, "build", "--catalog", _catalog(tmp_path, built.store, "dry.yaml"), "--dry-run")
     assert code == 0 and "1 scene(s) too short for a sample, left out" in out, out
+
+
+def _real_copy(real_zarr: Path, path: Path, n_scenes: int = 3, frames: int = 40):
+    """The real sample scene repeated ``n_scenes`` times (``frames`` each), as arrays to edit and rewrite."""
+    from lyftprep.io import open_store
+    from lyftprep.io.writer import StoreArrays
+    from lyftprep.synth.repeat import repeat_store
+
+    src = open_store(repeat_store(real_zarr, path.with_suffix(".src.zarr"), n_scenes, frames=frames))
+    return StoreArrays(
+        scenes=src.scenes.copy(),
+        frames=src.read_frames(0, src.n_frames).copy(),
+        agents=src.read_agents(0, src.n_agents).copy(),
+        traffic_light_faces=src.read_tl_faces(0, src.n_tl_faces).copy(),
+        attrs=dict(src.attrs),
+    )
+
+
+def test_the_real_scene_with_a_bad_copy_and_without_lights(real_sample_dir, tmp_path, capsys):
+    """Copies of the real scene with its map: a bad box in copy 1 quarantines that copy only; the same store
+    without ``traffic_light_faces`` builds every copy, with a warning and no lights."""
+    arrays = _real_copy(real_sample_dir / "single_scene.zarr", tmp_path / "real.zarr")
+    f = int(arrays.scenes["frame_index_interval"][1, 0]) + 10
+    arrays.agents["extent"][int(arrays.frames["agent_index_interval"][f, 0]), 0] = -1.0
+    bad = Path(write_store(tmp_path / "bad.zarr", arrays))
+    no_lights = Path(write_store(tmp_path / "no_lights.zarr", arrays))
+    shutil.rmtree(no_lights / "traffic_light_faces")
+    maps = {"map": str(real_sample_dir / "maps" / "map_a.pb"), "meta": str(real_sample_dir / "meta.json")}
+    cat = _catalog(tmp_path, bad, "real.yaml", extra=maps)
+    code, out = _build(capsys, cat)
+    assert code == 0 and "1 scene(s) quarantined" in out and "scene 1: extent" in out, out
+    assert set(Catalog.open(cat).samples("toy")["scene_index"].unique().to_list()) == {0, 2}
+    assert json.loads((tmp_path / "cache-real.yaml" / "BUILD.json").read_text())["warnings"] == {}
+    # the bad value is in copy 1 of both stores: the store without lights must still quarantine it, and only it
+    cat = _catalog(tmp_path, no_lights, "nolights.yaml", extra=maps)
+    code, out = _build(capsys, cat)
+    assert code == 0 and "'traffic_light_faces' is missing" in out and "1 scene(s) quarantined" in out, out
+    samples = Catalog.open(cat).samples("toy")
+    assert set(samples["scene_index"].unique().to_list()) == {0, 2}
+    assert samples.height == Catalog.open(tmp_path / "real.yaml").samples("toy").height
+    code, out = _run(capsys, "catalog", "describe", "--catalog", cat, "--source", "toy")
+    assert code == 0 and "warning: store" in out and "'traffic_light_faces' is missing" in out
