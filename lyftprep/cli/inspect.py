@@ -15,9 +15,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "inspect",
         help="validate an l5kit-format store and summarise it",
         description=(
-            "Validate an l5kit-format zarr store (intervals, dtypes, values; exit code 2 with a message naming "
-            "the array, scene and frame at fault) and print: scenes, frames, agents, traffic-light faces, agents "
-            "per frame, label histogram (arg max and rows passing the label filter), speeds from centroid "
+            "Validate an l5kit-format zarr store, one scene at a time (intervals, dtypes, values; a BAD SCENE line "
+            "naming the array, scene, frame and row of each bad scene, then exit code 2) and print: scenes, "
+            "frames, agents, traffic-light faces, agents per frame, label histogram (arg max and rows passing the "
+            "label filter), speeds from centroid "
             "differences, extents per class, nearest-neighbour distances among passing agents, track lengths, "
             "jitter and yaw statistics."
         ),
