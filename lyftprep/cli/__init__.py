@@ -29,6 +29,7 @@ COMMANDS: tuple[tuple[str, str], ...] = (
     ("train", "lyftprep.cli.train"),
     ("evaluate", "lyftprep.cli.evaluate"),
     ("report", "lyftprep.cli.report"),
+    ("chop", "lyftprep.cli.chop"),
 )
 
 
