@@ -30,6 +30,7 @@ COMMANDS: tuple[tuple[str, str], ...] = (
     ("evaluate", "lyftprep.cli.evaluate"),
     ("report", "lyftprep.cli.report"),
     ("chop", "lyftprep.cli.chop"),
+    ("score", "lyftprep.cli.score"),
 )
 
 

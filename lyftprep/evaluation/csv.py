@@ -68,11 +68,11 @@ def pred_header(steps: int) -> list[str]:
 
 def _write_rows(path: str | os.PathLike[str], header: list[str], keys: np.ndarray, values: np.ndarray, fmts) -> None:
     """Write ``keys`` (N, 2) int64 and ``values`` (N, K) float64 with per-column %-formats ``fmts`` (atomic)."""
-    line = "%d,%d," + ",".join(fmts) + "\n"
+    line = "%d,%d," + ",".join(fmts) + "\r\n"  # csv.DictWriter's line ending, as l5kit writes
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
     with open(tmp, "w", newline="") as fh:
-        fh.write(",".join(header) + "\n")
+        fh.write(",".join(header) + "\r\n")
         for k, v in zip(keys.tolist(), values.tolist()):
             fh.write(line % (k[0], k[1], *v))
     os.replace(tmp, path)
