@@ -31,6 +31,7 @@ COMMANDS: tuple[tuple[str, str], ...] = (
     ("report", "lyftprep.cli.report"),
     ("chop", "lyftprep.cli.chop"),
     ("score", "lyftprep.cli.score"),
+    ("predict", "lyftprep.cli.predict"),
 )
 
 

@@ -9,7 +9,7 @@ from lyftprep.errors import BadInputError
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    from lyftprep.evaluation import chop
+    from lyftprep import evaluation as chop
 
     p = subparsers.add_parser(
         "chop",

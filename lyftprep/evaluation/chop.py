@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from lyftprep.errors import StoreError, location
+from lyftprep.evaluation import FRAMES_TO_COPY, GT_FRAMES, MIN_FUTURE_FRAMES, THRESHOLD
 from lyftprep.evaluation.csv import GroundTruth, write_gt_csv
 from lyftprep.features.selection import l5kit_agents_mask
 from lyftprep.features.trajectories import TrackLookup
@@ -29,12 +30,6 @@ from lyftprep.io.format import SCENE_DTYPE
 from lyftprep.io.writer import StoreWriter
 from lyftprep.scene import Scene
 from lyftprep.synth.repeat import _scene_rows
-
-# l5kit's evaluation defaults (evaluation/chop_dataset.py MIN_FUTURE_STEPS; the notebooks' validate_chopped_100)
-FRAMES_TO_COPY = 100
-GT_FRAMES = 50
-MIN_FUTURE_FRAMES = 10
-THRESHOLD = 0.5
 
 
 @dataclass(frozen=True)

@@ -46,6 +46,8 @@ class ShardSpec:
     static_fp: str
     tracks_fp: dict[str, str]
     identity_fp: dict[str, str]
+    # per scene, its sample frames where a source ``mask:`` chooses them (evaluation.masks); None: the default rule
+    frames: tuple[tuple[int, ...], ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -191,7 +193,11 @@ def plan_source_shards(
             continue
         check_scene_lengths(store.path, frames, scenes, cfg.features, source.name)
         n_frames = frames[:, 1] - frames[:, 0]
-        samples = np.array([_samples_for(int(n_frames[s]), cfg.features) for s in scenes], dtype=np.int64)
+        chosen = _mask_frames(source, store, frames) if source.mask is not None else None
+        if chosen is None:
+            samples = np.array([_samples_for(int(n_frames[s]), cfg.features) for s in scenes], dtype=np.int64)
+        else:
+            samples = np.array([chosen[s].size for s in scenes], dtype=np.int64)
         rows = (ranges["agents"][:, 1] - ranges["agents"][:, 0])[scenes]
         per = scenes_per_shard(cfg.shards, samples, rows)
         tag = store_tag(path)
@@ -205,6 +211,13 @@ def plan_source_shards(
             }  # the rows the block's scenes read (excluded scenes between them included: conservative)
             scenes_fp = dag.scenes_fingerprint(store.rows_digest(span, group.tolist()))
             tracks_fp = {n: dag.tracks_fingerprint(scenes_fp, s) for n, s in by_name.items()}
+            static_fp = dag.static_fingerprint(scenes_fp, cfg.features, map_fp, source.split)
+            identity_fp = {n: dag.identity_fingerprint(scenes_fp, cfg.features, fp) for n, fp in tracks_fp.items()}
+            group_frames = None
+            if chosen is not None:  # the samples are the mask's frames: they are part of both outputs' inputs
+                group_frames = tuple(tuple(int(f) for f in chosen[s]) for s in group)
+                static_fp = digest("masked-frames", static_fp, group_frames)
+                identity_fp = {n: digest("masked-frames", fp, group_frames) for n, fp in identity_fp.items()}
             shards.append(
                 ShardSpec(
                     key=layout.shard_key(tag, int(block[part[0]]) * per, int(block[part[0]]) * per + per - 1),
@@ -214,16 +227,26 @@ def plan_source_shards(
                     n_samples=int(samples[part].sum()),
                     n_agent_rows=int(rows[part].sum()),
                     scenes_fp=scenes_fp,
-                    static_fp=dag.static_fingerprint(scenes_fp, cfg.features, map_fp, source.split),
+                    static_fp=static_fp,
                     tracks_fp=tracks_fp,
-                    identity_fp={
-                        n: dag.identity_fingerprint(scenes_fp, cfg.features, fp) for n, fp in tracks_fp.items()
-                    },
+                    identity_fp=identity_fp,
+                    frames=group_frames,
                 )
             )
     if not shards:
         raise CatalogError(f"source '{source.name}'", f"no scenes to build in {', '.join(inputs.stores)}")
     return shards
+
+
+def _mask_frames(source: SourceConfig, store, scene_frames: np.ndarray) -> list[np.ndarray]:
+    """Per scene of the source's store, the frames its ``mask:`` selects (frames holding masked agents)."""
+    from lyftprep.evaluation.masks import masked_frames, read_mask
+
+    mask = read_mask(source.mask, store.n_agents, store.path)
+    intervals = np.concatenate([b["agent_index_interval"] for _, b in store.iter_frames()]) if store.n_frames else None
+    if intervals is None or not mask.any():
+        raise CatalogError(f"source '{source.name}', key 'mask'", f"'{source.mask}' selects no agent")
+    return masked_frames(mask, intervals, scene_frames)
 
 
 class CacheContents:

@@ -127,7 +127,9 @@ class ShardTask:
                 def light_state(scene: Scene, frame: int) -> np.ndarray:
                     return light_state_for_frame(encoder, scene, frame)
 
-            self._plan = plan_shard(self.scenes, self.job.params, light_state)
+            frames = self.job.shard.frames
+            chosen = None if frames is None else [np.asarray(f, dtype=np.int64) for f in frames]
+            self._plan = plan_shard(self.scenes, self.job.params, light_state, chosen)
             self._truth = true_history_index(self.scenes, self.job.params, self._plan)
         assert self._truth is not None
         return self._plan, self._truth

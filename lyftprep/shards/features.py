@@ -45,12 +45,19 @@ class ShardPlan:
         return int(sum(f.size for f in self.frames))
 
 
-def plan_shard(scenes: Sequence[Scene], params: FeatureParams, light_state: LightStateFn | None = None) -> ShardPlan:
-    """Count agents, pool rows, boxes, slots and lit light groups of every sample (cheap: no rasters)."""
+def plan_shard(
+    scenes: Sequence[Scene],
+    params: FeatureParams,
+    light_state: LightStateFn | None = None,
+    chosen_frames: Sequence[np.ndarray] | None = None,
+) -> ShardPlan:
+    """Count agents, pool rows, boxes, slots and lit light groups of every sample (cheap: no rasters).
+
+    ``chosen_frames``: per scene, its sample frames (a source's ``mask:``); default :func:`sample_frames`."""
     a_max = r_max = b_max = s_max = t_max = 1
     frames, structures, lights = [], [], []
-    for scene in scenes:
-        fr = sample_frames(scene.n_frames, params)
+    for k, scene in enumerate(scenes):
+        fr = sample_frames(scene.n_frames, params) if chosen_frames is None else chosen_frames[k]
         frames.append(fr)
         st = sample_structures(scene, params, fr)
         structures.append(st)

@@ -146,6 +146,24 @@ def trained_on(data: dict) -> tuple[str, str, str | None]:
     return data["catalog"], data["source"], data.get("origin")
 
 
+def open_for_scoring(
+    checkpoint: str, catalog: str | None, cache: str | None, source: str | None, allow_train_source: bool, device: str
+):
+    """(model, catalog, source name, device): ``checkpoint``'s model, the catalog it is scored on (default: its
+    training run's, with that run's cache), checked to hold samples of the model's shapes, and the source."""
+    from lyftprep.torch.train import load_checkpoint, model_from_checkpoint, open_catalog, select_device
+
+    dev = select_device(device)
+    state = load_checkpoint(checkpoint)
+    model = model_from_checkpoint(state, dev)
+    data = state["data"]
+    if cache is None and catalog is None:
+        cache = state["config"].get("cache")  # the training run's catalog and cache
+    cat = open_catalog(catalog or data["catalog"], cache)
+    _check_features(cat, model.spec, checkpoint)
+    return model, cat, scoring_source(cat.config, trained_on(data), source, allow_train_source), dev
+
+
 def evaluate(
     checkpoint: str,
     noise: Sequence[str],
@@ -170,18 +188,9 @@ def evaluate(
     The training source is refused unless ``allow_train_source``. ``per_agent_dir``: also write each setting's
     per-agent table (every real agent with its status) there (Parquet) for other breakdowns.
     """
-    from lyftprep.torch.train import load_checkpoint, model_from_checkpoint, open_catalog, select_device
-
     check_protocol(protocol, "option 'protocol'")
-    dev = select_device(device)
-    state = load_checkpoint(checkpoint)
-    model = model_from_checkpoint(state, dev)
-    spec, data = model.spec, state["data"]
-    if cache is None and catalog is None:
-        cache = state["config"].get("cache")  # the training run's catalog and cache
-    cat = open_catalog(catalog or data["catalog"], cache)
-    _check_features(cat, spec, checkpoint)
-    source = scoring_source(cat.config, trained_on(data), source, allow_train_source)
+    model, cat, source, dev = open_for_scoring(checkpoint, catalog, cache, source, allow_train_source, device)
+    spec = model.spec
     params = cat.config.features
     fixed = {
         "model": model_name or MODEL_NAMES[spec.inputs],

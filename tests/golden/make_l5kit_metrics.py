@@ -90,6 +90,15 @@ def main() -> int:
             "metrics": {k: np.asarray(v, dtype=np.float64).tolist() for k, v in got.items()},
         }
     (out / "values.json").write_text(json.dumps(values, indent=1) + "\n")
+    predicted = out / "predict" / "pred.csv"  # written by `lyftprep predict` (see the README): l5kit scores it
+    if predicted.exists():
+        got = compute_metrics_csv(str(GTS["real3"]), str(predicted), METRICS)
+        doc = {
+            "l5kit": l5kit.__version__,
+            "gt": str(GTS["real3"].relative_to(CHOP.parent)),
+            "metrics": {k: np.asarray(v, dtype=np.float64).tolist() for k, v in got.items()},
+        }
+        (out / "predict" / "values.json").write_text(json.dumps(doc, indent=1) + "\n")
     print(f"wrote {len(CASES)} cases into {out}", file=sys.stderr)
     return 0
 
