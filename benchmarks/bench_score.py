@@ -23,8 +23,6 @@ from pathlib import Path
 
 import numpy as np
 
-from lyftprep.evaluation.csv import GroundTruth, write_gt_csv, write_pred_csv
-
 L5KIT_SCRIPT = """
 import json, sys
 import numpy as np
@@ -42,6 +40,8 @@ print("PEAK_KB", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.st
 
 
 def make_inputs(folder: Path, agents: int, steps: int = 50, seed: int = 0) -> tuple[Path, Path]:
+    from lyftprep.evaluation.csv import GroundTruth, write_gt_csv, write_pred_csv
+
     rng = np.random.default_rng(seed)
     gt_xy = np.cumsum(rng.normal(0.0, 0.5, size=(agents, steps, 2)), axis=1)
     avails = np.ones((agents, steps), dtype=bool)
@@ -78,8 +78,15 @@ def main() -> int:
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
+        # the inputs are made in a child too: Linux children start with their parent's peak RSS (getrusage
+        # ru_maxrss survives fork and exec), so this process must stay small for the two peaks to mean anything
         t0 = time.perf_counter()
-        gt, pred = make_inputs(folder, args.agents)
+        make = (
+            "import pathlib; from benchmarks.bench_score import make_inputs; "
+            f"make_inputs(pathlib.Path({tmp!r}), {args.agents})"
+        )
+        subprocess.run([sys.executable, "-c", make], check=True, cwd=Path(__file__).resolve().parents[1])
+        gt, pred = folder / "gt.csv", folder / "pred.csv"
         write_s = time.perf_counter() - t0
         ours_s, ours_mb, ours = run_timed([sys.executable, "-c", LYFTPREP_SCRIPT, "score", str(gt), str(pred)])
         l5_s, l5_mb, theirs = run_timed([args.l5kit_python, "-c", L5KIT_SCRIPT, str(gt), str(pred)])

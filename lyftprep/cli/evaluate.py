@@ -109,4 +109,40 @@ def run(args: argparse.Namespace) -> int:
     if args.out:
         write_results(df, args.out)
         print(f"wrote {args.out}")
+    _lyft_metrics(args, ckpt, noise)
     return 0
+
+
+def _lyft_metrics(args: argparse.Namespace, ckpt: str, noise: list[str]) -> None:
+    """Where the source has a ground truth (a chopped set): l5kit's metrics, in a table of their own."""
+    import os
+
+    from lyftprep.torch.evaluate import evaluate_lyft, markdown_table
+
+    lyft = evaluate_lyft(
+        ckpt,
+        noise,
+        catalog=args.catalog,
+        cache=args.cache,
+        source=args.source,
+        batch_size=args.batch_size,
+        device=args.device,
+        allow_train_source=args.allow_train_source,
+        log=lambda *a: None,
+    )
+    if lyft is None:
+        return
+    print("\nLyft metrics (l5kit's protocol: every masked agent, means over all 50 steps; not comparable with the "
+          "table above, pipelines/PROTOCOL.md)")  # fmt: skip
+    print(markdown_table(lyft))
+    if args.out:
+        stem, ext = os.path.splitext(args.out)
+        path = f"{stem}.lyft{ext}"
+        if ext == ".json":
+            lyft.write_json(path)
+        elif ext == ".md":
+            with open(path, "w") as fh:
+                fh.write(markdown_table(lyft) + "\n")
+        else:
+            lyft.write_csv(path)
+        print(f"wrote {path}")

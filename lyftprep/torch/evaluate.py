@@ -220,6 +220,27 @@ def evaluate(
     return pl.DataFrame(rows)
 
 
+def evaluate_lyft(
+    checkpoint: str,
+    noise: Sequence[str],
+    catalog: str | None = None,
+    cache: str | None = None,
+    source: str | None = None,
+    batch_size: int = 8,
+    device: str = "auto",
+    allow_train_source: bool = False,
+    log=print,
+) -> pl.DataFrame | None:
+    """l5kit's metrics of ``checkpoint`` per noise setting when the scored source has a ``ground_truth:`` (a chopped
+    set), else None: a table of its own, never merged with :func:`evaluate`'s (PROTOCOL.md, "Lyft evaluation")."""
+    from lyftprep.torch.predict import lyft_table
+
+    model, cat, source, dev = open_for_scoring(checkpoint, catalog, cache, source, allow_train_source, device)
+    if cat.config.source(source).ground_truth is None:
+        return None
+    return lyft_table(model, cat, source, noise, batch_size, dev, log=log)
+
+
 def _counts_text(row: dict) -> str:
     return (
         f"{row['agents']} agents scored ({row['dropped_shared_cell']} dropped for a shared cell, "

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from lyftprep.errors import BadInputError
-from lyftprep.evaluation.csv import write_pred_csv
+from lyftprep.evaluation.csv import Predictions, as_predictions, write_pred_csv
 from lyftprep.torch.dataset import ShardDataset
 from lyftprep.torch.models import gather_agents, to_device
 from lyftprep.torch.protocol import DEFAULT_PROTOCOL, SCORED, agent_status, check_protocol
@@ -67,36 +67,22 @@ def to_world(pred_bev: np.ndarray, world_from_bev: np.ndarray) -> np.ndarray:
     return np.einsum("nij,nhj->nhi", world_from_bev[:, :2, :2], pred_bev)
 
 
-def predict(
-    checkpoint: str,
-    out: str,
-    source: str | None = None,
-    noise: str = "none",
-    catalog: str | None = None,
-    cache: str | None = None,
-    batch_size: int = 8,
-    device: str = "auto",
-    protocol: str = DEFAULT_PROTOCOL,
-    allow_train_source: bool = False,
-    log: Callable[..., None] = print,
-) -> Predicted:
-    """Write ``out``: l5kit's prediction CSV of ``checkpoint`` on ``source`` under ``noise`` (module docstring)."""
+def source_predictions(
+    model, cat, source: str, noise: str = "none", batch_size: int = 8, device="cpu", protocol=DEFAULT_PROTOCOL
+) -> tuple[Predictions, dict[str, int]]:
+    """The single-mode predictions of ``model`` for ``source``'s masked (or scored) agents, and how each masked
+    agent got its trajectory (module docstring); in-memory, for :func:`predict` and for scoring in place."""
     from lyftprep.evaluation.masks import masked_agents, read_mask
     from lyftprep.io import open_store
-    from lyftprep.torch.evaluate import open_for_scoring
 
-    check_protocol(protocol, "option 'protocol'")
-    model, cat, source, dev = open_for_scoring(checkpoint, catalog, cache, source, allow_train_source, device)
-    spec = model.spec
     src = cat.config.source(source)
-    ds = ShardDataset(cat, source, noise, inputs=spec.inputs, compact=True)
-    got = sample_predictions(model, ds, batch_size, dev, protocol)
+    ds = ShardDataset(cat, source, noise, inputs=model.spec.inputs, compact=True)
+    got = sample_predictions(model, ds, batch_size, device, protocol)
     samples = cat.collect(cat.scan_samples(source).select("sample_id", "world_from_bev"), f"samples of '{source}'")
     wfb_of = dict(zip(samples["sample_id"].to_list(), samples["world_from_bev"].to_list()))
     wfb = np.asarray([wfb_of[int(s)] for s in got["sample_id"]], dtype=np.float64).reshape(-1, 3, 3)
     world = to_world(got["pred"], wfb) if got["pred"].size else got["pred"]
     h = ds.params.future_steps
-    counts: dict[str, int] = {}
     if src.mask is not None:
         store = open_store(src.store)
         wanted = masked_agents(store, read_mask(src.mask, store.n_agents, store.path))
@@ -121,11 +107,63 @@ def predict(
         counts = {"own_cell": int(keep.sum())}
     if ts.size == 0:
         raise BadInputError(f"source '{source}'", "no agent to predict (an empty mask, or no scored agent)")
+    return as_predictions(ts, tid, coords), counts
+
+
+def predict(
+    checkpoint: str,
+    out: str,
+    source: str | None = None,
+    noise: str = "none",
+    catalog: str | None = None,
+    cache: str | None = None,
+    batch_size: int = 8,
+    device: str = "auto",
+    protocol: str = DEFAULT_PROTOCOL,
+    allow_train_source: bool = False,
+    log: Callable[..., None] = print,
+) -> Predicted:
+    """Write ``out``: l5kit's prediction CSV of ``checkpoint`` on ``source`` under ``noise`` (module docstring)."""
+    from lyftprep.torch.evaluate import open_for_scoring
+
+    check_protocol(protocol, "option 'protocol'")
+    model, cat, source, dev = open_for_scoring(checkpoint, catalog, cache, source, allow_train_source, device)
+    pred, counts = source_predictions(model, cat, source, noise, batch_size, dev, protocol)
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    write_pred_csv(out, ts, tid, coords)
-    result = Predicted(out, source, noise, int(ts.size), counts, src.mask is not None)
+    write_pred_csv(out, pred.timestamp, pred.track_id, pred.coords[:, 0])
+    result = Predicted(out, source, noise, len(pred), counts, cat.config.source(source).mask is not None)
     log(f"predicted {result.agents} agents of {source}/{noise} ({describe_counts(counts)}) into {out}")
     return result
+
+
+def lyft_table(model, cat, source: str, noises, batch_size: int = 8, device="cpu", log=print):
+    """One row per noise setting: l5kit's metrics of ``model`` on ``source`` against its ``ground_truth:``
+    (scalars only: nll, rmse, ADE/FDE oracle and mean), with the agents and how they were predicted."""
+    import polars as pl
+
+    from lyftprep.evaluation.csv import read_gt_csv
+    from lyftprep.evaluation.metrics import score
+
+    src = cat.config.source(source)
+    if src.ground_truth is None:
+        raise BadInputError(f"source '{source}'", "has no 'ground_truth' (a chopped set's gt.csv) to score against")
+    gt = read_gt_csv(src.ground_truth)
+    rows = []
+    for noise in noises:
+        pred, counts = source_predictions(model, cat, source, noise, batch_size, device)
+        m = score(gt, pred, gt_where=f"ground-truth file '{src.ground_truth}'", pred_where=f"predictions of '{source}'")
+        rows.append(
+            {
+                "source": source,
+                "noise": noise,
+                "agents": len(pred),
+                **{f"predicted_{k}": v for k, v in counts.items()},
+                **{k: float(v) for k, v in m.items() if np.ndim(v) == 0},
+            }
+        )
+        log(f"  Lyft metrics on {source}/{noise}: nll {rows[-1]['neg_multi_log_likelihood']:.2f}, "
+            f"ADE {rows[-1]['average_displacement_error_oracle']:.3f} m ({describe_counts(counts)})")  # fmt: skip
+    return pl.DataFrame(rows)
 
 
 def describe_counts(counts: dict[str, int]) -> str:

@@ -62,6 +62,9 @@ class Study:
     tracking_scores: bool
     eval_batch_size: int
     eval_workers: int
+    # ``evaluate.lyft_source``: a chopped validation set (a source with ``ground_truth:``) the report also scores
+    # with l5kit's metrics, in a table of its own (PROTOCOL.md, "Lyft evaluation"); None: no such table
+    lyft_source: str | None = None
 
 
 def _where(path: str, key: str) -> str:
@@ -148,6 +151,7 @@ def load_study(path: str | os.PathLike[str], small: bool = False) -> Study:
         tracking_scores=bool(report.get("tracking_scores", True)),
         eval_batch_size=int(ev.get("batch_size", 8)),
         eval_workers=int(ev.get("workers", 0)),
+        lyft_source=None if ev.get("lyft_source") is None else str(ev["lyft_source"]),
     )
 
 
@@ -221,6 +225,50 @@ def _evaluate_model(study: Study, name: str, out: str, noise: list[str], cat_pat
     return df
 
 
+def _lyft_source(study: Study, cfg) -> str | None:
+    """The declared ``evaluate.lyft_source``, checked: a source of the catalog with a ``ground_truth:``."""
+    name = study.lyft_source
+    if name is None:
+        return None
+    if name not in cfg.sources:
+        raise BadInputError(_where(study.path, "evaluate.lyft_source"), f"no source '{name}' in '{cfg.path}'")
+    if cfg.source(name).ground_truth is None:
+        raise BadInputError(
+            _where(study.path, "evaluate.lyft_source"), f"source '{name}' has no ground_truth (a chopped set's gt.csv)"
+        )
+    return name
+
+
+def _lyft_model(study: Study, out: str, noise: list[str], cat_path: str, source: str, log) -> pl.DataFrame:
+    """l5kit's metrics of one trained model on the chopped validation set, per noise setting."""
+    from lyftprep.torch.evaluate import MODEL_NAMES, open_for_scoring
+    from lyftprep.torch.predict import lyft_table
+    from lyftprep.torch.train import CHECKPOINT
+
+    ckpt = os.path.join(out, CHECKPOINT)
+    model, cat, source, dev = open_for_scoring(ckpt, cat_path, None, source, study.allow_train_source, "auto")
+    log(f"[study {study.name}] 3/4 Lyft metrics of {MODEL_NAMES[model.spec.inputs]} on {source}")
+    table = lyft_table(model, cat, source, noise, study.eval_batch_size, dev, log=log)
+    return table.with_columns(pl.lit(MODEL_NAMES[model.spec.inputs]).alias("model")).select(
+        "model", pl.all().exclude("model")
+    )
+
+
+def _lyft_section(table: pl.DataFrame, out: str, source: str) -> str:
+    from lyftprep.torch.evaluate import markdown_table
+
+    table.write_csv(os.path.join(out, "lyft_metrics.csv"))
+    keep = ["model", "noise", "agents", "neg_multi_log_likelihood", "rmse", "average_displacement_error_oracle",
+            "final_displacement_error_oracle", "predicted_shared_cell", "predicted_not_in_sample"]  # fmt: skip
+    return (
+        f"\n## Lyft metrics ({source}, l5kit's protocol)\n\nl5kit's metrics on the chopped validation set (every "
+        "masked agent, ADE over all 50 steps whatever is available, FDE at step 50): not comparable with the tables "
+        'above (pipelines/PROTOCOL.md, "Lyft evaluation"). All columns in `lyft_metrics.csv`.\n\n'
+        + markdown_table(table.select([c for c in keep if c in table.columns]))
+        + "\n"
+    )
+
+
 def _tracking_section(cat_path: str, source: str, noise: list[str]) -> str:
     """The tracking scores of the evaluated noise settings (or why they are missing)."""
     from lyftprep.catalog import Catalog
@@ -258,7 +306,9 @@ def run_study(study: Study, log=print) -> str:
     )
     log(f"[study {study.name}] 1/4 build: {len(needed)} noise setting(s) of '{train_source}', '{eval_source}'")
     t = time.perf_counter()
-    used = dataclasses.replace(cfg, sources={n: cfg.sources[n] for n in dict.fromkeys([train_source, eval_source])})
+    lyft_source = _lyft_source(study, cfg)
+    built = [train_source, eval_source] + ([lyft_source] if lyft_source else [])
+    used = dataclasses.replace(cfg, sources={n: cfg.sources[n] for n in dict.fromkeys(built)})
     report = run_build(used, noise=needed, workers=study.build_workers, progress=False, log=log)  # not the others
     if report.failures:
         raise BadInputError(
@@ -266,7 +316,7 @@ def run_study(study: Study, log=print) -> str:
         )
     log(f"[study {study.name}] build done in {time.perf_counter() - t:.1f} s")
 
-    results = []
+    results, lyft = [], []
     for i, name in enumerate(study.models, 1):
         mcfg = model_config(study, name, cat_path, train_source)
         log(f"[study {study.name}] 2/4 train {name} ({i}/{len(study.models)}): {mcfg.inputs}, {mcfg.backbone}")
@@ -277,6 +327,8 @@ def run_study(study: Study, log=print) -> str:
             f"{summary.last_loss:.3f} ({time.perf_counter() - t:.1f} s)"
         )
         results.append(_evaluate_model(study, name, mcfg.out, noise, cat_path, eval_source, log))
+        if lyft_source:
+            lyft.append(_lyft_model(study, mcfg.out, noise, cat_path, lyft_source, log))
     df = pl.concat(results, how="diagonal_relaxed")
     results_csv = os.path.join(study.out, "results.csv")
     df.write_csv(results_csv)
@@ -285,6 +337,8 @@ def run_study(study: Study, log=print) -> str:
     text, pngs = write_report(
         df, study.report_dir, prefix=study.report_prefix, title=f"Study: {study.name}", modes_p=study.modes_p
     )
+    if lyft:
+        text += _lyft_section(pl.concat(lyft, how="diagonal_relaxed"), study.out, lyft_source)
     if study.tracking_scores:
         text += _tracking_section(cat_path, eval_source, noise)
     md = os.path.join(study.out, "report.md")

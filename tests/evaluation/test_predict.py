@@ -36,7 +36,7 @@ sources:
     store: {whole}
     map: {sample}/semantic_map.pb
     meta: {sample}/meta.json
-    split: test
+    split: validation
 features:
   raster_size_px: [128, 128]
   pixel_size_m: 0.5
@@ -193,3 +193,57 @@ def test_committed_prediction_scores_like_l5kit():
     got = score_csv(GOLDEN / ref["gt"], REF / "pred.csv")
     for name in METRICS:
         np.testing.assert_allclose(np.asarray(got[name]), np.asarray(ref["metrics"][name]), rtol=1e-6, err_msg=name)
+
+
+def test_evaluate_reports_lyft_metrics_for_a_source_with_ground_truth(trained, tmp_path: Path, capsys):
+    import polars as pl
+
+    ckpt = str(trained["checkpoint"])
+    assert main(["evaluate", ckpt, "--source", "chopped", "--out", str(tmp_path / "ev.csv")]) == 0
+    printed = capsys.readouterr().out
+    assert "Lyft metrics (l5kit's protocol" in printed
+    lyft = pl.read_csv(tmp_path / "ev.lyft.csv")
+    assert lyft["agents"].to_list() == [30] and lyft["noise"].to_list() == ["none"]
+    assert "average_displacement_error_oracle" not in pl.read_csv(tmp_path / "ev.csv").columns  # never mixed
+    # the in-memory numbers are the CSV's (predict → score) up to its 5 decimals
+    assert main(["predict", "--checkpoint", ckpt, "--source", "chopped", "--out", str(tmp_path / "p.csv")]) == 0
+    got = score_csv(trained["chopped"].gt, tmp_path / "p.csv")
+    for name in ("neg_multi_log_likelihood", "average_displacement_error_oracle", "final_displacement_error_mean"):
+        assert lyft[name][0] == pytest.approx(got[name], rel=1e-5)
+    # a source without a ground truth gets no Lyft table
+    assert main(["evaluate", ckpt, "--source", "whole"]) == 0
+    assert "Lyft metrics" not in capsys.readouterr().out
+
+
+def test_study_report_gains_a_lyft_table(trained, tmp_path: Path):
+    from lyftprep.torch.study import load_study, run_study
+
+    study = f"""\
+version: 1
+name: lyft
+catalog: {trained["catalog"]}
+models:
+  trackfree: {{inputs: trackfree}}
+train: {{source: syn}}
+evaluate: {{source: whole, lyft_source: chopped, noise: [none], subsets: {{all: null}}}}
+training: {{backbone: tiny, width: 8, blocks: 1, head_channels: 16, lstm_hidden: 8, batch_size: 4, max_steps: 1,
+           log_every: 0, threads: 1, checkpoint_every: 0}}
+build: {{workers: 0}}
+out: {tmp_path / "run"}
+report: {{dir: {tmp_path / "img"}, prefix: s_, tracking_scores: false}}
+"""
+    (tmp_path / "study.yaml").write_text(study)
+    text = run_study(load_study(tmp_path / "study.yaml"), log=lambda *a: None)
+    assert "## Lyft metrics (chopped, l5kit's protocol)" in text
+    import polars as pl
+
+    lyft = pl.read_csv(tmp_path / "run" / "lyft_metrics.csv")
+    assert lyft["model"].to_list() == ["track-free CNN"] and lyft["agents"].to_list() == [30]
+    results = pl.read_csv(tmp_path / "run" / "results.csv")
+    assert "neg_multi_log_likelihood" not in results.columns  # the two protocols stay in separate tables
+    bad = study.replace("lyft_source: chopped", "lyft_source: whole")
+    (tmp_path / "bad.yaml").write_text(bad)
+    from lyftprep.errors import BadInputError
+
+    with pytest.raises(BadInputError, match=r"evaluate.lyft_source.*has no ground_truth"):
+        run_study(load_study(tmp_path / "bad.yaml"), log=lambda *a: None)
