@@ -1,5 +1,5 @@
-"""l5kit's ground-truth and prediction CSVs (``evaluation/csv_utils.py``), read with pyarrow and written in its
-exact layout.
+"""l5kit's ground-truth and prediction CSVs (``evaluation/csv_utils.py``), read with polars (multi-threaded, ~40×
+l5kit's ``csv.DictReader``) and written in its exact layout.
 
 Ground truth: ``timestamp,track_id,avail_0..avail_{T-1},coord_x00,coord_y00,coord_x01,…`` (availabilities as
 ``1.0``/``0.0``, offsets with 5 decimals). Predictions: ``timestamp,track_id,conf_0,conf_1,conf_2`` then, per mode
@@ -15,8 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.csv as pacsv
+import polars as pl
 
 from lyftprep.errors import BadInputError
 
@@ -150,40 +149,45 @@ def _read_table(path: str | os.PathLike[str], what: str, header_of, fixed: int, 
     if names != expected:
         k = next(i for i, (a, b) in enumerate(zip(names, expected)) if a != b)
         raise BadInputError(where, f"column {k} is '{names[k]}', expected '{expected[k]}' (l5kit's layout)")
-    types = {name: pa.float64() for name in names}
-    types.update(timestamp=pa.int64(), track_id=pa.int64())
+    schema = {name: pl.Float64 for name in names}
+    schema.update(timestamp=pl.Int64, track_id=pl.Int64)
     try:
-        table = pacsv.read_csv(
-            path, convert_options=pacsv.ConvertOptions(column_types=types, strings_can_be_null=False)
-        )
-    except (pa.ArrowInvalid, pa.ArrowTypeError) as exc:
+        df = pl.read_csv(path, schema=schema, has_header=True)
+    except (pl.exceptions.PolarsError, OSError) as exc:
         raise BadInputError(where, f"unreadable ({str(exc).splitlines()[0]})") from None
-    cols = [table.column(i) for i in range(table.num_columns)]
-    if any(c.null_count for c in cols):
-        k = next(i for i, c in enumerate(cols) if c.null_count)
+    nulls = df.null_count().row(0)
+    if any(nulls):
+        k = next(i for i, n in enumerate(nulls) if n)
         raise BadInputError(where, f"column '{names[k]}' has empty values")
-    keys = [cols[0].to_numpy(), cols[1].to_numpy()]
-    values = np.column_stack([c.to_numpy() for c in cols[2:]]) if table.num_rows else np.zeros((0, len(cols) - 2))
-    return where, steps, keys, values
+    return where, steps, (df["timestamp"].to_numpy(), df["track_id"].to_numpy()), df
+
+
+def _matrix(df: pl.DataFrame, names: list[str]) -> np.ndarray:
+    """(rows, len(names)) float64, C-ordered, filled column by column (no second copy of the table)."""
+    out = np.empty((df.height, len(names)))
+    for k, name in enumerate(names):
+        out[:, k] = df[name].to_numpy()
+    return out
 
 
 def read_gt_csv(path: str | os.PathLike[str]) -> GroundTruth:
     """Read an l5kit ground-truth CSV (clear errors on a wrong header, a non-number, an availability not 0/1)."""
-    where, steps, (ts, tid), v = _read_table(path, "ground-truth", gt_header, 2, 3)
-    avails = v[:, :steps]
+    where, steps, (ts, tid), df = _read_table(path, "ground-truth", gt_header, 2, 3)
+    avails = _matrix(df, df.columns[2 : 2 + steps])
     if not np.isin(avails, (0.0, 1.0)).all():
         r = int(np.flatnonzero(~np.isin(avails, (0.0, 1.0)).all(axis=1))[0])
         raise BadInputError(where, f"row {r + 1} (track_id {tid[r]}, timestamp {ts[r]}): availability not 0 or 1")
-    coords = v[:, steps:].reshape(-1, steps, 2)
+    coords = _matrix(df, df.columns[2 + steps :]).reshape(-1, steps, 2)
     _check_finite(where, coords, ts, tid)
     return GroundTruth(ts, tid, coords, avails)
 
 
 def read_pred_csv(path: str | os.PathLike[str]) -> Predictions:
     """Read an l5kit prediction CSV; confidences must be finite and sum to 1 per row (l5kit asserts both)."""
-    where, steps, (ts, tid), v = _read_table(path, "prediction", pred_header, 2 + MAX_MODES, 2 * MAX_MODES)
-    confs = v[:, :MAX_MODES]
-    coords = v[:, MAX_MODES:].reshape(-1, MAX_MODES, steps, 2)
+    where, steps, (ts, tid), df = _read_table(path, "prediction", pred_header, 2 + MAX_MODES, 2 * MAX_MODES)
+    confs = _matrix(df, df.columns[2 : 2 + MAX_MODES])
+    coords = _matrix(df, df.columns[2 + MAX_MODES :]).reshape(-1, MAX_MODES, steps, 2)
+    del df
     _check_finite(where, coords, ts, tid)
     _check_finite(where, confs, ts, tid)
     bad = ~np.isclose(confs.sum(axis=1), 1.0)

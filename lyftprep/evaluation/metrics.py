@@ -99,9 +99,17 @@ def lyft_metrics(
         pred, confs = pred[:, None], np.ones((n, 1))
     if n == 0:
         raise ValueError("no agents to score")
+    return _means(gt, pred, confs, avails, np.arange(n))
+
+
+def _means(gt, pred, confs, avails, rows: np.ndarray) -> dict[str, float | np.ndarray]:
+    """Mean over agents of every metric; agent i's predictions are ``pred[rows[i]]`` (gathered block by block, so
+    a reordered copy of all predictions is never made)."""
+    n = gt.shape[0]
     sums: dict[str, np.ndarray] = {}
     for b in _blocks(n):
-        per_agent = agent_metrics(gt[b], pred[b], confs[b], avails[b])
+        r = rows[b]
+        per_agent = agent_metrics(gt[b], pred[r], confs[r], avails[b])
         for name, values in per_agent.items():
             s = values.sum(axis=0)
             sums[name] = s if name not in sums else sums[name] + s
@@ -111,29 +119,21 @@ def lyft_metrics(
 def join(gt: GroundTruth, pred: Predictions, gt_where: str = "ground truth", pred_where: str = "predictions"):
     """Row of ``pred`` for each row of ``gt``, joined on (track_id, timestamp) as ``compute_metrics_csv`` does;
     a missing, unknown or repeated agent is an error naming it (l5kit prints them and raises ValueError)."""
-    gk = _keys(gt.track_id, gt.timestamp)
-    pk = _keys(pred.track_id, pred.timestamp)
+    gk, pk, name = _codes(gt, pred)
     for keys, where in ((gk, gt_where), (pk, pred_where)):
         uniq, counts = np.unique(keys, return_counts=True)
         if (counts > 1).any():
-            tid, ts = uniq[counts > 1][0]
-            raise BadInputError(where, f"agent (track_id {tid}, timestamp {ts}) appears {counts.max()} times")
+            raise BadInputError(where, f"agent ({name(uniq[counts > 1][0])}) appears {counts.max()} times")
     rows = _find(pk, gk)
     missing = np.flatnonzero(rows < 0)
     unknown = pk[_find(gk, pk) < 0]
     if missing.size or unknown.size:
         parts = []
         if missing.size:
-            tid, ts = gk[missing[0]]
-            parts.append(
-                f"{missing.size} agent(s) of the ground truth have no prediction (first: track_id {tid}, "
-                f"timestamp {ts})"
-            )
+            first = name(gk[missing[0]])
+            parts.append(f"{missing.size} agent(s) of the ground truth have no prediction (first: {first})")
         if unknown.size:
-            tid, ts = unknown[0]
-            parts.append(
-                f"{unknown.size} predicted agent(s) are not in the ground truth (first: track_id {tid}, timestamp {ts})"
-            )
+            parts.append(f"{unknown.size} predicted agent(s) are not in the ground truth (first: {name(unknown[0])})")
         raise BadInputError(pred_where, "; ".join(parts) + f" ({len(gt)} agents expected, {len(pred)} predicted)")
     return rows
 
@@ -147,11 +147,18 @@ def _find(table: np.ndarray, query: np.ndarray) -> np.ndarray:
     return np.where(table[order][at] == query, order[at], -1).astype(np.int64)
 
 
-def _keys(track_id: np.ndarray, timestamp: np.ndarray) -> np.ndarray:
-    """(track_id, timestamp) pairs as one structured array (sortable, comparable)."""
-    keys = np.empty(track_id.shape[0], dtype=[("track_id", "<i8"), ("timestamp", "<i8")])
-    keys["track_id"], keys["timestamp"] = track_id, timestamp
-    return keys
+def _codes(gt: GroundTruth, pred: Predictions):
+    """One int64 code per (track_id, timestamp) of both tables (ranks of each part, combined: one sort of int64s
+    instead of structured keys), and a function naming a code's agent."""
+    tids, tid_rank = np.unique(np.concatenate([gt.track_id, pred.track_id]), return_inverse=True)
+    stamps, ts_rank = np.unique(np.concatenate([gt.timestamp, pred.timestamp]), return_inverse=True)
+    codes = ts_rank.astype(np.int64) * max(tids.size, 1) + tid_rank
+    n = len(gt)
+
+    def name(code: int) -> str:
+        return f"track_id {tids[int(code) % tids.size]}, timestamp {stamps[int(code) // tids.size]}"
+
+    return codes[:n], codes[n:], name
 
 
 def score(gt: GroundTruth, pred: Predictions, **where: str) -> dict[str, float | np.ndarray]:
@@ -162,7 +169,9 @@ def score(gt: GroundTruth, pred: Predictions, **where: str) -> dict[str, float |
             f"{pred.coords.shape[2]} future steps, the ground truth has {gt.coords.shape[1]}",
         )
     rows = join(gt, pred, **where)
-    return lyft_metrics(gt.coords, pred.coords[rows], pred.confs[rows], gt.avails, max_modes=None)
+    if len(gt) == 0:
+        raise BadInputError(where.get("gt_where", "ground truth"), "has no agents to score")
+    return _means(gt.coords, pred.coords, pred.confs, gt.avails, rows)
 
 
 def score_csv(gt_path: str | os.PathLike[str], pred_path: str | os.PathLike[str]) -> dict[str, float | np.ndarray]:
