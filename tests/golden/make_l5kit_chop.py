@@ -29,12 +29,12 @@ from pathlib import Path
 import numpy as np
 
 # l5kit 1.5.0 still uses the aliases numpy >= 1.24 removed; restore them before importing l5kit.
-np.int = int  # type: ignore[attr-defined]
+np.int = int  # type: ignore[attr-defined]  # noqa: NPY001
 np.bool = bool  # type: ignore[attr-defined]
-np.float = float  # type: ignore[attr-defined]
+np.float = float  # type: ignore[attr-defined]  # noqa: NPY001
 
-import zarr  # noqa: E402  (zarr 2.x inside the l5kit venv)
 import l5kit  # noqa: E402
+import zarr  # noqa: E402  (zarr 2.x inside the l5kit venv)
 from l5kit.evaluation import create_chopped_dataset  # noqa: E402
 
 FRAMES, GT_FRAMES, MIN_FUTURE, THRESHOLD = 100, 50, 10, 0.5
