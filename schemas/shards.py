@@ -96,10 +96,11 @@ STATIC = ArrayGroup(
         ),
         ArrayField(
             "label_block_numbers",
-            "int32",
+            "block_number",  # uint16 while P * Hb * Wb < 65,535 (the study's 11 x 32 x 32 = 11,264), else int32
             ("L",),
-            "1 + each stored block's number, k * Hb * Wb + block row * Wb + block col (Hb, Wb = ceil(H / 16), "
-            "ceil(W / 16)), ascending; 0 pads the shard's L",
+            "first differences of 1 + each stored block's number, k * Hb * Wb + block row * Wb + block col (Hb, "
+            "Wb = ceil(H / 16), ceil(W / 16)), ascending (so every entry is >= 1 and their running sum is the "
+            "number); 0 pads the shard's L",
         ),
         ArrayField(
             "agents",

@@ -132,7 +132,7 @@ def _static_arrays(s: StaticSample, tl_state: np.ndarray, truth: IdentitySample)
     ego = np.column_stack([s.ego_xy, s.ego_avail.astype(np.float32)]).astype(np.float32)
     return {
         "label_blocks": s.label_blocks,
-        "label_block_numbers": s.label_block_numbers.astype(np.int32) + 1,  # 0 pads
+        "label_block_numbers": np.diff(s.label_block_numbers.astype(np.int64) + 1, prepend=0),  # 0 pads
         "agents": agents.reshape(-1, 7),
         "agent_ids": ids.reshape(-1, 6),
         "targets": targets,

@@ -334,10 +334,10 @@ class SampleReader:
 
     def _label_blocks(self, arrays: dict) -> tuple[np.ndarray, np.ndarray]:
         """(block numbers (n,) int32, blocks (n, 16, 16)) of a sample's label stack: its stored blocks, the
-        shard's padding cut (stored numbers are 1-based, 0 pads)."""
-        numbers = arrays["label_block_numbers"]
-        n = int(np.count_nonzero(numbers))
-        numbers = numbers[:n]
+        shard's padding cut (stored as first differences of the 1-based numbers, every one >= 1; 0 pads)."""
+        steps = arrays["label_block_numbers"]
+        n = int(np.count_nonzero(steps))
+        numbers = np.cumsum(steps[:n], dtype=np.int32)
         numbers -= 1
         return numbers, arrays["label_blocks"][:n]
 
