@@ -119,6 +119,9 @@ def _summary(runs: list[dict]) -> dict:
                 "none_sample_bytes": a["none_sample_bytes"],
                 "extra_setting_bytes_per_sample": a["extra_setting_bytes_per_sample"],
                 "static_fields_per_sample": {k: v / a["n_samples"] for k, v in a["static_fields"].items()},
+                "setting_fields_per_sample": {
+                    name: {k: v / a["n_samples"] for k, v in st["fields"].items()} for name, st in a["settings"].items()
+                },
             }
     out["build_cpu_ms_per_frame"] = [r["build_cpu_ms_per_frame"] for r in runs]
     out["load_cpu_ms_per_sample"] = {

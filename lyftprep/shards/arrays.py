@@ -210,11 +210,14 @@ class ArrayGroupWriter:
             self._shapes[name] = (n, *self._rest[name])
             row = int(np.prod(self._rest[name], dtype=np.int64)) * self._dtypes[name].itemsize
             chunks = self._chunks[name]
+            empty = None  # an empty sample's chunk, the same bytes for all (most samples of a sparse array)
             for i, count in enumerate(self._counts[name]):
                 if count:
                     chunks[i] += _zero_blocks((n - count) * row)
                 else:
-                    chunks[i] = self._zstd.compress(bytes(n * row))
+                    if empty is None:
+                        empty = self._zstd.compress(bytes(n * row))
+                    chunks[i] = empty
 
     def finish(self, path: str) -> None:
         """Write the zip to ``path`` (every declared sample must have been added)."""

@@ -122,6 +122,17 @@ def true_identities(scenes: Sequence[Scene], params: FeatureParams, plan: ShardP
     return shard_identities(scenes, [s.track_id for s in scenes], params, plan)
 
 
+def _split_diff(setting: np.ndarray, truth: np.ndarray, offsets: np.ndarray) -> list[np.ndarray]:
+    """:func:`identity_diff` of every sample at once: the shard's concatenated entries (sample ``i`` owns flat
+    entries ``offsets[i]:offsets[i+1]``) compared in one pass, positions made sample-relative."""
+    d = identity_diff(setting, truth)
+    at = d[:, 0].astype(np.int64) - 1
+    cut = np.searchsorted(at, offsets)
+    owner = np.repeat(np.arange(offsets.size - 1), np.diff(cut))
+    d[:, 0] = at - offsets[owner] + 1
+    return np.split(d, cut[1:-1])
+
+
 def _static_arrays(s: StaticSample, tl_state: np.ndarray, truth: IdentitySample) -> dict[str, np.ndarray]:
     agents = np.column_stack([s.xy, s.yaw, s.extent, s.speed_mps, s.nn_dist_m]).astype(np.float32)
     ids = np.column_stack(
@@ -248,14 +259,11 @@ def write_identity_shard(
     truth = truth if truth is not None else true_identities(scenes, params, plan)
     block = shard_identities(scenes, track_ids, params, plan)
     writer = ArrayGroupWriter(IDENTITY, plan.n_samples, plan.dims)
+    p = params.history_steps
+    history = _split_diff(block.history_index, truth.history_index, block.agent_offsets * p)
+    boxes = _split_diff(block.box_link, truth.box_link, block.box_offsets)
     for i in range(plan.n_samples):
-        ident, true = block.sample(i), truth.sample(i)
-        writer.add(
-            {
-                "history_diff": identity_diff(ident.history_index, true.history_index),
-                "box_link_diff": identity_diff(ident.box_link, true.box_link),
-            }
-        )
+        writer.add({"history_diff": history[i], "box_link_diff": boxes[i]})
     writer.finish(path)
     hi = block.history_index
     n_agents = np.diff(block.agent_offsets)

@@ -39,3 +39,19 @@ def test_readers_refuse_a_cache_of_another_layout_with_the_rebuild_command(tmp_p
     monkeypatch.setattr(catalog_module, "GROUP_VERSIONS", {"static": 99, "identity": 99})
     with pytest.raises(CacheError, match=r"another shard layout.*run `lyftprep build --catalog"):
         Catalog.open(path).source_index("toy")
+
+
+def test_the_shard_wide_diff_splits_into_each_samples_own():
+    from lyftprep.shards.features import _split_diff
+
+    rng = np.random.default_rng(1)
+    p, counts = 3, [2, 0, 3, 1]
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    truth = rng.integers(-1, 9, (offsets[-1], p)).astype(np.int32)
+    setting = truth.copy()
+    setting[rng.random(setting.shape) < 0.4] = 7
+    parts = _split_diff(setting, truth, offsets * p)
+    assert len(parts) == len(counts)
+    for i, part in enumerate(parts):
+        a, b = offsets[i], offsets[i + 1]
+        np.testing.assert_array_equal(part, identity_diff(setting[a:b], truth[a:b]))
