@@ -126,7 +126,7 @@ class Catalog:
         if name in self._indices:
             return self._indices[name]
         prefix = layout.index_prefix(name)
-        info = self._index_json(prefix, f"source '{name}' (cache '{self.cache}')", self.config.command())
+        info = self._index_json(prefix, f"source '{name}' (cache '{self.cache}')", self.config.command(sources=[name]))
         if info.get("params_fingerprint") != self.config.features.fingerprint():
             raise CacheError(
                 f"source '{name}' (cache '{self.cache}')",

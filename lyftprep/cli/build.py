@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from lyftprep.cli.common import add_catalog_options, add_noise_option, noise_list
+from lyftprep.cli.common import add_catalog_options, add_noise_option, add_source_option, noise_list, source_list
 from lyftprep.errors import BadInputError, BuildError, StoreError
 
 
@@ -12,6 +12,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("build", help="build the catalog's shards (resumable; rebuilds only what changed)")
     add_catalog_options(p)
     add_noise_option(p, many=True, help="only these noise settings (plus what they need); repeatable")
+    add_source_option(p, help="only these sources; repeatable (default: the catalog's default_sources, else all)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://10.0.0.5:8786")
     p.add_argument("--workers", type=int, default=None, help="embedded cluster size (default: one per core)")
     p.add_argument("--dry-run", action="store_true", help="show the stages that would run and estimates; build nothing")
@@ -23,8 +24,15 @@ def run(args: argparse.Namespace) -> int:
     from lyftprep.pipeline.config import load_catalog
     from lyftprep.pipeline.runner import describe_plan, run_build
 
-    cfg = load_catalog(args.catalog, cache=args.cache)
+    full = load_catalog(args.catalog, cache=args.cache)
+    cfg = full.selected(source_list(args.source), default=True)
     noise = noise_list(args.noise)
+    left_out = [n for n in full.sources if n not in cfg.sources]
+    if left_out:
+        print(
+            f"sources: {', '.join(cfg.sources)}; not built: {', '.join(left_out)} "
+            f"(name them with --source NAME to build them)"
+        )
     if args.dry_run:
         report = run_build(cfg, noise=noise, dry_run=True)
         print(f"dry run of {cfg.path} (cache {cfg.cache}):")

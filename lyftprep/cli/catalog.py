@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from lyftprep.cli.common import add_catalog_options, add_noise_option
+from lyftprep.cli.common import add_catalog_options, add_noise_option, add_source_option, source_list
 from lyftprep.cli.table import FORMATS, format_table, human_bytes, write_frame
 from lyftprep.errors import CatalogError
 
@@ -22,12 +22,13 @@ def add_parser(sub) -> argparse.ArgumentParser:
     csub = p.add_subparsers(dest="catalog_command", metavar="ls|describe|query", required=True)
     ls = csub.add_parser("ls", help="sources and noise settings, built or not, with counts and sizes")
     _add_output_options(ls, "one row per (source, noise setting)")
+    add_source_option(ls, help="only these sources; repeatable (default: every source)")
     d = csub.add_parser("describe", help="a source's index: columns, counts, label mix, subsets")
-    d.add_argument("--source", default=None)
+    add_source_option(d, help="the source(s) to describe, one after the other; repeatable (default: the only one)")
     add_noise_option(d, many=False, default="none", help="the noise setting (one; default: none)")
     q = csub.add_parser("query", help="agent rows matching a SQL WHERE expression")
     q.add_argument("expr", help='e.g. "speed_mps > 3 and nn_dist_m < 4"')
-    q.add_argument("--source", default=None)
+    add_source_option(q, help="the source(s) to query; repeatable: several give one table with a 'source' column")
     add_noise_option(q, many=False, default="none", help="the noise setting (one; default: none)")
     for sp in (ls, d, q):
         add_catalog_options(sp, nested=True)
@@ -41,6 +42,8 @@ def run(args: argparse.Namespace) -> int:
     from lyftprep.catalog import Catalog
 
     cat = Catalog.open(args.catalog, cache=args.cache)
+    for name in source_list(args.source) or ():
+        cat.config.source(name)  # an unknown name is bad input, named with the catalog's sources
     if args.catalog_command == "ls":
         return _ls(cat, args)
     if args.catalog_command == "describe":
@@ -54,6 +57,9 @@ def _ls(cat, args: argparse.Namespace) -> int:
     from lyftprep.catalog import STATUS_SCHEMA
 
     df = pl.DataFrame(cat.status(), schema=STATUS_SCHEMA)
+    names = source_list(args.source)
+    if names:
+        df = df.filter(pl.col("source").is_in(names))
     write_frame(df, args.format, args.out, table=ls_table(df) if args.format == "table" else None)
     return 0
 
@@ -71,13 +77,19 @@ def ls_table(status) -> str:
 
 
 def _describe(cat, args: argparse.Namespace) -> int:
+    for i, source in enumerate(source_list(args.source) or [None]):
+        if i:
+            print()
+        _describe_one(cat, source, args.noise)
+    return 0
+
+
+def _describe_one(cat, source: str | None, noise: str) -> None:
     import polars as pl
 
-    agents = cat.agents(args.source, args.noise)
-    samples = cat.samples(args.source, args.noise)
-    print(
-        f"source {cat.source_name(args.source)}, noise {args.noise}: {samples.height} samples, {agents.height} agents"
-    )
+    agents = cat.agents(source, noise)
+    samples = cat.samples(source, noise)
+    print(f"source {cat.source_name(source)}, noise {noise}: {samples.height} samples, {agents.height} agents")
     print("columns:", ", ".join(agents.columns))
     print()
     labels = agents.group_by("label").len("agents").sort(["agents", "label"], descending=[True, False])
@@ -96,11 +108,19 @@ def _describe(cat, args: argparse.Namespace) -> int:
         }
     )
     print(format_table(subsets))
-    return 0
 
 
 def _query(cat, args: argparse.Namespace) -> int:
-    df = cat.query(args.expr, args.source, args.noise)
+    import polars as pl
+
+    names = source_list(args.source) or [None]
+    if len(names) == 1:
+        df = cat.query(args.expr, names[0], args.noise)
+    else:
+        df = pl.concat(
+            [cat.query(args.expr, n, args.noise).select(pl.lit(n).alias("source"), pl.all()) for n in names],
+            how="diagonal_relaxed",
+        )
     if args.columns:
         cols = [c.strip() for c in args.columns.split(",")]
         missing = [c for c in cols if c not in df.columns]

@@ -99,3 +99,13 @@ def noise_list(names: Sequence[str] | None, default: Sequence[str] | None = None
     if not names:
         return list(default) if default is not None else None
     return list(dict.fromkeys(names))
+
+
+def add_source_option(p: argparse.ArgumentParser, help: str) -> None:
+    """``--source NAME``, repeatable and accumulating like ``--noise`` (``--source a b --source c`` is a, b, c)."""
+    p.add_argument("--source", dest="source", nargs="+", action="extend", metavar="NAME", default=None, help=help)
+
+
+def source_list(names: Sequence[str] | None) -> list[str] | None:
+    """The accumulated ``--source`` names in order, each once; None when none was given."""
+    return list(dict.fromkeys(names)) if names else None

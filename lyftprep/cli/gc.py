@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from lyftprep.cli.common import add_catalog_options
+from lyftprep.cli.common import add_catalog_options, add_source_option, source_list
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -18,6 +18,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     add_catalog_options(p)
     p.add_argument("--dry-run", action="store_true", help="list what would be removed and its size; remove nothing")
     p.add_argument("--list", action="store_true", help="print every file (default: a summary per kind)")
+    add_source_option(p, help="only these sources' outputs (maps and inputs are left alone); repeatable")
     return p
 
 
@@ -27,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
     from lyftprep.pipeline.gc import collect_garbage
 
     cfg = load_catalog(args.catalog, cache=args.cache)
-    garbage = collect_garbage(cfg, dry_run=args.dry_run)
+    garbage = collect_garbage(cfg, dry_run=args.dry_run, sources=source_list(args.source))
     verb = "would remove" if args.dry_run else "removed"
     for kind in sorted(garbage.keys):
         print(f"  {kind:20s} {len(garbage.keys[kind]):8d} file(s)  {human_bytes(garbage.bytes[kind]):>9s}")

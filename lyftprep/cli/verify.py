@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from lyftprep.cli.common import add_catalog_options, add_noise_option, noise_list
+from lyftprep.cli.common import add_catalog_options, add_noise_option, add_source_option, noise_list, source_list
 
 EXIT_OK, EXIT_FAULT, EXIT_NOT_BUILT = 0, 2, 3
 
@@ -14,7 +14,8 @@ exit codes:
   2  a fault: a file corrupt, missing although a manifest lists it, not listed, or a folder an index names
      missing; the output names each file and what to run
   3  nothing was damaged, but something asked for is not built: a setting named with --noise (or its source),
-     or, without --noise, the whole cache; the output says which `lyftprep build` builds it
+     or a source named with --source, or, without either, the whole cache; the output says which
+     `lyftprep build` builds it
 """
 
 
@@ -31,14 +32,16 @@ def add_parser(sub) -> argparse.ArgumentParser:
     add_catalog_options(p)
     p.add_argument("--quick", action="store_true", help="sizes only, no hashes")
     add_noise_option(p, many=True, help="check only these noise settings (and what they read); repeatable")
+    add_source_option(p, help="check only these sources; repeatable (default: every source)")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
     from lyftprep.catalog import Catalog
+    from lyftprep.pipeline.config import load_catalog
     from lyftprep.pipeline.verify import verify_catalog
 
-    cat = Catalog.open(args.catalog, cache=args.cache)
+    cat = Catalog(load_catalog(args.catalog, cache=args.cache).selected(source_list(args.source)))
     noise = noise_list(args.noise)
     report = verify_catalog(cat, noise, deep=not args.quick)
     for p in report.faults:
@@ -57,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
             print("  rm -r " + " ".join(f"'{d}'" for d in report.damaged))
         print(f"  {cat.config.command()}")
         return EXIT_FAULT  # a damaged cache is bad input to every reader (CONTRACT.md: exit code 2)
-    if report.not_built and (noise or report.checked == 0):
+    if report.not_built and (noise or source_list(args.source) or report.checked == 0):
         print("not built: " + "; ".join(str(nb) for nb in report.not_built))
         return EXIT_NOT_BUILT
     return EXIT_OK

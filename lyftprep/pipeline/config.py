@@ -94,6 +94,9 @@ class CatalogConfig:
     noise_seed: int = 0
     cache_given: bool = False  # the cache root came from --cache / cache=, not from the file
     storage_options: StorageOptions = field(default_factory=StorageOptions)  # fsspec kwargs of a URL cache
+    # what `lyftprep build` builds without --source (None: every source); `lyftprep init` leaves the giant
+    # train_full (and train) out so that nobody starts a 1 TB build by accident
+    default_sources: tuple[str, ...] | None = None
 
     @property
     def cache_is_url(self) -> bool:
@@ -103,14 +106,17 @@ class CatalogConfig:
     def noise_names(self) -> list[str]:
         return [s.name for s in self.noise]
 
-    def command(self, name: str = "build", noise: Sequence[str] = ()) -> str:
-        """```lyftprep NAME --catalog X [--cache Y] [--noise ...]``` for this catalog: what messages tell users to
-        run (``build`` builds what is missing, only ``noise`` when given)."""
+    def command(self, name: str = "build", noise: Sequence[str] = (), sources: Sequence[str] = ()) -> str:
+        """```lyftprep NAME --catalog X [--cache Y] [--noise ...] [--source ...]``` for this catalog: what messages
+        tell users to run (``build`` builds what is missing, only ``noise`` when given; ``sources`` are named only
+        where a plain build would leave one of them out, see ``default_sources``)."""
         parts = [f"lyftprep {name}", f"--catalog {_shown(self.path)}"]
         if self.cache_given:
             parts.append(f"--cache {_shown(self.cache)}")
         if noise:
             parts.append("--noise " + " ".join(noise))
+        if self.default_sources is not None and any(s not in self.default_sources for s in sources):
+            parts.append("--source " + " ".join(sources))
         return "`" + " ".join(parts) + "`"
 
     def setting(self, name: str) -> NoiseSetting:
@@ -120,6 +126,19 @@ class CatalogConfig:
         raise CatalogError(
             f"catalog '{self.path}'", f"unknown noise setting {name!r}; declared: {', '.join(self.noise_names)}"
         )
+
+    def selected(self, names: Sequence[str] | None = None, default: bool = False) -> CatalogConfig:
+        """This catalog restricted to the sources ``names`` (``--source``, checked, in the catalog's order); with
+        no names, ``default_sources`` when ``default`` (what ``build`` builds), else every source."""
+        if names:
+            for n in names:
+                self.source(n)
+            keep = set(names)
+        elif default and self.default_sources is not None:
+            keep = set(self.default_sources)
+        else:
+            return self
+        return dataclasses.replace(self, sources={k: v for k, v in self.sources.items() if k in keep})
 
     def source(self, name: str) -> SourceConfig:
         if name not in self.sources:
@@ -404,7 +423,12 @@ def load_catalog(
     except yaml.YAMLError as exc:
         raise CatalogError(f"catalog '{path}'", f"not valid YAML: {exc}") from None
     doc = _mapping(path, "(top level)", doc)
-    _check_keys(path, "", doc, {"version", "cache", "storage_options", "sources", "features", "noise", "shards"})
+    _check_keys(
+        path,
+        "",
+        doc,
+        {"version", "cache", "storage_options", "sources", "features", "noise", "shards", "default_sources"},
+    )
     version = doc.get("version", CATALOG_VERSION)
     if version != CATALOG_VERSION:
         raise _fail(path, "version", f"this lyftprep reads catalog version {CATALOG_VERSION}, got {version!r}")
@@ -414,10 +438,11 @@ def load_catalog(
     shards = _mapping(path, "shards", doc.get("shards"))
     _check_keys(path, "shards", shards, {"scenes_per_shard", "samples_per_shard", "max_agent_rows_per_shard"})
     noise, seed = _noise(path, base, doc.get("noise"))
+    sources = _sources(path, base, doc.get("sources"))
     return CatalogConfig(
         path=str(Path(path).resolve()),
         cache=_resolve(Path.cwd() if cache is not None else base, cache_root),
-        sources=_sources(path, base, doc.get("sources")),
+        sources=sources,
         features=_features(path, doc.get("features")),
         noise=noise,
         shards=ShardConfig(
@@ -439,4 +464,17 @@ def load_catalog(
         noise_seed=seed,
         cache_given=cache is not None,
         storage_options=StorageOptions(options),
+        default_sources=_default_sources(path, doc.get("default_sources"), sources),
     )
+
+
+def _default_sources(path: str, value: Any, sources: dict[str, SourceConfig]) -> tuple[str, ...] | None:
+    """``default_sources: [sample, validate]``: the sources a plain ``lyftprep build`` builds."""
+    if value is None:
+        return None
+    if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
+        raise _fail(path, "default_sources", f"expected a non-empty list of source names, got {value!r}")
+    unknown = [v for v in value if v not in sources]
+    if unknown:
+        raise _fail(path, "default_sources", f"unknown source {unknown[0]!r}; declared: {', '.join(sources)}")
+    return tuple(dict.fromkeys(value))

@@ -60,9 +60,12 @@ class CostModel:
 
     def add_synthetic(self, estimate, spec, samples_per_scene: int, n_shards: int, settings) -> None:
         """A synthetic source not generated yet: sized from its spec (rows as the real sample's density)."""
-        c = self.per_unit
-        samples = spec.scenes * samples_per_scene
         rows = spec.scenes * spec.frames * 84  # agent rows per frame of the real sample scene
+        self.add_counts(estimate, rows, spec.scenes * samples_per_scene, n_shards, settings)
+
+    def add_counts(self, estimate, rows: int, samples: int, n_shards: int, settings) -> None:
+        """A whole source's first build from its counts alone (``lyftprep init``'s estimate, before any plan)."""
+        c = self.per_unit
         estimate.seconds["read"] += rows * c["read"]
         estimate.seconds["task"] += n_shards * c["task"]
         estimate.seconds["static"] += samples * c["static"]

@@ -12,6 +12,7 @@ the same rule holds: one listing by prefix finds every object, and no folder is 
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from lyftprep.cache import layout
@@ -83,37 +84,51 @@ def _kind(key: str) -> str:
     return parts[0]
 
 
-def find_garbage(cfg: CatalogConfig, fs: CacheFS, log=print) -> Garbage:
-    files, folders = referenced(cfg, fs, log)
+def find_garbage(cfg: CatalogConfig, fs: CacheFS, log=print, sources: Sequence[str] | None = None) -> Garbage:
+    """Everything unreferenced; with ``sources`` (``--source``), only what lies under those sources' folders
+    (the maps and synthetic inputs are shared, so they are left alone then)."""
+    if sources:
+        for name in sources:
+            cfg.source(name)
+    files, folders = referenced(cfg.selected(sources), fs, log)
+    within = tuple(f"{layout.SOURCES}/{name}/" for name in sources or ())
     garbage = Garbage()
     for key, size in fs.walk():
         if "/" not in key or key in files or any(key.startswith(f"{f}/") for f in folders):
             continue  # the cache root's own files, and what the catalog references
+        if within and not key.startswith(within):
+            continue
         garbage.add(_kind(key), key, size)
     return garbage
 
 
-def collect_garbage(cfg: CatalogConfig, dry_run: bool = False, log=print) -> Garbage:
-    """Find (and unless ``dry_run`` remove) the garbage of ``cfg``'s cache; refused while a build runs."""
+def collect_garbage(
+    cfg: CatalogConfig, dry_run: bool = False, log=print, sources: Sequence[str] | None = None
+) -> Garbage:
+    """Find (and unless ``dry_run`` remove) the garbage of ``cfg``'s cache (of only ``sources`` when given);
+    refused while a build runs."""
     fs = open_cache_fs(cfg.cache, cfg.storage_options)
     with cache_lock(fs, log, wait=False):
-        garbage = find_garbage(cfg, fs, log)
+        garbage = find_garbage(cfg, fs, log, sources)
         if not dry_run:
             for keys in garbage.keys.values():
                 for key in keys:
                     fs.delete(key)
             for top in (layout.SOURCES, layout.MAPS, layout.INPUTS):
                 fs.prune_empty(top)
-            _prune_state(cfg, fs)
+            _prune_state(cfg, fs, sources)
     return garbage
 
 
-def _prune_state(cfg: CatalogConfig, fs: CacheFS) -> None:
-    """BUILD.json keeps only the catalog's sources and settings."""
+def _prune_state(cfg: CatalogConfig, fs: CacheFS, sources: Sequence[str] | None = None) -> None:
+    """BUILD.json keeps only the catalog's sources and settings (with ``sources``, only those are pruned)."""
     state = BuildState.load(fs)
     names = {s.name for s in cfg.noise}
-    state.sources = {k: v for k, v in state.sources.items() if k in cfg.sources}
-    for shards in state.sources.values():
+    if not sources:
+        state.sources = {k: v for k, v in state.sources.items() if k in cfg.sources}
+    for source, shards in state.sources.items():
+        if sources and source not in sources:
+            continue
         for rec in shards.values():
             for stage in ("tracks", "identity"):
                 rec[stage] = {k: v for k, v in rec.get(stage, {}).items() if k in names}
