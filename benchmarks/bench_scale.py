@@ -69,9 +69,10 @@ ESTIMATE = re.compile(r"estimate: ([\d.]+) MB to write, (\d+) CPU-s")
 
 # ---------------------------------------------------------------------------------------------------- datasets
 def repeated_store(tmp: Path, n: int) -> Path:
+    """The real scene repeated ``n`` times, alone in its folder (``lyftprep init`` takes the folder)."""
     from lyftprep.synth.repeat import repeat_store
 
-    path = tmp / f"real-x{n}.zarr"
+    path = tmp / f"real-x{n}" / f"real-x{n}.zarr"
     if not path.exists():
         repeat_store(SAMPLE_DIR / "single_scene.zarr", path, n)
     return path
@@ -84,15 +85,19 @@ def synthetic_store(tmp: Path, n: int) -> dict:
 
 
 def write_catalog(path: Path, cache: Path, spec: dict, stride: int) -> Path:
+    """The catalog a user gets: ``lyftprep init`` on the store's folder (its sources and shard defaults), then the
+    measurement's features (the repo catalog's, at ``stride``) and its two settings."""
+    init = [*LYFTPREP, "init", str(Path(spec["store"]).parent), "--map", spec["map"], "--meta", spec["meta"]]
+    init += ["--name", "scale", "--out", str(path), "--cache", str(cache), "--force"]
+    done = subprocess.run(init, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"error: {' '.join(init)} failed (rc {done.returncode}):\n{done.stdout}{done.stderr}")
+    doc = yaml.safe_load(path.read_text())
+    assert list(doc["sources"]) == ["scale"], doc["sources"]
     features, _ = default_catalog_parts()
     features["frame_stride"] = stride
-    doc = {
-        "version": 1,
-        "cache": str(cache),
-        "sources": {"scale": spec},
-        "features": features,
-        "noise": {"seed": 0, "settings": list(SETTINGS)},
-    }
+    doc["features"] = features
+    doc["noise"]["settings"] = list(SETTINGS)
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
     return path
 

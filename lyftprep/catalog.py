@@ -10,7 +10,7 @@ local cache (``local_cache=DIR``, default ``~/.cache/lyftprep``), fetched whole 
 manifest (:mod:`lyftprep.cache.remote`).
 
     cat = Catalog.open("catalog.yaml")
-    cat.query("speed_mps > 3 and nn_dist_m < 4", source="sample", noise="idswitch-p0.02-N")
+    cat.query("speed_mps > 3 and nn_dist_m < 4", source="sample", noise="idswitch-p0.01-N")
 """
 
 from __future__ import annotations
