@@ -12,7 +12,6 @@ a finished model is not retrained, an evaluation already written for a finished 
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import time
 from dataclasses import dataclass
@@ -258,7 +257,7 @@ def run_study(study: Study, log=print) -> str:
     )
     log(f"[study {study.name}] 1/4 build: {len(needed)} noise setting(s) of '{train_source}', '{eval_source}'")
     t = time.perf_counter()
-    used = dataclasses.replace(cfg, sources={n: cfg.sources[n] for n in dict.fromkeys([train_source, eval_source])})
+    used = cfg.selected([train_source, eval_source])  # what `lyftprep build --source A --source B` builds
     report = run_build(used, noise=needed, workers=study.build_workers, progress=False, log=log)  # not the others
     if report.failures:
         raise BadInputError(
