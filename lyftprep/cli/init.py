@@ -34,10 +34,13 @@ def add_parser(sub) -> argparse.ArgumentParser:
     return p
 
 
+_SUMMED = ("scenes", "samples", "bytes", "cpu_s", "files")
+
+
 def run(args: argparse.Namespace) -> int:
     from lyftprep.cli.table import human_bytes
     from lyftprep.pipeline.config import load_catalog
-    from lyftprep.pipeline.init import catalog_for, estimate_source, write_catalog
+    from lyftprep.pipeline.init import SourceCost, catalog_for, estimate_source, write_catalog
 
     features = None
     if args.l5kit_config:
@@ -64,11 +67,17 @@ def run(args: argparse.Namespace) -> int:
     print(f"cost of a first build of each source ({len(cfg.noise)} noise settings, reference costs):")
     print(f"  {'source':24s} {'scenes':>8s} {'samples':>11s} {'bytes':>9s} {'CPU-hours':>10s} {'files':>10s}  built by")
     default = cfg.default_sources
-    for name, src in cfg.sources.items():
-        c = estimate_source(name, src.store, cfg.features, cfg.shards, cfg.noise)
-        how = "default" if default is None or name in default else f"--source {name} only"
-        print(f"  {name:24s} {c.scenes:8d} {c.samples:11d} {human_bytes(c.bytes):>9s} {c.cpu_s / 3600:10.3g} "
-              f"{c.files:10d}  {how}")  # fmt: skip
+    costs = {name: estimate_source(name, src.store, cfg.features, cfg.shards, cfg.noise)
+             for name, src in cfg.sources.items()}  # fmt: skip
+    rows = [
+        (c, "default" if default is None or c.name in default else f"--source {c.name} only") for c in costs.values()
+    ]
+    built = [c for c, how in rows if how == "default"]
+    if len(built) > 1:
+        rows.append((SourceCost("(plain build)", *(sum(getattr(c, k) for c in built) for k in _SUMMED)), ""))
+    for c, how in rows:
+        line = f"  {c.name:24s} {c.scenes:8d} {c.samples:11d} {human_bytes(c.bytes):>9s} {c.cpu_s / 3600:10.3g} "
+        print(f"{line}{c.files:10d}  {how}".rstrip())
     print(f"wrote {out}: {len(cfg.sources)} source(s) ({', '.join(cfg.sources)}), {len(cfg.noise)} noise settings")
     if default is not None:
         left = [n for n in cfg.sources if n not in default]

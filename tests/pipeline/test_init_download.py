@@ -80,6 +80,8 @@ def test_init_names_every_store_of_the_download(download, tmp_path, capsys):
         assert int(scenes_n) >= 1 and int(samples) > 0 and float(cpu_h) > 0 and int(files) > 0, row
     full = next(line for line in text.splitlines() if line.split()[:1] == ["train_full"])
     assert full.split()[1] == "4" and full.endswith("--source train_full only")
+    total = next(line for line in text.splitlines() if line.strip().startswith("(plain build)"))
+    assert total.split()[2] == "13", total  # every source but train_full: 2 + 3 + 3 (chopped) + 2 + 3 (test)
 
 
 def _small_catalog(capsys, download: Path, tmp_path: Path, settings: list[str]) -> tuple[Path, Path]:
@@ -102,6 +104,8 @@ def test_build_builds_only_the_named_sources(download, tmp_path, capsys):
     assert code == 0, text
     assert "not built: sample, test, train_full, validate_chopped_100" in text
     assert sorted(p.name for p in (cache / "sources").iterdir()) == ["train", "validate"]
+    code, text = _run(capsys, "catalog", "--catalog", out, "ls", "--format", "csv")
+    assert code == 0 and "--source train_full" in text, text  # what builds an opt-in source names it
     code, text = _run(capsys, "catalog", "--catalog", out, "ls", "--source", "train", "--format", "csv")
     assert code == 0, text
     rows = [line.split(",")[0] for line in text.strip().splitlines()[1:]]
