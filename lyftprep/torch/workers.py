@@ -47,5 +47,22 @@ def worker_context():
     if "forkserver" not in mp.get_all_start_methods():
         return mp.get_context("spawn")
     ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload(["numpy", "cv2", "torch", "lyftprep.torch.dataset"])
+    preload = ["numpy", "cv2", "torch"]
+    if _cwd_lyftprep_is_ours():
+        preload.append("lyftprep.torch.dataset")
+    ctx.set_forkserver_preload(preload)
     return ctx
+
+
+def _cwd_lyftprep_is_ours() -> bool:
+    """Would the forkserver import this lyftprep? Python 3.11's server starts as ``python -c`` in the caller's
+    folder and ignores the caller's ``sys.path``, so it imports ``lyftprep`` from that folder first: run from a
+    source checkout with a non-editable install, that is the checkout's tree (without the installed
+    ``lyftprep.schemas``), and every worker inherited it. Preload lyftprep only where it is the same package."""
+    import os
+
+    import lyftprep
+
+    local = os.path.join(os.getcwd(), "lyftprep")
+    ours = os.path.dirname(os.path.abspath(lyftprep.__file__))
+    return not os.path.exists(local) or os.path.realpath(local) == os.path.realpath(ours)
