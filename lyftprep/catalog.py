@@ -139,7 +139,7 @@ class Catalog:
     def noise_index(self, source: str, noise: str) -> dict:
         """The built noise index (``index.json``) of (source, setting); a CacheError when missing or stale."""
         what = f"source '{source}', noise setting '{noise}'"
-        fix = self.config.command(noise=[noise])
+        fix = self.config.command(noise=[noise], sources=[source])
         info = self._index_json(layout.noise_index_prefix(source, noise), what, fix)
         if info.get("setting_fingerprint") != self.config.setting(noise).fingerprint():
             raise CacheError(what, f"stale: built with other parameters than the catalog declares; run {fix}")
@@ -216,7 +216,7 @@ class Catalog:
                 raise CacheError(
                     f"source '{idx.name}', noise setting '{noise}'",
                     f"its index lacks shard {shard['key']} (built for other scenes); run "
-                    f"{self.config.command(noise=[noise])}",
+                    f"{self.config.command(noise=[noise], sources=[idx.name])}",
                 )
             static.append(self._part("static", None, shard["key"], shard["fingerprint"], "features.zarr.zip", idx))
             identity.append(self._part("identity", noise, shard["key"], n["fingerprint"], "identity.zarr.zip", idx))
@@ -277,7 +277,7 @@ class Catalog:
             raise CacheError(
                 f"source '{idx.name}', noise setting '{noise}'",
                 f"its index holds {nidx['rows']['agents']} agent rows, the source's {idx.info['rows']['agents']}; "
-                f"run {self.config.command(noise=[noise])}",
+                f"run {self.config.command(noise=[noise], sources=[idx.name])}",
             )
         nprefix = layout.noise_index_prefix(idx.name, noise)
         agents = self._scan(idx.part("agents.parquet"), f"{idx.prefix}/{layout.INDEX_MANIFEST}")

@@ -94,8 +94,8 @@ class CatalogConfig:
     noise_seed: int = 0
     cache_given: bool = False  # the cache root came from --cache / cache=, not from the file
     storage_options: StorageOptions = field(default_factory=StorageOptions)  # fsspec kwargs of a URL cache
-    # what `lyftprep build` builds without --source (None: every source); `lyftprep init` leaves the giant
-    # train_full (and train) out so that nobody starts a 1 TB build by accident
+    # what `lyftprep build` builds without --source (None: every source); `lyftprep init` leaves train_full
+    # (134,622 scenes) out so that nobody starts a 1 TB build by accident
     default_sources: tuple[str, ...] | None = None
 
     @property

@@ -97,7 +97,7 @@ def _index(cat, prefix: str, report: VerifyReport, deep: bool, load, what: str, 
 
 
 def verify_source(cat, source: str, noise: Sequence[str], report: VerifyReport, deep: bool = True) -> None:
-    fix = cat.config.command(noise=noise)
+    fix = cat.config.command(noise=noise, sources=[source])
     idx = _index(
         cat, layout.index_prefix(source), report, deep, lambda: cat.source_index(source), f"source {source}", fix
     )
@@ -111,7 +111,7 @@ def verify_source(cat, source: str, noise: Sequence[str], report: VerifyReport, 
 
 
 def verify_setting(cat, source: str, noise: str, report: VerifyReport, deep: bool = True) -> None:
-    fix = cat.config.command(noise=[noise])
+    fix = cat.config.command(noise=[noise], sources=[source])
     what = f"source {source}, noise {noise}"
     nidx = _index(
         cat, layout.noise_index_prefix(source, noise), report, deep, lambda: cat.noise_index(source, noise), what, fix

@@ -114,6 +114,8 @@ def test_build_builds_only_the_named_sources(download, tmp_path, capsys):
     assert code == 0, text
     code, text = _run(capsys, "verify", "--catalog", out, "--source", "sample", "--quick")
     assert code == 3 and "NOT BUILT" in text, text  # named and not built
+    code, text = _run(capsys, "verify", "--catalog", out, "--source", "train_full", "--quick")
+    assert code == 3 and "--source train_full" in text, text  # the build it names builds the opt-in source
     code, text = _run(capsys, "catalog", "--catalog", out, "query", "speed_mps >= 0", "--source", "train",
                       "--source", "validate", "--format", "csv")  # fmt: skip
     assert code == 0, text
