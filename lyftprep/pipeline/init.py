@@ -29,8 +29,9 @@ OPT_IN_SOURCES = ("train_full",)  # ~8x the rest together: built only when named
 _CHOPPED = re.compile(r"^(?P<stem>.+)_chopped_(?P<frames>\d+)$")
 
 
-def find_stores(root: Path, max_depth: int = 3) -> list[Path]:
-    """zarr v2 groups (folders with ``.zgroup`` holding ``scenes``) under ``root``, sorted."""
+def find_stores(root: Path, max_depth: int = 4) -> list[Path]:
+    """zarr v2 groups (folders with ``.zgroup`` holding ``scenes``) under ``root``, sorted; deep enough for a
+    chopped set of a download unpacked one folder down (``x/scenes/validate_chopped_100/validate.zarr``)."""
     out = []
     for dirpath, dirnames, _ in os.walk(root):
         depth = len(Path(dirpath).relative_to(root).parts)
@@ -80,7 +81,7 @@ class DatasetLayout:
     """What ``init`` found in a dataset folder."""
 
     root: Path
-    download: bool  # laid out like the Lyft download (scenes/ holds a store of a documented name)
+    download: bool  # laid out like the Lyft download (a scenes/ folder holds a store of a documented name)
     stores: list[FoundStore] = field(default_factory=list)
     unrecognised: list[Path] = field(default_factory=list)  # listed, never made a source
     notes: list[str] = field(default_factory=list)
@@ -89,7 +90,7 @@ class DatasetLayout:
     aerial_map: Path | None = None
 
 
-def _chopped(root: Path, store: Path) -> FoundStore | None:
+def _chopped(store: Path) -> FoundStore | None:
     """``<stem>_chopped_<N>/<stem>.zarr`` (l5kit's create_chopped_dataset), its mask.npz and gt.csv."""
     m = _CHOPPED.match(store.parent.name)
     if m is None or store.name != f"{m['stem']}.zarr":
@@ -109,17 +110,19 @@ def _chopped(root: Path, store: Path) -> FoundStore | None:
 def scan_dataset(root: Path) -> DatasetLayout:
     """Find the stores of ``root`` and name their sources (see the module's docstring); nothing is read."""
     stores = find_stores(root)
-    scenes = root / "scenes"
-    download = any(s.parent == scenes and s.name.removesuffix(".zarr") in DOWNLOAD_STORES for s in stores)
-    out = DatasetLayout(root=root, download=download)
+    # the download's scenes/ folder: root/scenes, or one level down (a folder holding the unpacked download)
+    scenes_dirs = {
+        s.parent for s in stores if s.parent.name == "scenes" and s.name.removesuffix(".zarr") in DOWNLOAD_STORES
+    }
+    out = DatasetLayout(root=root, download=bool(scenes_dirs))
     for store in stores:
         stem = store.name.removesuffix(".zarr")
-        found = _chopped(root, store)
-        if found is None and download:
-            if store.parent == scenes and stem in DOWNLOAD_STORES:
+        found = _chopped(store)
+        if found is None and out.download:
+            if store.parent in scenes_dirs and stem in DOWNLOAD_STORES:
                 found = FoundStore(name=stem, store=store, split=split_of(stem))
-                if stem == "test" and (scenes / "mask.npz").is_file():
-                    found.mask = scenes / "mask.npz"
+                if stem == "test" and (store.parent / "mask.npz").is_file():
+                    found.mask = store.parent / "mask.npz"
             else:
                 out.unrecognised.append(store)
                 continue
@@ -138,12 +141,13 @@ def scan_dataset(root: Path) -> DatasetLayout:
             missing = [n for n, p in (("mask.npz", f.mask), ("gt.csv", f.ground_truth)) if p is None]
             out.notes.append(f"{f.store.parent}: no {' or '.join(missing)} (l5kit's chop writes both)")
     test = next((f for f in out.stores if f.name == "test"), None)
-    if download and (scenes / "mask.npz").is_file() and test is None:
-        out.notes.append(f"{scenes / 'mask.npz'}: the test set's mask, but there is no scenes/test.zarr")
-    if test is not None and test.mask is None and download:
-        out.notes.append("scenes/test.zarr has no scenes/mask.npz beside it (the download ships one)")
-    aerial = root / "aerial_map"
-    out.aerial_map = aerial if aerial.exists() else None
+    for scenes in sorted(scenes_dirs):
+        if (scenes / "mask.npz").is_file() and (test is None or test.store.parent != scenes):
+            out.notes.append(f"{scenes / 'mask.npz'}: the test set's mask, but there is no test.zarr beside it")
+    if test is not None and test.mask is None and out.download:
+        out.notes.append(f"{test.store} has no mask.npz beside it (the download ships scenes/mask.npz)")
+    near = [d.parent / "aerial_map" for d in sorted(scenes_dirs)] + [root / "aerial_map"]
+    out.aerial_map = next((a for a in near if a.exists()), None)
     return out
 
 

@@ -207,3 +207,17 @@ def test_an_l5kit_setting_without_equivalent_is_refused_naming_its_key(
     code, text = _run(capsys, "init", download, "--out", out, "--l5kit-config", cfg)
     assert code == 2 and f"key '{key}" in text and len(text.strip().splitlines()) == 1, text
     assert not out.exists()
+
+
+def test_the_download_one_folder_down_is_still_the_download(download, tmp_path, capsys):
+    """As Kaggle unpacks it: DATASET_DIR/lyft-motion-prediction-autonomous-vehicles/scenes/…"""
+    inner = tmp_path / "data" / "lyft-motion-prediction-autonomous-vehicles"
+    shutil.copytree(download, inner)
+    out = tmp_path / "lyft.yaml"
+    code, text = _run(capsys, "init", tmp_path / "data", "--out", out)
+    assert code == 0, text
+    src = yaml.safe_load(out.read_text())["sources"]
+    assert set(src) == {"sample", "train", "train_full", "validate", "validate_chopped_100", "test"}
+    assert src["test"]["mask"] == str(inner / "scenes" / "mask.npz")
+    assert src["validate"]["store"] == str(inner / "scenes" / "validate.zarr")
+    assert f"aerial_map {inner / 'aerial_map'}" in " ".join(text.split())
