@@ -10,7 +10,7 @@ local cache (``local_cache=DIR``, default ``~/.cache/lyftprep``), fetched whole 
 manifest (:mod:`lyftprep.cache.remote`).
 
     cat = Catalog.open("catalog.yaml")
-    cat.query("speed_mps > 3 and nn_dist_m < 4", source="sample", noise="idswitch-p0.02-N")
+    cat.query("speed_mps > 3 and nn_dist_m < 4", source="sample", noise="idswitch-p0.01-N")
 """
 
 from __future__ import annotations
@@ -138,7 +138,7 @@ class Catalog:
         if name in self._indices:
             return self._indices[name]
         prefix = layout.index_prefix(name)
-        info = self._index_json(prefix, f"source '{name}' (cache '{self.cache}')", self.config.command())
+        info = self._index_json(prefix, f"source '{name}' (cache '{self.cache}')", self.config.command(sources=[name]))
         if info.get("params_fingerprint") != self.config.features.fingerprint():
             raise CacheError(
                 f"source '{name}' (cache '{self.cache}')",
@@ -151,7 +151,7 @@ class Catalog:
     def noise_index(self, source: str, noise: str) -> dict:
         """The built noise index (``index.json``) of (source, setting); a CacheError when missing or stale."""
         what = f"source '{source}', noise setting '{noise}'"
-        fix = self.config.command(noise=[noise])
+        fix = self.config.command(noise=[noise], sources=[source])
         info = self._index_json(layout.noise_index_prefix(source, noise), what, fix)
         if info.get("setting_fingerprint") != self.config.setting(noise).fingerprint():
             raise CacheError(what, f"stale: built with other parameters than the catalog declares; run {fix}")
@@ -228,7 +228,7 @@ class Catalog:
                 raise CacheError(
                     f"source '{idx.name}', noise setting '{noise}'",
                     f"its index lacks shard {shard['key']} (built for other scenes); run "
-                    f"{self.config.command(noise=[noise])}",
+                    f"{self.config.command(noise=[noise], sources=[idx.name])}",
                 )
             static.append(self._part("static", None, shard["key"], shard["fingerprint"], "features.zarr.zip", idx))
             identity.append(self._part("identity", noise, shard["key"], n["fingerprint"], "identity.zarr.zip", idx))
@@ -289,7 +289,7 @@ class Catalog:
             raise CacheError(
                 f"source '{idx.name}', noise setting '{noise}'",
                 f"its index holds {nidx['rows']['agents']} agent rows, the source's {idx.info['rows']['agents']}; "
-                f"run {self.config.command(noise=[noise])}",
+                f"run {self.config.command(noise=[noise], sources=[idx.name])}",
             )
         nprefix = layout.noise_index_prefix(idx.name, noise)
         agents = self._scan(idx.part("agents.parquet"), f"{idx.prefix}/{layout.INDEX_MANIFEST}")

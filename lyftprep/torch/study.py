@@ -12,7 +12,6 @@ a finished model is not retrained, an evaluation already written for a finished 
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import time
 from dataclasses import dataclass
@@ -308,7 +307,7 @@ def run_study(study: Study, log=print) -> str:
     t = time.perf_counter()
     lyft_source = _lyft_source(study, cfg)
     built = [train_source, eval_source] + ([lyft_source] if lyft_source else [])
-    used = dataclasses.replace(cfg, sources={n: cfg.sources[n] for n in dict.fromkeys(built)})
+    used = cfg.selected(list(dict.fromkeys(built)))  # what `lyftprep build --source A --source B` builds
     report = run_build(used, noise=needed, workers=study.build_workers, progress=False, log=log)  # not the others
     if report.failures:
         raise BadInputError(
