@@ -92,7 +92,7 @@ def _describe_one(cat, source: str | None, noise: str) -> None:
     print(f"source {cat.source_name(source)}, noise {noise}: {samples.height} samples, {agents.height} agents")
     print("columns:", ", ".join(agents.columns))
     print()
-    idx = cat.source_index(args.source)
+    idx = cat.source_index(source)
     for line in quarantine_lines(idx.quarantined, idx.warnings):
         print(line)
     if idx.quarantined or idx.warnings:
