@@ -31,6 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from lyftprep.codestamp import code_stamp
 from lyftprep.maps.draw import (
     CROSSWALK_RGB,
     LANE_NOTL_RGB,
@@ -138,10 +139,12 @@ def render_block(
 
 
 def map_fingerprint(map_bytes: bytes, world_to_ecef: np.ndarray, params: RasterParams) -> str:
-    """sha256 over the schema version, the map file's bytes, ``world_to_ecef`` and the raster parameters."""
+    """sha256 over the schema version, the map file's bytes, ``world_to_ecef``, the raster parameters and the
+    rasteriser's code and libraries (:func:`~lyftprep.codestamp.code_stamp`: a new OpenCV redraws the raster)."""
     key = {
         "schema": SCHEMA,
         "version": SCHEMA_VERSION,
+        "code": code_stamp("map_raster"),
         "map_sha256": hashlib.sha256(map_bytes).hexdigest(),
         "world_to_ecef": np.asarray(world_to_ecef, dtype=np.float64).tolist(),
         "params": params.to_json(),

@@ -15,7 +15,9 @@
   with each shard's fingerprint, so readers find everything from the catalog without listing directories.
 * ``map_raster`` — the global semantic-map raster, once per (map file, raster parameters).
 
-Each fingerprint covers the stage's inputs' fingerprints, its parameters and its version, so a changed
+Each fingerprint covers the stage's inputs' fingerprints, its parameters, its version (the schema versions of
+what it writes) and :func:`~lyftprep.codestamp.code_stamp` (the code and library versions its bytes depend on:
+schemas/README.md, "Fingerprints"), so a changed
 noise setting touches only ``tracks``/``identity``/``noise_index`` of that setting, a changed raster parameter
 never reuses a stale shard, and an unchanged catalog rebuilds nothing.
 """
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from lyftprep.codestamp import code_stamp
 from lyftprep.features.config import FeatureParams
 from lyftprep.pipeline.fingerprint import digest
 from lyftprep.schemas.shards import AGENT_INDEX, AGENT_NOISE_INDEX, IDENTITY, SAMPLE_INDEX, STATIC, TRACKS
@@ -39,7 +42,7 @@ class Stage:
     outputs: tuple[str, ...]
 
 
-# Bump a stage's version when its code changes what it writes for the same inputs.
+# A stage's version: bumped with the schema versions of what it writes (code edits are seen by code_stamp).
 STAGES: tuple[Stage, ...] = (
     Stage("scenes", 1, "shard", ("store",), ()),
     Stage("tracks", 1 + TRACKS.version * 100, "shard × setting", ("scenes",), ("tracks.parquet",)),
@@ -64,28 +67,33 @@ STAGES: tuple[Stage, ...] = (
 STAGE = {s.name: s for s in STAGES}
 
 
+def _fingerprint(stage: str, *parts: object) -> str:
+    """A stage's fingerprint: its name, version and code stamp, then its inputs and parameters."""
+    return digest(stage, STAGE[stage].version, code_stamp(stage), *parts)
+
+
 def scenes_fingerprint(rows_digest: str) -> str:
     """A shard's input: the digest of its block of scenes (``L5KitStore.rows_digest``)."""
     return digest("scenes", STAGE["scenes"].version, rows_digest)
 
 
 def tracks_fingerprint(scenes_fp: str, setting: NoiseSetting) -> str:
-    return digest("tracks", STAGE["tracks"].version, scenes_fp, setting.fingerprint())
+    return _fingerprint("tracks", scenes_fp, setting.fingerprint())
 
 
 def static_fingerprint(scenes_fp: str, params: FeatureParams, map_fp: str | None, split: str) -> str:
-    return digest("static", STAGE["static"].version, scenes_fp, params.fingerprint(), map_fp, split)
+    return _fingerprint("static", scenes_fp, params.fingerprint(), map_fp, split)
 
 
 def identity_fingerprint(scenes_fp: str, params: FeatureParams, tracks_fp: str) -> str:
-    return digest("identity", STAGE["identity"].version, scenes_fp, params.fingerprint(), tracks_fp)
+    return _fingerprint("identity", scenes_fp, params.fingerprint(), tracks_fp)
 
 
 def index_fingerprint(static_fps: list[str]) -> str:
-    return digest("index", STAGE["index"].version, static_fps)
+    return _fingerprint("index", static_fps)
 
 
 def noise_index_fingerprint(identity_fps: list[str], index_fp: str) -> str:
     """A setting's index is tied to the source index it extends (row for row): a rebuilt source index (another
     map, say) rewrites it too, so a reader never pairs a setting's rows with another version of the samples."""
-    return digest("noise_index", STAGE["noise_index"].version, identity_fps, index_fp)
+    return _fingerprint("noise_index", identity_fps, index_fp)

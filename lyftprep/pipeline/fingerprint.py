@@ -6,8 +6,6 @@ import hashlib
 import json
 from typing import Any
 
-from lyftprep import __version__
-
 
 def digest(*parts: Any) -> str:
     """sha256 (first 24 hex digits) of the parts' canonical JSON."""
@@ -23,7 +21,3 @@ def _default(obj: Any) -> Any:
     if isinstance(obj, set | frozenset):
         return sorted(obj)
     raise TypeError(f"cannot fingerprint {type(obj).__name__}")
-
-
-def package_version() -> str:
-    return __version__
