@@ -6,5 +6,7 @@ A cache root is a local or shared-filesystem folder (``fs.LocalCacheFS``) or any
 object store, with ``objlock`` for its lock, ``mirror`` for the readers' size-bounded local copies and
 ``prefetch`` to fetch them ahead of a sampler); ``storage.open_cache_fs`` picks, ``paths`` reads and hashes
 local paths and URLs alike, and ``options`` holds the storage options (credentials) that are never shown or
-written. Imports go one way: storage → remote → fs → folder → manifest → paths / layout.
+written. Imports go one way: storage → remote → fs → manifest / folder → paths / layout (``manifest`` owns the
+manifests' one format and names the storage it needs as a protocol; ``tests/test_import_graph.py`` checks that no
+module of lyftprep imports itself through others).
 """

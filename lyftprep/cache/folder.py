@@ -1,7 +1,8 @@
-"""Folder outputs (the map raster, the embedded synthetic inputs) on a filesystem: staged, manifested, renamed.
+"""Folder outputs (the map raster, the embedded synthetic inputs) on a filesystem: staged, then renamed into place.
 
 A folder is written into a fresh staging folder next to its final place, gets ``MANIFEST.json`` (fingerprint, row
-counts, every file's size and sha256) last, then is renamed into place (an object store uploads the files, then
+counts, every file's size and sha256: :func:`lyftprep.cache.manifest.write_folder_manifest`) last, then is renamed
+into place (an object store uploads the files, then
 the manifest: :mod:`lyftprep.cache.remote`). A folder without a manifest,
 or whose manifest does not match its files, is never treated as complete; a killed build leaves at most a
 staging folder, which the next build removes.
@@ -9,15 +10,12 @@ staging folder, which the next build removes.
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import uuid
 from pathlib import Path
 
 from lyftprep.cache.layout import FOLDER_MANIFEST
-from lyftprep.cache.manifest import seal
-from lyftprep.cache.paths import sha256_path
 
 MANIFEST = FOLDER_MANIFEST
 STAGING_PREFIX = ".staging-"
@@ -33,35 +31,6 @@ def staging_dir(final: str | os.PathLike[str]) -> str:
     return str(tmp)
 
 
-def _files(root: Path) -> list[str]:
-    out = []
-    for dirpath, _, names in os.walk(root):
-        for n in names:
-            rel = os.path.relpath(os.path.join(dirpath, n), root)
-            if rel != MANIFEST:
-                out.append(rel)
-    return sorted(out)
-
-
-def write_manifest(tmp: str, stage: str, fingerprint: str, rows: dict[str, int], extra: dict | None = None) -> dict:
-    root = Path(tmp)
-    files = {rel: {"bytes": (root / rel).stat().st_size, "sha256": sha256_path(root / rel)} for rel in _files(root)}
-    manifest = {
-        "stage": stage,
-        "fingerprint": fingerprint,
-        "rows": rows,
-        "files": files,
-        "bytes": sum(f["bytes"] for f in files.values()),
-        **(extra or {}),
-    }
-    manifest = seal(manifest)
-    with open(root / MANIFEST, "w") as fh:
-        json.dump(manifest, fh, indent=1, sort_keys=True)
-        fh.flush()
-        os.fsync(fh.fileno())
-    return manifest
-
-
 def publish(tmp: str, final: str | os.PathLike[str]) -> None:
     """Move a staged folder (with its manifest) into place, replacing an older version."""
     final = Path(final)
@@ -74,21 +43,6 @@ def publish(tmp: str, final: str | os.PathLike[str]) -> None:
     os.rename(tmp, final)
     if retired is not None:
         shutil.rmtree(retired, ignore_errors=True)
-
-
-def read_manifest(folder: str | os.PathLike[str]) -> dict | None:
-    """The folder's manifest, or None when it is missing or unreadable (then the folder is not complete)."""
-    try:
-        with open(Path(folder) / MANIFEST) as fh:
-            manifest = json.load(fh)
-    except (OSError, json.JSONDecodeError):
-        return None
-    return manifest if isinstance(manifest, dict) and "fingerprint" in manifest else None
-
-
-def is_current(folder: str | os.PathLike[str], fingerprint: str) -> bool:
-    m = read_manifest(folder)
-    return m is not None and m.get("fingerprint") == fingerprint
 
 
 def clean_staging(root: str | os.PathLike[str]) -> int:

@@ -25,7 +25,8 @@ from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 from lyftprep.cache import layout
-from lyftprep.cache.folder import clean_staging, is_current, publish, read_manifest, staging_dir
+from lyftprep.cache.folder import clean_staging, publish, staging_dir
+from lyftprep.cache.manifest import folder_is_current, read_folder_manifest
 from lyftprep.cache.paths import sha256_path
 
 TMP_PREFIX = ".tmp-"
@@ -206,15 +207,15 @@ class LocalCacheFS(CacheFS):
         """Rename into place, replacing an older version; when another process finished the same output first
         (same fingerprint), keep theirs."""
         final = self.path(prefix)
-        fingerprint = (read_manifest(staged) or {}).get("fingerprint")
+        fingerprint = (read_folder_manifest(staged) or {}).get("fingerprint")
         try:
-            if fingerprint is not None and is_current(final, fingerprint):
+            if fingerprint is not None and folder_is_current(final, fingerprint):
                 shutil.rmtree(staged, ignore_errors=True)
             else:
                 publish(staged, final)
         except OSError:
             shutil.rmtree(staged, ignore_errors=True)
-            if fingerprint is None or not is_current(final, fingerprint):
+            if fingerprint is None or not folder_is_current(final, fingerprint):
                 raise
 
     # ---- reading ------------------------------------------------------------------------------------------

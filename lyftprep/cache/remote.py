@@ -29,8 +29,8 @@ from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
 from lyftprep.cache import layout
-from lyftprep.cache.folder import is_current
 from lyftprep.cache.fs import CacheFS
+from lyftprep.cache.manifest import folder_is_current, read_folder_manifest, read_manifest, write_local
 from lyftprep.cache.mirror import LocalMirror
 from lyftprep.cache.options import StorageOptions
 from lyftprep.cache.paths import sha256_path
@@ -143,13 +143,12 @@ class RemoteCacheFS(CacheFS):
 
     def publish_folder(self, staged: str, prefix: str) -> None:
         """Upload every file, then the folder's MANIFEST.json; then remove what only the previous one named."""
-        import json
-
         try:
-            with open(os.path.join(staged, layout.FOLDER_MANIFEST)) as fh:
-                manifest = json.load(fh)
-            previous = self.read_json(f"{prefix}/{layout.FOLDER_MANIFEST}") or {}
-            names = sorted(manifest.get("files", {}))
+            manifest = read_folder_manifest(staged)
+            if manifest is None:
+                raise CacheError(f"staged folder '{staged}'", f"no readable {layout.FOLDER_MANIFEST}: not published")
+            previous = read_manifest(self, f"{prefix}/{layout.FOLDER_MANIFEST}") or {}
+            names = sorted(manifest["files"])
             if names:
                 self.fs.put(
                     [os.path.join(staged, *n.split("/")) for n in names], [self.full(f"{prefix}/{n}") for n in names]
@@ -232,8 +231,8 @@ class RemoteCacheFS(CacheFS):
     def _listed(self, key: str) -> dict:
         """The manifest record (bytes, sha256) of ``key``: what a local copy must match."""
         manifest_key, name = layout.manifest_of(key)
-        m = self.read_json(manifest_key)
-        info = (m or {}).get("files", {}).get(name) if isinstance((m or {}).get("files"), dict) else None
+        m = read_manifest(self, manifest_key)
+        info = None if m is None else m["files"].get(name)
         if info is None:
             raise CacheError(
                 f"cache object '{self.path(key)}'",
@@ -264,20 +263,18 @@ class RemoteCacheFS(CacheFS):
         """Every file of the folder output at ``prefix`` (a map raster), fetched once and checked against its
         MANIFEST.json, which is written last locally too (a local copy is complete exactly when it has one)."""
         final = self.reader_path(prefix)
-        manifest = self.read_json(f"{prefix}/{layout.FOLDER_MANIFEST}")
-        if manifest is None or not isinstance(manifest.get("files"), dict):
+        manifest = read_manifest(self, f"{prefix}/{layout.FOLDER_MANIFEST}")
+        if manifest is None:
             raise CacheError(f"cache folder '{self.path(prefix)}'", "missing or incomplete: rerun `lyftprep build`")
-        if is_current(final, manifest["fingerprint"]):
+        if folder_is_current(final, manifest["fingerprint"]):
             self.mirror.touch(os.path.join(final, layout.FOLDER_MANIFEST))
             return final
         with self.mirror.locked_path(final):
-            if not is_current(final, manifest["fingerprint"]):
+            if not folder_is_current(final, manifest["fingerprint"]):
                 self._fetch_folder(prefix, final, manifest)
         return final
 
     def _fetch_folder(self, prefix: str, final: str, manifest: dict) -> None:
-        import json
-
         files = manifest["files"]
         todo = [n for n, info in sorted(files.items()) if _local_size(os.path.join(final, n)) != info["bytes"]]
         tmps = [self.mirror.temp_path(os.path.join(final, *n.split("/"))) for n in todo]
@@ -292,8 +289,7 @@ class RemoteCacheFS(CacheFS):
                 with contextlib.suppress(FileNotFoundError):
                     os.remove(tmp)
         tmp = self.mirror.temp_path(os.path.join(final, layout.FOLDER_MANIFEST))
-        with open(tmp, "w") as fh:
-            json.dump(manifest, fh, indent=1, sort_keys=True)
+        write_local(tmp, manifest)
         os.replace(tmp, os.path.join(final, layout.FOLDER_MANIFEST))
 
     # ---- removing -----------------------------------------------------------------------------------------

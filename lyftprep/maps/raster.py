@@ -294,8 +294,7 @@ def build_raster_in(fs, prefix: str, pb_path: str | Path, world_to_ecef: np.ndar
     with the manifest last to an object store), so ``lyftprep verify`` can check every tile. A raster without
     a current manifest (a killed build's, or one written before rasters had manifests) is rebuilt.
     """
-    from lyftprep.cache.folder import write_manifest
-    from lyftprep.cache.manifest import has_fingerprint
+    from lyftprep.cache.manifest import has_fingerprint, write_folder_manifest
     from lyftprep.maps.reader import read_semantic_map
 
     params = params or RasterParams()
@@ -309,7 +308,7 @@ def build_raster_in(fs, prefix: str, pb_path: str | Path, world_to_ecef: np.ndar
     tmp = fs.staging_folder(key)
     map_file = str(pb_path).rstrip("/").rsplit("/", 1)[-1]
     stats = build_map_raster(geom, params, tmp, {"fingerprint": fingerprint, "map_file": map_file})
-    write_manifest(
+    write_folder_manifest(
         tmp, "map_raster", fingerprint, {"tiles_rgb": stats["tiles_rgb"], "tiles_light": stats["tiles_light"]}
     )
     fs.publish_folder(tmp, key)

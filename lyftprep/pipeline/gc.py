@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from lyftprep.cache import layout
 from lyftprep.cache.fs import CacheFS
 from lyftprep.cache.lock import cache_lock
+from lyftprep.cache.manifest import read_manifest
 from lyftprep.cache.storage import open_cache_fs
 from lyftprep.pipeline.config import CatalogConfig
 from lyftprep.pipeline.inputs import resolve_inputs, synthetic_key
@@ -71,7 +72,7 @@ def referenced(cfg: CatalogConfig, fs: CacheFS, log=print) -> tuple[set[str], se
                 files.update(f"{prefix}/{layout.part_name(spec.key, fp, p)}" for p in layout.STAGE_PARTS[stage])
         for prefix in [layout.index_prefix(name)] + [layout.noise_index_prefix(name, s.name) for s in cfg.noise]:
             files.add(f"{prefix}/{layout.INDEX_MANIFEST}")
-            m = fs.read_json(f"{prefix}/{layout.INDEX_MANIFEST}") or {}
+            m = read_manifest(fs, f"{prefix}/{layout.INDEX_MANIFEST}") or {}
             files.update(f"{prefix}/{n}" for n in m.get("files", {}))
     return files, folders
 

@@ -12,9 +12,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from lyftprep.cache import layout
-from lyftprep.cache.folder import write_manifest
 from lyftprep.cache.fs import CacheFS
-from lyftprep.cache.manifest import has_fingerprint
+from lyftprep.cache.manifest import has_fingerprint, write_folder_manifest
 from lyftprep.cache.paths import is_url
 from lyftprep.cache.storage import open_cache_fs
 from lyftprep.errors import CatalogError
@@ -72,7 +71,7 @@ def ensure_synthetic(cache: str | CacheFS, spec: SyntheticSpec, log=print) -> st
     if spec.density is not None:
         kwargs["density"] = spec.density
     generate_dataset(tmp, **kwargs)
-    write_manifest(tmp, "synthetic", fp, {"scenes": spec.scenes})
+    write_folder_manifest(tmp, "synthetic", fp, {"scenes": spec.scenes})
     fs.publish_folder(tmp, key)
     return fs.path(key)
 

@@ -22,7 +22,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from lyftprep.cache import layout
-from lyftprep.cache.manifest import Problem, seal_intact, verify_files, verify_folder_output, verify_manifest
+from lyftprep.cache.manifest import (
+    Problem,
+    read_manifest,
+    seal_intact,
+    verify_files,
+    verify_folder_output,
+    verify_manifest,
+)
 from lyftprep.errors import BadInputError, CacheError
 
 
@@ -80,8 +87,8 @@ def _index(cat, prefix: str, report: VerifyReport, deep: bool, load, what: str, 
     if not fs.exists(key):
         report.not_built.append(NotBuilt(what, "", f"run {fix}"))
         return None
-    m = fs.read_json(key)
-    if m is None or not isinstance(m.get("files"), dict):
+    m = read_manifest(fs, key)
+    if m is None:
         report.add(fs.path(key), [Problem(fs.path(key), "missing or unreadable manifest")])
         return None
     if not seal_intact(m):

@@ -11,9 +11,15 @@ import uuid
 
 import pytest
 
-from lyftprep.cache.folder import write_manifest
 from lyftprep.cache.fs import LocalCacheFS
-from lyftprep.cache.manifest import StageOutput, seal, seal_intact, verify_folder_output, verify_manifest
+from lyftprep.cache.manifest import (
+    StageOutput,
+    seal,
+    seal_intact,
+    verify_folder_output,
+    verify_manifest,
+    write_folder_manifest,
+)
 from lyftprep.cache.options import StorageOptions
 from lyftprep.cache.remote import RemoteCacheFS
 from lyftprep.cache.storage import open_cache_fs
@@ -88,7 +94,7 @@ def test_folder_outputs_publish_verify_and_copy(fs, tmp_path):
     os.makedirs(os.path.join(staged, "rgb", "c"))
     open(os.path.join(staged, "rgb", "c", "0"), "wb").write(b"tile")
     open(os.path.join(staged, "zarr.json"), "w").write("{}")
-    write_manifest(staged, "map_raster", "fp", {})
+    write_folder_manifest(staged, "map_raster", "fp", {})
     fs.publish_folder(staged, "maps/r.zarr")
     assert not os.path.exists(staged) and verify_folder_output(fs, "maps/r.zarr") == []
     local = fs.local_folder("maps/r.zarr")
