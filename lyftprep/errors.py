@@ -48,6 +48,10 @@ class BuildError(LyftprepError):
     """A build that could not finish (the failure ledger names the scenes)."""
 
 
+class LockLost(BuildError):
+    """The build's cache lock was taken over by another build: it must publish nothing more."""
+
+
 def location(
     store: str | None = None,
     array: str | None = None,

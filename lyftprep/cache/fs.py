@@ -39,6 +39,14 @@ class CacheFS:
 
     root: str
     is_remote = False
+    # Called before every publish (a manifest, index.json, BUILD.json: ``write_json``; a folder output; a ledger
+    # line): raises (LockLost) when the build lost its lock. Set by the build, on the driver's and each task's
+    # storage; None elsewhere.
+    publish_guard: Callable[[], None] | None = None
+
+    def before_publish(self) -> None:
+        if self.publish_guard is not None:
+            self.publish_guard()
 
     # ---- naming and reading (implemented by each storage) -------------------------------------------------
     def path(self, key: str) -> str:
@@ -142,6 +150,8 @@ class CacheFS:
             return list(pool.map(fn, items))
 
     def write_json(self, key: str, obj: object) -> None:
+        """Write a JSON document (every manifest, index.json and BUILD.json is one: a publish)."""
+        self.before_publish()
         self.write_bytes(key, json.dumps(obj, indent=1, sort_keys=True).encode())
 
     def read_json(self, key: str) -> dict | None:
@@ -196,6 +206,7 @@ class LocalCacheFS(CacheFS):
         self.commit(staging, key)
 
     def append_line(self, key: str, line: str) -> None:
+        self.before_publish()
         os.makedirs(os.path.dirname(self.path(key)), exist_ok=True)
         with open(self.path(key), "a") as fh:
             fh.write(line.rstrip("\n") + "\n")
@@ -209,6 +220,7 @@ class LocalCacheFS(CacheFS):
         final = self.path(prefix)
         fingerprint = (read_folder_manifest(staged) or {}).get("fingerprint")
         try:
+            self.before_publish()
             if fingerprint is not None and folder_is_current(final, fingerprint):
                 shutil.rmtree(staged, ignore_errors=True)
             else:

@@ -2,8 +2,16 @@
 
 On a local or shared filesystem it is an fcntl lock on ``<cache>/.lock`` (released by the kernel when the holder
 dies); on an object store, lock objects created with a conditional put and renewed while the build runs
-(:mod:`lyftprep.cache.objlock`). Either way the context manager yields a handle whose ``check()`` raises when the
-lock was lost (an object-store lock taken over after it expired), so the build stops before publishing.
+(:mod:`lyftprep.cache.objlock`). Either way the context manager yields a handle whose ``check()`` raises
+:class:`~lyftprep.errors.LockLost` when the lock was lost, and whose ``token()`` is what a worker process needs
+to check the same (``token.verify(fs)``: one small read, a file or the lock objects). The build checks before
+every publish (each manifest, BUILD.json, the ledger: ``CacheFS.publish_guard``), so a build whose lock was taken
+over stops at its next publish.
+
+Each acquisition writes a fresh owner id into the lock file (line 2, under the holder's "pid N on HOST"). The
+kernel's lock cannot be lost, but the file can be replaced: removed by hand or by a tidy-up, or on a shared
+filesystem whose fcntl locks do not reach every machine, where a second build then locks a new file. The owner
+id in the file is what a check compares.
 """
 
 from __future__ import annotations
@@ -13,22 +21,77 @@ import fcntl
 import os
 import socket
 import time
+import uuid
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Protocol
 
 from lyftprep.cache.layout import LOCK
-from lyftprep.errors import BuildError
+from lyftprep.errors import BuildError, LockLost
+
+
+class LockStorage(Protocol):
+    """What a lock check reads of a cache's storage (:class:`~lyftprep.cache.fs.CacheFS` has it)."""
+
+    root: str
+
+    def path(self, key: str) -> str: ...
+    def read_bytes(self, key: str) -> bytes | None: ...
+
+
+def _parse(text: str) -> tuple[str, str | None]:
+    """(holder, owner id) of a lock file's content."""
+    lines = text.strip().splitlines()
+    holder = lines[0].strip() if lines and lines[0].strip() else "another process"
+    owner = lines[1].strip().removeprefix("owner ") if len(lines) > 1 else None
+    return holder, owner
+
+
+@dataclass(frozen=True)
+class FileLockToken:
+    """What a process needs to check that the build still holds a filesystem cache's lock (picklable)."""
+
+    owner: str
+
+    def verify(self, fs: LockStorage) -> None:
+        """Raise :class:`LockLost` unless the lock file still carries this build's owner id."""
+        _verify(self.owner, fs.read_bytes(LOCK), fs.path(LOCK), fs.root)
+
+
+def _verify(owner: str, raw: bytes | None, path: str, root: str) -> None:
+    if raw is None:
+        why = f"the lock file {path} was removed"
+    else:
+        holder, found = _parse(raw.decode(errors="replace"))
+        if found == owner:
+            return
+        why = f"the lock file {path} now names {holder}"
+    raise LockLost(f"lost the cache lock of {root} ({why}): this build publishes nothing more; rerun it")
 
 
 class HeldLock:
-    """A lock held for as long as the kernel keeps the descriptor: it cannot be lost."""
+    """A lock held for as long as the kernel keeps the descriptor, checked against the lock file's owner id."""
+
+    def __init__(self, root: str, owner: str) -> None:
+        self.root, self.owner = root, owner
+
+    def token(self) -> FileLockToken:
+        return FileLockToken(self.owner)
 
     def check(self) -> None:
-        """Raise when the lock is no longer held (never, here)."""
+        """Raise :class:`LockLost` when the lock file was replaced (another build may be writing)."""
+        path = os.path.join(self.root, LOCK)
+        try:
+            with open(path, "rb") as fh:
+                raw: bytes | None = fh.read()
+        except FileNotFoundError:
+            raw = None
+        _verify(self.owner, raw, path, self.root)
 
 
 def _holder(fh) -> str:
     fh.seek(0)
-    return fh.read().strip() or "another process"
+    return _parse(fh.read())[0]
 
 
 @contextlib.contextmanager
@@ -60,11 +123,12 @@ def file_lock(
                             f"the cache {root} is locked by {holder}: wait for that build to finish"
                         ) from None
                     time.sleep(0.2)
+        owner = uuid.uuid4().hex
         fh.seek(0)
         fh.truncate()
-        fh.write(f"pid {os.getpid()} on {socket.gethostname()}")
+        fh.write(f"pid {os.getpid()} on {socket.gethostname()}\nowner {owner}\n")
         fh.flush()
-        yield HeldLock()
+        yield HeldLock(root, owner)
     finally:
         with contextlib.suppress(OSError):
             fcntl.flock(fh, fcntl.LOCK_UN)

@@ -14,9 +14,13 @@ generation while that record is neither expired nor released:
 * **release**: rewrite the own record as released (the highest generation is never deleted, so a generation
   number is never reused).
 
-A build that finds it has been taken over (it was paused for longer than the TTL) marks the lock lost; the
-runner checks before publishing indices and stops. Expiries are wall-clock times, so the machines' clocks must
-agree to better than the TTL minus the renewal interval (40 s by default).
+A build that finds it has been taken over (it was paused for longer than the TTL) marks the lock lost. Before
+every publish (each shard manifest a worker writes, every BUILD.json save, each index) the publisher verifies
+the lock with :class:`ObjectLockToken` (two small requests: list ``.locks/``, read its own record): its
+generation must still be the highest and its record its own and not released, else
+:class:`~lyftprep.errors.LockLost` stops the build. What is left is a takeover landing between that check and the
+manifest's PUT: a window of a request or two, not the length of a build. Expiries are wall-clock times, so the
+machines' clocks must agree to better than the TTL minus the renewal interval (40 s by default).
 
 A storage that ignores the create condition (checked once per acquire with a probe object) cannot queue builds
 safely: there a second build is refused with a message while a live lock exists.
@@ -36,7 +40,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 
 from lyftprep.cache.layout import LOCKS
-from lyftprep.errors import BuildError
+from lyftprep.errors import BuildError, LockLost
 
 DEFAULT_TTL_S = 60.0  # LYFTPREP_LOCK_TTL_S overrides
 POLL_S = 1.0
@@ -65,6 +69,35 @@ class LockRecord:
         return not self.released and self.expires > now
 
 
+def _generations(fs) -> list[int]:
+    return sorted(int(m.group(1)) for n in fs.listdir(LOCKS) if (m := _GENERATION.match(n)))
+
+
+def _key(generation: int) -> str:
+    return f"{LOCKS}/{generation:012d}.json"
+
+
+@dataclass(frozen=True)
+class ObjectLockToken:
+    """What a process needs to check that the build still holds an object store's lock (picklable)."""
+
+    generation: int
+    owner: str
+
+    def verify(self, fs) -> None:
+        """Raise :class:`LockLost` unless this build's generation is the highest and its record still its own."""
+        gens = _generations(fs)
+        if gens and gens[-1] == self.generation:
+            record = LockRecord.from_bytes(fs.read_bytes(_key(self.generation)))
+            if record is not None and record.owner == self.owner and not record.released:
+                return
+            why = "its lock record was replaced or released"
+        else:
+            top = LockRecord.from_bytes(fs.read_bytes(_key(gens[-1]))) if gens else None
+            why = f"taken over by {top.holder if top else 'another build'} after it expired"
+        raise LockLost(f"lost the cache lock of {fs.root} ({why}): this build publishes nothing more; rerun it")
+
+
 def lock_ttl_s() -> float:
     return float(os.environ.get("LYFTPREP_LOCK_TTL_S", DEFAULT_TTL_S))
 
@@ -88,10 +121,10 @@ class ObjectLock:
     # ---- the objects ----------------------------------------------------------------------------------------
     @staticmethod
     def key(generation: int) -> str:
-        return f"{LOCKS}/{generation:012d}.json"
+        return _key(generation)
 
     def generations(self) -> list[int]:
-        return sorted(int(m.group(1)) for n in self.fs.listdir(LOCKS) if (m := _GENERATION.match(n)))
+        return _generations(self.fs)
 
     def record(self, generation: int) -> LockRecord | None:
         return LockRecord.from_bytes(self.fs.read_bytes(self.key(generation)))
@@ -191,10 +224,21 @@ class ObjectLock:
         self._thread = threading.Thread(target=beat, name="lyftprep-lock-heartbeat", daemon=True)
         self._thread.start()
 
+    def token(self) -> ObjectLockToken:
+        if self.generation is None:
+            raise BuildError(f"the cache lock of {self.fs.root} is not held")
+        return ObjectLockToken(self.generation, self.owner)
+
     def check(self) -> None:
-        """Raise when the lock was lost: the build must not publish anything more."""
+        """Raise :class:`LockLost` when the lock was lost (the heartbeat found it, or the lock objects say so):
+        the build must not publish anything more."""
         if self.lost:
-            raise BuildError(f"lost the cache lock of {self.fs.root} ({self.lost}); rerun the build")
+            raise LockLost(f"lost the cache lock of {self.fs.root} ({self.lost}); rerun the build")
+        try:
+            self.token().verify(self.fs)
+        except LockLost:
+            self.lost = "taken over: the lock objects say so"
+            raise
 
     def release(self) -> None:
         self._stop.set()

@@ -135,6 +135,7 @@ class RemoteCacheFS(CacheFS):
         return True
 
     def append_line(self, key: str, line: str) -> None:
+        self.before_publish()
         old = self.read_bytes(key) or b""
         self.write_bytes(key, old + (line.rstrip("\n") + "\n").encode())
 
@@ -144,6 +145,7 @@ class RemoteCacheFS(CacheFS):
     def publish_folder(self, staged: str, prefix: str) -> None:
         """Upload every file, then the folder's MANIFEST.json; then remove what only the previous one named."""
         try:
+            self.before_publish()
             manifest = read_folder_manifest(staged)
             if manifest is None:
                 raise CacheError(f"staged folder '{staged}'", f"no readable {layout.FOLDER_MANIFEST}: not published")

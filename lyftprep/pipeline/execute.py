@@ -11,6 +11,7 @@ import contextlib
 import os
 import sys
 from collections.abc import Callable, Iterator
+from typing import Any
 
 from lyftprep.pipeline.plan import ShardJob
 from lyftprep.pipeline.stages import ShardResult, failure_record, run_shard
@@ -75,8 +76,10 @@ def run_jobs(
     workers: int | None = None,
     progress: bool = True,
     on_result: Callable[[ShardJob, ShardResult], None] | None = None,
+    lock: Any = None,
 ) -> list[ShardResult]:
-    """Run every job; ``workers=0`` runs them in this process (debugging, tests). Results in completion order."""
+    """Run every job; ``workers=0`` runs them in this process (debugging, tests). Results in completion order.
+    ``lock``: the build's lock token (``token.verify(fs)``), which each task checks before every publish."""
     if not jobs:
         return []
     results: list[ShardResult] = []
@@ -88,7 +91,7 @@ def run_jobs(
 
     if workers == 0:
         for job in jobs:
-            done(job, run_shard(job))
+            done(job, run_shard(job, lock))
         return results
     from distributed import as_completed
     from tqdm import tqdm
@@ -100,7 +103,7 @@ def run_jobs(
         of_future = {}
 
         def submit(job: ShardJob):
-            fut = client.submit(run_shard, job, key=f"shard-{job.source}-{job.shard.key}", retries=2, pure=False)
+            fut = client.submit(run_shard, job, lock, key=f"shard-{job.source}-{job.shard.key}", retries=2, pure=False)
             of_future[fut.key] = job
             return fut
 

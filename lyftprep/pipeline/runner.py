@@ -1,6 +1,9 @@
 """``lyftprep build``: plan against the cache, run the stale shard jobs, write the indices, record the state.
 
-The driver holds the cache lock throughout, so one build writes a cache at a time. Failures go to the ledger,
+The driver holds the cache lock throughout, so one build writes a cache at a time, and the lock is checked before
+every publish — each manifest a task writes (against the lock's token, in the worker's process), each index,
+every BUILD.json save, the ledger — so a build whose lock was taken over stops at its next publish with
+:class:`~lyftprep.errors.LockLost`. Failures go to the ledger,
 and a source's index is published only when every one of its shards is complete: nothing stale or partial is
 ever served. The pieces: :mod:`~lyftprep.pipeline.plan` (what is stale, estimates), :mod:`~.execute` (Dask),
 :mod:`~.stages` (the shard task), :mod:`~.index` (indices), :mod:`~.state` (BUILD.json, ledger),
@@ -18,6 +21,7 @@ from lyftprep.cache import layout
 from lyftprep.cache.fs import CacheFS
 from lyftprep.cache.lock import cache_lock
 from lyftprep.cache.storage import open_cache_fs
+from lyftprep.errors import LockLost
 from lyftprep.pipeline.config import CatalogConfig
 from lyftprep.pipeline.costs import record_costs
 from lyftprep.pipeline.execute import run_jobs
@@ -84,6 +88,8 @@ class _Recorder:
         self.fs, self.state, self.save_every, self.n = fs, state, save_every, 0
 
     def __call__(self, job: ShardJob, result: ShardResult) -> None:
+        if any(f["error"] == LockLost.__name__ for f in result.failures):
+            self.fs.before_publish()  # a task found the lock lost: the driver's check raises and the build stops
         spec = job.shard
         ran = set(result.ran)
         if "static" in ran:
@@ -116,6 +122,7 @@ def run_build(
         plan = plan_build(cfg, fs, noise, generate=False, log=log)
         return BuildReport(plan, Counter(), [], time.perf_counter() - t0, [])
     with cache_lock(fs, log) as lock:
+        fs.publish_guard = lock.check  # every manifest, index, BUILD.json save and ledger line checks the lock
         if fs.exists(layout.RUNNING):  # the last build did not end: it may have left staged files behind
             removed = remove_leftovers(fs)
             if removed:
@@ -127,7 +134,7 @@ def run_build(
         map_rasters(cfg, fs, plan, log)
         state = plan.state  # BUILD.json as planned, the current outputs recorded
         state.catalog = cfg.path
-        results = run_jobs(plan.jobs, scheduler, workers, progress, on_result=_Recorder(fs, state))
+        results = run_jobs(plan.jobs, scheduler, workers, progress, on_result=_Recorder(fs, state), lock=lock.token())
         ran: Counter = Counter()
         failures: list[dict] = []
         seconds: Counter = Counter()

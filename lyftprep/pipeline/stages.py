@@ -19,7 +19,7 @@ import polars as pl
 from lyftprep.cache import layout
 from lyftprep.cache.manifest import StageOutput
 from lyftprep.cache.storage import open_cache_fs
-from lyftprep.errors import BadInputError, CacheError
+from lyftprep.errors import BadInputError, CacheError, LockLost
 from lyftprep.io import open_store
 from lyftprep.pipeline.faults import fault_point
 from lyftprep.pipeline.plan import ShardJob
@@ -103,9 +103,11 @@ def _write_parquet(df: pl.DataFrame, path: str) -> None:
 class ShardTask:
     """One shard job being run: its scenes, and what the stages computed that later stages reuse."""
 
-    def __init__(self, job: ShardJob) -> None:
+    def __init__(self, job: ShardJob, lock=None) -> None:
         self.job = job
         self.fs = open_cache_fs(job.cache, job.storage_options)
+        if lock is not None:  # the build's lock token: every manifest this task publishes is checked against it
+            self.fs.publish_guard = functools.partial(lock.verify, self.fs)
         self.scenes: list[Scene] = []
         self.tracks: dict[str, pl.DataFrame] = {}  # tracks built by this task, by setting
         self._plan: ShardPlan | None = None
@@ -223,11 +225,13 @@ def failure_record(job: ShardJob, stage: str, exc: BaseException, trace: str = "
     }
 
 
-def run_shard(job: ShardJob) -> ShardResult:
-    """Build the job's stale stages in DAG order; failures are recorded per stage, never raised."""
+def run_shard(job: ShardJob, lock=None) -> ShardResult:
+    """Build the job's stale stages in DAG order; failures are recorded per stage, never raised. ``lock``: the
+    build's lock token; once it is lost (:class:`~lyftprep.errors.LockLost` at a publish, recorded as the stage's
+    failure) the task builds nothing more, and the driver stops the build."""
     prepare_worker()
     t_task = time.perf_counter()
-    task = ShardTask(job)
+    task = ShardTask(job, lock)
     result = ShardResult(shard=job.shard.key, source=job.source)
 
     def fail(stage: str, exc: BaseException) -> None:
@@ -253,18 +257,26 @@ def run_shard(job: ShardJob) -> ShardResult:
         fail("scenes", exc)
         return result
     result.seconds["scenes"] = time.perf_counter() - t
+
+    def lost() -> bool:
+        return any(f["error"] == LockLost.__name__ for f in result.failures)
+
     for setting in job.tracks:
+        if lost():
+            return result
         written = timed(f"tracks:{setting.name}", task.build_tracks, setting)
         if written is not None:
             result.bytes[f"tracks:{setting.name}"] = written
         fault_point("between-stages")
-    if job.static:
+    if job.static and not lost():
         written = timed("static", task.build_static)
         if written is not None:
             result.bytes["static"] = written
         fault_point("between-stages")
     failed = {f["stage"] for f in result.failures}
     for setting in job.identity:
+        if lost():
+            return result
         if f"tracks:{setting.name}" in failed:
             continue
         written = timed(f"identity:{setting.name}", task.build_identity, setting)
