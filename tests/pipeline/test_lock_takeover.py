@@ -161,3 +161,40 @@ def test_a_build_on_a_bucket_whose_lock_is_taken_over_publishes_nothing_more(
     point_at(monkeypatch, endpoint, str(tmp_path / "local-cache"))
     r = build(small_catalog, s3.url())  # the lock released: the rerun finishes
     assert r.failures == [] and r.indices_written
+
+
+def test_dask_workers_check_the_lock_on_a_bucket(endpoint, monkeypatch, tmp_path):
+    """The tasks run in a Dask worker process: after the takeover (done by the driver, right after the first task's
+    result arrived), the worker refuses to publish — deterministically so for the fifth task, which is submitted
+    only then (one worker keeps four in flight) — and the driver stops the build on the task's report."""
+    from lyftprep.cache.objlock import ObjectLock
+    from lyftprep.cache.remote import RemoteCacheFS
+    from lyftprep.pipeline import runner
+    from tests.pipeline.conftest import write_catalog, write_small_store
+
+    store = write_small_store(tmp_path / "data" / "scenes.zarr", n_scenes=5, n_frames=20)
+    catalog = write_catalog(tmp_path / "catalog.yaml", {"toy": {"store": str(store)}}, ["none"])
+    point_at(monkeypatch, endpoint, str(tmp_path / "local-cache"))
+    monkeypatch.setenv("LYFTPREP_LOCK_TTL_S", "600")
+    s3 = S3(endpoint, new_bucket(endpoint))
+    later = ObjectLock(RemoteCacheFS(s3.url()), clock=lambda: time.time() + 3600)
+    snapshot: dict = {}
+    refused: list[dict] = []  # the workers' reports of a publish refused
+    real = runner._Recorder.__call__
+
+    def on_result(self, job, result):
+        refused.extend(f for f in result.failures if f["error"] == "LockLost")
+        real(self, job, result)  # raises once a task reported the lock lost
+        if later.generation is None:  # the first result: take the lock over
+            later.acquire(log=lambda *_: None, wait=False)
+            snapshot.update(bucket_state(s3))
+
+    monkeypatch.setattr(runner._Recorder, "__call__", on_result)
+    try:
+        with pytest.raises(LockLost, match=r"lost the cache lock of s3://"):
+            run_build(load_catalog(catalog, cache=s3.url()), workers=1, progress=False, log=lambda *_: None)
+        assert refused and all("lost the cache lock" in f["message"] for f in refused)
+        assert bucket_state(s3) == snapshot  # nothing published after the takeover, by the workers or the driver
+        assert not any(k.endswith("index.json") for k in s3.keys())
+    finally:
+        later.release()
