@@ -66,7 +66,12 @@ def module_files(root: Path = ROOT, package: str = PACKAGE) -> dict[str, Path]:
     return out
 
 
-def _resolve(node: ast.Import | ast.ImportFrom, here: str, is_package: bool, known: set[str]) -> set[str]:
+@functools.cache
+def _known() -> frozenset[str]:
+    return frozenset(module_files())
+
+
+def _resolve(node: ast.Import | ast.ImportFrom, here: str, is_package: bool, known: frozenset[str]) -> set[str]:
     """The package's modules an import statement imports (``from a import b`` is ``a.b`` when that is a module)."""
     if isinstance(node, ast.Import):
         names = [a.name for a in node.names]
@@ -85,7 +90,7 @@ def _resolve(node: ast.Import | ast.ImportFrom, here: str, is_package: bool, kno
     return found
 
 
-def _known_prefix(name: str, known: set[str]) -> str | None:
+def _known_prefix(name: str, known: frozenset[str]) -> str | None:
     parts = name.split(".")
     for n in range(len(parts), 0, -1):
         if ".".join(parts[:n]) in known:
@@ -110,21 +115,23 @@ def _top_level_imports(tree: ast.Module) -> list[ast.Import | ast.ImportFrom]:
 
 
 @functools.cache
-def import_graph(top_level_only: bool = True) -> dict[str, frozenset[str]]:
-    """{module: the package's modules it imports}: at module level only, or every import (lazy ones too)."""
+def imports_of(name: str, top_level_only: bool = True) -> frozenset[str]:
+    """The package's modules that module ``name`` imports: at module level only, or every import (lazy ones too)."""
     files = module_files()
-    known = set(files)
-    graph = {}
-    for name, path in files.items():
-        tree = _parse(path)
-        nodes = _top_level_imports(tree) if top_level_only else [
-            n for n in ast.walk(tree) if isinstance(n, ast.Import | ast.ImportFrom)
-        ]  # fmt: skip
-        deps: set[str] = set()
-        for node in nodes:
-            deps |= _resolve(node, name, path.name == "__init__.py", known)
-        graph[name] = frozenset(deps - {name})
-    return graph
+    path = files[name]
+    tree = _parse(path)
+    nodes = _top_level_imports(tree) if top_level_only else [
+        n for n in ast.walk(tree) if isinstance(n, ast.Import | ast.ImportFrom)
+    ]  # fmt: skip
+    deps: set[str] = set()
+    for node in nodes:
+        deps |= _resolve(node, name, path.name == "__init__.py", _known())
+    return frozenset(deps - {name})
+
+
+def import_graph(top_level_only: bool = True) -> dict[str, frozenset[str]]:
+    """{module: the package's modules it imports} for every module of the package."""
+    return {name: imports_of(name, top_level_only) for name in module_files()}
 
 
 def find_cycle(graph: dict[str, frozenset[str]]) -> list[str] | None:
@@ -152,14 +159,13 @@ def find_cycle(graph: dict[str, frozenset[str]]) -> list[str] | None:
 
 def closure(modules: tuple[str, ...]) -> list[str]:
     """The modules and every package module they import, transitively, lazy imports included."""
-    graph = import_graph(top_level_only=False)
     seen: set[str] = set()
     todo = list(modules)
     while todo:
         m = todo.pop()
         if m not in seen:
             seen.add(m)
-            todo.extend(graph.get(m, ()))
+            todo.extend(imports_of(m, top_level_only=False))  # parsed on demand: only what the stage reaches
     return sorted(seen)
 
 
