@@ -67,6 +67,11 @@ def take_over_after_first_manifest(monkeypatch, publishes: Publishes, take_over)
     monkeypatch.setattr(manifest_mod.StageOutput, "publish", publish)
 
 
+def an_hour_ahead() -> float:
+    """The clock of a build that takes the lock over: to it the running build's lock has expired."""
+    return time.time() + 3600
+
+
 def build(catalog: Path, cache: str):
     return run_build(load_catalog(catalog, cache=cache), workers=0, progress=False, log=lambda *_: None)
 
@@ -139,7 +144,7 @@ def test_a_build_on_a_bucket_whose_lock_is_taken_over_publishes_nothing_more(
     s3 = S3(endpoint, new_bucket(endpoint))
     publishes = Publishes(monkeypatch)
     snapshot: dict = {}
-    later = ObjectLock(RemoteCacheFS(s3.url()), clock=lambda: time.time() + 3600)  # sees the lock as expired
+    later = ObjectLock(RemoteCacheFS(s3.url()), clock=an_hour_ahead)  # sees the lock as expired
 
     def take_over() -> None:
         later.acquire(log=lambda *_: None, wait=False)
@@ -177,7 +182,7 @@ def test_dask_workers_check_the_lock_on_a_bucket(endpoint, monkeypatch, tmp_path
     point_at(monkeypatch, endpoint, str(tmp_path / "local-cache"))
     monkeypatch.setenv("LYFTPREP_LOCK_TTL_S", "600")
     s3 = S3(endpoint, new_bucket(endpoint))
-    later = ObjectLock(RemoteCacheFS(s3.url()), clock=lambda: time.time() + 3600)
+    later = ObjectLock(RemoteCacheFS(s3.url()), clock=an_hour_ahead)
     snapshot: dict = {}
     refused: list[dict] = []  # the workers' reports of a publish refused
     real = runner._Recorder.__call__
