@@ -178,7 +178,11 @@ def _parse(path: Path) -> ast.Module:
 def tree_text(source: str) -> str:
     """Python source as its syntax tree without docstrings, as text: what a code edit must change to count
     (comments, formatting and docstrings do not)."""
-    tree = ast.parse(source)
+    return _dump_without_docstrings(ast.parse(source))
+
+
+def _dump_without_docstrings(tree: ast.Module) -> str:
+    """``ast.dump`` of ``tree`` once its docstrings are dropped (in place: imports, all the graph reads, stay)."""
     for node in ast.walk(tree):
         body = getattr(node, "body", None)
         if (
@@ -194,8 +198,8 @@ def tree_text(source: str) -> str:
 
 @functools.cache
 def module_text(name: str) -> str:
-    """:func:`tree_text` of a module of the package."""
-    return tree_text(module_files()[name].read_text())
+    """:func:`tree_text` of a module of the package (from the tree its imports were read from: parsed once)."""
+    return _dump_without_docstrings(_parse(module_files()[name]))
 
 
 @functools.cache
