@@ -25,7 +25,8 @@ from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 from lyftprep.cache import layout
-from lyftprep.cache.folder import clean_staging, is_current, publish, read_manifest, staging_dir
+from lyftprep.cache.folder import clean_staging, publish, staging_dir
+from lyftprep.cache.manifest import folder_is_current, read_folder_manifest
 from lyftprep.cache.paths import sha256_path
 
 TMP_PREFIX = ".tmp-"
@@ -38,6 +39,14 @@ class CacheFS:
 
     root: str
     is_remote = False
+    # Called before every publish (a manifest, index.json, BUILD.json: ``write_json``; a folder output; a ledger
+    # line): raises (LockLost) when the build lost its lock. Set by the build, on the driver's and each task's
+    # storage; None elsewhere.
+    publish_guard: Callable[[], None] | None = None
+
+    def before_publish(self) -> None:
+        if self.publish_guard is not None:
+            self.publish_guard()
 
     # ---- naming and reading (implemented by each storage) -------------------------------------------------
     def path(self, key: str) -> str:
@@ -141,6 +150,8 @@ class CacheFS:
             return list(pool.map(fn, items))
 
     def write_json(self, key: str, obj: object) -> None:
+        """Write a JSON document (every manifest, index.json and BUILD.json is one: a publish)."""
+        self.before_publish()
         self.write_bytes(key, json.dumps(obj, indent=1, sort_keys=True).encode())
 
     def read_json(self, key: str) -> dict | None:
@@ -195,6 +206,7 @@ class LocalCacheFS(CacheFS):
         self.commit(staging, key)
 
     def append_line(self, key: str, line: str) -> None:
+        self.before_publish()
         os.makedirs(os.path.dirname(self.path(key)), exist_ok=True)
         with open(self.path(key), "a") as fh:
             fh.write(line.rstrip("\n") + "\n")
@@ -206,15 +218,16 @@ class LocalCacheFS(CacheFS):
         """Rename into place, replacing an older version; when another process finished the same output first
         (same fingerprint), keep theirs."""
         final = self.path(prefix)
-        fingerprint = (read_manifest(staged) or {}).get("fingerprint")
+        fingerprint = (read_folder_manifest(staged) or {}).get("fingerprint")
         try:
-            if fingerprint is not None and is_current(final, fingerprint):
+            self.before_publish()
+            if fingerprint is not None and folder_is_current(final, fingerprint):
                 shutil.rmtree(staged, ignore_errors=True)
             else:
                 publish(staged, final)
         except OSError:
             shutil.rmtree(staged, ignore_errors=True)
-            if fingerprint is None or not is_current(final, fingerprint):
+            if fingerprint is None or not folder_is_current(final, fingerprint):
                 raise
 
     # ---- reading ------------------------------------------------------------------------------------------

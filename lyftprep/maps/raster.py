@@ -31,6 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from lyftprep.codestamp import code_stamp
 from lyftprep.maps.draw import (
     CROSSWALK_RGB,
     LANE_NOTL_RGB,
@@ -138,10 +139,12 @@ def render_block(
 
 
 def map_fingerprint(map_bytes: bytes, world_to_ecef: np.ndarray, params: RasterParams) -> str:
-    """sha256 over the schema version, the map file's bytes, ``world_to_ecef`` and the raster parameters."""
+    """sha256 over the schema version, the map file's bytes, ``world_to_ecef``, the raster parameters and the
+    rasteriser's code and libraries (:func:`~lyftprep.codestamp.code_stamp`: a new OpenCV redraws the raster)."""
     key = {
         "schema": SCHEMA,
         "version": SCHEMA_VERSION,
+        "code": code_stamp("map_raster"),
         "map_sha256": hashlib.sha256(map_bytes).hexdigest(),
         "world_to_ecef": np.asarray(world_to_ecef, dtype=np.float64).tolist(),
         "params": params.to_json(),
@@ -291,8 +294,7 @@ def build_raster_in(fs, prefix: str, pb_path: str | Path, world_to_ecef: np.ndar
     with the manifest last to an object store), so ``lyftprep verify`` can check every tile. A raster without
     a current manifest (a killed build's, or one written before rasters had manifests) is rebuilt.
     """
-    from lyftprep.cache.folder import write_manifest
-    from lyftprep.cache.manifest import has_fingerprint
+    from lyftprep.cache.manifest import has_fingerprint, write_folder_manifest
     from lyftprep.maps.reader import read_semantic_map
 
     params = params or RasterParams()
@@ -306,7 +308,7 @@ def build_raster_in(fs, prefix: str, pb_path: str | Path, world_to_ecef: np.ndar
     tmp = fs.staging_folder(key)
     map_file = str(pb_path).rstrip("/").rsplit("/", 1)[-1]
     stats = build_map_raster(geom, params, tmp, {"fingerprint": fingerprint, "map_file": map_file})
-    write_manifest(
+    write_folder_manifest(
         tmp, "map_raster", fingerprint, {"tiles_rgb": stats["tiles_rgb"], "tiles_light": stats["tiles_light"]}
     )
     fs.publish_folder(tmp, key)
