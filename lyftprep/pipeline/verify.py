@@ -22,7 +22,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from lyftprep.cache import layout
-from lyftprep.cache.manifest import Problem, seal_intact, verify_files, verify_folder_output, verify_manifest
+from lyftprep.cache.manifest import (
+    Problem,
+    read_manifest,
+    seal_intact,
+    verify_files,
+    verify_folder_output,
+    verify_manifest,
+)
 from lyftprep.errors import BadInputError, CacheError
 
 
@@ -82,8 +89,8 @@ def _index(cat, prefix: str, report: VerifyReport, deep: bool, load, what: str, 
     if not fs.exists(key):
         report.not_built.append(NotBuilt(what, "", f"run {fix}"))
         return None
-    m = fs.read_json(key)
-    if m is None or not isinstance(m.get("files"), dict):
+    m = read_manifest(fs, key)
+    if m is None:
         report.add(fs.path(key), [Problem(fs.path(key), "missing or unreadable manifest")])
         return None
     if not seal_intact(m):
@@ -99,7 +106,7 @@ def _index(cat, prefix: str, report: VerifyReport, deep: bool, load, what: str, 
 
 
 def verify_source(cat, source: str, noise: Sequence[str], report: VerifyReport, deep: bool = True) -> None:
-    fix = cat.config.command(noise=noise)
+    fix = cat.config.command(noise=noise, sources=[source])
     idx = _index(
         cat, layout.index_prefix(source), report, deep, lambda: cat.source_index(source), f"source {source}", fix
     )
@@ -115,7 +122,7 @@ def verify_source(cat, source: str, noise: Sequence[str], report: VerifyReport, 
 
 
 def verify_setting(cat, source: str, noise: str, report: VerifyReport, deep: bool = True) -> None:
-    fix = cat.config.command(noise=[noise])
+    fix = cat.config.command(noise=[noise], sources=[source])
     what = f"source {source}, noise {noise}"
     nidx = _index(
         cat, layout.noise_index_prefix(source, noise), report, deep, lambda: cat.noise_index(source, noise), what, fix
