@@ -57,6 +57,9 @@ class Table:
     columns: tuple[ColumnField, ...]
     doc: str
     sort_by: tuple[str, ...] = field(default_factory=tuple)
+    # integer columns that run in order (consecutive rows, frames): written with Parquet's DELTA_BINARY_PACKED
+    # encoding, which stores them in ~0 bytes a row where dictionary + zstd took ~1.6 (the tracks table's agent_row)
+    delta_columns: tuple[str, ...] = field(default_factory=tuple)
 
     @property
     def names(self) -> list[str]:
@@ -279,6 +282,7 @@ TRACKS = Table(
     version=2,
     doc="one row per agent row of the scenes: the identity a noise setting gives it",
     sort_by=("store_index", "scene_index", "agent_row"),
+    delta_columns=("frame_index", "agent_row"),
     columns=(
         ColumnField("store_index", "Int16", "the source's store"),
         ColumnField("scene_index", "Int32", "scene"),

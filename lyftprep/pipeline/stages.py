@@ -112,6 +112,23 @@ def _write_parquet(df: pl.DataFrame, path: str) -> None:
     df.write_parquet(path, compression="zstd", compression_level=3, statistics=True)
 
 
+def _write_tracks_parquet(df: pl.DataFrame, path: str) -> None:
+    """The tracks table, one per setting: its in-order columns delta-encoded, the ids dictionary-encoded, zstd at
+    a higher level (a setting's largest file: about half the default writer's bytes on the real scene)."""
+    import pyarrow.parquet as pq
+
+    delta = [c for c in TRACKS.delta_columns if c in df.columns]
+    pq.write_table(
+        df.to_arrow(),
+        path,
+        compression="zstd",
+        compression_level=9,
+        use_dictionary=[c for c in df.columns if c not in delta],
+        column_encoding=dict.fromkeys(delta, "DELTA_BINARY_PACKED"),
+        write_statistics=True,
+    )
+
+
 class ShardTask:
     """One shard job being run: its scenes, and what the stages computed that later stages reuse."""
 
@@ -160,7 +177,7 @@ class ShardTask:
             stats.append({"scene_index": scene.scene_index, **{k: _jsonable(v) for k, v in ident.stats.items()}})
         df = pl.concat(tables) if tables else pl.DataFrame(schema=TRACKS.polars_schema())
         staging = out.staging("tracks.parquet")
-        _write_parquet(df, staging)
+        _write_tracks_parquet(df, staging)
         out.add("tracks.parquet", staging)
         fault_point("tracks.before-manifest")
         m = out.publish({"tracks": df.height}, {"setting": setting.name, "stats": stats})
