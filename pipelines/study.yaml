@@ -3,8 +3,9 @@
 #   lyftprep train --study pipelines/study.yaml            # the full study: ResNet-50, 2 epochs (needs a GPU)
 #   lyftprep train --study pipelines/study.yaml --small    # minutes on a laptop CPU (synthetic data, tiny nets)
 #
-# Steps: build the catalog's noise settings → train the three models on the dataset's identities → evaluate each
-# under every noise setting and subset → report (Markdown tables, PNG figures). Every step resumes: built shards
+# Steps: build the catalog's noise settings → train the three models on the dataset's identities (and the
+# track-based ones also on train.also_noise) → evaluate each under every noise setting and subset → report
+# (Markdown tables, PNG figures, the train × eval matrix). Every step resumes: built shards
 # are reused, a finished model is not retrained, a finished evaluation is reused. Paths are relative to this file.
 # The evaluation protocol and every choice the paper leaves open: pipelines/PROTOCOL.md.
 version: 1
@@ -13,7 +14,12 @@ catalog: ../lyft.yaml             # the real dataset's catalog, written next to 
                                   #   lyftprep init /data/lyft --out lyft.yaml
                                   # (one source per store, named after it: train.zarr → train, validate.zarr →
                                   # validate; see README, "The study, end to end")
-train: {source: train, noise: none}   # models are trained on the train split's dataset identities (the study)
+train:
+  source: train
+  noise: none                     # models are trained on the train split's dataset identities (the study)
+  also_noise:                     # ... and each track-based model also on each of these (buildable) settings: the
+    - idswitch-p0.05-1            # report's train-setting × eval-setting matrix (training under noise, issue 26)
+    - tracker-lyft-10hz
 evaluate:
   source: validate                # the paper reports "on the validation dataset"; scoring the training source is
   allow_train_source: false       # refused unless this is true
@@ -86,7 +92,7 @@ small:
         - idswitch-p0.1-2
         - idswitch-p0.1-N
         - tracker-lyft-10hz
-  train: {source: train, noise: none}
+  train: {source: train, noise: none, also_noise: [idswitch-p0.2-1]}   # + 2 runs (track-based, hybrid)
   evaluate: {source: val, noise: all, workers: 0, batch_size: 16}
   training:
     backbone: tiny

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import polars as pl
 
@@ -55,7 +56,7 @@ def load_results(paths: Sequence[str]) -> pl.DataFrame:
     if not frames:
         raise BadInputError("report", "no results files given")
     df = pl.concat(frames, how="diagonal_relaxed")
-    keys = [c for c in ("model", "source", "protocol", "noise", "subset") if c in df.columns]
+    keys = [c for c in ("model", "train_noise", "source", "protocol", "noise", "subset") if c in df.columns]
     return df.unique(subset=keys, keep="last", maintain_order=True)
 
 
@@ -322,39 +323,74 @@ def plot_trackers(df: pl.DataFrame, path: str) -> bool:
     return _bars(df, path, groups, "ADE with a real tracker's identities")
 
 
-def write_report(
-    df: pl.DataFrame, out_dir: str, prefix: str = "study_", title: str = "Study results", modes_p: float = 0.01
-) -> tuple[str, list[str]]:
-    """The Markdown report text and the PNG paths written into ``out_dir``."""
+@dataclass
+class Section:
+    """One part of a report: a heading, a table and/or a paragraph, and the figures (PNG paths) that go with it;
+    the Markdown and the HTML page (:mod:`lyftprep.torch.report_html`) are rendered from the same sections."""
+
+    heading: str
+    table: pl.DataFrame | None = None
+    text: str = ""
+    figures: list[str] = field(default_factory=list)
+
+
+def report_sections(df: pl.DataFrame, out_dir: str, prefix: str = "study_", modes_p: float = 0.01) -> list[Section]:
+    """The report's sections (those whose settings were evaluated), with their figures written into ``out_dir``."""
     os.makedirs(out_dir, exist_ok=True)
-    parts = [f"# {title}", "", protocol_text(df), ""]
-    sections = [
-        ("Noise-free comparison (metres; the paper's Table 1)", noise_free_table(df)),
-        ("Subsets, noise-free (ADE, metres; the paper's Fig. 4)", subsets_table(df)),
+    plots = {
+        "sweep": ("noise_sweep", plot_sweep),
+        "subsets": ("subsets", plot_subsets),
+        "modes": ("modes", lambda d, path: plot_modes(d, path, modes_p)),
+        "trackers": ("trackers", plot_trackers),
+    }
+    specs = [
+        ("Noise-free comparison (metres; the paper's Table 1)", noise_free_table(df), None),
+        ("Subsets, noise-free (ADE, metres; the paper's Fig. 4)", subsets_table(df), "subsets"),
         (
             "Identity-switch sweep, one switched timestamp (ADE, metres, all agents; the paper's Fig. 5)",
             sweep_table(df),
+            "sweep",
         ),
         (
             f"Switch modes at {100 * modes_p:g} % (ADE, metres, all agents; the paper's Fig. 6, at 1 %)",
             modes_table(df, modes_p),
+            "modes",
         ),
-        ("Real tracker (metres; the paper's Table 2 and Fig. 7)", tracker_table(df)),
+        ("Real tracker (metres; the paper's Table 2 and Fig. 7)", tracker_table(df), "trackers"),
     ]
-    for heading, table in sections:
-        if table is not None:
-            parts += [f"## {heading}", "", markdown_table(table), ""]
-    pngs = []
-    for name, fn in (
-        ("noise_sweep", plot_sweep),
-        ("subsets", plot_subsets),
-        ("modes", lambda d, path: plot_modes(d, path, modes_p)),
-        ("trackers", plot_trackers),
-    ):
+    figures = {}
+    for key, (name, fn) in plots.items():
         path = os.path.join(out_dir, f"{prefix}{name}.png")
         if fn(df, path):
-            pngs.append(path)
-    return "\n".join(parts), pngs
+            figures[key] = path
+    sections = [Section(h, table, figures=[figures.pop(k)] if k in figures else []) for h, table, k in specs
+                if table is not None]  # fmt: skip
+    if figures:  # a figure whose table was left out still belongs to the report
+        sections.append(Section("Figures", figures=list(figures.values())))
+    return sections
+
+
+def sections_markdown(sections: Sequence[Section]) -> list[str]:
+    """The Markdown lines of ``sections`` (tables and text; the figures are files beside the report)."""
+    parts = []
+    for sec in sections:
+        if sec.table is None and not sec.text:
+            continue
+        parts += [f"## {sec.heading}", ""]
+        if sec.text:
+            parts += [sec.text, ""]
+        if sec.table is not None:
+            parts += [markdown_table(sec.table), ""]
+    return parts
+
+
+def write_report(
+    df: pl.DataFrame, out_dir: str, prefix: str = "study_", title: str = "Study results", modes_p: float = 0.01
+) -> tuple[str, list[str]]:
+    """The Markdown report text and the PNG paths written into ``out_dir``."""
+    sections = report_sections(df, out_dir, prefix, modes_p)
+    parts = [f"# {title}", "", protocol_text(df), "", *sections_markdown(sections)]
+    return "\n".join(parts), [p for sec in sections for p in sec.figures]
 
 
 def results_json(df: pl.DataFrame) -> dict:
@@ -420,3 +456,118 @@ def tracking_scores(cat, source: str | None, settings: Sequence[str]) -> pl.Data
 
     objs = [cat.config.setting(s) for s in settings]
     return score_settings(scenes, objs, identities=identities, per_scene=False).drop("scene_index")
+
+
+# ---- training under noise: the train-setting × eval-setting matrix ----------------------------------------------
+TRAIN_NOISE = "train_noise"  # result column: the identities the row's model was trained on
+MATRIX_METRICS = ("ADE", "FDE", "AT", "CT")
+
+
+def train_settings(df: pl.DataFrame) -> list[str]:
+    """The training settings of a results frame, ``none`` first (rows without the column: trained on ``none``)."""
+    if TRAIN_NOISE not in df.columns:
+        return ["none"]
+    found = df[TRAIN_NOISE].unique(maintain_order=True).to_list()
+    return sorted(found, key=lambda n: (n != "none", n))
+
+
+def matrix_cells(df: pl.DataFrame, metric: str = "ADE", subset: str = "all") -> dict[tuple[str, str, str], float]:
+    """(model, train setting, eval setting) → ``metric`` on ``subset``, one cell per evaluated pair."""
+    if TRAIN_NOISE not in df.columns:
+        df = df.with_columns(pl.lit("none").alias(TRAIN_NOISE))
+    sel = df.filter(pl.col("subset") == subset)
+    cells = {}
+    for r in sel.select("model", TRAIN_NOISE, "noise", metric).iter_rows():
+        key = (r[0], r[1], r[2])
+        if key in cells:
+            raise ValueError(f"results hold two rows for model {r[0]!r} trained on {r[1]!r}, evaluated on {r[2]!r}")
+        cells[key] = float(r[3]) if r[3] is not None else float("nan")
+    return cells
+
+
+def _matrix_models(df: pl.DataFrame) -> list[str]:
+    """The models trained on more than one setting (the others have a one-row matrix: nothing to compare)."""
+    if TRAIN_NOISE not in df.columns:
+        return []
+    n = df.group_by("model").agg(pl.col(TRAIN_NOISE).n_unique().alias("k"))
+    many = set(n.filter(pl.col("k") > 1)["model"].to_list())
+    return [m for m in _models(df) if m in many]
+
+
+def train_eval_table(df: pl.DataFrame, metric: str = "ADE", subset: str = "all") -> pl.DataFrame | None:
+    """One row per (model, train setting), one column per eval setting: ``metric`` (metres) on ``subset``; only
+    models trained on more than one setting. None when there are none."""
+    models = _matrix_models(df)
+    if not models:
+        return None
+    cells = matrix_cells(df, metric, subset)
+    evals = df["noise"].unique(maintain_order=True).to_list()
+    rows = []
+    for m in models:
+        for tr in train_settings(df.filter(pl.col("model") == m)):
+            row = {"model": m, "trained on": tr}
+            row.update({ev: cells.get((m, tr, ev)) for ev in evals})
+            rows.append(row)
+    return pl.DataFrame(rows, schema={"model": pl.String, "trained on": pl.String, **dict.fromkeys(evals, pl.Float64)})
+
+
+def plot_train_eval(df: pl.DataFrame, path: str, metric: str = "ADE", subset: str = "all") -> bool:
+    """Heat maps, one per model: train setting (rows) × eval setting (columns), ``metric`` written in each cell."""
+    table = train_eval_table(df, metric, subset)
+    if table is None:
+        return False
+    import numpy as np
+
+    plt = _pyplot()
+    models = table["model"].unique(maintain_order=True).to_list()
+    evals = table.columns[2:]
+    n_train = max(table.filter(pl.col("model") == m).height for m in models)
+    fig, axes = plt.subplots(
+        len(models), 1, figsize=(max(6.4, 0.75 * len(evals) + 2.5), 1.0 + (0.5 * n_train + 1.3) * len(models)),
+        dpi=120, squeeze=False,
+    )  # fmt: skip
+    for ax, m in zip(axes[:, 0], models, strict=True):
+        sub = table.filter(pl.col("model") == m)
+        vals = sub.select(evals).to_numpy().astype(float)
+        im = ax.imshow(vals, aspect="auto", cmap="viridis")
+        ax.set_xticks(range(len(evals)), evals, rotation=40, ha="right", fontsize=7)
+        ax.set_yticks(range(sub.height), sub["trained on"].to_list(), fontsize=8)
+        for (i, j), v in np.ndenumerate(vals):
+            if v == v:
+                ax.text(j, i, f"{v:.2f}", ha="center", va="center", fontsize=6, color="w")
+        ax.set_title(f"{m}: {metric} (m), {subset} agents", fontsize=9)
+        ax.set_ylabel("trained on", fontsize=8)
+        fig.colorbar(im, ax=ax, fraction=0.03)
+    axes[-1, 0].set_xlabel("evaluated on", fontsize=8)
+    fig.suptitle(f"Training under noise\n{_protocol_line(df)}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return True
+
+
+def train_eval_sections(df: pl.DataFrame, out_dir: str, prefix: str = "study_", subset: str = "all") -> list[Section]:
+    """The matrix as report sections: one table per metric (the first with the figure); none without a model
+    trained on several settings."""
+    if not _matrix_models(df):
+        return []
+    path = os.path.join(out_dir, f"{prefix}train_eval.png")
+    os.makedirs(out_dir, exist_ok=True)
+    figures = [path] if plot_train_eval(df, path, subset=subset) else []
+    counts = _counts(df, subset)
+    text = (
+        "Rows: the identities a track-based model was trained on; columns: the setting it is evaluated on "
+        f"({subset} agents; scored {counts['scored']}, dropped {counts['dropped: shared cell']} for a shared "
+        f"cell, {counts['dropped: short future']} for a short future)."
+    )
+    out = []
+    for i, metric in enumerate(MATRIX_METRICS):
+        out.append(
+            Section(
+                f"Training under noise: {metric} (metres), train setting × eval setting",
+                train_eval_table(df, metric, subset),
+                text=text if i == 0 else "",
+                figures=figures if i == 0 else [],
+            )
+        )
+    return out

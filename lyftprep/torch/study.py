@@ -1,6 +1,8 @@
 """The whole study as one declared experiment (``pipelines/study.yaml``): build the noise settings of its two
-sources, train the three models on the train source's dataset identities, evaluate each on the validation source
-under every noise setting and subset with the declared protocol (pipelines/PROTOCOL.md), report.
+sources, train the three models on the train source's dataset identities (and each track-based model also on
+each of ``train.also_noise``, buildable settings: training under noise), evaluate each on the validation source
+under every noise setting and subset with the declared protocol (pipelines/PROTOCOL.md), report (the paper's
+tables from the models trained on ``train.noise``; the train-setting × eval-setting matrix from all of them).
 
 The evaluation source is never the training one unless ``evaluate.allow_train_source: true``; this is checked
 before anything is built.
@@ -48,6 +50,7 @@ class Study:
     out: str
     train_source: str | None
     train_noise: str
+    also_train_noise: tuple[str, ...]  # track-based models are also trained on each of these (buildable) settings
     eval_source: str | None  # None: the catalog's only validation-split source
     eval_noise: list[str] | str  # a list, or "all"
     protocol: str  # paper | available (lyftprep.torch.protocol)
@@ -113,6 +116,9 @@ def load_study(path: str | os.PathLike[str], small: bool = False) -> Study:
         config_from_mapping(m, _where(path, f"models.{name}"))  # validates the keys now
     training = _map(path, "training", doc.get("training"))
     config_from_mapping(training, _where(path, "training"))
+    also = train.get("also_noise", [])
+    if not (isinstance(also, list) and all(isinstance(n, str) for n in also)):
+        raise BadInputError(_where(path, "train.also_noise"), "expected a list of noise setting names")
     noise = ev.get("noise", "all")
     if noise != "all" and not (isinstance(noise, list) and all(isinstance(n, str) for n in noise)):
         raise BadInputError(_where(path, "evaluate.noise"), "expected 'all' or a list of noise setting names")
@@ -134,6 +140,7 @@ def load_study(path: str | os.PathLike[str], small: bool = False) -> Study:
         out=rel(doc.get("out", "runs/study"), "out"),
         train_source=train.get("source"),
         train_noise=str(train.get("noise", "none")),
+        also_train_noise=tuple(dict.fromkeys(n for n in also if n != str(train.get("noise", "none")))),
         eval_source=ev.get("source"),
         eval_noise=noise,
         protocol=protocol,
@@ -164,18 +171,30 @@ def catalog_path(study: Study) -> str:
     return path
 
 
-def model_config(study: Study, name: str, catalog: str, source: str) -> TrainConfig:
+TRACK_BASED = ("trackbased", "hybrid")  # the inputs that carry identities (the track-free model has none)
+
+
+def model_config(study: Study, name: str, catalog: str, source: str, noise: str | None = None) -> TrainConfig:
     """Model ``name``'s training run: the study's training settings, the model's own, trained on ``source`` (the
-    study's train source as resolved against its catalog, :func:`study_sources`)."""
+    study's train source as resolved against its catalog, :func:`study_sources`) with the identities of
+    ``noise`` (default: ``train.noise``; another one gets its own run folder, ``<name>.train-<noise>``)."""
     where = _where(study.path, f"models.{name}")
     cfg = config_from_mapping(study.training, _where(study.path, "training"))
     cfg = config_from_mapping(study.models[name], where, base=cfg)
-    return cfg.replace(
-        catalog=catalog,
-        out=os.path.join(study.out, name),
-        source=source,
-        noise=study.train_noise,
-    )
+    noise = study.train_noise if noise is None else noise
+    folder = name if noise == study.train_noise else f"{name}.train-{noise}"
+    return cfg.replace(catalog=catalog, out=os.path.join(study.out, folder), source=source, noise=noise)
+
+
+def training_runs(study: Study) -> list[tuple[str, str]]:
+    """(model, train setting) of every run: each model on ``train.noise``, then each track-based model on each
+    of ``train.also_noise``."""
+    runs = [(name, study.train_noise) for name in study.models]
+    for noise in study.also_train_noise:
+        for name, m in study.models.items():
+            if config_from_mapping(m, _where(study.path, f"models.{name}")).inputs in TRACK_BASED:
+                runs.append((name, noise))
+    return runs
 
 
 def study_sources(study: Study, cfg) -> tuple[str, str]:
@@ -221,26 +240,32 @@ def _evaluate_model(study: Study, name: str, out: str, noise: list[str], cat_pat
     return df
 
 
-def _tracking_section(cat_path: str, source: str, noise: list[str]) -> str:
-    """The tracking scores of the evaluated noise settings (or why they are missing)."""
+def _tracking_section(cat_path: str, source: str, noise: list[str]):
+    """The tracking scores of the evaluated noise settings (or, as its text, why they are missing)."""
     from lyftprep.catalog import Catalog
-    from lyftprep.torch.evaluate import markdown_table
-    from lyftprep.torch.report import TRACKING_COLUMNS, tracking_scores
+    from lyftprep.torch.report import TRACKING_COLUMNS, Section, tracking_scores
 
+    heading = "Tracking scores of the noise settings (eval source)"
     try:
         scores = tracking_scores(Catalog.open(cat_path), source, [n for n in noise if n != "none"])
     except Exception as exc:  # the tables above stand on their own; say why this one is missing
-        return f"\n(tracking scores not computed: {exc})\n"
+        return Section(heading, text=f"tracking scores not computed: {exc}")
     keep = [c for c in TRACKING_COLUMNS if c in scores.columns]
-    table = scores.select(keep or scores.columns[:8])
-    return "\n## Tracking scores of the noise settings (eval source)\n\n" + markdown_table(table) + "\n"
+    return Section(heading, scores.select(keep or scores.columns[:8]))
 
 
 def run_study(study: Study, log=print) -> str:
     """Run every step; returns the report's Markdown."""
     from lyftprep.pipeline.config import load_catalog
     from lyftprep.pipeline.runner import run_build
-    from lyftprep.torch.report import write_json, write_report
+    from lyftprep.torch.report import (
+        TRAIN_NOISE,
+        protocol_text,
+        report_sections,
+        sections_markdown,
+        train_eval_sections,
+        write_json,
+    )
     from lyftprep.torch.train import train
 
     t_start = time.perf_counter()
@@ -249,9 +274,9 @@ def run_study(study: Study, log=print) -> str:
     cfg = load_catalog(cat_path)
     train_source, eval_source = study_sources(study, cfg)
     noise = cfg.noise_names if study.eval_noise == "all" else list(study.eval_noise)
-    for n in [*noise, study.train_noise]:
-        cfg.setting(n)  # unknown names fail here, naming the catalog
-    needed = list(dict.fromkeys([study.train_noise, *noise]))
+    for n in [*noise, study.train_noise, *study.also_train_noise]:
+        cfg.setting(n)  # unknown (or not buildable) names fail here, naming the catalog
+    needed = list(dict.fromkeys([study.train_noise, *study.also_train_noise, *noise]))
     log(
         f"[study {study.name}] train on '{train_source}' ({cfg.source(train_source).split} split), evaluate on "
         f"'{eval_source}' ({cfg.source(eval_source).split} split), {study.protocol} protocol"
@@ -267,26 +292,36 @@ def run_study(study: Study, log=print) -> str:
     log(f"[study {study.name}] build done in {time.perf_counter() - t:.1f} s")
 
     results = []
-    for i, name in enumerate(study.models, 1):
-        mcfg = model_config(study, name, cat_path, train_source)
-        log(f"[study {study.name}] 2/4 train {name} ({i}/{len(study.models)}): {mcfg.inputs}, {mcfg.backbone}")
+    runs = training_runs(study)
+    for i, (name, train_noise) in enumerate(runs, 1):
+        mcfg = model_config(study, name, cat_path, train_source, train_noise)
+        log(
+            f"[study {study.name}] 2/4 train {name} ({i}/{len(runs)}) on '{train_noise}': {mcfg.inputs}, "
+            f"{mcfg.backbone}"
+        )
         t = time.perf_counter()
         summary = train(mcfg, log=log)
         log(
             f"[study {study.name}] {name}: {summary.steps} iterations, loss {summary.first_loss:.3f} → "
             f"{summary.last_loss:.3f} ({time.perf_counter() - t:.1f} s)"
         )
-        results.append(_evaluate_model(study, name, mcfg.out, noise, cat_path, eval_source, log))
+        scores = _evaluate_model(study, name, mcfg.out, noise, cat_path, eval_source, log)
+        results.append(scores.with_columns(pl.lit(train_noise).alias(TRAIN_NOISE)))
     df = pl.concat(results, how="diagonal_relaxed")
     results_csv = os.path.join(study.out, "results.csv")
     df.write_csv(results_csv)
     write_json(df, os.path.join(study.out, "results.json"))
     log(f"[study {study.name}] 4/4 report")
-    text, pngs = write_report(
-        df, study.report_dir, prefix=study.report_prefix, title=f"Study: {study.name}", modes_p=study.modes_p
-    )
+    base = df.filter(pl.col(TRAIN_NOISE) == study.train_noise)  # the paper's tables: models on train.noise
+    sections = report_sections(base, study.report_dir, study.report_prefix, study.modes_p)
+    sections += train_eval_sections(df, study.report_dir, study.report_prefix)
+    title = f"Study: {study.name}"
+    text = "\n".join([f"# {title}", "", protocol_text(df), "", *sections_markdown(sections)])
     if study.tracking_scores:
-        text += _tracking_section(cat_path, eval_source, noise)
+        track = _tracking_section(cat_path, eval_source, noise)
+        sections.append(track)
+        text += "\n" + "\n".join(sections_markdown([track])) if track.table is not None else f"\n\n({track.text})\n"
+    pngs = [p for sec in sections for p in sec.figures]
     md = os.path.join(study.out, "report.md")
     Path(md).write_text(text + "\n")
     log(text)

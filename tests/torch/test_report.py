@@ -86,3 +86,44 @@ def test_tracking_scores_carry_hota_and_motp(small_catalog):
     fresh = score_settings(scenes, [small_catalog.config.setting(NOISY)], per_scene=False).row(0, named=True)
     for k in ("hota", "deta", "assa", "mota", "idf1", "motp_m"):
         assert row[k] == pytest.approx(fresh[k], rel=1e-12), k
+
+
+def _matrix_results() -> pl.DataFrame:
+    """Every (model, train, eval) pair with its own ADE: 100 * model + 10 * train + eval (metres)."""
+    rows = []
+    models = {"track-free CNN": ["none"], "track-based CNN": ["none", "idswitch-p0.1-1", "tracker-lyft-10hz"]}
+    evals = ["none", "idswitch-p0.1-1", "tracker-lyft-10hz", "idswitch-p0.5-1"]
+    for i, (model, trains) in enumerate(models.items()):
+        for j, tr in enumerate(trains):
+            for k, ev in enumerate(evals):
+                for subset in ("all", "fast"):
+                    v = 100.0 * i + 10.0 * j + k + (0.5 if subset == "fast" else 0.0)
+                    rows.append(
+                        {"model": model, "train_noise": tr, "source": "val", "protocol": "paper", "noise": ev,
+                         "subset": subset, "agents": 40, "dropped_shared_cell": 1, "dropped_short_future": 2,
+                         "AT": v + 0.1, "CT": v + 0.2, "ADE": v, "FDE": v + 0.3}
+                    )  # fmt: skip
+    return pl.DataFrame(rows)
+
+
+def test_train_eval_matrix_cells_come_from_their_pairs(tmp_path):
+    from lyftprep.torch.report import matrix_cells, train_eval_sections, train_eval_table
+
+    df = _matrix_results()
+    table = train_eval_table(df, "ADE")
+    # only the model trained on several settings; none first; one column per eval setting, in evaluation order
+    assert table.columns == ["model", "trained on", "none", "idswitch-p0.1-1", "tracker-lyft-10hz", "idswitch-p0.5-1"]
+    assert table["trained on"].to_list() == ["none", "idswitch-p0.1-1", "tracker-lyft-10hz"]
+    assert table.select(table.columns[2:]).rows() == [
+        (100.0, 101.0, 102.0, 103.0), (110.0, 111.0, 112.0, 113.0), (120.0, 121.0, 122.0, 123.0)
+    ]  # fmt: skip
+    assert train_eval_table(df, "FDE", "fast")["none"].to_list() == [100.8, 110.8, 120.8]
+    assert matrix_cells(df, "CT")[("track-free CNN", "none", "idswitch-p0.5-1")] == pytest.approx(3.2)
+    sections = train_eval_sections(df, str(tmp_path), prefix="m_")
+    assert [s.heading.split(":")[1].split("(")[0].strip() for s in sections] == ["ADE", "FDE", "AT", "CT"]
+    assert sections[0].figures == [str(tmp_path / "m_train_eval.png")] and (tmp_path / "m_train_eval.png").exists()
+    with pytest.raises(ValueError, match="two rows for model 'track-based CNN' trained on 'none'"):
+        matrix_cells(pl.concat([df, df.head(1).with_columns(pl.lit("track-based CNN").alias("model"))]))
+    # trained on one setting only: no matrix
+    assert train_eval_table(df.filter(pl.col("train_noise") == "none")) is None
+    assert train_eval_sections(df.drop("train_noise"), str(tmp_path)) == []

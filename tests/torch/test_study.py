@@ -8,6 +8,7 @@ import polars as pl
 import pytest
 
 from lyftprep.errors import BadInputError
+from lyftprep.torch.report import train_eval_table
 from lyftprep.torch.study import load_study, run_study
 
 STUDY = """\
@@ -28,7 +29,7 @@ small:
       va: {synthetic: {scenes: 1, seed: 1, frames: 30}, split: validation}
     features: {raster_size_px: [64, 64], pixel_size_m: 0.5, output_grid: 16, future_steps: 5}
     noise: {settings: [none, idswitch-p0.5-N]}
-  train: {source: tr}
+  train: {source: tr, also_noise: [idswitch-p0.5-N]}
   evaluate: {source: va, noise: all, workers: 0}
   training: {backbone: tiny, width: 8, blocks: 1, head_channels: 16, lstm_hidden: 8, batch_size: 4, max_steps: 3,
              log_every: 0, threads: 1, checkpoint_every: 0}
@@ -54,6 +55,25 @@ def test_small_study_end_to_end(tmp_path):
     assert "Noise-free comparison" in text and "Tracking scores" in text
     assert "Protocol `paper`" in text and "dropped: short future" in text
     assert (tmp_path / "run" / "results.json").exists()
+    # training under noise: the track-based models also trained on the switch setting, each scored on both
+    runs = results.select("model", "train_noise").unique().sort("model", "train_noise").rows()
+    assert runs == [
+        ("hybrid CNN-LSTM", "idswitch-p0.5-N"), ("hybrid CNN-LSTM", "none"),
+        ("track-based CNN", "idswitch-p0.5-N"), ("track-based CNN", "none"), ("track-free CNN", "none"),
+    ]  # fmt: skip
+    assert (tmp_path / "run" / "trackbased.train-idswitch-p0.5-N" / "last.pt").exists()
+    for metric in ("ADE", "FDE", "AT", "CT"):
+        matrix = train_eval_table(results, metric)
+        assert matrix.columns == ["model", "trained on", "none", "idswitch-p0.5-N"] and matrix.height == 4
+        for row in matrix.iter_rows(named=True):  # each cell is its own (model, train, eval) row of the results
+            for ev in ("none", "idswitch-p0.5-N"):
+                want = results.filter(
+                    (pl.col("model") == row["model"]) & (pl.col("train_noise") == row["trained on"])
+                    & (pl.col("noise") == ev) & (pl.col("subset") == "all")
+                )[metric]  # fmt: skip
+                assert want.len() == 1 and row[ev] == pytest.approx(want[0], nan_ok=True)
+        assert f"Training under noise: {metric}" in text
+    assert os.path.exists(tmp_path / "img" / "study_tiny_train_eval.png")
     assert os.path.exists(tmp_path / "img" / "study_tiny_subsets.png")
     # a rerun reuses everything
     again = run_study(load_study(path, small=True), log=lambda *a: None)
@@ -89,6 +109,8 @@ def test_repo_study_file_parses():
     full = load_study(os.path.join(repo, "pipelines", "study.yaml"))
     small = load_study(os.path.join(repo, "pipelines", "study.yaml"), small=True)
     assert full.training["backbone"] == "resnet50" and full.training["batch_size"] == 4
+    assert full.also_train_noise == ("idswitch-p0.05-1", "tracker-lyft-10hz")
+    assert small.also_train_noise == ("idswitch-p0.2-1",)
     assert full.training["lr"] == 1e-4 and full.training["lr_decay_every"] == 200000
     assert small.training["backbone"] == "tiny" and isinstance(small.catalog, dict)
     assert set(full.models) == set(small.models) == {"trackfree", "trackbased", "hybrid"}
