@@ -1,8 +1,9 @@
 """The whole study as one declared experiment (``pipelines/study.yaml``): build the noise settings of its two
 sources, train the three models on the train source's dataset identities (and each track-based model also on
 each of ``train.also_noise``, buildable settings: training under noise), evaluate each on the validation source
-under every noise setting and subset with the declared protocol (pipelines/PROTOCOL.md), report (the paper's
-tables from the models trained on ``train.noise``; the train-setting × eval-setting matrix from all of them).
+under every noise setting and subset with the declared protocol (pipelines/PROTOCOL.md), report: ``report.md``
+and ``report.html`` (one self-contained page, figures embedded) from the same sections (the paper's tables from
+the models trained on ``train.noise``; the train-setting × eval-setting matrix from all of them).
 
 The evaluation source is never the training one unless ``evaluate.allow_train_source: true``; this is checked
 before anything is built.
@@ -266,6 +267,7 @@ def run_study(study: Study, log=print) -> str:
         train_eval_sections,
         write_json,
     )
+    from lyftprep.torch.report_html import write_report_html
     from lyftprep.torch.train import train
 
     t_start = time.perf_counter()
@@ -322,9 +324,11 @@ def run_study(study: Study, log=print) -> str:
         sections.append(track)
         text += "\n" + "\n".join(sections_markdown([track])) if track.table is not None else f"\n\n({track.text})\n"
     pngs = [p for sec in sections for p in sec.figures]
-    md = os.path.join(study.out, "report.md")
+    md, page = os.path.join(study.out, "report.md"), os.path.join(study.out, "report.html")
     Path(md).write_text(text + "\n")
+    write_report_html(page, title, protocol_text(df), sections)  # the same sections, figures embedded
     log(text)
-    log(f"[study {study.name}] wrote {results_csv}, results.json, {md} and {len(pngs)} figure(s): {', '.join(pngs)}")
+    wrote = f"{results_csv}, results.json, {md}, {page} and {len(pngs)} figure(s): {', '.join(pngs)}"
+    log(f"[study {study.name}] wrote {wrote}")
     log(f"[study {study.name}] total {time.perf_counter() - t_start:.1f} s")
     return text

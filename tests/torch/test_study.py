@@ -74,6 +74,9 @@ def test_small_study_end_to_end(tmp_path):
                 assert want.len() == 1 and row[ev] == pytest.approx(want[0], nan_ok=True)
         assert f"Training under noise: {metric}" in text
     assert os.path.exists(tmp_path / "img" / "study_tiny_train_eval.png")
+    page = (tmp_path / "run" / "report.html").read_text()  # the same report as one page, figures embedded
+    assert page.count("<table>") == text.count("\n|---") and page.count("data:image/png;base64,") >= 2
+    assert "Training under noise: ADE" in page and "Tracking scores" in page
     assert os.path.exists(tmp_path / "img" / "study_tiny_subsets.png")
     # a rerun reuses everything
     again = run_study(load_study(path, small=True), log=lambda *a: None)
