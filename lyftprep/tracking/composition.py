@@ -49,22 +49,50 @@ def run_composition(scene: Scene, comp: Composition) -> tuple[Detections, Identi
     return det, assign_identities(det.scene, comp.identity)
 
 
+# The ground-truth agents a detection-noise setting leaves scored without their own present detection
+# (pipelines/PROTOCOL.md, "Detection noise: which ground-truth agents are scored").
+COVERAGE_KEYS = ("gt_agent_rows", "gt_detection_missing", "gt_detection_duplicated")
+
+
+def detection_coverage(scene: Scene, det: Detections, label_threshold: float = DEFAULT_FILTER_THRESHOLD) -> dict:
+    """Per ground-truth agent row (clean rows passing the label filter; each a possible present frame): how
+    many have no detection of their own in their frame and how many have two or more.
+
+    A row's own detection is a noisy row of the same frame made from it (``source_row``) that passes the label
+    filter; a false positive (-1) is no one's, and a stale row shown in a later frame (latency) is not the present
+    detection of the row it came from. Pure: counts only; all these agents stay scored (PROTOCOL.md)."""
+    gt = np.flatnonzero(scene.label_pass(label_threshold))
+    own = det.source_row >= 0
+    shown = det.scene.label_pass(label_threshold) & own
+    src = det.source_row[shown]
+    same_frame = det.scene.agent_frame[shown] == scene.agent_frame[src]
+    n = np.bincount(src[same_frame], minlength=scene.n_agents)[gt]
+    return {
+        "gt_agent_rows": int(gt.shape[0]),
+        "gt_detection_missing": int(np.count_nonzero(n == 0)),
+        "gt_detection_duplicated": int(np.count_nonzero(n > 1)),
+    }
+
+
 def score_composition(
     scene: Scene, det: Detections, ident: Identities, label_threshold: float = DEFAULT_FILTER_THRESHOLD
 ) -> dict:
-    """Tracking metrics of noisy detections with identities against the clean scene's dataset identities."""
+    """Tracking metrics of noisy detections with identities against the clean scene's dataset identities, with
+    the ground-truth agent rows whose own present detection is missing or duplicated (:func:`detection_coverage`)."""
     thr = label_threshold
     gt = scene.label_pass(thr)
     hyp = det.scene.label_pass(thr) & np.asarray(ident.confirmed, dtype=bool)
-    return score_tracks(
+    scores = score_tracks(
         scene.n_frames,
         (scene.agent_frame[gt], scene.track_id[gt], scene.centroid_m[gt]),
         (det.scene.agent_frame[hyp], ident.track_id[hyp], det.scene.centroid_m[hyp]),
     )
+    return {**scores, **detection_coverage(scene, det, thr)}
 
 
 def score_compositions(scenes: Sequence[Scene], names: Sequence[str], seed: int = 0) -> list[dict]:
-    """One overall row per name over ``scenes`` (counts summed, as ``scoring.combine``), with the noise stats."""
+    """One overall row per name over ``scenes`` (counts summed, as ``scoring.combine``), with the ground-truth
+    agent rows whose present detection is missing or duplicated and the noise stats."""
     rows = []
     for name in names:
         comp = Composition.parse(name, seed)
@@ -74,5 +102,7 @@ def score_compositions(scenes: Sequence[Scene], names: Sequence[str], seed: int 
             per_scene.append(score_composition(scene, det, ident))
             for k, v in det.stats.items():
                 stats[k] = stats.get(k, 0) + v
-        rows.append({"noise": name, **combine(per_scene), **{f"stat_{k}": v for k, v in stats.items()}})
+        coverage = {k: sum(r[k] for r in per_scene) for k in COVERAGE_KEYS}
+        scores = combine(per_scene)
+        rows.append({"noise": name, **scores, **coverage, **{f"stat_{k}": v for k, v in stats.items()}})
     return rows

@@ -25,3 +25,10 @@ def every_other_frame(det: Detections, rng: np.random.Generator) -> Detections:
 
 def undeclared(det: Detections, rng: np.random.Generator) -> Detections:
     return det
+
+
+@noise_hook(version=1)
+def double_first_frame(det: Detections, rng: np.random.Generator) -> Detections:
+    """Every detection of frame 0 reported twice (the same box, the same identity): duplicated detections."""
+    first = np.flatnonzero(det.scene.agent_frame == 0)
+    return det.take(np.sort(np.concatenate([np.arange(det.scene.n_agents), first])))
