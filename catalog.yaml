@@ -27,3 +27,8 @@ noise:
     - include: pipelines/noise_sweep.yaml
 shards:                          # the default, 2048 samples a shard, suits real datasets; the 8-scene sample
   samples_per_shard: 512         # is cut into 4 shards so that every core of a small machine works on it
+# User-defined detection-noise families by name, used as hook(<name>[,k=v...]) in a composition (issue 26;
+# lyftprep/tracking/perception.py): name → module:function, decorated @noise_hook(version=...). Installed
+# packages may register names too, in the entry point group `lyftprep.noise`; a name declared here wins.
+# noise_hooks:
+#   shift: mypkg.noise:shift_east

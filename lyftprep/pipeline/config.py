@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -96,6 +97,8 @@ class CatalogConfig:
     storage_options: StorageOptions = field(default_factory=StorageOptions)  # fsspec kwargs of a URL cache
     # a scene that fails validation fails the build (exit 2) instead of being quarantined (``--strict``)
     strict: bool = False
+    # user-defined detection-noise families: name → ``module:function`` (``hook(<name>)``; issue 26)
+    noise_hooks: dict[str, str] = field(default_factory=dict)
 
     @property
     def cache_is_url(self) -> bool:
@@ -407,7 +410,10 @@ def load_catalog(
         raise CatalogError(f"catalog '{path}'", f"not valid YAML: {exc}") from None
     doc = _mapping(path, "(top level)", doc)
     _check_keys(
-        path, "", doc, {"version", "cache", "storage_options", "sources", "features", "noise", "shards", "strict"}
+        path,
+        "",
+        doc,
+        {"version", "cache", "storage_options", "sources", "features", "noise", "shards", "strict", "noise_hooks"},
     )
     strict = doc.get("strict", False)
     if not isinstance(strict, bool):
@@ -447,4 +453,21 @@ def load_catalog(
         cache_given=cache is not None,
         storage_options=StorageOptions(options),
         strict=strict,
+        noise_hooks=_noise_hooks(path, doc.get("noise_hooks")),
     )
+
+
+def _noise_hooks(path: str, obj: Any) -> dict[str, str]:
+    """``noise_hooks:``: each name maps to a ``module:function`` that loads and declares a version."""
+    from lyftprep.tracking.perception import load_hook
+
+    out = {}
+    for name, target in _mapping(path, "noise_hooks", obj).items():
+        key = f"noise_hooks.{name}"
+        if not (isinstance(name, str) and re.fullmatch(r"[A-Za-z_]\w*", name)):
+            raise _fail(path, key, "a hook name is a Python identifier")
+        if not (isinstance(target, str) and re.fullmatch(r"[A-Za-z_][\w.]*:[A-Za-z_]\w*", target)):
+            raise _fail(path, key, f"expected module:function, got {target!r}")
+        load_hook(target, f"catalog '{path}', key '{key}'")
+        out[name] = target
+    return out

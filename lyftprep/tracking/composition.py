@@ -32,8 +32,9 @@ class Composition:
     seed: int = 0
 
     @classmethod
-    def parse(cls, name: str, seed: int = 0) -> Composition:
-        parts, identity = parse_detection_noise(name, seed)
+    def parse(cls, name: str, seed: int = 0, hooks: dict[str, str] | None = None) -> Composition:
+        """``hooks``: the catalog's ``noise_hooks:`` (``CatalogConfig.noise_hooks``) for ``hook(<name>)`` parts."""
+        parts, identity = parse_detection_noise(name, seed, hooks)
         return cls(name=name, parts=parts, identity=identity, seed=int(seed))
 
     def fingerprint(self) -> str:
@@ -90,12 +91,14 @@ def score_composition(
     return {**scores, **detection_coverage(scene, det, thr)}
 
 
-def score_compositions(scenes: Sequence[Scene], names: Sequence[str], seed: int = 0) -> list[dict]:
+def score_compositions(
+    scenes: Sequence[Scene], names: Sequence[str], seed: int = 0, hooks: dict[str, str] | None = None
+) -> list[dict]:
     """One overall row per name over ``scenes`` (counts summed, as ``scoring.combine``), with the ground-truth
     agent rows whose present detection is missing or duplicated and the noise stats."""
     rows = []
     for name in names:
-        comp = Composition.parse(name, seed)
+        comp = Composition.parse(name, seed, hooks)
         per_scene, stats = [], {}
         for scene in scenes:
             det, ident = run_composition(scene, comp)

@@ -22,7 +22,9 @@ Names (one part each; numbers are plain decimals):
 - ``confuse``: each row's label is drawn from its own label probabilities and reported one-hot; the usual label
   filter and tracker classes then see the drawn label (a drawn UNKNOWN fails the filter, an uncertain row may pass).
 - ``latency-<K>f``: frame f shows the detections of frame f-K (stale positions); the first K frames show none.
-- ``hook(<module>:<function>[,name=value...])``: a user-defined family (see below).
+- ``hook(<module>:<function>[,name=value...])`` or ``hook(<name>[,...])``: a user-defined family (see below);
+  ``<name>`` is registered in the catalog's ``noise_hooks:`` (name: module:function) or by an installed package in
+  the entry point group ``lyftprep.noise`` (the catalog wins for a name both declare).
 
 Every level-0 part (``drop-p0``, ``jitter-0m``, ``fp-r0``, ``latency-0f`` ...) returns its input bit for bit. The
 random draws of a part do not depend on its level (common random numbers: ``drop-p0.2`` misses a superset of
@@ -33,7 +35,8 @@ A user-defined family is a function ``fn(detections: Detections, rng: numpy.rand
 Detections`` that keeps ``source_row`` meaningful (-1 for rows it invents) and may set ``scene.track_id`` (the
 identities: they are the composition's when it names no identity source; a tracker or switch setting last
 replaces them). Declare its version with the ``noise_hook(version=...)`` decorator; the fingerprint holds
-``module:function``, its parameters and that version, so a changed hook must bump its version.
+``module:function``, the name it was registered under (if any), its parameters and that version, so a changed
+hook must bump its version.
 
 Not buildable yet: these settings change the occupancy and every other identity-free feature, which needs the
 cache's schema bump of issue 24; ``NoiseSetting.parse`` says so for such names.
@@ -269,7 +272,8 @@ FAMILIES: tuple[Family, ...] = (
     Family("confuse", re.compile(r"confuse"), confuse_classes, lambda m: {}),
     Family("latency", re.compile(r"latency-(?P<k>[0-9]+)f"), latency, lambda m: {"frames": int(m["k"])}),
 )
-_HOOK = re.compile(r"hook\((?P<target>[A-Za-z_][\w.]*:[A-Za-z_]\w*)(?P<params>(?:,[A-Za-z_]\w*=[^,()+]+)*)\)")
+_HOOK = re.compile(r"hook\((?P<target>[A-Za-z_][\w.]*(?::[A-Za-z_]\w*)?)(?P<params>(?:,[A-Za-z_]\w*=[^,()+]+)*)\)")
+ENTRY_POINT_GROUP = "lyftprep.noise"  # installed packages register hooks here: name = "module:function"
 FAMILY_PREFIXES = (
     *("drop", "droprun", "droprange", "fp", "jitter", "yawjitter", "sizejitter", "confuse", "latency", "hook"),
 )
@@ -283,10 +287,12 @@ class NoisePart:
     family: str
     params: dict
     version: str
+    registered: str = ""  # the name a hook was registered under (catalog ``noise_hooks:`` or an entry point)
 
     def fingerprint(self) -> str:
         items = ",".join(f"{k}={v!r}" for k, v in sorted(self.params.items()))
-        return f"{self.family}/v{self.version}/{items}"
+        name = f"/name={self.registered}" if self.registered else ""
+        return f"{self.family}{name}/v{self.version}/{items}"
 
 
 def noise_hook(version: str | int) -> Callable:
@@ -311,6 +317,30 @@ def load_hook(target: str, where: str) -> Callable:
     return fn
 
 
+def registered_hooks(catalog_hooks: dict[str, str] | None = None) -> dict[str, str]:
+    """Hook name → ``module:function``: the entry points of group ``lyftprep.noise`` (installed packages), then
+    the catalog's ``noise_hooks:`` mapping, which wins for a name both declare (the catalog is the user's)."""
+    from importlib import metadata
+
+    found = {ep.name: ep.value for ep in metadata.entry_points(group=ENTRY_POINT_GROUP)}
+    return {**found, **(catalog_hooks or {})}
+
+
+def _resolve_hook(target: str, hooks: dict[str, str] | None, where: str) -> tuple[str, str]:
+    """(``module:function``, registered name or "") of a hook part's target."""
+    if ":" in target:
+        return target, ""
+    known = registered_hooks(hooks)
+    if target not in known:
+        names = ", ".join(sorted(known)) or "none"
+        raise CatalogError(
+            where,
+            f"no noise hook is registered as {target!r} (registered: {names}); name it module:function, declare it "
+            f"in the catalog's noise_hooks: or register it in the entry point group {ENTRY_POINT_GROUP!r}",
+        )
+    return known[target], target
+
+
 def _hook_value(text: str) -> float | int | str:
     for cast in (int, float):
         try:
@@ -320,23 +350,25 @@ def _hook_value(text: str) -> float | int | str:
     return text
 
 
-def parse_part(text: str, where: str) -> NoisePart:
-    """One detection-noise part, validated; a ``CatalogError`` naming the part otherwise."""
+def parse_part(text: str, where: str, hooks: dict[str, str] | None = None) -> NoisePart:
+    """One detection-noise part, validated; a ``CatalogError`` naming the part otherwise. ``hooks``: the
+    catalog's ``noise_hooks:`` (name → ``module:function``) for ``hook(<name>)`` parts."""
     for fam in FAMILIES:
         if m := fam.pattern.fullmatch(text):
             params = fam.params(m)
             _validate(fam.name, params, f"{where}, part {text!r}")
             return NoisePart(text=text, family=fam.name, params=params, version=str(fam.version))
     if m := _HOOK.fullmatch(text):
-        fn = load_hook(m["target"], f"{where}, part {text!r}")
+        target, registered = _resolve_hook(m["target"], hooks, f"{where}, part {text!r}")
+        fn = load_hook(target, f"{where}, part {text!r}")
         params = dict(kv.split("=", 1) for kv in m["params"].split(",") if kv)
         params = {k: _hook_value(v) for k, v in params.items()}
-        return NoisePart(text=text, family=f"hook:{m['target']}", params=params, version=fn.noise_version)
+        return NoisePart(text, f"hook:{target}", params, fn.noise_version, registered)
     raise CatalogError(
         where,
         f"part {text!r} is not a detection-noise family; expected one of drop-p<P>, droprun-p<P>-<L>f, "
         "droprange-<NEAR>m-<FAR>m, fp-r<RATE>, jitter-<S>m, yawjitter-<S>deg, sizejitter-<S>m, confuse, "
-        "latency-<K>f, hook(<module>:<function>[,name=value...])",
+        "latency-<K>f, hook(<module>:<function>|<registered name>[,name=value...])",
     )
 
 

@@ -135,10 +135,12 @@ def is_identity_source(text: str) -> bool:
     return text == "none" or text.startswith(("idswitch-", "tracker-"))
 
 
-def parse_detection_noise(name: str, seed: int = 0) -> tuple[list[NoisePart], NoiseSetting]:
+def parse_detection_noise(
+    name: str, seed: int = 0, hooks: dict[str, str] | None = None
+) -> tuple[list[NoisePart], NoiseSetting]:
     """A composition ``<part>+<part>+...[+<identity source>]`` → its noise parts and its identity source
     (``none`` when it names none). Every part is validated; an identity source anywhere but last, or a second
-    one, is an error naming it."""
+    one, is an error naming it. ``hooks``: the catalog's ``noise_hooks:`` for ``hook(<name>)`` parts."""
     where = f"noise setting {name!r}"
     texts = name.split("+")
     if any(not t for t in texts):
@@ -150,7 +152,7 @@ def parse_detection_noise(name: str, seed: int = 0) -> tuple[list[NoisePart], No
             raise CatalogError(where, f"identity source {t!r} must be the last part")
     if not noise_texts:
         raise CatalogError(where, "a composition needs at least one detection-noise part before its identity source")
-    parts = [parse_part(t, where) for t in noise_texts]
+    parts = [parse_part(t, where, hooks) for t in noise_texts]
     try:
         identity = NoiseSetting.parse(identity_text, seed=seed)
     except CatalogError as exc:
