@@ -109,4 +109,17 @@ small:
     log_every: 50
   build: {workers: 2}
   out: ../runs/study-small
-  report: {dir: ../docs/img, prefix: study_small_, modes_p: 0.1}
+  report:
+    dir: ../docs/img
+    prefix: study_small_
+    modes_p: 0.1
+    perception_noise:             # one sweep per new family, scored as tracking on the eval source (detection-noise
+      - drop-p0                   # settings are not buildable yet: not trained or evaluated as prediction)
+      - drop-p0.1
+      - drop-p0.2
+      - drop-p0.5
+      - jitter-0.3m
+      - jitter-1m
+      - drop-p0.2+tracker-lyft-10hz   # the tracker on top of the noisy detections
+      - jitter-0.3m+tracker-lyft-10hz
+      - jitter-1m+tracker-lyft-10hz

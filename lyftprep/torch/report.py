@@ -427,23 +427,49 @@ TRACKING_COLUMNS = (
 )
 
 
+def source_scenes(cat, source: str | None) -> list:
+    """The scenes of a catalog source that its shards are built from (exclusions and ``max_scenes`` applied)."""
+    from lyftprep.io import open_store
+    from lyftprep.pipeline.inputs import resolve_inputs
+
+    name = cat.source_name(source)
+    src = cat.config.source(name)
+    inputs = resolve_inputs(cat.cache, src, generate=False)
+    if inputs is None:
+        raise FileNotFoundError(f"source {name!r} has no generated inputs")
+    store = open_store(inputs.store)
+    scene_ids = [i for i in range(store.n_scenes) if i not in src.exclude_scenes][: src.max_scenes]
+    return [store.read_scene(i) for i in scene_ids]
+
+
+# the "tracking under perception noise" table: tracking scores and the ground-truth agents left without (or with
+# two) present detections (pipelines/PROTOCOL.md)
+PERCEPTION_COLUMNS = (
+    *("noise", "mota", "motp_m", "idf1", "hota", "deta", "assa", "num_switches", "num_fragmentations"),
+    *("gt_agent_rows", "gt_detection_missing", "gt_detection_duplicated"),
+)
+
+
+def perception_scores(cat, source: str | None, names: Sequence[str]) -> pl.DataFrame:
+    """Detection-noise compositions run directly on a source's scenes (``composition.score_compositions``, the
+    catalog's noise seed and ``noise_hooks``): they are not buildable yet, so they are scored as tracking only."""
+    from lyftprep.tracking.composition import score_compositions
+
+    scenes = source_scenes(cat, source)
+    rows = score_compositions(scenes, names, seed=cat.config.noise_seed, hooks=cat.config.noise_hooks)
+    df = pl.DataFrame([{k: r[k] for k in PERCEPTION_COLUMNS} for r in rows])
+    return df.with_columns(pl.lit(len(scenes)).alias("scenes"))
+
+
 def tracking_scores(cat, source: str | None, settings: Sequence[str]) -> pl.DataFrame:
     """CLEAR-MOT / IDF1 of each setting's cached identities against the dataset's (``score_settings``)."""
     import numpy as np
 
-    from lyftprep.io import open_store
-    from lyftprep.pipeline.inputs import resolve_inputs
     from lyftprep.tracking.scoring import score_settings
     from lyftprep.tracking.settings import Identities
 
     name = cat.source_name(source)
-    inputs = resolve_inputs(cat.cache, cat.config.source(name), generate=False)
-    if inputs is None:
-        raise FileNotFoundError(f"source {name!r} has no generated inputs")
-    store = open_store(inputs.store)
-    src = cat.config.source(name)
-    scene_ids = [i for i in range(store.n_scenes) if i not in src.exclude_scenes][: src.max_scenes]
-    scenes = [store.read_scene(i) for i in scene_ids]
+    scenes = source_scenes(cat, name)
     tables = {s: cat.tracks(name, s) for s in settings}
 
     def identities(scene, setting):

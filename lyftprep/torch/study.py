@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -64,6 +65,7 @@ class Study:
     report_prefix: str
     modes_p: float
     tracking_scores: bool
+    perception_noise: tuple[str, ...]  # detection-noise compositions scored as tracking on the eval source
     eval_batch_size: int
     eval_workers: int
 
@@ -77,6 +79,12 @@ def _map(path: str, key: str, obj: Any) -> dict:
         return {}
     if not isinstance(obj, dict):
         raise BadInputError(_where(path, key), f"expected a mapping, got {type(obj).__name__}")
+    return obj
+
+
+def _names(path: str, key: str, obj: Any) -> list[str]:
+    if not (isinstance(obj, list) and all(isinstance(n, str) for n in obj)):
+        raise BadInputError(_where(path, key), "expected a list of noise setting names")
     return obj
 
 
@@ -117,9 +125,7 @@ def load_study(path: str | os.PathLike[str], small: bool = False) -> Study:
         config_from_mapping(m, _where(path, f"models.{name}"))  # validates the keys now
     training = _map(path, "training", doc.get("training"))
     config_from_mapping(training, _where(path, "training"))
-    also = train.get("also_noise", [])
-    if not (isinstance(also, list) and all(isinstance(n, str) for n in also)):
-        raise BadInputError(_where(path, "train.also_noise"), "expected a list of noise setting names")
+    also = _names(path, "train.also_noise", train.get("also_noise", []))
     noise = ev.get("noise", "all")
     if noise != "all" and not (isinstance(noise, list) and all(isinstance(n, str) for n in noise)):
         raise BadInputError(_where(path, "evaluate.noise"), "expected 'all' or a list of noise setting names")
@@ -154,6 +160,7 @@ def load_study(path: str | os.PathLike[str], small: bool = False) -> Study:
         report_prefix=str(report.get("prefix", "study_")),
         modes_p=float(report.get("modes_p", 0.01)),
         tracking_scores=bool(report.get("tracking_scores", True)),
+        perception_noise=tuple(_names(path, "report.perception_noise", report.get("perception_noise", []))),
         eval_batch_size=int(ev.get("batch_size", 8)),
         eval_workers=int(ev.get("workers", 0)),
     )
@@ -255,6 +262,24 @@ def _tracking_section(cat_path: str, source: str, noise: list[str]):
     return Section(heading, scores.select(keep or scores.columns[:8]))
 
 
+def _perception_section(cat_path: str, source: str, names: Sequence[str]):
+    """Tracking under detection noise on the eval source (not trained: such settings are not buildable yet)."""
+    from lyftprep.catalog import Catalog
+    from lyftprep.torch.report import Section, perception_scores
+
+    heading = "Tracking under perception noise (eval source; scored as tracking, not trained: not buildable yet)"
+    try:
+        table = perception_scores(Catalog.open(cat_path), source, list(names))
+    except Exception as exc:  # the tables above stand on their own; say why this one is missing
+        return Section(heading, text=f"not computed: {exc}")
+    text = (
+        "Each composition runs directly on the scenes (lyftprep.tracking.composition). gt_detection_missing / "
+        "_duplicated: ground-truth agent rows (of gt_agent_rows) whose own present detection is missing or "
+        "doubled; they would stay scored (pipelines/PROTOCOL.md)."
+    )
+    return Section(heading, table, text=text)
+
+
 def run_study(study: Study, log=print) -> str:
     """Run every step; returns the report's Markdown."""
     from lyftprep.pipeline.config import load_catalog
@@ -323,6 +348,11 @@ def run_study(study: Study, log=print) -> str:
         track = _tracking_section(cat_path, eval_source, noise)
         sections.append(track)
         text += "\n" + "\n".join(sections_markdown([track])) if track.table is not None else f"\n\n({track.text})\n"
+    if study.perception_noise:
+        log(f"[study {study.name}] 4/4 tracking under {len(study.perception_noise)} detection-noise composition(s)")
+        perc = _perception_section(cat_path, eval_source, study.perception_noise)
+        sections.append(perc)
+        text += "\n" + "\n".join(sections_markdown([perc]))
     pngs = [p for sec in sections for p in sec.figures]
     md, page = os.path.join(study.out, "report.md"), os.path.join(study.out, "report.html")
     Path(md).write_text(text + "\n")

@@ -35,7 +35,8 @@ small:
              log_every: 0, threads: 1, checkpoint_every: 0}
   build: {workers: 0}
   out: run
-  report: {dir: img, prefix: study_tiny_, tracking_scores: true}
+  report: {dir: img, prefix: study_tiny_, tracking_scores: true,
+           perception_noise: [drop-p0, drop-p0.5, drop-p0.5+tracker-lyft-10hz]}
 """
 
 
@@ -74,9 +75,16 @@ def test_small_study_end_to_end(tmp_path):
                 assert want.len() == 1 and row[ev] == pytest.approx(want[0], nan_ok=True)
         assert f"Training under noise: {metric}" in text
     assert os.path.exists(tmp_path / "img" / "study_tiny_train_eval.png")
+    # tracking under detection noise (not buildable): scored as tracking on the eval source, its agents counted
+    perception = text.split("## Tracking under perception noise")[1]
+    rows = {line.split(" | ")[0].strip("| "): line.split(" | ") for line in perception.splitlines() if "drop-p" in line}
+    assert list(rows) == ["drop-p0", "drop-p0.5", "drop-p0.5+tracker-lyft-10hz"]
+    head = [h.strip("| ") for h in perception.splitlines()[4].split(" | ")]
+    missing = head.index("gt_detection_missing")
+    assert rows["drop-p0"][missing].strip() == "0" and int(rows["drop-p0.5"][missing]) > 0
     page = (tmp_path / "run" / "report.html").read_text()  # the same report as one page, figures embedded
     assert page.count("<table>") == text.count("\n|---") and page.count("data:image/png;base64,") >= 2
-    assert "Training under noise: ADE" in page and "Tracking scores" in page
+    assert "Training under noise: ADE" in page and "Tracking scores" in page and "perception noise" in page
     assert os.path.exists(tmp_path / "img" / "study_tiny_subsets.png")
     # a rerun reuses everything
     again = run_study(load_study(path, small=True), log=lambda *a: None)
