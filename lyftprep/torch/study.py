@@ -280,6 +280,30 @@ def _perception_section(cat_path: str, source: str, names: Sequence[str]):
     return Section(heading, table, text=text)
 
 
+def _check_noise_names(study: Study, cfg) -> None:
+    """Before anything is built: training settings must be buildable; ``report.perception_noise`` must be
+    detection-noise compositions that parse (with the catalog's ``noise_hooks``)."""
+    from lyftprep.tracking.composition import Composition
+    from lyftprep.tracking.perception import is_detection_noise
+
+    for n in study.also_train_noise:
+        if is_detection_noise(n):
+            raise BadInputError(
+                _where(study.path, "train.also_noise"),
+                f"{n!r} is a detection-noise setting: not buildable yet (issue 24), so no model can be trained on "
+                "it; score it as tracking with report.perception_noise",
+            )
+    for n in study.perception_noise:
+        if not is_detection_noise(n):
+            raise BadInputError(
+                _where(study.path, "report.perception_noise"), f"{n!r} is not a detection-noise composition"
+            )
+        try:
+            Composition.parse(n, cfg.noise_seed, cfg.noise_hooks)
+        except BadInputError as exc:
+            raise BadInputError(_where(study.path, "report.perception_noise"), str(exc)) from exc
+
+
 def run_study(study: Study, log=print) -> str:
     """Run every step; returns the report's Markdown."""
     from lyftprep.pipeline.config import load_catalog
@@ -301,8 +325,9 @@ def run_study(study: Study, log=print) -> str:
     cfg = load_catalog(cat_path)
     train_source, eval_source = study_sources(study, cfg)
     noise = cfg.noise_names if study.eval_noise == "all" else list(study.eval_noise)
+    _check_noise_names(study, cfg)
     for n in [*noise, study.train_noise, *study.also_train_noise]:
-        cfg.setting(n)  # unknown (or not buildable) names fail here, naming the catalog
+        cfg.setting(n)  # unknown names fail here, naming the catalog
     needed = list(dict.fromkeys([study.train_noise, *study.also_train_noise, *noise]))
     log(
         f"[study {study.name}] train on '{train_source}' ({cfg.source(train_source).split} split), evaluate on "

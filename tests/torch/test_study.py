@@ -97,6 +97,15 @@ def test_study_refuses_to_score_its_training_source_before_building(tmp_path):
     with pytest.raises(BadInputError, match=r"'tr'.*--allow-train-source.*allow_train_source"):
         run_study(load_study(path, small=True), log=lambda *a: None)
     assert not (tmp_path / "run" / "cache").exists()  # refused before anything was built
+    for old, new, key in (
+        ("also_noise: [idswitch-p0.5-N]", "also_noise: [drop-p0.1]", r"train\.also_noise.*not buildable"),
+        ("perception_noise: [drop-p0,", "perception_noise: [idswitch-p0.1-1,", r"perception_noise.*not a detection"),
+        ("perception_noise: [drop-p0,", "perception_noise: [drop-p2,", r"perception_noise.*drop-p2.*\[0, 1\]"),
+    ):
+        path.write_text(STUDY.replace(old, new))
+        with pytest.raises(BadInputError, match=key):
+            run_study(load_study(path, small=True), log=lambda *a: None)
+        assert not (tmp_path / "run" / "cache").exists()  # refused before anything was built
     path.write_text(STUDY.replace("evaluate: {source: va,", "evaluate: {protocol: best,"))
     with pytest.raises(BadInputError, match=r"evaluate\.protocol"):
         load_study(path, small=True)
