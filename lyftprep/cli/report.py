@@ -19,6 +19,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--out-dir", default="docs/img", help="where the PNGs go (default: docs/img)")
     p.add_argument("--prefix", default="study_", help="PNG name prefix (default: study_)")
     p.add_argument("--markdown", default=None, metavar="FILE", help="also write the tables to this file")
+    p.add_argument("--html", default=None, metavar="FILE", help="also write the report as one self-contained HTML page")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the results (with the protocol) as JSON")
     p.add_argument("--title", default="Study results")
     p.add_argument("--modes-p", type=float, default=0.01, help="switch chance of the modes table (default: 0.01)")
@@ -35,10 +36,20 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from lyftprep.torch.evaluate import markdown_table
-    from lyftprep.torch.report import TRACKING_COLUMNS, load_results, tracking_scores, write_json, write_report
+    from lyftprep.torch.report import (
+        TRACKING_COLUMNS,
+        Section,
+        load_results,
+        protocol_text,
+        report_markdown,
+        report_sections,
+        tracking_scores,
+        write_json,
+    )
 
     df = load_results(args.results)
-    text, pngs = write_report(df, args.out_dir, prefix=args.prefix, title=args.title, modes_p=args.modes_p)
+    sections = report_sections(df, args.out_dir, prefix=args.prefix, modes_p=args.modes_p)
+    text, pngs = report_markdown(args.title, df, sections), [p for sec in sections for p in sec.figures]
     if args.tracking_scores:
         from lyftprep.catalog import Catalog
 
@@ -47,9 +58,14 @@ def run(args: argparse.Namespace) -> int:
         scores = tracking_scores(cat, args.source, settings)
         table = markdown_table(scores.select(list(TRACKING_COLUMNS)))
         text += "\n## Tracking scores of the noise settings\n\n" + table + "\n"
+        sections.append(Section("Tracking scores of the noise settings", scores.select(list(TRACKING_COLUMNS))))
     print(text)
     if args.json:
         write_json(df, args.json)
+    if args.html:
+        from lyftprep.torch.report_html import write_report_html
+
+        write_report_html(args.html, args.title, protocol_text(df), sections)
     if args.markdown:
         with open(args.markdown, "w") as fh:
             fh.write(text + "\n")

@@ -389,8 +389,12 @@ def write_report(
 ) -> tuple[str, list[str]]:
     """The Markdown report text and the PNG paths written into ``out_dir``."""
     sections = report_sections(df, out_dir, prefix, modes_p)
-    parts = [f"# {title}", "", protocol_text(df), "", *sections_markdown(sections)]
-    return "\n".join(parts), [p for sec in sections for p in sec.figures]
+    return report_markdown(title, df, sections), [p for sec in sections for p in sec.figures]
+
+
+def report_markdown(title: str, df: pl.DataFrame, sections: Sequence[Section]) -> str:
+    """The Markdown report: the title, the protocol paragraph of ``df``, the sections."""
+    return "\n".join([f"# {title}", "", protocol_text(df), "", *sections_markdown(sections)])
 
 
 def results_json(df: pl.DataFrame) -> dict:

@@ -311,6 +311,7 @@ def run_study(study: Study, log=print) -> str:
     from lyftprep.torch.report import (
         TRAIN_NOISE,
         protocol_text,
+        report_markdown,
         report_sections,
         sections_markdown,
         train_eval_sections,
@@ -368,7 +369,7 @@ def run_study(study: Study, log=print) -> str:
     sections = report_sections(base, study.report_dir, study.report_prefix, study.modes_p)
     sections += train_eval_sections(df, study.report_dir, study.report_prefix)
     title = f"Study: {study.name}"
-    text = "\n".join([f"# {title}", "", protocol_text(df), "", *sections_markdown(sections)])
+    text = report_markdown(title, df, sections)
     if study.tracking_scores:
         track = _tracking_section(cat_path, eval_source, noise)
         sections.append(track)

@@ -120,8 +120,11 @@ def test_cli_train_evaluate_report(small_catalog_path, tmp_path, capsys):
     assert pl.read_csv(csv2)["ADE"][0] == pytest.approx(allrow["ADE"], rel=1e-6)
     capsys.readouterr()
     img = tmp_path / "img"
-    assert main(["report", str(csv), "--out-dir", str(img), "--markdown", str(tmp_path / "r.md")]) == 0
+    html = ["--html", str(tmp_path / "r.html")]
+    assert main(["report", str(csv), "--out-dir", str(img), "--markdown", str(tmp_path / "r.md"), *html]) == 0
     text = (tmp_path / "r.md").read_text()
+    page = (tmp_path / "r.html").read_text()  # the same tables, the figures embedded
+    assert page.count("<table>") == text.count("\n|---") > 0 and "data:image/png;base64," in page
     assert "Noise-free comparison" in text and "track-based CNN" in text
     assert "Protocol `paper`" in text and "dropped: shared cell" in text
     assert os.path.exists(img / "study_subsets.png")
