@@ -35,20 +35,29 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    import polars as pl
+
     from lyftprep.torch.evaluate import markdown_table
     from lyftprep.torch.report import (
         TRACKING_COLUMNS,
+        TRAIN_NOISE,
         Section,
         load_results,
         protocol_text,
         report_markdown,
         report_sections,
         tracking_scores,
+        train_eval_sections,
+        train_settings,
         write_json,
     )
 
     df = load_results(args.results)
-    sections = report_sections(df, args.out_dir, prefix=args.prefix, modes_p=args.modes_p)
+    # a study's results (several training settings): the paper's tables from the first (``none`` if there), then
+    # the train-setting × eval-setting matrix from all of them
+    base = df.filter(pl.col(TRAIN_NOISE) == train_settings(df)[0]) if TRAIN_NOISE in df.columns else df
+    sections = report_sections(base, args.out_dir, prefix=args.prefix, modes_p=args.modes_p)
+    sections += train_eval_sections(df, args.out_dir, prefix=args.prefix)
     text, pngs = report_markdown(args.title, df, sections), [p for sec in sections for p in sec.figures]
     if args.tracking_scores:
         from lyftprep.catalog import Catalog

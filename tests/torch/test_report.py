@@ -127,3 +127,19 @@ def test_train_eval_matrix_cells_come_from_their_pairs(tmp_path):
     # trained on one setting only: no matrix
     assert train_eval_table(df.filter(pl.col("train_noise") == "none")) is None
     assert train_eval_sections(df.drop("train_noise"), str(tmp_path)) == []
+
+
+def test_cli_report_of_a_study_s_results_shows_the_matrix(tmp_path, capsys):
+    from lyftprep.cli import main
+
+    csv = tmp_path / "results.csv"
+    _matrix_results().write_csv(csv)
+    md, page = tmp_path / "r.md", tmp_path / "r.html"
+    args = ["report", str(csv), "--out-dir", str(tmp_path), "--markdown", str(md), "--html", str(page)]
+    assert main(args) == 0
+    text = md.read_text()
+    # the paper's tables from the models trained on `none`: one row per model (ADE 0 and 100), not one per run
+    noise_free = text.split("## Noise-free comparison")[1].split("## ")[0]
+    assert [line.split(" | ")[3] for line in noise_free.splitlines() if "CNN" in line] == ["0.000", "100.000"]
+    assert "## Training under noise: ADE" in text and "| track-based CNN | tracker-lyft-10hz | 120.000 |" in text
+    assert page.read_text().count("<table>") == text.count("\n|---")
