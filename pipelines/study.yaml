@@ -18,8 +18,8 @@ train:
   source: train
   noise: none                     # models are trained on the train split's dataset identities (the study)
   also_noise:                     # ... and each track-based model also on each of these (buildable) settings: the
-    - idswitch-p0.05-1            # report's train-setting × eval-setting matrix (training under noise, issue 26)
-    - tracker-lyft-10hz
+    - tracker-lyft-10hz           # report's train-setting × eval-setting matrix (training under noise, issue 26);
+                                  # each setting adds two full trainings (track-based CNN, hybrid)
 evaluate:
   source: validate                # the paper reports "on the validation dataset"; scoring the training source is
   allow_train_source: false       # refused unless this is true

@@ -129,7 +129,7 @@ def test_repo_study_file_parses():
     full = load_study(os.path.join(repo, "pipelines", "study.yaml"))
     small = load_study(os.path.join(repo, "pipelines", "study.yaml"), small=True)
     assert full.training["backbone"] == "resnet50" and full.training["batch_size"] == 4
-    assert full.also_train_noise == ("idswitch-p0.05-1", "tracker-lyft-10hz")
+    assert full.also_train_noise == ("tracker-lyft-10hz",)
     assert small.also_train_noise == ("idswitch-p0.2-1",)
     assert full.training["lr"] == 1e-4 and full.training["lr_decay_every"] == 200000
     assert small.training["backbone"] == "tiny" and isinstance(small.catalog, dict)
