@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -99,6 +100,8 @@ class CatalogConfig:
     # what `lyftprep build` builds without --source (None: every source); `lyftprep init` leaves train_full
     # (134,622 scenes) out so that nobody starts a 1 TB build by accident
     default_sources: tuple[str, ...] | None = None
+    # user-defined detection-noise families: name → ``module:function`` (``hook(<name>)``; issue 26)
+    noise_hooks: dict[str, str] = field(default_factory=dict)
 
     @property
     def cache_is_url(self) -> bool:
@@ -429,7 +432,18 @@ def load_catalog(
         path,
         "",
         doc,
-        {"version", "cache", "storage_options", "sources", "features", "noise", "shards", "strict", "default_sources"},
+        {
+            "version",
+            "cache",
+            "storage_options",
+            "sources",
+            "features",
+            "noise",
+            "shards",
+            "strict",
+            "default_sources",
+            "noise_hooks",
+        },
     )
     strict = doc.get("strict", False)
     if not isinstance(strict, bool):
@@ -471,6 +485,7 @@ def load_catalog(
         storage_options=StorageOptions(options),
         strict=strict,
         default_sources=_default_sources(path, doc.get("default_sources"), sources),
+        noise_hooks=_noise_hooks(path, doc.get("noise_hooks")),
     )
 
 
@@ -484,3 +499,19 @@ def _default_sources(path: str, value: Any, sources: dict[str, SourceConfig]) ->
     if unknown:
         raise _fail(path, "default_sources", f"unknown source {unknown[0]!r}; declared: {', '.join(sources)}")
     return tuple(dict.fromkeys(value))
+
+
+def _noise_hooks(path: str, obj: Any) -> dict[str, str]:
+    """``noise_hooks:``: each name maps to a ``module:function`` that loads and declares a version."""
+    from lyftprep.tracking.perception import load_hook
+
+    out = {}
+    for name, target in _mapping(path, "noise_hooks", obj).items():
+        key = f"noise_hooks.{name}"
+        if not (isinstance(name, str) and re.fullmatch(r"[A-Za-z_]\w*", name)):
+            raise _fail(path, key, "a hook name is a Python identifier")
+        if not (isinstance(target, str) and re.fullmatch(r"[A-Za-z_][\w.]*:[A-Za-z_]\w*", target)):
+            raise _fail(path, key, f"expected module:function, got {target!r}")
+        load_hook(target, f"catalog '{path}', key '{key}'")
+        out[name] = target
+    return out

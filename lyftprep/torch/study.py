@@ -1,6 +1,9 @@
 """The whole study as one declared experiment (``pipelines/study.yaml``): build the noise settings of its two
-sources, train the three models on the train source's dataset identities, evaluate each on the validation source
-under every noise setting and subset with the declared protocol (pipelines/PROTOCOL.md), report.
+sources, train the three models on the train source's dataset identities (and each track-based model also on
+each of ``train.also_noise``, buildable settings: training under noise), evaluate each on the validation source
+under every noise setting and subset with the declared protocol (pipelines/PROTOCOL.md), report: ``report.md``
+and ``report.html`` (one self-contained page, figures embedded) from the same sections (the paper's tables from
+the models trained on ``train.noise``; the train-setting × eval-setting matrix from all of them).
 
 The evaluation source is never the training one unless ``evaluate.allow_train_source: true``; this is checked
 before anything is built.
@@ -14,6 +17,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -47,6 +51,7 @@ class Study:
     out: str
     train_source: str | None
     train_noise: str
+    also_train_noise: tuple[str, ...]  # track-based models are also trained on each of these (buildable) settings
     eval_source: str | None  # None: the catalog's only validation-split source
     eval_noise: list[str] | str  # a list, or "all"
     protocol: str  # paper | available (lyftprep.torch.protocol)
@@ -59,6 +64,7 @@ class Study:
     report_prefix: str
     modes_p: float
     tracking_scores: bool
+    perception_noise: tuple[str, ...]  # detection-noise compositions scored as tracking on the eval source
     eval_batch_size: int
     eval_workers: int
     # ``evaluate.lyft_source``: a chopped validation set (a source with ``ground_truth:``) the report also scores
@@ -75,6 +81,12 @@ def _map(path: str, key: str, obj: Any) -> dict:
         return {}
     if not isinstance(obj, dict):
         raise BadInputError(_where(path, key), f"expected a mapping, got {type(obj).__name__}")
+    return obj
+
+
+def _names(path: str, key: str, obj: Any) -> list[str]:
+    if not (isinstance(obj, list) and all(isinstance(n, str) for n in obj)):
+        raise BadInputError(_where(path, key), "expected a list of noise setting names")
     return obj
 
 
@@ -115,6 +127,7 @@ def load_study(path: str | os.PathLike[str], small: bool = False) -> Study:
         config_from_mapping(m, _where(path, f"models.{name}"))  # validates the keys now
     training = _map(path, "training", doc.get("training"))
     config_from_mapping(training, _where(path, "training"))
+    also = _names(path, "train.also_noise", train.get("also_noise", []))
     noise = ev.get("noise", "all")
     if noise != "all" and not (isinstance(noise, list) and all(isinstance(n, str) for n in noise)):
         raise BadInputError(_where(path, "evaluate.noise"), "expected 'all' or a list of noise setting names")
@@ -136,6 +149,7 @@ def load_study(path: str | os.PathLike[str], small: bool = False) -> Study:
         out=rel(doc.get("out", "runs/study"), "out"),
         train_source=train.get("source"),
         train_noise=str(train.get("noise", "none")),
+        also_train_noise=tuple(dict.fromkeys(n for n in also if n != str(train.get("noise", "none")))),
         eval_source=ev.get("source"),
         eval_noise=noise,
         protocol=protocol,
@@ -148,6 +162,7 @@ def load_study(path: str | os.PathLike[str], small: bool = False) -> Study:
         report_prefix=str(report.get("prefix", "study_")),
         modes_p=float(report.get("modes_p", 0.01)),
         tracking_scores=bool(report.get("tracking_scores", True)),
+        perception_noise=tuple(_names(path, "report.perception_noise", report.get("perception_noise", []))),
         eval_batch_size=int(ev.get("batch_size", 8)),
         eval_workers=int(ev.get("workers", 0)),
         lyft_source=None if ev.get("lyft_source") is None else str(ev["lyft_source"]),
@@ -167,18 +182,30 @@ def catalog_path(study: Study) -> str:
     return path
 
 
-def model_config(study: Study, name: str, catalog: str, source: str) -> TrainConfig:
+TRACK_BASED = ("trackbased", "hybrid")  # the inputs that carry identities (the track-free model has none)
+
+
+def model_config(study: Study, name: str, catalog: str, source: str, noise: str | None = None) -> TrainConfig:
     """Model ``name``'s training run: the study's training settings, the model's own, trained on ``source`` (the
-    study's train source as resolved against its catalog, :func:`study_sources`)."""
+    study's train source as resolved against its catalog, :func:`study_sources`) with the identities of
+    ``noise`` (default: ``train.noise``; another one gets its own run folder, ``<name>.train-<noise>``)."""
     where = _where(study.path, f"models.{name}")
     cfg = config_from_mapping(study.training, _where(study.path, "training"))
     cfg = config_from_mapping(study.models[name], where, base=cfg)
-    return cfg.replace(
-        catalog=catalog,
-        out=os.path.join(study.out, name),
-        source=source,
-        noise=study.train_noise,
-    )
+    noise = study.train_noise if noise is None else noise
+    folder = name if noise == study.train_noise else f"{name}.train-{noise}"
+    return cfg.replace(catalog=catalog, out=os.path.join(study.out, folder), source=source, noise=noise)
+
+
+def training_runs(study: Study) -> list[tuple[str, str]]:
+    """(model, train setting) of every run: each model on ``train.noise``, then each track-based model on each
+    of ``train.also_noise``."""
+    runs = [(name, study.train_noise) for name in study.models]
+    for noise in study.also_train_noise:
+        for name, m in study.models.items():
+            if config_from_mapping(m, _where(study.path, f"models.{name}")).inputs in TRACK_BASED:
+                runs.append((name, noise))
+    return runs
 
 
 def study_sources(study: Study, cfg) -> tuple[str, str]:
@@ -253,41 +280,93 @@ def _lyft_model(study: Study, out: str, noise: list[str], cat_path: str, source:
     )
 
 
-def _lyft_section(table: pl.DataFrame, out: str, source: str) -> str:
-    from lyftprep.torch.evaluate import markdown_table
+def _lyft_section(table: pl.DataFrame, out: str, source: str):
+    """l5kit's metrics of the models trained on ``train.noise`` (all columns also in ``lyft_metrics.csv``)."""
+    from lyftprep.torch.report import Section
 
     table.write_csv(os.path.join(out, "lyft_metrics.csv"))
     keep = ["model", "noise", "agents", "neg_multi_log_likelihood", "rmse", "average_displacement_error_oracle",
             "final_displacement_error_oracle", "predicted_shared_cell", "predicted_not_in_sample"]  # fmt: skip
-    return (
-        f"\n## Lyft metrics ({source}, l5kit's protocol)\n\nl5kit's metrics on the chopped validation set (every "
-        "masked agent, ADE over all 50 steps whatever is available, FDE at step 50): not comparable with the tables "
-        'above (pipelines/PROTOCOL.md, "Lyft evaluation"). All columns in `lyft_metrics.csv`.\n\n'
-        + markdown_table(table.select([c for c in keep if c in table.columns]))
-        + "\n"
+    text = (
+        "l5kit's metrics on the chopped validation set (every masked agent, ADE over all 50 steps whatever is "
+        'available, FDE at step 50): not comparable with the tables above (pipelines/PROTOCOL.md, "Lyft '
+        'evaluation"). All columns in `lyft_metrics.csv`.'
+    )
+    return Section(
+        f"Lyft metrics ({source}, l5kit's protocol)", table.select([c for c in keep if c in table.columns]), text
     )
 
 
-def _tracking_section(cat_path: str, source: str, noise: list[str]) -> str:
-    """The tracking scores of the evaluated noise settings (or why they are missing)."""
+def _tracking_section(cat_path: str, source: str, noise: list[str]):
+    """The tracking scores of the evaluated noise settings (or, as its text, why they are missing)."""
     from lyftprep.catalog import Catalog
-    from lyftprep.torch.evaluate import markdown_table
-    from lyftprep.torch.report import TRACKING_COLUMNS, tracking_scores
+    from lyftprep.torch.report import TRACKING_COLUMNS, Section, tracking_scores
 
+    heading = "Tracking scores of the noise settings (eval source)"
     try:
         scores = tracking_scores(Catalog.open(cat_path), source, [n for n in noise if n != "none"])
     except Exception as exc:  # the tables above stand on their own; say why this one is missing
-        return f"\n(tracking scores not computed: {exc})\n"
+        return Section(heading, text=f"tracking scores not computed: {exc}")
     keep = [c for c in TRACKING_COLUMNS if c in scores.columns]
-    table = scores.select(keep or scores.columns[:8])
-    return "\n## Tracking scores of the noise settings (eval source)\n\n" + markdown_table(table) + "\n"
+    return Section(heading, scores.select(keep or scores.columns[:8]))
+
+
+def _perception_section(cat_path: str, source: str, names: Sequence[str]):
+    """Tracking under detection noise on the eval source (not trained: such settings are not buildable yet)."""
+    from lyftprep.catalog import Catalog
+    from lyftprep.torch.report import Section, perception_scores
+
+    heading = "Tracking under perception noise (eval source; scored as tracking, not trained: not buildable yet)"
+    try:
+        table = perception_scores(Catalog.open(cat_path), source, list(names))
+    except Exception as exc:  # the tables above stand on their own; say why this one is missing
+        return Section(heading, text=f"not computed: {exc}")
+    text = (
+        "Each composition runs directly on the scenes (lyftprep.tracking.composition). gt_detection_missing / "
+        "_duplicated: ground-truth agent rows (of gt_agent_rows) whose own present detection is missing or "
+        "doubled; they would stay scored (pipelines/PROTOCOL.md)."
+    )
+    return Section(heading, table, text=text)
+
+
+def _check_noise_names(study: Study, cfg) -> None:
+    """Before anything is built: training settings must be buildable; ``report.perception_noise`` must be
+    detection-noise compositions that parse (with the catalog's ``noise_hooks``)."""
+    from lyftprep.tracking.composition import Composition
+    from lyftprep.tracking.perception import is_detection_noise
+
+    for n in study.also_train_noise:
+        if is_detection_noise(n):
+            raise BadInputError(
+                _where(study.path, "train.also_noise"),
+                f"{n!r} is a detection-noise setting: not buildable yet (issue 24), so no model can be trained on "
+                "it; score it as tracking with report.perception_noise",
+            )
+    for n in study.perception_noise:
+        if not is_detection_noise(n):
+            raise BadInputError(
+                _where(study.path, "report.perception_noise"), f"{n!r} is not a detection-noise composition"
+            )
+        try:
+            Composition.parse(n, cfg.noise_seed, cfg.noise_hooks)
+        except BadInputError as exc:
+            raise BadInputError(_where(study.path, "report.perception_noise"), str(exc)) from exc
 
 
 def run_study(study: Study, log=print) -> str:
     """Run every step; returns the report's Markdown."""
     from lyftprep.pipeline.config import load_catalog
     from lyftprep.pipeline.runner import run_build
-    from lyftprep.torch.report import write_json, write_report
+    from lyftprep.torch.report import (
+        TRAIN_NOISE,
+        protocol_text,
+        report_markdown,
+        report_sections,
+        sections_markdown,
+        train_eval_sections,
+        write_json,
+    )
+    from lyftprep.torch.report_html import write_report_html
     from lyftprep.torch.train import train
 
     t_start = time.perf_counter()
@@ -296,9 +375,10 @@ def run_study(study: Study, log=print) -> str:
     cfg = load_catalog(cat_path)
     train_source, eval_source = study_sources(study, cfg)
     noise = cfg.noise_names if study.eval_noise == "all" else list(study.eval_noise)
-    for n in [*noise, study.train_noise]:
+    _check_noise_names(study, cfg)
+    for n in [*noise, study.train_noise, *study.also_train_noise]:
         cfg.setting(n)  # unknown names fail here, naming the catalog
-    needed = list(dict.fromkeys([study.train_noise, *noise]))
+    needed = list(dict.fromkeys([study.train_noise, *study.also_train_noise, *noise]))
     log(
         f"[study {study.name}] train on '{train_source}' ({cfg.source(train_source).split} split), evaluate on "
         f"'{eval_source}' ({cfg.source(eval_source).split} split), {study.protocol} protocol"
@@ -316,33 +396,52 @@ def run_study(study: Study, log=print) -> str:
     log(f"[study {study.name}] build done in {time.perf_counter() - t:.1f} s")
 
     results, lyft = [], []
-    for i, name in enumerate(study.models, 1):
-        mcfg = model_config(study, name, cat_path, train_source)
-        log(f"[study {study.name}] 2/4 train {name} ({i}/{len(study.models)}): {mcfg.inputs}, {mcfg.backbone}")
+    runs = training_runs(study)
+    for i, (name, train_noise) in enumerate(runs, 1):
+        mcfg = model_config(study, name, cat_path, train_source, train_noise)
+        log(
+            f"[study {study.name}] 2/4 train {name} ({i}/{len(runs)}) on '{train_noise}': {mcfg.inputs}, "
+            f"{mcfg.backbone}"
+        )
         t = time.perf_counter()
         summary = train(mcfg, log=log)
         log(
             f"[study {study.name}] {name}: {summary.steps} iterations, loss {summary.first_loss:.3f} → "
             f"{summary.last_loss:.3f} ({time.perf_counter() - t:.1f} s)"
         )
-        results.append(_evaluate_model(study, name, mcfg.out, noise, cat_path, eval_source, log))
-        if lyft_source:
+        scores = _evaluate_model(study, name, mcfg.out, noise, cat_path, eval_source, log)
+        results.append(scores.with_columns(pl.lit(train_noise).alias(TRAIN_NOISE)))
+        if lyft_source and train_noise == study.train_noise:
             lyft.append(_lyft_model(study, mcfg.out, noise, cat_path, lyft_source, log))
     df = pl.concat(results, how="diagonal_relaxed")
     results_csv = os.path.join(study.out, "results.csv")
     df.write_csv(results_csv)
     write_json(df, os.path.join(study.out, "results.json"))
     log(f"[study {study.name}] 4/4 report")
-    text, pngs = write_report(
-        df, study.report_dir, prefix=study.report_prefix, title=f"Study: {study.name}", modes_p=study.modes_p
-    )
+    base = df.filter(pl.col(TRAIN_NOISE) == study.train_noise)  # the paper's tables: models on train.noise
+    sections = report_sections(base, study.report_dir, study.report_prefix, study.modes_p)
+    sections += train_eval_sections(df, study.report_dir, study.report_prefix)
+    title = f"Study: {study.name}"
+    text = report_markdown(title, df, sections)
     if lyft:
-        text += _lyft_section(pl.concat(lyft, how="diagonal_relaxed"), study.out, lyft_source)
+        lyft_sec = _lyft_section(pl.concat(lyft, how="diagonal_relaxed"), study.out, lyft_source)
+        sections.append(lyft_sec)
+        text += "\n" + "\n".join(sections_markdown([lyft_sec]))
     if study.tracking_scores:
-        text += _tracking_section(cat_path, eval_source, noise)
-    md = os.path.join(study.out, "report.md")
+        track = _tracking_section(cat_path, eval_source, noise)
+        sections.append(track)
+        text += "\n" + "\n".join(sections_markdown([track])) if track.table is not None else f"\n\n({track.text})\n"
+    if study.perception_noise:
+        log(f"[study {study.name}] 4/4 tracking under {len(study.perception_noise)} detection-noise composition(s)")
+        perc = _perception_section(cat_path, eval_source, study.perception_noise)
+        sections.append(perc)
+        text += "\n" + "\n".join(sections_markdown([perc]))
+    pngs = [p for sec in sections for p in sec.figures]
+    md, page = os.path.join(study.out, "report.md"), os.path.join(study.out, "report.html")
     Path(md).write_text(text + "\n")
+    write_report_html(page, title, protocol_text(df), sections)  # the same sections, figures embedded
     log(text)
-    log(f"[study {study.name}] wrote {results_csv}, results.json, {md} and {len(pngs)} figure(s): {', '.join(pngs)}")
+    wrote = f"{results_csv}, results.json, {md}, {page} and {len(pngs)} figure(s): {', '.join(pngs)}"
+    log(f"[study {study.name}] wrote {wrote}")
     log(f"[study {study.name}] total {time.perf_counter() - t_start:.1f} s")
     return text
