@@ -5,15 +5,23 @@ Readers of an object-store cache never read objects piecemeal: a shard file is f
 makes it safe with several loader workers and several processes:
 
 * **atomic arrival**: a file is downloaded to a temporary name in its final folder, checked, then renamed into
-  place; a reader never sees a partial file, and a download killed midway leaves a ``.tmp-`` file that a later
-  eviction removes.
+  place; a reader never sees a partial file, and a download killed midway leaves a ``.tmp-<pid>-`` file that a
+  later eviction removes (once its process is gone).
 * **one download per file**: a downloader holds an fcntl lock (one of 256 lock files, by hash of the path) and
   looks again once it has it, so processes that need the same shard at once download it once.
-* **eviction**: least recently used first (a file's mtime is its last use: every :meth:`LocalMirror.get` touches
-  it), down to 90 % of the bound, under one machine-wide lock. Only shard parts are evictable (the caller's
-  ``evictable``); indices and map rasters are kept, since every reader of the cache needs them. A file used
-  within the last ``grace_s`` seconds is never evicted, so a reader that has just been handed a path opens it;
-  a file another process already has open may go (unlinking leaves its open descriptor valid on POSIX).
+* **the bound holds at every moment**: a download whose size is known (the manifest's) first makes room for
+  it under one machine-wide lock, evicting least recently used files (a file's mtime is its last use: every
+  :meth:`LocalMirror.get` touches it) down to 90 % of the bound, and reserves its bytes (a sparse placeholder
+  file, counted until the file is in place), so concurrent downloads never overfill the disk together. A
+  fetch that cannot make room raises a :class:`~lyftprep.errors.CacheError` saying what holds the space,
+  instead of overfilling the disk. Only shard parts are evictable (the caller's ``evictable``); indices and
+  map rasters are kept, since every reader of the cache needs them.
+* **grace**: a file used within the last ``grace_s`` seconds (default 2) is not evicted: the time between a
+  reader being handed a path and opening it. It is seconds, not minutes: a shuffled epoch touches every
+  shard within minutes, and a longer grace let such an epoch overfill the cache tenfold (issue 25). Room a
+  fetch needs that only files in their grace hold is waited for, at most ``grace_s``. A file another process
+  already has open may go (unlinking leaves its open descriptor valid on POSIX); its blocks are freed when
+  the reader closes it.
 """
 
 from __future__ import annotations
@@ -27,14 +35,15 @@ import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
-from lyftprep.errors import CatalogError
+from lyftprep.errors import CacheError, CatalogError
 
 DEFAULT_BYTES = 32 * 2**30  # LYFTPREP_LOCAL_CACHE_BYTES overrides
-DEFAULT_GRACE_S = 120.0  # LYFTPREP_LOCAL_CACHE_GRACE_S overrides
+DEFAULT_GRACE_S = 2.0  # LYFTPREP_LOCAL_CACHE_GRACE_S overrides
 LOW_WATER = 0.9
 TMP = ".tmp-"
+RESERVE = "reserve"  # ``.tmp-<pid>-<id>-reserve``: the bytes a download of ``.tmp-<pid>-<id>-<name>`` will take
 LOCKS = ".locks"
-STALE_TMP_S = 3600.0
+STALE_TMP_S = 3600.0  # a temporary file of an unknown process, or of an older lyftprep, older than this goes
 _UNITS = {"": 1, "b": 1, "k": 10**3, "kb": 10**3, "m": 10**6, "mb": 10**6, "g": 10**9, "gb": 10**9, "t": 10**12,
           "tb": 10**12, "kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40}  # fmt: skip
 
@@ -124,28 +133,62 @@ class LocalMirror:
             return False
 
     def temp_path(self, path: str) -> str:
+        """A temporary name next to ``path``, naming this process (so an eviction can tell a dead download)."""
         folder, name = os.path.split(path)
         os.makedirs(folder, exist_ok=True)
-        return os.path.join(folder, f"{TMP}{uuid.uuid4().hex[:10]}-{name}")
+        return os.path.join(folder, f"{TMP}{os.getpid()}-{uuid.uuid4().hex[:10]}-{name}")
 
-    def get(self, path: str, download: Callable[[str], None], evictable: bool = True) -> str:
+    def get(self, path: str, download: Callable[[str], None], evictable: bool = True, size: int | None = None) -> str:
         """``path`` (inside this mirror), downloaded first by ``download(tmp)`` when absent. ``download`` writes
-        the file at ``tmp`` and raises when what arrived is wrong (the temporary file is then removed)."""
+        the file at ``tmp`` and raises when what arrived is wrong (the temporary file is then removed). ``size``
+        (the bytes that will arrive, when known) makes room and reserves it before the download, so the bound
+        holds throughout; a CacheError when there is no room to make."""
         if self.touch(path):
             return path
         with self.locked_path(path):
             if self.touch(path):  # another process fetched it while this one waited
                 return path
             tmp = self.temp_path(path)
+            reserved = self.reserve(tmp, int(size)) if size is not None else None
             try:
                 download(tmp)
                 os.replace(tmp, path)
             finally:
-                with contextlib.suppress(FileNotFoundError):
-                    os.remove(tmp)
-        if evictable:
+                for leftover in (tmp, reserved):
+                    if leftover is not None:
+                        with contextlib.suppress(FileNotFoundError):
+                            os.remove(leftover)
+        if evictable and size is None:
             self.evict(keep=path)
         return path
+
+    def reserve(self, tmp: str, size: int) -> str:
+        """Make room for ``size`` more bytes and hold it with a placeholder next to ``tmp`` (removed by the caller
+        once the file is in place); waits at most ``grace_s`` for files in their grace, then raises."""
+        folder, name = os.path.split(tmp)
+        placeholder = os.path.join(folder, f"{TMP}{_tmp_id(name)}-{RESERVE}")
+        deadline = time.time() + self.grace_s
+        while True:
+            with self._locked("evict"):
+                short, wait_s = self._make_room(size)
+                if short <= 0:
+                    with open(placeholder, "wb") as fh:
+                        fh.truncate(size)  # sparse: counted at its size, no blocks written
+                    return placeholder
+            if wait_s is None or time.time() + wait_s > deadline + 0.05:
+                self._no_room(tmp, size, short)
+            time.sleep(max(wait_s, 0.01))
+
+    def _no_room(self, tmp: str, size: int, short: int) -> None:
+        held = sum(e.size for e, _ in self.entries())
+        name = os.path.basename(tmp).split("-", 3)[-1]
+        raise CacheError(
+            f"local cache '{self.directory}'",
+            f"no room for '{name}' ({size:,} bytes): it holds {held:,} of its {self.max_bytes:,}-byte bound and "
+            f"{short:,} more would have to go, but the rest is indices and map rasters, downloads in flight or files "
+            f"used in the last {self.grace_s:g} s; raise LYFTPREP_LOCAL_CACHE_BYTES (local_cache_bytes=) or read "
+            "fewer shards at once (EpochSampler order='shard_blocks' with a smaller window)",
+        )
 
     # ---- eviction -------------------------------------------------------------------------------------------
     def entries(self) -> Iterator[tuple[Entry, str]]:
@@ -163,30 +206,72 @@ class LocalMirror:
     def evict(self, keep: str | None = None) -> int:
         """Remove least recently used shard parts (the only evictable files) until the mirror holds at most 90 %
         of its bound (when it holds more than the bound); returns the bytes removed."""
+        with self._locked("evict"):
+            return self._evict_locked(0, keep)[1]
+
+    def _make_room(self, size: int) -> tuple[int, float | None]:
+        """Under the evict lock: evict until ``size`` more bytes fit the bound. Returns (bytes still short,
+        seconds until the oldest file in its grace leaves it, None when no such file would help)."""
+        short, _, wait_s = self._evict_locked(size, None)
+        return short, wait_s
+
+    def _evict_locked(self, size: int, keep: str | None) -> tuple[int, int, float | None]:
         from lyftprep.cache.layout import is_shard_part
 
         now = time.time()
-        with self._locked("evict"):
-            total, candidates = 0, []
-            for entry, rel in self.entries():
-                name = os.path.basename(entry.path)
-                if name.startswith(TMP) and now - entry.used > STALE_TMP_S:  # a download killed long ago
+        total, candidates, reserved_ids = 0, [], set()
+        scanned = list(self.entries())
+        for entry, _ in scanned:
+            name = os.path.basename(entry.path)
+            if name.startswith(TMP) and name.endswith(f"-{RESERVE}"):
+                reserved_ids.add(_tmp_id(name))
+        for entry, rel in scanned:
+            name = os.path.basename(entry.path)
+            if name.startswith(TMP):
+                if _tmp_dead(name, now - entry.used):  # a download killed midway, or its reservation
                     with contextlib.suppress(FileNotFoundError):
                         os.remove(entry.path)
                     continue
-                total += entry.size
-                if entry.path != keep and not name.startswith(TMP) and is_shard_part(rel):
-                    candidates.append(entry)
-            if total <= self.max_bytes:
-                return 0
-            removed = 0
-            for entry in sorted(candidates, key=lambda e: e.used):
-                if total <= self.max_bytes * LOW_WATER:
-                    break
-                if now - entry.used < self.grace_s:
-                    break  # everything after it is more recent still
-                with contextlib.suppress(FileNotFoundError):
-                    os.remove(entry.path)
-                    total -= entry.size
-                    removed += entry.size
-            return removed
+                if not name.endswith(f"-{RESERVE}") and _tmp_id(name) in reserved_ids:
+                    continue  # a download in flight: its reservation counts for it
+            total += entry.size
+            if entry.path != keep and not name.startswith(TMP) and is_shard_part(rel):
+                candidates.append(entry)
+        if total + size <= self.max_bytes:
+            return 0, 0, None
+        removed, wait_s = 0, None
+        for entry in sorted(candidates, key=lambda e: e.used):
+            if total + size <= self.max_bytes * LOW_WATER:
+                break
+            if now - entry.used < self.grace_s:
+                if total + size > self.max_bytes:  # only files in their grace hold the room: wait for the oldest
+                    wait_s = self.grace_s - (now - entry.used)
+                break  # everything after it is more recent still
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(entry.path)
+                total -= entry.size
+                removed += entry.size
+        return max(0, total + size - self.max_bytes), removed, wait_s
+
+
+def _tmp_id(name: str) -> str:
+    """``<pid>-<id>`` of ``.tmp-<pid>-<id>-<name>`` (shared by a download and its reservation)."""
+    return "-".join(name[len(TMP) :].split("-", 2)[:2])
+
+
+def _tmp_dead(name: str, age_s: float) -> bool:
+    """A temporary file whose process is gone (or, of an unknown process, older than :data:`STALE_TMP_S`)."""
+    pid = name[len(TMP) :].split("-", 1)[0]
+    if pid.isdigit() and len(pid) <= 7:
+        return not _alive(int(pid))
+    return age_s > STALE_TMP_S
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

@@ -258,7 +258,8 @@ class RemoteCacheFS(CacheFS):
         path = self.reader_path(key)
         if self.mirror.touch(path):
             return path
-        return self.mirror.get(path, self._download(key, self._listed(key)), evictable=layout.is_shard_part(key))
+        info = self._listed(key)
+        return self.mirror.get(path, self._download(key, info), evictable=layout.is_shard_part(key), size=info["bytes"])
 
     def local_folder(self, prefix: str) -> str:
         """Every file of the folder output at ``prefix`` (a map raster), fetched once and checked against its

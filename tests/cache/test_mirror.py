@@ -1,16 +1,15 @@
 """The local disk cache of remote files: atomic arrival, one download per file across processes, LRU eviction
-that spares indices, recently used files and the file being added."""
+that spares indices, recently used files and the file being added, room made (or refused) before a download."""
 
 from __future__ import annotations
 
 import multiprocessing
 import os
-import time
 
 import pytest
 
 from lyftprep.cache.mirror import LocalMirror, parse_bytes
-from lyftprep.errors import CatalogError
+from lyftprep.errors import CacheError, CatalogError
 
 SHARD = "sources/s/static/x.s000000-000000.abcdefabcdef.features.zarr.zip"
 
@@ -48,26 +47,49 @@ def test_a_failed_download_leaves_nothing(tmp_path):
     assert not os.path.exists(path) and os.listdir(tmp_path / "root") == []
 
 
-def _race(directory: str, path: str, log: str) -> None:
+class _Observed(LocalMirror):
+    """A mirror whose processes count their arrivals at the download lock (the call, before it is taken)."""
+
+    def __init__(self, directory: str, arrived, everyone) -> None:
+        super().__init__(directory, max_bytes=10**6)
+        self.arrived, self.everyone = arrived, everyone
+
+    def locked_path(self, path: str):
+        with self.arrived.get_lock():
+            self.arrived.value += 1
+            if self.arrived.value == N_RACERS:
+                self.everyone.set()
+        return super().locked_path(path)
+
+
+N_RACERS = 3
+
+
+def _race(directory: str, path: str, log: str, arrived, everyone) -> None:
     def download(tmp: str) -> None:
         with open(log, "a") as fh:
             fh.write("x")
-        time.sleep(0.3)
+        # every process has found the file absent and come to the lock before this download ends: without the
+        # lock each of them would download it too
+        if not everyone.wait(60):
+            raise RuntimeError("the other processes never came to the download lock")
         with open(tmp, "wb") as fh:
             fh.write(b"data")
 
-    LocalMirror(directory, max_bytes=10**6).get(path, download)
+    _Observed(directory, arrived, everyone).get(path, download)
 
 
 def test_processes_fetching_one_file_download_it_once(tmp_path):
     path, log = str(tmp_path / "r" / "shard"), str(tmp_path / "downloads")
     ctx = multiprocessing.get_context("spawn")
-    procs = [ctx.Process(target=_race, args=(str(tmp_path), path, log)) for _ in range(3)]
+    arrived, everyone = ctx.Value("i", 0), ctx.Event()
+    procs = [ctx.Process(target=_race, args=(str(tmp_path), path, log, arrived, everyone)) for _ in range(N_RACERS)]
     for p in procs:
         p.start()
     for p in procs:
-        p.join(60)
+        p.join(120)
     assert all(p.exitcode == 0 for p in procs)
+    assert arrived.value == N_RACERS  # all of them needed the file at once
     assert open(log).read() == "x" and open(path, "rb").read() == b"data"
 
 
@@ -101,6 +123,56 @@ def test_a_file_in_use_survives_its_eviction(tmp_path):
     m.evict()
     assert not os.path.exists(path) and fh.read() == b"x" * 100  # unlinked; the open descriptor still reads
     fh.close()
+
+
+def _held(m: LocalMirror) -> int:
+    return sum(e.size for e, _ in m.entries())
+
+
+def test_a_fetch_makes_room_before_it_downloads_and_the_bound_holds_throughout(tmp_path):
+    m = LocalMirror(str(tmp_path), max_bytes=1000, grace_s=0)
+    root = m.folder("s3://b/c")
+    old = [_put(m, root, SHARD.replace("s000000", f"s00000{i}"), 300, 1000.0 + i) for i in range(3)]
+    during: list[int] = []
+
+    def download(tmp: str) -> None:
+        during.append(_held(m))  # the old files have gone and the arriving bytes are reserved
+        with open(tmp, "wb") as fh:
+            fh.write(b"y" * 400)
+
+    new = os.path.join(root, *SHARD.replace("s000000", "s000007").split("/"))
+    m.get(new, download, size=400)
+    assert during and during[0] <= 1000
+    assert not os.path.exists(old[0]) and os.path.exists(old[2]) and os.path.exists(new)
+    assert _held(m) <= 1000 and not [e for e, _ in m.entries() if os.path.basename(e.path).startswith(".tmp-")]
+
+
+def test_a_fetch_that_cannot_make_room_says_so_and_leaves_nothing(tmp_path):
+    m = LocalMirror(str(tmp_path), max_bytes=1000, grace_s=0)
+    root = m.folder("s3://b/c")
+    index = _put(m, root, "sources/s/index/index.abcdefabcdef.readers.npy", 800, 10.0)
+    new = os.path.join(root, *SHARD.split("/"))
+    calls: list = []
+    with pytest.raises(CacheError, match=r"local cache .*no room for .*features.zarr.zip.*300 bytes"):
+        m.get(new, _writer(b"z" * 300, calls), size=300)
+    assert calls == [] and not os.path.exists(new) and os.path.exists(index)
+    assert sorted(os.listdir(os.path.dirname(new))) == []  # no placeholder, no temporary file
+
+
+def test_leftovers_of_a_dead_download_are_removed(tmp_path):
+    m = LocalMirror(str(tmp_path), max_bytes=10, grace_s=0)
+    folder = tmp_path / "root"
+    folder.mkdir()
+    ctx = multiprocessing.get_context("spawn")
+    dead = ctx.Process(target=os.getpid)
+    dead.start()
+    dead.join(60)
+    for name in (f".tmp-{dead.pid}-abc-x.features.zarr.zip", f".tmp-{dead.pid}-abc-reserve"):
+        (folder / name).write_bytes(b"p" * 100)
+    mine = folder / f".tmp-{os.getpid()}-def-reserve"
+    mine.write_bytes(b"q" * 100)  # this process's: a download in flight
+    m.evict()
+    assert sorted(os.listdir(folder)) == [mine.name]
 
 
 def test_parse_bytes():
