@@ -19,7 +19,8 @@ makes it safe with several loader workers and several processes:
 * **grace**: a file used within the last ``grace_s`` seconds (default 2) is not evicted: the time between a
   reader being handed a path and opening it. It is seconds, not minutes: a shuffled epoch touches every
   shard within minutes, and a longer grace let such an epoch overfill the cache tenfold (issue 25). Room a
-  fetch needs that only files in their grace hold is waited for, at most ``grace_s``. A file another process
+  fetch needs that only files in their grace hold is waited for (at most ``grace_s``), and so is room held by
+  other processes' downloads in flight (until they are in place and evictable). A file another process
   already has open may go (unlinking leaves its open descriptor valid on POSIX); its blocks are freed when
   the reader closes it.
 """
@@ -43,6 +44,7 @@ LOW_WATER = 0.9
 TMP = ".tmp-"
 RESERVE = "reserve"  # ``.tmp-<pid>-<id>-reserve``: the bytes a download of ``.tmp-<pid>-<id>-<name>`` will take
 LOCKS = ".locks"
+IN_FLIGHT_WAIT_S = 600.0  # the longest a fetch waits for other downloads that hold the room it needs
 STALE_TMP_S = 3600.0  # a temporary file of an unknown process, or of an older lyftprep, older than this goes
 _UNITS = {"": 1, "b": 1, "k": 10**3, "kb": 10**3, "m": 10**6, "mb": 10**6, "g": 10**9, "gb": 10**9, "t": 10**12,
           "tb": 10**12, "kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40}  # fmt: skip
@@ -164,20 +166,25 @@ class LocalMirror:
 
     def reserve(self, tmp: str, size: int) -> str:
         """Make room for ``size`` more bytes and hold it with a placeholder next to ``tmp`` (removed by the caller
-        once the file is in place); waits at most ``grace_s`` for files in their grace, then raises."""
+        once the file is in place). Room held only by files in their grace is waited for (at most ``grace_s``),
+        room held by other downloads in flight until they end (at most ``IN_FLIGHT_WAIT_S``); else a CacheError."""
         folder, name = os.path.split(tmp)
         placeholder = os.path.join(folder, f"{TMP}{_tmp_id(name)}-{RESERVE}")
-        deadline = time.time() + self.grace_s
+        start = time.time()
         while True:
             with self._locked("evict"):
-                short, wait_s = self._make_room(size)
+                short, wait_s, in_flight = self._make_room(size)
                 if short <= 0:
                     with open(placeholder, "wb") as fh:
                         fh.truncate(size)  # sparse: counted at its size, no blocks written
                     return placeholder
-            if wait_s is None or time.time() + wait_s > deadline + 0.05:
+            waited = time.time() - start
+            if wait_s is not None and waited + wait_s <= self.grace_s + 0.05:
+                time.sleep(max(wait_s, 0.01))
+            elif in_flight and waited < IN_FLIGHT_WAIT_S:
+                time.sleep(0.02)  # another download holds the room: once it is in place it can be evicted
+            else:
                 self._no_room(tmp, size, short)
-            time.sleep(max(wait_s, 0.01))
 
     def _no_room(self, tmp: str, size: int, short: int) -> None:
         held = sum(e.size for e, _ in self.entries())
@@ -209,13 +216,13 @@ class LocalMirror:
         with self._locked("evict"):
             return self._evict_locked(0, keep)[1]
 
-    def _make_room(self, size: int) -> tuple[int, float | None]:
+    def _make_room(self, size: int) -> tuple[int, float | None, bool]:
         """Under the evict lock: evict until ``size`` more bytes fit the bound. Returns (bytes still short,
-        seconds until the oldest file in its grace leaves it, None when no such file would help)."""
-        short, _, wait_s = self._evict_locked(size, None)
-        return short, wait_s
+        seconds until the oldest file in its grace leaves it or None, whether other downloads are in flight)."""
+        short, _, wait_s, in_flight = self._evict_locked(size, None)
+        return short, wait_s, in_flight
 
-    def _evict_locked(self, size: int, keep: str | None) -> tuple[int, int, float | None]:
+    def _evict_locked(self, size: int, keep: str | None) -> tuple[int, int, float | None, bool]:
         from lyftprep.cache.layout import is_shard_part
 
         now = time.time()
@@ -238,7 +245,7 @@ class LocalMirror:
             if entry.path != keep and not name.startswith(TMP) and is_shard_part(rel):
                 candidates.append(entry)
         if total + size <= self.max_bytes:
-            return 0, 0, None
+            return 0, 0, None, bool(reserved_ids)
         removed, wait_s = 0, None
         for entry in sorted(candidates, key=lambda e: e.used):
             if total + size <= self.max_bytes * LOW_WATER:
@@ -251,7 +258,7 @@ class LocalMirror:
                 os.remove(entry.path)
                 total -= entry.size
                 removed += entry.size
-        return max(0, total + size - self.max_bytes), removed, wait_s
+        return max(0, total + size - self.max_bytes), removed, wait_s, bool(reserved_ids)
 
 
 def _tmp_id(name: str) -> str:
@@ -263,11 +270,12 @@ def _tmp_dead(name: str, age_s: float) -> bool:
     """A temporary file whose process is gone (or, of an unknown process, older than :data:`STALE_TMP_S`)."""
     pid = name[len(TMP) :].split("-", 1)[0]
     if pid.isdigit() and len(pid) <= 7:
-        return not _alive(int(pid))
+        return not pid_alive(int(pid))
     return age_s > STALE_TMP_S
 
 
-def _alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` of this machine still runs."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

@@ -43,10 +43,8 @@ class PrefetchSampler:
         if self._fetch is None:
             return
         static, identity = catalog.shard_paths(dataset.source, dataset.noise)
-        shards = catalog.source_index(dataset.source).shards
-        bases = np.array([s["sample_base"] for s in shards], dtype=np.int64)
         self._paths = [(a, b) for a, b in zip(static, identity)]
-        self._shard_of = np.searchsorted(bases, np.asarray(dataset.sample_ids, dtype=np.int64), side="right") - 1
+        self._shard_of = shards_of(dataset, catalog)
 
     def __getattr__(self, name: str):
         if name == "sampler":  # not set yet (a copy being made): no recursion
@@ -101,6 +99,48 @@ class PrefetchSampler:
         if self._thread is not None:
             self._thread.join(timeout=30)
             self._thread = None
+
+
+def shards_of(dataset, catalog) -> np.ndarray:
+    """The ``shard_index`` of each position of ``dataset`` (its sample ids against the shards' first ids)."""
+    shards = catalog.source_index(dataset.source).shards
+    bases = np.array([s["sample_base"] for s in shards], dtype=np.int64)
+    return np.searchsorted(bases, np.asarray(dataset.sample_ids, dtype=np.int64), side="right") - 1
+
+
+SHARD_BYTES_MARGIN = 1.1  # the index records a shard's identity-free bytes; a setting's identity part adds ~5-10 %
+
+
+def shard_window(dataset, catalog, ahead: int = 4) -> int | None:
+    """The most shards an epoch may read at once so that they, the ``ahead`` files a :class:`PrefetchSampler`
+    fetches beyond them and the download in flight fit the local cache's bound (below its 90 % low water, less
+    the indices and map rasters it keeps). None: every shard of ``dataset`` fits (no window is needed), or the
+    cache is local. A CacheError when not even one shard fits."""
+    from lyftprep.cache.layout import is_shard_part
+    from lyftprep.cache.mirror import LOW_WATER, TMP
+    from lyftprep.errors import CacheError
+
+    mirror = getattr(catalog.fs, "mirror", None)
+    if catalog.shard_fetch is None or mirror is None:
+        return None
+    shards = catalog.source_index(dataset.source).shards
+    used = np.unique(shards_of(dataset, catalog))
+    sizes = np.array([int(shards[int(k)]["bytes"]) for k in used], dtype=np.float64) * SHARD_BYTES_MARGIN
+    if sizes.size == 0:
+        return None
+    kept = sum(e.size for e, rel in mirror.entries() if not is_shard_part(rel) and TMP not in e.path)
+    room = mirror.max_bytes * LOW_WATER - kept
+    if sizes.sum() <= room:
+        return None
+    largest = float(sizes.max())
+    window = int(room // largest) - (-(-max(1, int(ahead)) // 2)) - 1  # ahead counts files: two per shard
+    if window < 1:
+        raise CacheError(
+            f"local cache '{mirror.directory}'",
+            f"its bound ({mirror.max_bytes:,} bytes, {kept:,} of them indices and map rasters) holds fewer than "
+            f"{2 + -(-ahead // 2)} shards of up to {int(largest):,} bytes: raise LYFTPREP_LOCAL_CACHE_BYTES",
+        )
+    return window
 
 
 def _drop_used(waiting: deque[tuple[str, float]]) -> None:

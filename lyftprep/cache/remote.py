@@ -31,7 +31,7 @@ from typing import Any
 from lyftprep.cache import layout
 from lyftprep.cache.folder import is_current
 from lyftprep.cache.fs import CacheFS
-from lyftprep.cache.mirror import LocalMirror
+from lyftprep.cache.mirror import LocalMirror, pid_alive
 from lyftprep.cache.options import StorageOptions
 from lyftprep.cache.paths import sha256_path
 from lyftprep.errors import CacheError
@@ -315,7 +315,7 @@ class RemoteCacheFS(CacheFS):
                 if not name.startswith(STAGING_PREFIX):
                     continue
                 pid = name[len(STAGING_PREFIX) :].split("-", 1)[0]
-                if pid.isdigit() and not _alive(int(pid)):
+                if pid.isdigit() and not pid_alive(int(pid)):
                     shutil.rmtree(os.path.join(base, name), ignore_errors=True)
                     n += 1
         return n
@@ -340,13 +340,3 @@ def _check_copy(where: str, tmp: str, info: dict) -> None:
         raise CacheError(f"cache object '{where}'", f"size {size} != manifest {info['bytes']}; run `lyftprep verify`")
     if sha256_path(tmp) != info["sha256"]:
         raise CacheError(f"cache object '{where}'", "sha256 differs from its manifest (corrupt); run `lyftprep verify`")
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True

@@ -110,6 +110,52 @@ class ShardDataset(torch.utils.data.Dataset):
         )
         self.source, self.noise, self.inputs, self.compact = self.reader.source, noise, inputs, compact
         self.params = self.reader.params
+        self._catalog = catalog  # for epoch_sampler, in this process only (never pickled into workers)
+
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k != "_catalog"} | {"_catalog": None}
+
+    def epoch_sampler(
+        self,
+        batch_size: int,
+        seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+        shuffle: bool = True,
+        uneven: str = "pad",
+        order: str = "auto",
+        window: int | None = None,
+        ahead: int = 4,
+    ):
+        """The sampler a training loop should use for this dataset (an :class:`~lyftprep.torch.EpochSampler`).
+
+        ``order="auto"``: on a local cache, or from a bucket whose shards this dataset reads all fit the local
+        cache's bound, the uniform shuffle; from a bucket bigger than that bound, ``shard_blocks`` with the
+        largest ``window`` that keeps the window, the prefetched files and a download in flight within the bound
+        (:func:`lyftprep.cache.prefetch.shard_window`), so each shard is fetched once per epoch. From a bucket it
+        comes wrapped in a :class:`~lyftprep.cache.prefetch.PrefetchSampler` (``ahead`` files ahead of the
+        readers; call its ``stop()`` at the end), which passes ``set_epoch`` / ``state_dict`` / … through."""
+        from lyftprep.cache import prefetch
+        from lyftprep.torch.sampler import ORDERS, EpochSampler
+
+        catalog = self._catalog
+        if catalog is None:
+            raise RuntimeError("ShardDataset.epoch_sampler: call it in the process that made the dataset")
+        if order not in ("auto", *ORDERS):
+            raise ValueError(f"epoch_sampler: order={order!r}, expected 'auto' or one of {ORDERS}")
+        if order != "uniform" and shuffle and window is None:
+            window = prefetch.shard_window(self, catalog, ahead)
+        if order == "auto":
+            order = "shard_blocks" if window is not None else "uniform"
+        kw = dict(batch_size=batch_size, shuffle=shuffle, seed=seed, rank=rank, world_size=world_size, uneven=uneven)
+        if order == "shard_blocks":
+            shards = prefetch.shards_of(self, catalog)
+            sampler = EpochSampler(len(self), order=order, shards=shards, window=window, **kw)
+        else:
+            sampler = EpochSampler(len(self), **kw)
+        if catalog.shard_fetch is None:
+            return sampler
+        return prefetch.PrefetchSampler(sampler, self, catalog, ahead=ahead)
 
     def __len__(self) -> int:
         return len(self.reader)

@@ -82,14 +82,14 @@ def agent_table(
     """One row per real agent: sample_id, agent_index, status (scored | shared_cell | short_future),
     future_steps, steps, at, ct, ade, fde (null unless scored), and one bool per subset. ``catalog`` (``ds``'s):
     on an object-store cache, the shards are fetched ahead of the readers in the order they are read."""
-    from lyftprep.cache.prefetch import PrefetchSampler
     from lyftprep.torch.train import make_loader
 
     model.eval()
     subset_cols = [f"subset_{n}" for n in ds.subset_names]
     keys = ("sample_id", "agent_index", "status", "future_steps", *METRICS, "steps", *subset_cols)
     cols: dict[str, list[np.ndarray]] = {k: [] for k in keys}
-    order = range(len(ds)) if catalog is None else PrefetchSampler(range(len(ds)), ds, catalog)
+    # in order (no padding: batch_size 1), each shard read once; from a bucket prefetched in that order
+    order = range(len(ds)) if catalog is None else ds.epoch_sampler(1, shuffle=False)
     loader = make_loader(ds, batch_size, order, workers)
     try:
         for batch in loader:
@@ -104,7 +104,7 @@ def agent_table(
             for c in subset_cols:
                 cols[c].append(batch[c][bi, ai].cpu().numpy())
     finally:
-        if isinstance(order, PrefetchSampler):
+        if hasattr(order, "stop"):
             order.stop()
         if hasattr(loader, "close"):
             loader.close()

@@ -87,7 +87,8 @@ class EpochSampler(Sampler[int]):
             if self.window is not None and self.window < 1:
                 raise ValueError(f"EpochSampler: window={window}, expected at least 1 shard")
             self._groups = _ShardGroups(np.asarray(shards))
-            self._deal = np.random.default_rng([seed, 0, _DEAL]).permutation(self._groups.count)
+            count = self._groups.count
+            self._deal = np.random.default_rng([seed, 0, _DEAL]).permutation(count) if shuffle else np.arange(count)
         self.epoch = 0
         self._start = 0  # position in this rank's epoch list where the next __iter__ begins
         self._consumed = 0  # indices yielded so far in the current epoch (exact only without prefetching)

@@ -18,14 +18,12 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader
 
-from lyftprep.cache.prefetch import PrefetchSampler
 from lyftprep.errors import BadInputError
 from lyftprep.torch.config import TrainConfig
 from lyftprep.torch.dataset import ShardDataset, collate
 from lyftprep.torch.loss import LaplaceTargets, eval_agents, prediction_loss
 from lyftprep.torch.models import ModelSpec, MotionModel, build_model, gather_agents, to_device
 from lyftprep.torch.protocol import source_origin
-from lyftprep.torch.sampler import EpochSampler
 from lyftprep.torch.workers import set_threads, worker_context, worker_init
 
 CHECKPOINT_VERSION = 1
@@ -214,7 +212,8 @@ def train(cfg: TrainConfig, log=print) -> TrainSummary:
         raise BadInputError(
             f"source '{ds.source}', noise '{cfg.noise}'", f"{len(ds)} samples: fewer than one batch of {cfg.batch_size}"
         )
-    sampler = EpochSampler(len(ds), batch_size=cfg.batch_size, shuffle=True, seed=cfg.seed)
+    # shard-aware and prefetching from a bucket bigger than the local cache (ShardDataset.epoch_sampler)
+    sampler = ds.epoch_sampler(cfg.batch_size, seed=cfg.seed)
     torch.manual_seed(cfg.seed)
     model = build_model(spec).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -278,11 +277,10 @@ def train(cfg: TrainConfig, log=print) -> TrainSummary:
     model.train()
     # One loader for the whole run (workers persist across epochs); each pass asks the sampler for its indices in
     # this process, so set_epoch and a resumed position take effect at the next pass.
-    # On an object-store cache the shards of each pass's order are fetched ahead of the readers (a pass-through on
-    # a local one); the checkpoint's position still comes from `sampler` and the batches counted here.
-    order = PrefetchSampler(sampler, ds, cat)
+    # On an object-store cache the shards of each pass's order are fetched ahead of the readers (epoch_sampler's
+    # PrefetchSampler); the checkpoint's position still comes from `sampler` and the batches counted here.
     loader = make_loader(
-        ds, cfg.batch_size, order, cfg.workers, pin=device.type == "cuda", persistent=True, kind=cfg.loader
+        ds, cfg.batch_size, sampler, cfg.workers, pin=device.type == "cuda", persistent=True, kind=cfg.loader
     )
     try:
         while epoch < cfg.epochs and step < limit:
@@ -329,7 +327,8 @@ def train(cfg: TrainConfig, log=print) -> TrainSummary:
             checkpoint(done=done)
     finally:
         log_fh.close()
-        order.stop()  # the prefetch thread, if one runs
+        if hasattr(sampler, "stop"):
+            sampler.stop()  # the prefetch thread, if one runs
         if hasattr(loader, "close"):
             loader.close()  # stops the workers
     seconds = time.perf_counter() - t0

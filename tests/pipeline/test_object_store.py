@@ -242,9 +242,9 @@ def test_a_corrupt_object_is_refused_by_readers_too(built, tmp_path, monkeypatch
 
 
 def test_a_loader_epoch_from_the_bucket_equals_one_from_a_local_cache(built, tmp_path, monkeypatch):
-    """ShardLoader and a torch DataLoader, 2 workers each, a cold local cache that evicts every shard file as soon
-    as it is no longer the newest (no grace: a reader's file may go between its fetch and its open, or while it
-    is open), the shards prefetched in the sampler's order."""
+    """ShardLoader and a torch DataLoader, 2 workers each, a cold local cache with room for three shard files
+    beside its indices and map raster (no grace: a reader's file may go between its fetch and its open, or while
+    it is open), the shards prefetched in the sampler's order."""
     torch = pytest.importorskip("torch")
     from lyftprep.cache.prefetch import PrefetchSampler
     from lyftprep.torch import EpochSampler, ShardDataset, collate
@@ -253,7 +253,10 @@ def test_a_loader_epoch_from_the_bucket_equals_one_from_a_local_cache(built, tmp
     catalog, local, s3 = built
     monkeypatch.setenv("LYFTPREP_LOCAL_CACHE", str(tmp_path / "cold"))
     monkeypatch.setenv("LYFTPREP_LOCAL_CACHE_GRACE_S", "0")
-    remote = Catalog.open(catalog, cache=s3.url(), local_cache_bytes=1)
+    ShardDataset(Catalog.open(catalog, cache=s3.url()), source="syn", noise="idswitch-p0.5-N")  # indices, map
+    kept = sum(p.stat().st_size for p in (tmp_path / "cold").rglob("*") if p.is_file())
+    largest = max(p.stat().st_size for p in local.rglob("*.zarr.zip"))
+    remote = Catalog.open(catalog, cache=s3.url(), local_cache_bytes=kept + 3 * largest)
     ds = ShardDataset(remote, source="syn", noise="idswitch-p0.5-N", inputs="trackfree")
     ref = ShardDataset(Catalog.open(catalog, cache=str(local)), source="syn", noise="idswitch-p0.5-N")
 
@@ -292,13 +295,13 @@ def test_training_and_scoring_from_the_bucket_prefetch_the_shards(built, tmp_pat
             fetched.append(self.fetched)
 
     monkeypatch.setattr(prefetch, "PrefetchSampler", Counting)
-    monkeypatch.setattr(train_module, "PrefetchSampler", Counting)
     cfg = dict(catalog=str(catalog), source="syn", backbone="tiny", width=8, blocks=1, head_channels=16,
                batch_size=4, epochs=1, max_steps=3, checkpoint_every=0, log_every=0, threads=1)  # fmt: skip
     remote = train_module.train(TrainConfig(out=str(tmp_path / "remote"), cache=s3.url(), **cfg), log=quiet)
     assert fetched and fetched[-1] > 0  # the training pass's shards came through the prefetch thread
+    before = len(fetched)
     here = train_module.train(TrainConfig(out=str(tmp_path / "local"), cache=str(local), **cfg), log=quiet)
-    assert fetched[-1] == 0  # a local cache: a pass-through
+    assert not any(fetched[before:])  # a local cache: nothing to prefetch
     assert remote.last_loss == here.last_loss and remote.steps == here.steps
 
     fetched.clear()
