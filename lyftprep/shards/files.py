@@ -7,7 +7,9 @@ was parsed when they were opened. What was parsed (and verified) outlives the de
 table keyed by the file's identity (device, inode, size, mtime), so reopening an evicted file costs an ``open``
 and an ``fstat``, not a parse: random access over thousands of shards then runs nearly as fast as within one.
 An entry in use is pinned, so eviction never closes a descriptor that another thread is reading from. After a
-fork the child closes its inherited copies and starts empty.
+fork the child closes its inherited copies and starts empty. Files of a remote cache's bounded local copy (opened
+with a ``fetch``) that its eviction has unlinked are closed at the next open of such a file, so their blocks
+are freed and the local cache's bound holds on disk too, not only in its listing.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ class OpenFile:
     checked: set[str] = field(default_factory=set)  # parts of the file a reader has verified since it was opened
     pins: int = 0
     closed: bool = False
+    mirrored: bool = False  # a remote cache's local copy, which its eviction may unlink
 
     def close(self) -> None:
         if not self.closed:
@@ -80,7 +83,7 @@ class OpenFileCache:
                 return entry
         fd = _open_read(path, fetch)
         st = os.fstat(fd)
-        entry = OpenFile(path, fd, st.st_size)
+        entry = OpenFile(path, fd, st.st_size, mirrored=fetch is not None)
         stamp = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, parse)
         with self._lock:
             known = self._parsed.get(path)
@@ -107,6 +110,8 @@ class OpenFileCache:
             entry.pins = 1
             self._files[path] = entry
             self.opened += 1
+            if entry.mirrored:
+                self._close_unlinked()
             self._evict()
         return entry
 
@@ -127,6 +132,18 @@ class OpenFileCache:
                     break
             else:
                 return  # every entry is pinned: over the limit until one is released
+
+    def _close_unlinked(self) -> None:
+        """Close unused local copies that the local cache has evicted (their blocks stay allocated while open)."""
+        for path, candidate in list(self._files.items()):
+            if candidate.mirrored and candidate.pins == 0:
+                try:
+                    gone = os.fstat(candidate.fd).st_nlink == 0
+                except OSError:
+                    gone = True
+                if gone:
+                    del self._files[path]
+                    candidate.close()
 
     def _after_fork(self) -> None:
         if self._pid != os.getpid():

@@ -95,3 +95,22 @@ def test_an_evicted_file_reopens_without_a_new_parse_unless_it_changed(files):
     with cache.open(files[1], parse), cache.open(files[0], parse) as f:
         assert f.size == 20
     assert calls == [files[0], files[1], files[0]]
+
+
+def test_local_copies_the_cache_unlinked_are_closed_at_the_next_open(files):
+    """A remote cache's local copy (opened with a fetch) that its eviction removed holds its blocks while open:
+    the next open of such a copy closes it (not one in use, not a plain local file)."""
+    cache = OpenFileCache(limit=8)
+    fetched: list[str] = []
+    with cache.open(files[0], fetch=fetched.append):
+        pass
+    with cache.open(files[1]):  # a local cache's file: never fetched, never closed for this
+        pass
+    pinned = cache.open(files[2], fetch=fetched.append)
+    pinned.__enter__()
+    for p in files[:3]:
+        os.remove(p)
+    with cache.open(files[3], fetch=fetched.append):
+        pass
+    assert cache.n_open == 3 and fetched == [files[0], files[2], files[3]]  # files[0] closed; 1 and 2 kept
+    pinned.__exit__(None, None, None)
