@@ -11,12 +11,12 @@ makes it safe with several loader workers and several processes:
   looks again once it has it, so processes that need the same shard at once download it once.
 * **the bound holds at every moment**: a download whose size is known (the manifest's) first makes room for
   it under one machine-wide lock, evicting least recently used files (a file's mtime is its last use: every
-  :meth:`LocalMirror.get` touches it) down to 90 % of the bound, and reserves its bytes (a sparse placeholder
+  :meth:`LocalMirror.get` touches it) until it fits, and reserves its bytes (a sparse placeholder
   file, counted until the file is in place), so concurrent downloads never overfill the disk together. A
   fetch that cannot make room raises a :class:`~lyftprep.errors.CacheError` saying what holds the space,
   instead of overfilling the disk. Only shard parts are evictable (the caller's ``evictable``); indices and
   map rasters are kept, since every reader of the cache needs them.
-* **grace**: a file used within the last ``grace_s`` seconds (default 2) is not evicted: the time between a
+* **grace**: a file used within the last ``grace_s`` seconds (default 0.25) is not evicted: the time between a
   reader being handed a path and opening it. It is seconds, not minutes: a shuffled epoch touches every
   shard within minutes, and a longer grace let such an epoch overfill the cache tenfold (issue 25). Room a
   fetch needs that only files in their grace hold is waited for (at most ``grace_s``), and so is room held by
@@ -39,7 +39,7 @@ from dataclasses import dataclass
 from lyftprep.errors import CacheError, CatalogError
 
 DEFAULT_BYTES = 32 * 2**30  # LYFTPREP_LOCAL_CACHE_BYTES overrides
-DEFAULT_GRACE_S = 2.0  # LYFTPREP_LOCAL_CACHE_GRACE_S overrides
+DEFAULT_GRACE_S = 0.25  # LYFTPREP_LOCAL_CACHE_GRACE_S overrides
 LOW_WATER = 0.9
 TMP = ".tmp-"
 RESERVE = "reserve"  # ``.tmp-<pid>-<id>-reserve``: the bytes a download of ``.tmp-<pid>-<id>-<name>`` will take
@@ -247,8 +247,9 @@ class LocalMirror:
         if total + size <= self.max_bytes:
             return 0, 0, None, bool(reserved_ids)
         removed, wait_s = 0, None
+        target = self.max_bytes - size if size else self.max_bytes * LOW_WATER  # a fetch evicts only its room
         for entry in sorted(candidates, key=lambda e: e.used):
-            if total + size <= self.max_bytes * LOW_WATER:
+            if total <= target:
                 break
             if now - entry.used < self.grace_s:
                 if total + size > self.max_bytes:  # only files in their grace hold the room: wait for the oldest

@@ -23,6 +23,7 @@ from collections.abc import Iterable, Iterator
 import numpy as np
 
 POLL_S = 0.05
+BACKDATE_S = 0.05
 FORGET_S = 30.0  # a fetched shard nobody opened for this long no longer holds a place in the window
 
 
@@ -86,7 +87,9 @@ class PrefetchSampler:
                     return
                 try:
                     self._fetch(path)
-                    fetched = time.time() - 1.0  # backdated: any later open moves it, whatever the clock's tick
+                    # backdated by a little more than a file-time tick (coarse on Linux): a later open moves it; by no
+                    # more, or the local cache's LRU would take it for the oldest file and evict it before its use
+                    fetched = time.time() - BACKDATE_S
                     os.utime(path, (fetched, fetched))
                     waiting.append((path, fetched))
                     self.fetched += 1
@@ -108,37 +111,60 @@ def shards_of(dataset, catalog) -> np.ndarray:
     return np.searchsorted(bases, np.asarray(dataset.sample_ids, dtype=np.int64), side="right") - 1
 
 
-SHARD_BYTES_MARGIN = 1.1  # the index records a shard's identity-free bytes; a setting's identity part adds ~5-10 %
+SIZE_SAMPLE = 8  # shards whose read files are sized exactly (HEAD requests) to scale the index's shard bytes
+
+
+def read_bytes_per_shard(dataset, catalog) -> np.ndarray:
+    """Bytes of the files a reader of ``dataset`` fetches, per shard it reads (by ``shard_index`` order of
+    ``np.unique(shards_of(...))``): the index records each shard's identity-free bytes (all of its files); the
+    features and the setting's identity part of the :data:`SIZE_SAMPLE` largest shards, sized in the store,
+    scale them (the largest ratio, so the estimate errs high)."""
+    shards = catalog.source_index(dataset.source).shards
+    used = np.unique(shards_of(dataset, catalog))
+    recorded = np.array([float(shards[int(k)]["bytes"]) for k in used])
+    static, identity = catalog.shard_paths(dataset.source, dataset.noise)
+    folder = catalog.fs.mirror.folder(catalog.fs.root)
+    ratio = 0.0
+    for j in np.argsort(recorded)[-SIZE_SAMPLE:]:
+        k = int(used[j])
+        sizes = [catalog.fs.size(os.path.relpath(p, folder).replace(os.sep, "/")) for p in (static[k], identity[k])]
+        if None in sizes or recorded[j] <= 0:
+            ratio = max(ratio, 1.1)  # not sized: the identity part is ~5-10 % beside the recorded bytes
+        else:
+            ratio = max(ratio, sum(sizes) / recorded[j])
+    return recorded * ratio
 
 
 def shard_window(dataset, catalog, ahead: int = 4) -> int | None:
-    """The most shards an epoch may read at once so that they, the ``ahead`` files a :class:`PrefetchSampler`
-    fetches beyond them and the download in flight fit the local cache's bound (below its 90 % low water, less
-    the indices and map rasters it keeps). None: every shard of ``dataset`` fits (no window is needed), or the
-    cache is local. A CacheError when not even one shard fits."""
+    """The most shards a ``shard_blocks`` block may hold so that two blocks (the one read and the one before it,
+    which batches in flight may still read), the ``ahead`` files a :class:`PrefetchSampler` fetches beyond them
+    and the download in flight fit the local cache's bound (less the indices and map rasters it keeps). None:
+    every shard of ``dataset`` fits (no window is needed), or the
+    cache is local. A CacheError when not even one shard fits beside the prefetched ones."""
     from lyftprep.cache.layout import is_shard_part
-    from lyftprep.cache.mirror import LOW_WATER, TMP
+    from lyftprep.cache.mirror import TMP
     from lyftprep.errors import CacheError
 
     mirror = getattr(catalog.fs, "mirror", None)
     if catalog.shard_fetch is None or mirror is None:
         return None
-    shards = catalog.source_index(dataset.source).shards
-    used = np.unique(shards_of(dataset, catalog))
-    sizes = np.array([int(shards[int(k)]["bytes"]) for k in used], dtype=np.float64) * SHARD_BYTES_MARGIN
+    sizes = read_bytes_per_shard(dataset, catalog)
     if sizes.size == 0:
         return None
     kept = sum(e.size for e, rel in mirror.entries() if not is_shard_part(rel) and TMP not in e.path)
-    room = mirror.max_bytes * LOW_WATER - kept
+    room = mirror.max_bytes - kept  # a fetch evicts just the room it needs (LocalMirror.reserve)
     if sizes.sum() <= room:
         return None
     largest = float(sizes.max())
-    window = int(room // largest) - (-(-max(1, int(ahead)) // 2)) - 1  # ahead counts files: two per shard
+    extra = -(-max(1, int(ahead)) // 2) + 1  # ahead counts files (two per shard), and one download in flight
+    # half of what fits: the previous block's shards stay while the loader's batches in flight finish them (LRU
+    # evicts the block before it), so no reader loses a shard it still needs
+    window = (int(room // largest) - extra) // 2
     if window < 1:
         raise CacheError(
             f"local cache '{mirror.directory}'",
             f"its bound ({mirror.max_bytes:,} bytes, {kept:,} of them indices and map rasters) holds fewer than "
-            f"{2 + -(-ahead // 2)} shards of up to {int(largest):,} bytes: raise LYFTPREP_LOCAL_CACHE_BYTES",
+            f"{2 + extra} shards of up to {int(largest):,} bytes: raise LYFTPREP_LOCAL_CACHE_BYTES",
         )
     return window
 

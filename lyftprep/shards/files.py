@@ -8,8 +8,8 @@ table keyed by the file's identity (device, inode, size, mtime), so reopening an
 and an ``fstat``, not a parse: random access over thousands of shards then runs nearly as fast as within one.
 An entry in use is pinned, so eviction never closes a descriptor that another thread is reading from. After a
 fork the child closes its inherited copies and starts empty. Files of a remote cache's bounded local copy (opened
-with a ``fetch``) that its eviction has unlinked are closed at the next open of such a file, so their blocks
-are freed and the local cache's bound holds on disk too, not only in its listing.
+with a ``fetch``) that its eviction has unlinked are closed within :data:`SWEEP_S` of a reader's next use of
+the cache, so their blocks are freed and the local cache's bound holds on disk too, not only in its listing.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import os
 import threading
+import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -24,6 +25,7 @@ from typing import Any
 
 DEFAULT_LIMIT = 128  # descriptors per process; LYFTPREP_OPEN_FILES overrides
 PARSED_LIMIT = 4096  # files whose parse is remembered after their descriptor closed (~2 kB each)
+SWEEP_S = 0.02  # how often open local copies of a remote cache are checked for having been evicted
 
 
 @dataclass
@@ -54,6 +56,8 @@ class OpenFileCache:
         self._parsed: OrderedDict[str, tuple[tuple, Any, set[str]]] = OrderedDict()  # path -> (stamp, parsed, checked)
         self._lock = threading.Lock()
         self._pid = os.getpid()
+        self._mirrored = False  # it has opened local copies of a remote cache (checked every SWEEP_S)
+        self._swept = 0.0
         self.opened = 0  # files opened so far (misses), for benchmarks
 
     @property
@@ -76,6 +80,8 @@ class OpenFileCache:
                  fetch: Callable[[str], None] | None = None) -> OpenFile:  # fmt: skip
         with self._lock:
             self._after_fork()
+            if self._mirrored and time.monotonic() - self._swept > SWEEP_S:
+                self._close_unlinked()
             entry = self._files.get(path)
             if entry is not None:
                 self._files.move_to_end(path)
@@ -111,6 +117,7 @@ class OpenFileCache:
             self._files[path] = entry
             self.opened += 1
             if entry.mirrored:
+                self._mirrored = True
                 self._close_unlinked()
             self._evict()
         return entry
@@ -135,6 +142,7 @@ class OpenFileCache:
 
     def _close_unlinked(self) -> None:
         """Close unused local copies that the local cache has evicted (their blocks stay allocated while open)."""
+        self._swept = time.monotonic()
         for path, candidate in list(self._files.items()):
             if candidate.mirrored and candidate.pins == 0:
                 try:

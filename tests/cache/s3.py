@@ -7,6 +7,7 @@ through the environment (``AWS_ENDPOINT_URL``), the way a user points lyftprep a
 from __future__ import annotations
 
 import contextlib
+import os
 import socket
 import subprocess
 import sys
@@ -26,13 +27,21 @@ DUMMY_ENV = {
 def moto_server(start_timeout_s: float = 30.0) -> Iterator[str]:
     """A running moto S3 server (``python -m moto.server``, its own process: it does not compete with the test
     for the GIL) on 127.0.0.1 and a free port; yields its endpoint URL. Stopped (and waited for) at the end."""
+    with loopback_process(lambda port: ["-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+                          "moto's server", start_timeout_s) as url:  # fmt: skip
+        yield url
+
+
+@contextlib.contextmanager
+def loopback_process(args, what: str, start_timeout_s: float = 30.0) -> Iterator[str]:
+    """``python <args(port)>`` serving on 127.0.0.1 and a free port; yields its URL once it accepts connections.
+    Stopped (and waited for) at the end."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # for `-m tests.…`
     proc = subprocess.Popen(
-        [sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
+        [sys.executable, *args(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=root
     )
     try:
         deadline = time.monotonic() + start_timeout_s
@@ -42,7 +51,7 @@ def moto_server(start_timeout_s: float = 30.0) -> Iterator[str]:
                 break
             except OSError:
                 if proc.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError(f"moto's server did not start on 127.0.0.1:{port}") from None
+                    raise RuntimeError(f"{what} did not start on 127.0.0.1:{port}") from None
                 time.sleep(0.05)
         yield f"http://127.0.0.1:{port}"
     finally:
@@ -131,6 +140,16 @@ class S3:
 
     def keys(self, prefix: str = "cache") -> list[str]:
         return keys(self.endpoint, self.bucket, prefix)
+
+    def sizes(self, prefix: str = "cache") -> dict[str, int]:
+        """{key relative to ``prefix``: bytes} of every object under it (a listing; no object is read)."""
+        import boto3
+
+        client = boto3.client("s3", endpoint_url=self.endpoint, **_creds())
+        out = {}
+        for page in client.get_paginator("list_objects_v2").paginate(Bucket=self.bucket, Prefix=prefix):
+            out.update({item["Key"][len(prefix) :].lstrip("/"): int(item["Size"]) for item in page.get("Contents", [])})
+        return out
 
     def get(self, key: str, prefix: str = "cache") -> bytes:
         import boto3

@@ -1,0 +1,144 @@
+#!/usr/bin/env python
+"""Training epochs from a bucket ten times bigger than the local cache (issue 25): the shard-aware sampler
+(``ShardDataset.epoch_sampler``: ``EpochSampler(order="shard_blocks")`` prefetched) against the uniform shuffle,
+beside a warm local epoch, on moto's S3 API on loopback, directly and behind a delaying proxy.
+
+    .venv/bin/python benchmarks/bench_bucket_epoch.py [--scenes 100] [--epochs 2] [--latency-ms 20] [--mbps 20]
+        [--workers 2] [--batch-size 4] [--uniform-epochs 1] [--out result.json]
+
+The catalog: a store of ``--scenes`` small scenes (20 frames, the tests' 128² features, setting ``none``), one
+shard each, built into a bucket once. Every row reads it back through ``tests/cache/proxy.py`` (a counting HTTP
+proxy in its own process; the ``delayed`` rows add ``--latency-ms`` before every request and pace all response
+bodies through one ``--mbps`` MB/s link) with ``ShardLoader`` (``--workers`` processes started before the clock),
+a fresh local cache of 10 % of the shard bytes an epoch reads, and a thread sampling what the local cache holds
+(its files, and on disk: allocated blocks plus evicted files a reader still has open). Rows: ``warm local`` (a
+local cache with room for everything, filled by one epoch first: every read a local file); ``shard-aware``
+(the window ``shard_window`` picks); ``shard-aware, no prefetch`` (the same order, the reader fetching each shard
+itself: what the prefetch thread hides); ``uniform`` (``order="uniform"``, ``--uniform-epochs``: it refetches
+nearly a shard per sample). ``fetched`` is GET bytes of shard files over the shard bytes an epoch reads. A shared,
+noisy 2-core machine: compare rows of one run only.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import argparse  # noqa: E402
+import contextlib  # noqa: E402
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+import shutil  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from tests.cache.bucket_epoch import epoch_parts, run_epochs, through, write_bucket_catalog  # noqa: E402
+from tests.cache.proxy import delaying_proxy  # noqa: E402
+from tests.cache.s3 import DUMMY_ENV, S3, moto_server, new_bucket  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenes", type=int, default=100)
+    ap.add_argument("--epochs", type=int, default=2)
+    ap.add_argument("--uniform-epochs", type=int, default=1)
+    ap.add_argument("--latency-ms", type=float, default=20.0)
+    ap.add_argument("--mbps", type=float, default=20.0, help="the delayed link's MB/s")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--batch-size", type=int, default=4)
+    ap.add_argument("--skip-plain-uniform", action="store_true", help="no uniform row on the plain proxy")
+    ap.add_argument("--out", type=Path)
+    args = ap.parse_args()
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-bucket-epoch-"))
+    result: dict = {k: v for k, v in vars(args).items() if k != "out"}
+    try:
+        catalog = write_bucket_catalog(tmp, args.scenes)
+        with contextlib.ExitStack() as stack:
+            endpoint = stack.enter_context(moto_server())
+            os.environ.update(DUMMY_ENV)
+            os.environ["AWS_ENDPOINT_URL"] = endpoint
+            s3 = S3(endpoint, new_bucket(endpoint))
+            from lyftprep.pipeline.config import load_catalog
+            from lyftprep.pipeline.runner import run_build
+
+            t = time.perf_counter()
+            report = run_build(load_catalog(catalog, cache=s3.url()), workers=0, progress=False, log=lambda *_: None)
+            assert report.failures == [], report.failures
+            result["build_s"] = time.perf_counter() - t
+            parts = epoch_parts(s3)
+            total = sum(parts.values())
+            bound = total // 10
+            result.update(parts=len(parts), epoch_bytes=total, bound=bound)
+            print(f"(built {args.scenes} shards in {result['build_s']:.0f} s: {total:,} bytes an epoch reads)",
+                  file=sys.stderr)  # fmt: skip
+            plain = stack.enter_context(delaying_proxy(endpoint))
+            delayed = stack.enter_context(delaying_proxy(endpoint, args.latency_ms, args.mbps))
+            rows = []
+
+            def row(name: str, proxy: str, **kw) -> None:
+                local = str(tmp / f"local-{len(rows)}")
+                run = run_epochs(through(catalog, proxy), s3.url(), proxy, local, workers=args.workers,
+                                 batch_size=args.batch_size, **kw)  # fmt: skip
+                rows.append({"name": name, **dataclasses.asdict(run)})
+                shutil.rmtree(local, ignore_errors=True)
+                eps = ", ".join(f"{e.seconds:.1f} s ({e.shard_bytes / total:.2f}x)" for e in run.epochs)
+                print(f"({name}: window {run.window}, {eps}, disk {run.max_disk / run.bound:.2f}x bound)",
+                      file=sys.stderr)  # fmt: skip
+
+            row("warm local", plain, bound=20 * total, epochs=2, order="uniform")
+            row("shard-aware", plain, bound=bound, epochs=args.epochs)
+            if not args.skip_plain_uniform:
+                row("uniform", plain, bound=bound, epochs=args.uniform_epochs, order="uniform")
+            row("delayed: warm local", delayed, bound=20 * total, epochs=2, order="uniform")
+            row("delayed: shard-aware", delayed, bound=bound, epochs=args.epochs)
+            row("delayed: shard-aware, no prefetch", delayed, bound=bound, epochs=args.epochs, prefetch=False)
+            row("delayed: uniform", delayed, bound=bound, epochs=args.uniform_epochs, order="uniform")
+            result["rows"] = rows
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    print(markdown(result))
+    if args.out:
+        args.out.write_text(json.dumps(result, indent=1))
+
+
+def markdown(res: dict) -> str:
+    total, bound = res["epoch_bytes"], res["bound"]
+    lines = [
+        f"{res['scenes']} shards ({res['parts']} shard files, {total / 1e6:.1f} MB an epoch reads), local cache "
+        f"bound {bound / 1e6:.2f} MB (10 %), `ShardLoader` {res['workers']} workers, batch {res['batch_size']}; "
+        f"moto on 127.0.0.1 through a counting proxy; `delayed`: +{res['latency_ms']:g} ms a request and one "
+        f"{res['mbps']:g} MB/s link. Build into the bucket: {res['build_s']:.0f} s.",
+        "",
+        "| run | order (window) | epoch | s | samples/s | vs warm | fetched | shard GETs | files/bound | disk/bound |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    warm: dict[bool, float] = {}
+    for r in res["rows"]:
+        delayed = r["name"].startswith("delayed")
+        if r["name"].endswith("warm local"):
+            warm[delayed] = r["epochs"][-1]["seconds"]
+        for k, e in enumerate(r["epochs"]):
+            if r["name"].endswith("warm local") and k == 0:
+                continue  # the filling epoch
+            rate = e["samples"] / e["seconds"]
+            vs = e["seconds"] / warm[delayed] if delayed in warm else float("nan")
+            window = f" ({r['window']})" if r["window"] else ""
+            fits = r["bound"] > total
+            lines.append(
+                f"| {r['name']} | {r['order']}{window} | {k + 1} | {e['seconds']:.1f} | {rate:.0f} | {vs:.2f}× | "
+                f"{e['shard_bytes'] / total:.2f}× | {e['shard_gets']} | "
+                + ("– | – |" if fits else f"{r['max_files'] / r['bound']:.2f} | {r['max_disk'] / r['bound']:.2f} |")
+            )
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
