@@ -3,12 +3,14 @@
 A cold epoch from an object store is bounded by the network only if the next shards arrive while the current
 ones are read. :class:`PrefetchSampler` wraps any sampler (``EpochSampler`` included; ``ShardLoader`` and a
 torch ``DataLoader`` iterate it in the main process): when an iteration starts it takes the epoch's order and
-starts one background thread that fetches the shard files of the upcoming samples into the machine's local
-cache, in the order they are first needed. It stays at most ``ahead`` shards ahead of the readers: a fetched
-shard counts as used once any process on the machine has opened it (opening marks a local copy used, see
+starts a background thread that fetches the shard files of the upcoming samples into the machine's local
+cache, in the order they are first needed, ``threads`` at a time (a store's latency is per request). It stays
+at most ``ahead`` files ahead of the readers (fetching or fetched and not yet opened): a fetched file counts
+as used once any process on the machine has opened it (opening marks a local copy used, see
 :mod:`lyftprep.cache.mirror`), so the bound holds whichever loader and however many worker processes read.
 Readers never wait for the thread: a shard it has not fetched yet is fetched by the reader that needs it (the
-per-file lock makes the two share one download). On a local cache it is a plain pass-through.
+per-file lock makes the two share one download), and a thread fallen behind the readers skips the shards they
+have passed instead of fetching again what they used and the cache dropped. On a local cache it is a plain pass-through.
 """
 
 from __future__ import annotations
@@ -19,11 +21,13 @@ import threading
 import time
 from collections import deque
 from collections.abc import Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
 
 POLL_S = 0.05
 BACKDATE_S = 0.05
+LOOK = 8  # shards after the next one whose opens tell that the readers have passed it
 FORGET_S = 30.0  # a fetched shard nobody opened for this long no longer holds a place in the window
 
 
@@ -35,8 +39,8 @@ class PrefetchSampler:
     through, so it drops in where the sampler was.
     """
 
-    def __init__(self, sampler: Iterable[int], dataset, catalog, ahead: int = 4) -> None:
-        self.sampler, self.ahead = sampler, max(1, int(ahead))
+    def __init__(self, sampler: Iterable[int], dataset, catalog, ahead: int = 4, threads: int = 4) -> None:
+        self.sampler, self.ahead, self.threads = sampler, max(1, int(ahead)), max(1, int(threads))
         self._fetch = catalog.shard_fetch
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -77,24 +81,56 @@ class PrefetchSampler:
 
     def _run(self, shards: list[int], stop: threading.Event) -> None:
         waiting: deque[tuple[str, float]] = deque()  # (path, mtime when fetched): fetched, not yet opened
-        for shard in shards:
-            for path in self._paths[shard]:
-                while len(waiting) >= self.ahead and not stop.is_set():
-                    _drop_used(waiting)
-                    if len(waiting) >= self.ahead:
-                        stop.wait(POLL_S)
-                if stop.is_set():
-                    return
-                try:
-                    self._fetch(path)
-                    # backdated by a little more than a file-time tick (coarse on Linux): a later open moves it; by no
-                    # more, or the local cache's LRU would take it for the oldest file and evict it before its use
-                    fetched = time.time() - BACKDATE_S
-                    os.utime(path, (fetched, fetched))
-                    waiting.append((path, fetched))
-                    self.fetched += 1
-                except Exception:  # the reader that needs it fetches it (and reports what is wrong)
+        inflight: list[tuple[str, Future]] = []
+        start = time.time()
+        with ThreadPoolExecutor(self.threads, thread_name_prefix="lyftprep-prefetch") as pool:
+            for i, shard in enumerate(shards):
+                if self._passed(shards, i, start):
                     continue
+                for path in self._paths[shard]:
+                    while not stop.is_set():
+                        self._settle(inflight, waiting)
+                        _drop_used(waiting)
+                        if len(waiting) + len(inflight) < self.ahead:
+                            break
+                        stop.wait(POLL_S)
+                    if stop.is_set():
+                        return
+                    inflight.append((path, pool.submit(self._fetch_one, path)))
+            while inflight and not stop.is_set():
+                stop.wait(POLL_S)
+                self._settle(inflight, waiting)
+
+    def _fetch_one(self, path: str) -> float | None:
+        """Fetch one file; the mtime it was left with (None: failed; the reader that needs it fetches it and
+        reports what is wrong)."""
+        try:
+            self._fetch(path)
+            # backdated by a little more than a file-time tick (coarse on Linux): a later open moves it; by no more,
+            # or the local cache's LRU would take it for the oldest file and evict it before its use
+            fetched = time.time() - BACKDATE_S
+            os.utime(path, (fetched, fetched))
+            return fetched
+        except Exception:
+            return None
+
+    def _settle(self, inflight: list[tuple[str, Future]], waiting: deque[tuple[str, float]]) -> None:
+        """Move finished fetches from ``inflight`` to ``waiting``."""
+        keep = []
+        for path, future in inflight:
+            if not future.done():
+                keep.append((path, future))
+            elif future.result() is not None:
+                waiting.append((path, future.result()))
+                self.fetched += 1
+        inflight[:] = keep
+
+    def _passed(self, shards: list[int], i: int, start: float) -> bool:
+        """Whether the readers are past shard ``shards[i]``: it is not local while one of the next :data:`LOOK`
+        was opened during this pass (a prefetch fallen behind would fetch again what they used and dropped)."""
+        if _mtime(self._paths[shards[i]][0]) is not None:
+            return False
+        return any((_mtime(self._paths[s][0]) or 0.0) >= start for s in shards[i + 1 : i + 1 + LOOK])
 
     def stop(self) -> None:
         """Stop the prefetch thread (at the next file)."""
@@ -167,6 +203,13 @@ def shard_window(dataset, catalog, ahead: int = 4) -> int | None:
             f"{2 + extra} shards of up to {int(largest):,} bytes: raise LYFTPREP_LOCAL_CACHE_BYTES",
         )
     return window
+
+
+def _mtime(path: str) -> float | None:
+    try:
+        return os.stat(path).st_mtime
+    except FileNotFoundError:
+        return None
 
 
 def _drop_used(waiting: deque[tuple[str, float]]) -> None:

@@ -69,7 +69,7 @@ class CacheUsage:
 
     def __init__(self, directory: str, pids: list[int], period_s: float = 0.005) -> None:
         self.directory, self.pids, self.period_s = os.path.abspath(directory), pids, period_s
-        self.files = self.disk = self.samples = 0
+        self.files = self.disk = self.listed_disk = self.samples = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -85,6 +85,7 @@ class CacheUsage:
                 blocks[(st.st_dev, st.st_ino)] = st.st_blocks * 512
                 if not n.endswith("-reserve"):
                     files += st.st_size
+        listed = sum(blocks.values())
         for pid in self.pids:
             fds = f"/proc/{pid}/fd"
             try:
@@ -99,6 +100,7 @@ class CacheUsage:
                 except OSError:
                     continue
         self.files, self.disk = max(self.files, files), max(self.disk, sum(blocks.values()))
+        self.listed_disk = max(self.listed_disk, listed)
         self.samples += 1
 
     def _run(self) -> None:
@@ -133,6 +135,7 @@ class Run:
     epochs: list[Epoch] = field(default_factory=list)
     max_files: int = 0
     max_disk: int = 0
+    max_listed_disk: int = 0  # allocated blocks of the files it lists (no evicted file still open)
     usage_samples: int = 0
 
 
@@ -171,4 +174,5 @@ def run_epochs(catalog: Path, url: str, proxy: str, local_cache: str, bound: int
                 run.epochs.append(Epoch(seconds, n, got, gets, len(shard), stats["requests"]))
         usage.sample()
     run.max_files, run.max_disk, run.usage_samples = usage.files, usage.disk, usage.samples
+    run.max_listed_disk = usage.listed_disk
     return run
