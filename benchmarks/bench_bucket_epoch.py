@@ -4,19 +4,21 @@
 beside a warm local epoch, on moto's S3 API on loopback, directly and behind a delaying proxy.
 
     .venv/bin/python benchmarks/bench_bucket_epoch.py [--scenes 100] [--epochs 2] [--latency-ms 20] [--mbps 20]
-        [--workers 2] [--batch-size 4] [--uniform-epochs 1] [--out result.json]
+        [--workers 2] [--batch-size 2] [--uniform-epochs 1] [--out result.json]
 
-The catalog: a store of ``--scenes`` small scenes (20 frames, the tests' 128² features, setting ``none``), one
-shard each, built into a bucket once. Every row reads it back through ``tests/cache/proxy.py`` (a counting HTTP
-proxy in its own process; the ``delayed`` rows add ``--latency-ms`` before every request and pace all response
-bodies through one ``--mbps`` MB/s link) with ``ShardLoader`` (``--workers`` processes started before the clock),
-a fresh local cache of 10 % of the shard bytes an epoch reads, and a thread sampling what the local cache holds
-(its files, and on disk: allocated blocks plus evicted files a reader still has open). Rows: ``warm local`` (a
-local cache with room for everything, filled by one epoch first: every read a local file); ``shard-aware``
-(the window ``shard_window`` picks); ``shard-aware, no prefetch`` (the same order, the reader fetching each shard
-itself: what the prefetch thread hides); ``uniform`` (``order="uniform"``, ``--uniform-epochs``: it refetches
+The catalog: a store of ``--scenes`` small scenes (20 frames, the tests' 128² features, setting ``none``), one shard
+each, built once on local disk and uploaded into a bucket. Every row reads it back through ``tests/cache/proxy.py``
+(a counting HTTP proxy in its own process; the ``delayed`` rows add ``--latency-ms`` before every request and pace
+all response bodies through one ``--mbps`` MB/s link) with ``ShardLoader`` (``--workers`` processes started before
+the clock), a fresh local cache of 10 % of the shard bytes an epoch reads, and a thread sampling what the local
+cache holds (its files, and on disk: allocated blocks plus evicted files a reader still has open). Rows: ``warm
+local`` (a local cache with room for everything, filled by one epoch first: every read a local file); ``shard-
+aware`` (the window ``shard_window`` picks); ``shard-aware, no prefetch`` (the same order, the reader fetching each
+shard itself: what the prefetch thread hides); ``uniform`` (``order="uniform"``, ``--uniform-epochs``: it refetches
 nearly a shard per sample). ``fetched`` is GET bytes of shard files over the shard bytes an epoch reads. A shared,
-noisy 2-core machine: compare rows of one run only.
+noisy 2-core machine: compare rows of one run only. ``files`` / ``blocks`` / ``+open``: the most the local cache
+held over its bound, as file bytes, as allocated blocks, and with the blocks of evicted files a worker still had
+open.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from pathlib import Path  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from tests.cache.bucket_epoch import epoch_parts, run_epochs, through, write_bucket_catalog  # noqa: E402
+from tests.cache.bucket_epoch import build_into, epoch_parts, run_epochs, through, write_bucket_catalog  # noqa: E402
 from tests.cache.proxy import delaying_proxy  # noqa: E402
 from tests.cache.s3 import DUMMY_ENV, S3, moto_server, new_bucket  # noqa: E402
 
@@ -52,7 +54,7 @@ def main() -> None:
     ap.add_argument("--latency-ms", type=float, default=20.0)
     ap.add_argument("--mbps", type=float, default=20.0, help="the delayed link's MB/s")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--batch-size", type=int, default=4)
+    ap.add_argument("--batch-size", type=int, default=2)
     ap.add_argument("--skip-plain-uniform", action="store_true", help="no uniform row on the plain proxy")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
@@ -66,12 +68,8 @@ def main() -> None:
             os.environ.update(DUMMY_ENV)
             os.environ["AWS_ENDPOINT_URL"] = endpoint
             s3 = S3(endpoint, new_bucket(endpoint))
-            from lyftprep.pipeline.config import load_catalog
-            from lyftprep.pipeline.runner import run_build
-
             t = time.perf_counter()
-            report = run_build(load_catalog(catalog, cache=s3.url()), workers=0, progress=False, log=lambda *_: None)
-            assert report.failures == [], report.failures
+            build_into(s3, catalog, tmp)  # a local build uploaded: the objects a build into the bucket writes
             result["build_s"] = time.perf_counter() - t
             parts = epoch_parts(s3)
             total = sum(parts.values())
@@ -115,10 +113,10 @@ def markdown(res: dict) -> str:
         f"{res['scenes']} shards ({res['parts']} shard files, {total / 1e6:.1f} MB an epoch reads), local cache "
         f"bound {bound / 1e6:.2f} MB (10 %), `ShardLoader` {res['workers']} workers, batch {res['batch_size']}; "
         f"moto on 127.0.0.1 through a counting proxy; `delayed`: +{res['latency_ms']:g} ms a request and one "
-        f"{res['mbps']:g} MB/s link. Build into the bucket: {res['build_s']:.0f} s.",
+        f"{res['mbps']:g} MB/s link. Build and upload: {res['build_s']:.0f} s.",
         "",
-        "| run | order (window) | epoch | s | samples/s | vs warm | fetched | shard GETs | files/bound | disk/bound |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| run | order (window) | epoch | s | samples/s | vs warm | fetched | GETs | files | blocks | +open |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     warm: dict[bool, float] = {}
     for r in res["rows"]:
@@ -135,7 +133,12 @@ def markdown(res: dict) -> str:
             lines.append(
                 f"| {r['name']} | {r['order']}{window} | {k + 1} | {e['seconds']:.1f} | {rate:.0f} | {vs:.2f}× | "
                 f"{e['shard_bytes'] / total:.2f}× | {e['shard_gets']} | "
-                + ("– | – |" if fits else f"{r['max_files'] / r['bound']:.2f} | {r['max_disk'] / r['bound']:.2f} |")
+                + (
+                    "– | – | – |"
+                    if fits
+                    else f"{r['max_files'] / r['bound']:.2f} | {r['max_listed_disk'] / r['bound']:.2f} | "
+                    f"{r['max_disk'] / r['bound']:.2f} |"
+                )
             )
     return "\n".join(lines)
 
