@@ -56,6 +56,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--batch-size", type=int, default=2)
     ap.add_argument("--skip-plain-uniform", action="store_true", help="no uniform row on the plain proxy")
+    ap.add_argument("--skip-delayed-uniform", action="store_true", help="no uniform row behind the delaying proxy")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
 
@@ -98,7 +99,8 @@ def main() -> None:
             row("delayed: warm local", delayed, bound=20 * total, epochs=2, order="uniform")
             row("delayed: shard-aware", delayed, bound=bound, epochs=args.epochs)
             row("delayed: shard-aware, no prefetch", delayed, bound=bound, epochs=args.epochs, prefetch=False)
-            row("delayed: uniform", delayed, bound=bound, epochs=args.uniform_epochs, order="uniform")
+            if not args.skip_delayed_uniform:
+                row("delayed: uniform", delayed, bound=bound, epochs=args.uniform_epochs, order="uniform")
             result["rows"] = rows
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
