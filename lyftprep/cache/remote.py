@@ -31,7 +31,7 @@ from typing import Any
 from lyftprep.cache import layout
 from lyftprep.cache.fs import CacheFS
 from lyftprep.cache.manifest import folder_is_current, read_folder_manifest, read_manifest, write_local
-from lyftprep.cache.mirror import LocalMirror
+from lyftprep.cache.mirror import LocalMirror, pid_alive
 from lyftprep.cache.options import StorageOptions
 from lyftprep.cache.paths import sha256_path
 from lyftprep.errors import CacheError
@@ -259,7 +259,8 @@ class RemoteCacheFS(CacheFS):
         path = self.reader_path(key)
         if self.mirror.touch(path):
             return path
-        return self.mirror.get(path, self._download(key, self._listed(key)), evictable=layout.is_shard_part(key))
+        info = self._listed(key)
+        return self.mirror.get(path, self._download(key, info), evictable=layout.is_shard_part(key), size=info["bytes"])
 
     def local_folder(self, prefix: str) -> str:
         """Every file of the folder output at ``prefix`` (a map raster), fetched once and checked against its
@@ -312,7 +313,7 @@ class RemoteCacheFS(CacheFS):
                 if not name.startswith(STAGING_PREFIX):
                     continue
                 pid = name[len(STAGING_PREFIX) :].split("-", 1)[0]
-                if pid.isdigit() and not _alive(int(pid)):
+                if pid.isdigit() and not pid_alive(int(pid)):
                     shutil.rmtree(os.path.join(base, name), ignore_errors=True)
                     n += 1
         return n
@@ -337,13 +338,3 @@ def _check_copy(where: str, tmp: str, info: dict) -> None:
         raise CacheError(f"cache object '{where}'", f"size {size} != manifest {info['bytes']}; run `lyftprep verify`")
     if sha256_path(tmp) != info["sha256"]:
         raise CacheError(f"cache object '{where}'", "sha256 differs from its manifest (corrupt); run `lyftprep verify`")
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
