@@ -8,6 +8,7 @@ import polars as pl
 import pytest
 
 from lyftprep.errors import BadInputError
+from lyftprep.torch.report import train_eval_table
 from lyftprep.torch.study import load_study, run_study
 
 STUDY = """\
@@ -28,13 +29,14 @@ small:
       va: {synthetic: {scenes: 1, seed: 1, frames: 30}, split: validation}
     features: {raster_size_px: [64, 64], pixel_size_m: 0.5, output_grid: 16, future_steps: 5}
     noise: {settings: [none, idswitch-p0.5-N]}
-  train: {source: tr}
+  train: {source: tr, also_noise: [idswitch-p0.5-N]}
   evaluate: {source: va, noise: all, workers: 0}
   training: {backbone: tiny, width: 8, blocks: 1, head_channels: 16, lstm_hidden: 8, batch_size: 4, max_steps: 3,
              log_every: 0, threads: 1, checkpoint_every: 0}
   build: {workers: 0}
   out: run
-  report: {dir: img, prefix: study_tiny_, tracking_scores: true}
+  report: {dir: img, prefix: study_tiny_, tracking_scores: true,
+           perception_noise: [drop-p0, drop-p0.5, drop-p0.5+tracker-lyft-10hz]}
 """
 
 
@@ -54,6 +56,35 @@ def test_small_study_end_to_end(tmp_path):
     assert "Noise-free comparison" in text and "Tracking scores" in text
     assert "Protocol `paper`" in text and "dropped: short future" in text
     assert (tmp_path / "run" / "results.json").exists()
+    # training under noise: the track-based models also trained on the switch setting, each scored on both
+    runs = results.select("model", "train_noise").unique().sort("model", "train_noise").rows()
+    assert runs == [
+        ("hybrid CNN-LSTM", "idswitch-p0.5-N"), ("hybrid CNN-LSTM", "none"),
+        ("track-based CNN", "idswitch-p0.5-N"), ("track-based CNN", "none"), ("track-free CNN", "none"),
+    ]  # fmt: skip
+    assert (tmp_path / "run" / "trackbased.train-idswitch-p0.5-N" / "last.pt").exists()
+    for metric in ("ADE", "FDE", "AT", "CT"):
+        matrix = train_eval_table(results, metric)
+        assert matrix.columns == ["model", "trained on", "none", "idswitch-p0.5-N"] and matrix.height == 4
+        for row in matrix.iter_rows(named=True):  # each cell is its own (model, train, eval) row of the results
+            for ev in ("none", "idswitch-p0.5-N"):
+                want = results.filter(
+                    (pl.col("model") == row["model"]) & (pl.col("train_noise") == row["trained on"])
+                    & (pl.col("noise") == ev) & (pl.col("subset") == "all")
+                )[metric]  # fmt: skip
+                assert want.len() == 1 and row[ev] == pytest.approx(want[0], nan_ok=True)
+        assert f"Training under noise: {metric}" in text
+    assert os.path.exists(tmp_path / "img" / "study_tiny_train_eval.png")
+    # tracking under detection noise (not buildable): scored as tracking on the eval source, its agents counted
+    perception = text.split("## Tracking under perception noise")[1]
+    rows = {line.split(" | ")[0].strip("| "): line.split(" | ") for line in perception.splitlines() if "drop-p" in line}
+    assert list(rows) == ["drop-p0", "drop-p0.5", "drop-p0.5+tracker-lyft-10hz"]
+    head = [h.strip("| ") for h in perception.splitlines()[4].split(" | ")]
+    missing = head.index("gt_detection_missing")
+    assert rows["drop-p0"][missing].strip() == "0" and int(rows["drop-p0.5"][missing]) > 0
+    page = (tmp_path / "run" / "report.html").read_text()  # the same report as one page, figures embedded
+    assert page.count("<table>") == text.count("\n|---") and page.count("data:image/png;base64,") >= 2
+    assert "Training under noise: ADE" in page and "Tracking scores" in page and "perception noise" in page
     assert os.path.exists(tmp_path / "img" / "study_tiny_subsets.png")
     # a rerun reuses everything
     again = run_study(load_study(path, small=True), log=lambda *a: None)
@@ -66,6 +97,15 @@ def test_study_refuses_to_score_its_training_source_before_building(tmp_path):
     with pytest.raises(BadInputError, match=r"'tr'.*--allow-train-source.*allow_train_source"):
         run_study(load_study(path, small=True), log=lambda *a: None)
     assert not (tmp_path / "run" / "cache").exists()  # refused before anything was built
+    for old, new, key in (
+        ("also_noise: [idswitch-p0.5-N]", "also_noise: [drop-p0.1]", r"train\.also_noise.*not buildable"),
+        ("perception_noise: [drop-p0,", "perception_noise: [idswitch-p0.1-1,", r"perception_noise.*not a detection"),
+        ("perception_noise: [drop-p0,", "perception_noise: [drop-p2,", r"perception_noise.*drop-p2.*\[0, 1\]"),
+    ):
+        path.write_text(STUDY.replace(old, new))
+        with pytest.raises(BadInputError, match=key):
+            run_study(load_study(path, small=True), log=lambda *a: None)
+        assert not (tmp_path / "run" / "cache").exists()  # refused before anything was built
     path.write_text(STUDY.replace("evaluate: {source: va,", "evaluate: {protocol: best,"))
     with pytest.raises(BadInputError, match=r"evaluate\.protocol"):
         load_study(path, small=True)
@@ -89,6 +129,8 @@ def test_repo_study_file_parses():
     full = load_study(os.path.join(repo, "pipelines", "study.yaml"))
     small = load_study(os.path.join(repo, "pipelines", "study.yaml"), small=True)
     assert full.training["backbone"] == "resnet50" and full.training["batch_size"] == 4
+    assert full.also_train_noise == ("tracker-lyft-10hz",)
+    assert small.also_train_noise == ("idswitch-p0.2-1",)
     assert full.training["lr"] == 1e-4 and full.training["lr_decay_every"] == 200000
     assert small.training["backbone"] == "tiny" and isinstance(small.catalog, dict)
     assert set(full.models) == set(small.models) == {"trackfree", "trackbased", "hybrid"}
