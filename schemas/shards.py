@@ -152,14 +152,14 @@ STATIC = ArrayGroup(
             "int32",
             ("A", "P"),
             "pool index of agent a's row at t-k under the dataset's identities (-1: absent): what every noise "
-            "setting's history_diff edits",
+            "setting's diff edits",
         ),
         ArrayField(
             "box_link",
             "int32",
             ("B",),
             "pool index (step 0) of the row at t holding the box's dataset identity (-1: absent at t, -2: the AV): "
-            "what every noise setting's box_link_diff edits",
+            "what every noise setting's diff edits",
         ),
         ArrayField(
             "tl_state",
@@ -182,19 +182,13 @@ IDENTITY = ArrayGroup(
     doc="per noise setting: where its pool indices differ from the dataset identities' (static group)",
     arrays=(
         ArrayField(
-            "history_diff",
+            "diff",
             "int32",
             ("D", len(DIFF_COLUMNS)),
-            "(1 + a * P + k, pool index) of every (agent, step) whose row at t-k under the setting's identities "
-            "differs from the static history_index (-1: absent), ascending; (0, 0) pads the shard's D",
-            DIFF_COLUMNS,
-        ),
-        ArrayField(
-            "box_link_diff",
-            "int32",
-            ("E", len(DIFF_COLUMNS)),
-            "(1 + box, pool index) of every box whose identity's row at t under the setting differs from the static "
-            "box_link (-1: absent at t), ascending; (0, 0) pads the shard's E",
+            "(position, pool index) of every entry where the setting's identities give another row than the "
+            "static group's: position 1 + a * P + k for history_index (agent a, step k; -1: absent), "
+            "-(1 + box) for box_link (-1: absent at t); history entries ascending, then box entries; (0, 0) pads "
+            "the shard's D (one array, so a sample with no difference costs one empty chunk)",
             DIFF_COLUMNS,
         ),
     ),

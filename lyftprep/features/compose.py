@@ -79,11 +79,13 @@ def identity_diff(setting: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return np.column_stack([at + 1, setting.reshape(-1)[at]]).astype(np.int32).reshape(-1, 2)
 
 
-def apply_identity_diff(truth: np.ndarray, diff: np.ndarray) -> np.ndarray:
-    """``truth`` (a writable C-contiguous array, edited in place and returned) with a stored diff applied; the
-    diff's (0, 0) padding rows are skipped."""
+def apply_identity_diff(truth: np.ndarray, diff: np.ndarray, boxes: bool = False) -> np.ndarray:
+    """``truth`` (a writable C-contiguous array, edited in place and returned) with a stored diff applied: its
+    entries of positive position (history indices, ``boxes=False``) or of negative position (box links,
+    ``boxes=True``, position ``-(1 + box)``); the (0, 0) padding rows are skipped."""
     pos = diff[:, 0]
-    keep = pos > 0
+    keep = pos < 0 if boxes else pos > 0
     if keep.any():
-        truth.reshape(-1)[pos[keep] - 1] = diff[keep, 1]
+        at = -pos[keep] - 1 if boxes else pos[keep] - 1
+        truth.reshape(-1)[at] = diff[keep, 1]
     return truth

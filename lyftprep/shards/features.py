@@ -263,7 +263,9 @@ def write_identity_shard(
     history = _split_diff(block.history_index, truth.history_index, block.agent_offsets * p)
     boxes = _split_diff(block.box_link, truth.box_link, block.box_offsets)
     for i in range(plan.n_samples):
-        writer.add({"history_diff": history[i], "box_link_diff": boxes[i]})
+        box = boxes[i].copy()
+        box[:, 0] *= -1  # box links' positions are negative: -(1 + box)
+        writer.add({"diff": np.concatenate([history[i], box])})
     writer.finish(path)
     hi = block.history_index
     n_agents = np.diff(block.agent_offsets)

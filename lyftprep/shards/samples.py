@@ -258,10 +258,9 @@ class SampleReader:
         shard = int(rec["shard_index"])
         st, ident = self._reader(self._static_paths[shard]), self._reader(self._identity_paths[shard])
         names = _AGENT_ARRAYS + _BLOCK_ARRAYS
-        ident_names: tuple[str, ...] = ("history_diff",)
+        ident_names: tuple[str, ...] = ("diff",)
         if self.inputs == "trackbased":
             names += _BOX_ARRAYS
-            ident_names += ("box_link_diff",)
         if self._map_args is not None and int(rec["n_lights"]):
             names += ("tl_state",)
         off = int(rec["offset"])
@@ -299,7 +298,7 @@ class SampleReader:
         targets = arrays["targets"][:a]
         pool_xy = arrays["pool_xy"][:r]
         xy = agents[:, [_F["x_m"], _F["y_m"]]]
-        history_index = apply_identity_diff(arrays["history_index"], ident["history_diff"])[:a]
+        history_index = apply_identity_diff(arrays["history_index"], ident["diff"])[:a]
         history, history_avail = compose_history(xy, pool_xy, history_index)
         sample = {
             "sample_id": sid,
@@ -327,7 +326,7 @@ class SampleReader:
     def _box_vectors(self, rec, arrays: dict, ident: dict, pool_xy: np.ndarray):
         """(P, slots + 1, 2) displacement vectors per step and slot (track-based inputs only)."""
         b = int(rec["n_boxes"])
-        box_link = apply_identity_diff(arrays["box_link"], ident["box_link_diff"])[:b]
+        box_link = apply_identity_diff(arrays["box_link"], ident["diff"], boxes=True)[:b]
         boxes, ego = arrays["boxes"][:b], arrays["ego"]
         p, n_slots = self.params.history_steps, int(rec["n_slots"])
         return compose_box_vectors(p, n_slots, pool_xy, ego[:, :2], boxes[:, 0], boxes[:, 1], boxes[:, 2], box_link)

@@ -23,6 +23,12 @@ def test_a_diff_applied_to_the_truth_gives_the_setting_back():
     np.testing.assert_array_equal(apply_identity_diff(truth.copy(), padded), setting)
     assert identity_diff(truth, truth).shape == (0, 2)
     np.testing.assert_array_equal(apply_identity_diff(truth.copy(), np.zeros((3, 2), np.int32)), truth)
+    links = np.array([3, -1, 5, -2], np.int32)
+    moved = links.copy()
+    moved[1] = 4
+    both = np.concatenate([d, identity_diff(moved, links) * np.array([-1, 1], np.int32), np.zeros((2, 2), np.int32)])
+    np.testing.assert_array_equal(apply_identity_diff(truth.copy(), both), setting)  # box entries ignored
+    np.testing.assert_array_equal(apply_identity_diff(links.copy(), both, boxes=True), moved)
 
 
 def test_readers_refuse_a_cache_of_another_layout_with_the_rebuild_command(tmp_path, monkeypatch):
