@@ -3,7 +3,8 @@ a lost lock, and the refusal where a storage cannot do conditional puts."""
 
 from __future__ import annotations
 
-import time
+import json
+import threading
 import uuid
 
 import fsspec
@@ -74,13 +75,30 @@ def test_wait_false_refuses_and_a_timeout_gives_up():
     ObjectLock(fs).acquire(wait=False)  # released at the end of the with
 
 
-def test_the_heartbeat_renews_a_held_lock(monkeypatch):
-    monkeypatch.setenv("LYFTPREP_LOCK_TTL_S", "0.3")
-    fs = _fs()
-    with object_lock(fs, log=lambda *_: None) as lock:
-        time.sleep(1.0)  # three TTLs: only renewals keep it
-        holder = ObjectLock(fs).try_acquire()
+def test_the_heartbeat_renews_a_held_lock():
+    """The clock jumps past the expiry the lock was taken with; only a renewal made after the jump (an event the
+    heartbeat sets, awaited with a wide margin) keeps another build out."""
+    fs, clock = _fs(), Clock()
+    jumped, renewed_after = threading.Event(), threading.Event()
+    write = fs.write_bytes
+
+    def watching(key, data):
+        write(key, data)
+        if jumped.is_set() and json.loads(data)["expires"] > clock.t:
+            renewed_after.set()
+
+    fs.write_bytes = watching
+    lock = ObjectLock(fs, ttl_s=0.3, clock=clock)  # a beat every 0.1 s of real time
+    lock.acquire(log=lambda *_: None)
+    try:
+        assert ObjectLock(fs, ttl_s=0.3, clock=clock).try_acquire() is not None
+        clock.t += 10.0  # three dozen TTLs later: expired unless renewed
+        jumped.set()
+        assert renewed_after.wait(timeout=60), "the heartbeat never renewed the lock"
+        holder = ObjectLock(fs, ttl_s=0.3, clock=clock).try_acquire()
         assert holder is not None and holder.owner == lock.owner
+    finally:
+        lock.release()
     assert lock.record(0).released
 
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -29,59 +31,52 @@ def external_cluster(tmp_path):
     port = _free_port()
     address = f"tcp://127.0.0.1:{port}"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
-    procs = [
-        subprocess.Popen(
-            [str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-            env=env,
-            cwd=tmp_path,
-        )
-    ]
-    for i in range(2):
+    common = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, cwd=tmp_path, start_new_session=True)
+    procs: list[subprocess.Popen] = []
+    try:  # whatever fails below (a start, the wait, the test), every process started here is killed
         procs.append(
             subprocess.Popen(
-                [
-                    str(BIN / "dask"),
-                    "worker",
-                    address,
-                    "--nthreads",
-                    "1",
-                    "--nworkers",
-                    "1",
-                    "--no-dashboard",
-                    "--name",
-                    f"w{i}",
-                    "--local-directory",
-                    str(tmp_path / f"w{i}"),
-                ],
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
-                env=env,
-                cwd=tmp_path,
+                [str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+                **common,
             )
         )
+        for i in range(2):
+            worker = [str(BIN / "dask"), "worker", address, "--nthreads", "1", "--nworkers", "1", "--no-dashboard"]
+            worker += ["--name", f"w{i}", "--local-directory", str(tmp_path / f"w{i}")]
+            procs.append(subprocess.Popen(worker, **common))
+        _wait_for_workers(address, procs, n=2)
+        yield address
+    finally:
+        for p in procs[::-1]:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                pass
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(p.pid, signal.SIGKILL)  # its own children (a nanny's worker) too
+            p.wait()
+
+
+def _wait_for_workers(address: str, procs: list[subprocess.Popen], n: int) -> None:
+    """Until the scheduler counts ``n`` workers; each try is a connection with its own timeout, not a guessed
+    pause, and a process that died ends the wait at once."""
     from distributed import Client
 
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 120
     while True:
+        dead = [p.args[1] for p in procs if p.poll() is not None]
+        if dead:
+            raise RuntimeError(f"the external Dask cluster's {dead} exited before it came up")
         try:
             with Client(address, timeout="5s") as c:
-                if len(c.scheduler_info()["workers"]) == 2:
-                    break
-        except OSError:
+                c.wait_for_workers(n, timeout=10)
+                return
+        except (OSError, TimeoutError):
             pass
         if time.monotonic() > deadline:
             raise RuntimeError("the external Dask cluster did not come up")
-        time.sleep(0.5)
-    yield address
-    for p in procs[::-1]:
-        p.terminate()
-    for p in procs:
-        try:
-            p.wait(10)
-        except subprocess.TimeoutExpired:
-            p.kill()
 
 
 @pytest.mark.slow

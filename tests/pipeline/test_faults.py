@@ -5,12 +5,9 @@ Each ends with a rerun whose shards are byte-identical to a clean build and a pa
 
 from __future__ import annotations
 
-import os
 import random
 import signal
 import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -20,34 +17,32 @@ from lyftprep.catalog import Catalog
 from lyftprep.pipeline.config import load_catalog
 from lyftprep.pipeline.runner import run_build
 from lyftprep.pipeline.verify import verify_catalog
+from tests.pipeline.builds import build_command, build_env, kill_at, kill_group, watched_builds
 from tests.pipeline.test_build import cache_digest
 
-LYFTPREP = [sys.executable, "-m", "lyftprep"]
+# Where a killed build can stop, stage by stage in the order a resumed build still reaches them: the shard stages
+# run in Dask workers (the first time each worker process gets there), the index in the driver once all are in.
+KILL_ROUNDS = [
+    ["tracks.before-manifest", "static.mid-write", "static.before-publish", "between-stages"],
+    ["static.mid-write", "static.before-publish"],  # the shard paused in round 1 has not published its static
+    ["index.mid-write"],
+]
 
 
 def _cli_build(catalog: Path, cache: Path, fault: str | None = None, workers: int = 0, wait: bool = True):
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
-    env.pop("LYFTPREP_FAULT", None)
-    if fault:
-        env["LYFTPREP_FAULT"] = fault
-    cmd = [
-        *LYFTPREP,
-        "build",
-        "--catalog",
-        str(catalog),
-        "--cache",
-        str(cache),
-        "--workers",
-        str(workers),
-        "--no-progress",
-    ]
+    """The CLI build in its own session; with ``wait`` its (return code, output), its session killed whatever
+    happens (a timeout included)."""
     proc = subprocess.Popen(
-        cmd, env=env, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-    )
-    if wait:
+        build_command(catalog, cache, workers), env=build_env(fault), start_new_session=True,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    if not wait:
+        return proc
+    try:
         out, _ = proc.communicate(timeout=240)
-        return proc.returncode, out
-    return proc
+    finally:
+        kill_group(proc)
+    return proc.returncode, out
 
 
 @pytest.fixture
@@ -102,15 +97,15 @@ def test_sigkill_at_a_point_then_rerun(small_catalog, tmp_path, clean_digest, fa
 
 @pytest.mark.slow
 def test_sigkill_at_random_moments_with_dask_workers(small_catalog, tmp_path, clean_digest):
+    """Three kills of a build on two Dask workers, each while one worker stands at a stage picked at random
+    (the other worker is wherever its own task has got to): every round is killed mid-build, at that stage."""
     cache = tmp_path / "random"
     rng = random.Random(1234)
-    for _ in range(3):
-        proc = _cli_build(small_catalog, cache, workers=2, wait=False)
-        time.sleep(rng.uniform(1.0, 4.0))
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(30)
-        _no_complete_looking_partial(cache)
+    with watched_builds() as builds:
+        for i, points in enumerate(KILL_ROUNDS):
+            point = rng.choice(points)
+            assert kill_at(builds, f"round {i}", small_catalog, cache, point, workers=2) == f"{point}:1"
+            _no_complete_looking_partial(cache)
     _assert_recovered(small_catalog, cache, clean_digest)
 
 
@@ -128,13 +123,16 @@ def test_disk_full_fails_cleanly_and_rerun_finishes(small_catalog, tmp_path, cle
 
 @pytest.mark.slow
 def test_two_concurrent_builds_on_one_cache(small_catalog, tmp_path, clean_digest):
+    """Build a holds the lock, paused in its first shard; b is started then and must wait; a goes on."""
     cache = tmp_path / "shared"
-    a = _cli_build(small_catalog, cache, workers=1, wait=False)
-    b = _cli_build(small_catalog, cache, workers=1, wait=False)
-    out_a, _ = a.communicate(timeout=240)
-    out_b, _ = b.communicate(timeout=240)
-    assert a.returncode == 0 and b.returncode == 0, (out_a, out_b)
-    assert "waiting for the cache lock" in out_a + out_b
+    with watched_builds() as builds:
+        a = builds.start("a", small_catalog, cache, workers=1, fault="pause:static.before-publish")
+        paused = builds.pause_of(a)
+        b = builds.start("b", small_catalog, cache, workers=1)
+        builds.line_of(b, "waiting for the cache lock")
+        paused.conn.sendall(b"g")
+        assert builds.exit_of(a) == 0 and builds.exit_of(b) == 0, (a.output, b.output)
+        assert "nothing to do" in b.output, b.output  # b ran after a, on a's complete cache
     assert cache_digest(cache) == clean_digest
     report = verify_catalog(Catalog.open(small_catalog, cache=str(cache)))
     assert report.faults == [] and report.not_built == []

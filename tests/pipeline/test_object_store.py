@@ -311,11 +311,13 @@ def test_training_and_scoring_from_the_bucket_prefetch_the_shards(built, tmp_pat
 
 
 def test_gc_on_the_bucket_removes_what_no_fingerprint_references(built, tmp_path):
-    """Last in this module: it removes the second noise setting's objects from the shared bucket."""
+    """On a bucket of its own (the module's shared bucket stays whole, whatever order the tests run in)."""
     from lyftprep.pipeline.gc import collect_garbage
 
-    catalog, _, s3 = built
+    catalog, _, shared = built
+    s3 = S3(shared.endpoint, new_bucket(shared.endpoint))
     url = s3.url()
+    build(catalog, url)
     fewer = tmp_path / "fewer.yaml"  # the same catalog without its second noise setting
     doc = yaml.safe_load(catalog.read_text())
     doc["noise"]["settings"] = ["none"]

@@ -8,7 +8,6 @@ import random
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -19,8 +18,9 @@ from lyftprep.pipeline.config import load_catalog
 from lyftprep.pipeline.runner import run_build
 from lyftprep.pipeline.verify import verify_catalog
 from tests.cache.s3 import DUMMY_ENV, S3, digest, moto_server, new_bucket, point_at
+from tests.pipeline.builds import kill_at, watched_builds
 from tests.pipeline.test_build import cache_digest
-from tests.pipeline.test_faults import _cli_build  # the CLI in its own session (killable with its Dask workers)
+from tests.pipeline.test_faults import KILL_ROUNDS, _cli_build  # the CLI in its own session (killed at the end)
 
 LYFTPREP = [sys.executable, "-m", "lyftprep"]
 
@@ -36,6 +36,9 @@ def endpoint():
 def s3(endpoint, monkeypatch, tmp_path) -> S3:
     """A fresh bucket, s3fs pointed at the server through the environment, a local cache under ``tmp_path``."""
     point_at(monkeypatch, endpoint, str(tmp_path / "local-cache"))
+    # a killed build's lock is taken over 6 s later; a live one is renewed every 2 s: a loaded CI machine that
+    # stalls a heartbeat for a second or two does not lose it
+    monkeypatch.setenv("LYFTPREP_LOCK_TTL_S", "6")
     return S3(endpoint, new_bucket(endpoint))
 
 
@@ -88,27 +91,29 @@ def test_sigkill_at_a_point_then_rerun(clean, s3, fault):
 
 @pytest.mark.slow
 def test_sigkill_at_random_moments_with_dask_workers(clean, s3):
+    """Kills while one of two Dask workers stands at a stage picked at random, each mid-build (see test_faults)."""
     catalog, expect = clean
     rng = random.Random(1313)
-    for _ in range(2):
-        proc = _cli_build(catalog, s3.url(), workers=2, wait=False)
-        time.sleep(rng.uniform(1.5, 5.0))
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(30)
-        _nothing_complete_looking_is_partial(catalog, s3)
+    with watched_builds() as builds:
+        for i, points in enumerate(KILL_ROUNDS[:2]):
+            point = rng.choice(points)
+            assert kill_at(builds, f"round {i}", catalog, s3.url(), point, workers=2) == f"{point}:1"
+            _nothing_complete_looking_is_partial(catalog, s3)
     _assert_recovered(catalog, s3, expect, again=True)
 
 
 @pytest.mark.slow
 def test_two_concurrent_builds_on_one_bucket(clean, s3):
+    """Build a holds the bucket's lock (renewed by its heartbeat) while paused in its first shard; b waits."""
     catalog, expect = clean
-    a = _cli_build(catalog, s3.url(), wait=False)
-    b = _cli_build(catalog, s3.url(), wait=False)
-    out_a, _ = a.communicate(timeout=240)
-    out_b, _ = b.communicate(timeout=240)
-    assert a.returncode == 0 and b.returncode == 0, (out_a, out_b)
-    assert "waiting for the cache lock" in out_a + out_b
+    with watched_builds() as builds:
+        a = builds.start("a", catalog, s3.url(), fault="pause:static.before-publish")
+        paused = builds.pause_of(a)
+        b = builds.start("b", catalog, s3.url())
+        builds.line_of(b, "waiting for the cache lock")
+        paused.conn.sendall(b"g")
+        assert builds.exit_of(a) == 0 and builds.exit_of(b) == 0, (a.output, b.output)
+        assert "took over" not in a.output + b.output  # a's heartbeat kept the lock while it stood still
     assert digest(s3.objects()) == expect
     assert verify_catalog(Catalog.open(catalog, cache=s3.url())).faults == []
 

@@ -81,11 +81,13 @@ def test_an_epoch_over_300_shards_under_256_descriptors(many_shards):
 
 @pytest.mark.slow
 def test_a_loader_workers_memory_stays_flat_over_an_epoch(many_shards):
-    """Two DataLoader workers (fork) read every sample of 300 shards; each one's RSS at the end of the epoch is
-    within a few MB of what it was a fifth of the way in (no per-shard or per-sample state accumulates)."""
+    """Two persistent DataLoader workers (fork) read every sample of 300 shards twice. The first epoch warms
+    everything up (the allocator's arenas, the readers' bounded caches); the second, an equal round, must not
+    grow: the Python and numpy memory that tracemalloc counts (what lyftprep's own state holds, whatever the
+    allocator does) by less than 1 MiB, and the RSS (C libraries' buffers too) by less than 8 MiB."""
     out = _run_python(
         f"""
-        import json, os
+        import json, os, tracemalloc
         import psutil, torch
         from lyftprep.catalog import Catalog
         from lyftprep.torch import ShardDataset, collate
@@ -96,24 +98,32 @@ def test_a_loader_workers_memory_stays_flat_over_an_epoch(many_shards):
             def __getitem__(self, i):
                 s = self.ds[i]
                 s["rss"] = torch.tensor(psutil.Process().memory_info().rss)
+                s["traced"] = torch.tensor(tracemalloc.get_traced_memory()[0])
                 s["pid"] = torch.tensor(os.getpid())
                 return s
 
         ds = Probe(ShardDataset(Catalog.open({str(many_shards)!r}), inputs="trackbased", compact=True,
                                 with_map=False))
         loader = torch.utils.data.DataLoader(ds, batch_size=4, shuffle=True, num_workers=2, collate_fn=collate,
-                                             multiprocessing_context="fork", generator=torch.Generator().manual_seed(0))
-        seen = {{}}
-        for batch in loader:
-            for pid, rss in zip(batch["pid"].tolist(), batch["rss"].tolist()):
-                seen.setdefault(pid, []).append(rss)
-        print(json.dumps({{str(k): v for k, v in seen.items()}}))
+                                             multiprocessing_context="fork", persistent_workers=True,
+                                             worker_init_fn=lambda _: tracemalloc.start(),
+                                             generator=torch.Generator().manual_seed(0))
+        epochs = []
+        for _ in range(2):
+            seen = {{}}
+            for batch in loader:
+                for pid, rss, traced in zip(batch["pid"].tolist(), batch["rss"].tolist(), batch["traced"].tolist()):
+                    seen.setdefault(str(pid), []).append((rss, traced))
+            epochs.append(seen)
+        print(json.dumps(epochs))
         """
     )
-    assert len(out) == 2
-    for rss in out.values():
-        start, end = rss[len(rss) // 5], rss[-1]
-        assert end - start < 8 * 2**20, (start, end)
+    first, second = out
+    assert len(first) == 2 and first.keys() == second.keys()  # the same two workers in both epochs
+    for pid in first:
+        (rss1, traced1), (rss2, traced2) = first[pid][-1], second[pid][-1]
+        assert traced2 - traced1 < 2**20, (pid, first[pid][len(first[pid]) // 5], first[pid][-1], second[pid][-1])
+        assert rss2 - rss1 < 8 * 2**20, (pid, first[pid][len(first[pid]) // 5], first[pid][-1], second[pid][-1])
 
 
 def test_reader_state_holds_no_python_object_per_sample(many_shards):
@@ -213,10 +223,10 @@ def test_gc_refuses_while_a_build_holds_the_lock(small_catalog, capsys):
 
     build(small_catalog)
     cache = str(small_catalog.parent / "cache")
-    code = "import sys, time; from lyftprep.cache.lock import cache_lock\nwith cache_lock(sys.argv[1]):\n"
-    code += "    print('held', flush=True); time.sleep(30)"
-    holder = subprocess.Popen([sys.executable, "-c", code, cache], stdout=subprocess.PIPE, text=True,
-                              env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})  # fmt: skip
+    code = "import sys; from lyftprep.cache.lock import cache_lock\nwith cache_lock(sys.argv[1]):\n"
+    code += "    print('held', flush=True); sys.stdin.read()"  # held until the test closes its stdin
+    holder = subprocess.Popen([sys.executable, "-c", code, cache], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                              text=True, env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})  # fmt: skip
     try:
         assert holder.stdout.readline().strip() == "held"
         assert main(["gc", "--catalog", str(small_catalog)]) == 1
