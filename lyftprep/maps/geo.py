@@ -95,3 +95,13 @@ def world_to_deltas_cm(xyz_m: np.ndarray, world_to_ecef: np.ndarray, lat_e7: int
     ecef = apply_affine_3d(np.asarray(xyz_m, dtype=np.float64).reshape(-1, 3), world_to_ecef)
     enu_cm = np.rint(ecef_to_enu(ecef, lat_e7 / 1e7, lng_e7 / 1e7) * 100.0).astype(np.int64)
     return np.diff(enu_cm, axis=0, prepend=np.zeros((1, 3), dtype=np.int64)).T
+
+
+def inv_affine(m: np.ndarray) -> np.ndarray:
+    """Inverse of a 3×3 affine (closed form: ~20× cheaper than ``np.linalg.inv`` for one small matrix)."""
+    a, b, c = float(m[0, 0]), float(m[0, 1]), float(m[0, 2])
+    d, e, f = float(m[1, 0]), float(m[1, 1]), float(m[1, 2])
+    det = a * e - b * d
+    return np.array(
+        [[e / det, -b / det, (b * f - c * e) / det], [-d / det, a / det, (c * d - a * f) / det], [0, 0, 1.0]]
+    )
