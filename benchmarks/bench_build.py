@@ -55,7 +55,8 @@ import time
 import yaml
 
 import benchmarks
-from benchmarks import REPO, SAMPLE_DIR, median, ratio
+from benchmarks import REPO, SAMPLE_DIR, goals, median, ratio
+from benchmarks.goals import judge
 
 SCALING_SETTINGS = ("none", "idswitch-p0.01-1", "tracker-lyft-10hz")
 INCREMENTAL_SETTINGS = ("idswitch-p0.01-1", "tracker-nuscenes-verbatim", "tracker-lyft-10hz")
@@ -72,9 +73,6 @@ FLAT_CRITERION = (
     f"the marginal CPU-s of one more scene over the last doubling of N is at most {FLAT_MARGINAL_GROWTH}× the median "
     "marginal over the earlier doublings from N ≥ 4"
 )
-TARGET_BUILD_SPEEDUP = 4.0
-TARGET_NONE_BYTES = 45_000
-TARGET_EXTRA_BYTES = 2_000
 STAGE_LINE = re.compile(r"stage (\w+): built (\d+) shard output\(s\) in ([\d.]+) worker-s")
 MAP_LINE = re.compile(r"stage map_raster: .* \(([\d.]+) s\)")
 
@@ -819,10 +817,11 @@ def markdown(res: dict) -> str:
             "| samples | " + " | ".join(str(by[k]["n_samples"]) for k in names) + " |",
             "| noise settings built | " + " | ".join(str(by[k]["n_settings"]) for k in names) + " |",
             f"| **one sample, `none`: all inputs + targets (static + tracks + identity + indices; target ≤ "
-            f"{TARGET_NONE_BYTES / 1e3:.0f} kB)** | "
+            f"{goals.NONE_SAMPLE_BYTES / 1e3:.0f} kB)** | "
             + " | ".join(f"**{by[k]['none_sample_bytes'] / 1e3:.1f} kB**" for k in names)
             + " |",
-            f"| **each further setting, per sample (max over settings; target ≤ {TARGET_EXTRA_BYTES / 1e3:.0f} kB)** | "
+            "| **each further setting, per sample (max over settings; target ≤ "
+            f"{goals.EXTRA_SETTING_BYTES / 1e3:.0f} kB)** | "
             + " | ".join(f"**{by[k]['extra_setting_max_bytes_per_sample'] / 1e3:.2f} kB**" for k in names)
             + " |",
             "| global map raster (once per map) | "
@@ -928,7 +927,7 @@ def targets(res: dict) -> list[dict]:
     out.append(
         {"issue": 4, "target": "build (compute + write, all three models' inputs + targets) ≥ 4× faster than "
          "l5kit's box-only `EgoDataset.__getitem__`, one core", "value": _x(v),
-         "met": None if v is None else v >= TARGET_BUILD_SPEEDUP}
+         "met": judge(v, goals.BUILD_VS_L5KIT)}
     )  # fmt: skip
     real, cl = res.get("real") or {}, res.get("cli")
     box = real.get("l5kit", {}).get("ego_getitem_box_debug")
@@ -938,26 +937,28 @@ def targets(res: dict) -> list[dict]:
         r = ratio(two["marginal_cpu_ms_per_frame"], inproc)
         out.append({"issue": 12, "target": "CLI marginal CPU per frame ≤ 1.15× the in-process figure",
                     "value": f"{two['marginal_cpu_ms_per_frame']:.2f} vs {inproc:.2f} ms: {_x(r)}",
-                    "met": r is not None and r <= 1.15})  # fmt: skip
+                    "met": judge(r, goals.CLI_VS_IN_PROCESS, at_least=False)})  # fmt: skip
         v = ratio(box and box["cpu_ms_per_item"], two["marginal_cpu_ms_per_frame"])
         out.append({"issue": 12, "target": "`none` via the CLI ≥ 6× l5kit's box-only sample per frame (CPU)",
-                    "value": _x(v), "met": None if v is None else v >= 6.0})  # fmt: skip
+                    "value": _x(v), "met": judge(v, goals.CLI_VS_L5KIT)})  # fmt: skip
     if real:
         v = real["noise"]["all_vs_none_cpu"]
         out.append({"issue": 12, "target": "the default catalog's 14 settings ≤ 2× the cost of `none` alone",
-                    "value": f"{v:.2f}×", "met": v <= 2.0})  # fmt: skip
+                    "value": f"{v:.2f}×", "met": judge(v, goals.ALL_SETTINGS_VS_NONE, at_least=False)})  # fmt: skip
     for k, label in (("real", "real scene"), ("sample", "8-scene synthetic sample")):
         b = (res.get("bytes") or {}).get(k)
         if not b:
             continue
         out.append(
-            {"issue": 4, "target": f"one `none` sample ≤ 45 kB on disk ({label})",
-             "value": f"{b['none_sample_bytes'] / 1e3:.1f} kB", "met": b["none_sample_bytes"] <= TARGET_NONE_BYTES}
+            {"issue": 4, "target": f"one `none` sample ≤ {goals.NONE_SAMPLE_BYTES / 1e3:.0f} kB on disk ({label})",
+             "value": f"{b['none_sample_bytes'] / 1e3:.1f} kB",
+             "met": judge(b["none_sample_bytes"], goals.NONE_SAMPLE_BYTES, at_least=False)}
         )  # fmt: skip
         m = b["extra_setting_max_bytes_per_sample"]
         out.append(
-            {"issue": 4, "target": f"each further noise setting ≤ 2 kB per sample ({label}, max of "
-             f"{b['n_settings'] - 1})", "value": f"{m / 1e3:.2f} kB", "met": m <= TARGET_EXTRA_BYTES}
+            {"issue": 4, "target": f"each further noise setting ≤ {goals.EXTRA_SETTING_BYTES / 1e3:.0f} kB per sample "
+             f"({label}, max of {b['n_settings'] - 1})", "value": f"{m / 1e3:.2f} kB",
+             "met": judge(m, goals.EXTRA_SETTING_BYTES, at_least=False)}
         )  # fmt: skip
     for k, label in (("real", "real scene"), ("sample", "8-scene synthetic sample")):
         b = (res.get("bytes") or {}).get(k)
@@ -965,7 +966,7 @@ def targets(res: dict) -> list[dict]:
             out.append(
                 {"issue": 6, "target": f"cache smaller than the raw data (PEERS.md pain point 2; {label}, all "
                  f"{b['n_settings']} settings, map raster included)", "value": f"{b['cache_vs_raw']:.1f}× the raw "
-                 f"zarr", "met": b["cache_vs_raw"] <= 1.0}
+                 f"zarr", "met": judge(b["cache_vs_raw"], goals.CACHE_VS_RAW, at_least=False)}
             )  # fmt: skip
     sc = res.get("scaling")
     if sc and sc["flat"]:
@@ -977,7 +978,8 @@ def targets(res: dict) -> list[dict]:
         )
         out.append(
             {"issue": 6, "target": f"flat per-scene build cost, 1 → {max(r['scenes'] for r in sc['runs'])} scenes, "
-             "1 and 2 workers", "value": vals, "met": all(f["flat"] for f in sc["flat"].values())}
+             "1 and 2 workers", "value": vals,
+             "met": goals.MET if all(f["flat"] for f in sc["flat"].values()) else goals.MISSED}
         )  # fmt: skip
     return out
 

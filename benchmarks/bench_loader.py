@@ -47,7 +47,7 @@ import time
 from collections import Counter
 
 import benchmarks  # pins OMP/BLAS threads before numpy is imported
-from benchmarks import REPO, SAMPLE_DIR
+from benchmarks import REPO, SAMPLE_DIR, goals
 
 SAMPLE = SAMPLE_DIR
 KINDS = {  # name → (inputs, compact)
@@ -60,7 +60,7 @@ KINDS = {  # name → (inputs, compact)
 }
 # Issue 12: ≥ 15× l5kit's box-only sample per core for the track-free and hybrid inputs and the compact
 # track-based form, judged on the compact forms (what training and evaluation load); the dense ones are shown.
-TARGETS = {name: 15.0 for name in KINDS if name.endswith("compact")}
+TARGETS = goals.LOADER_VS_L5KIT  # benchmarks/goals.py holds every goal
 ISSUE = 12
 
 CATALOG = """\
@@ -282,9 +282,11 @@ def targets(result: dict) -> list[dict]:
         if not ref:
             out.append({"issue": ISSUE, "target": name, "value": f"{core:.2f} ms; no l5kit reference", "met": None})
             continue
-        x = ref / core
-        value = f"{x:.1f}× ({core:.2f} vs l5kit {ref:.1f} ms per sample)"
-        out.append({"issue": ISSUE, "target": name, "value": value, "met": x >= TARGETS[kind]})
+        # the spread over lyftprep's passes (l5kit's median as the reference): met only if every pass clears it
+        passes = [ref / p for p in row["per core"].get("passes_ms") or [core] if p > 0]
+        s = goals.spread(passes)
+        value = f"{goals.spread_text(s)}; {core:.2f} vs l5kit {ref:.1f} ms per sample (medians)"
+        out.append({"issue": ISSUE, "target": name, "value": value, "met": goals.judge(passes, TARGETS[kind])})
     return out
 
 

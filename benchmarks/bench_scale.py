@@ -39,7 +39,7 @@ import time
 import yaml
 
 import benchmarks  # first: pins the numeric libraries to one thread
-from benchmarks import REPO, SAMPLE_DIR, median, ratio
+from benchmarks import REPO, SAMPLE_DIR, goals, median, ratio
 from benchmarks.bench_build import default_catalog_parts, run_sampled
 
 SCALES = (250, 1000, 4000, 16265)
@@ -51,18 +51,7 @@ STRIDE = 50
 QUERY_ROWS = 10_000_000
 TRAIN_FULL = {"scenes": 134_622, "frames": 33_437_057, "settings": 14}
 TRAIN = {"scenes": 16_265}
-GOALS = {
-    "files_per_scene": 10,  # files + folders per scene at 14 settings of full-length scenes
-    "train_full_inodes": 1_500_000,
-    "du_vs_bytes": 1.1,
-    "task_overhead_fraction": 0.05,
-    "rss_per_sample": 100,
-    "random_vs_within": 0.9,
-    "plan_s_train": 15.0,
-    "estimate_within": 2.0,
-    "query_s": 2.0,
-    "fds": 256,
-}
+GOALS = goals.SCALE  # benchmarks/goals.py holds every goal
 LYFTPREP = [sys.executable, "-m", "lyftprep"]
 ESTIMATE = re.compile(r"estimate: ([\d.]+) MB to write, (\d+) CPU-s")
 

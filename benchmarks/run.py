@@ -1,15 +1,18 @@
-"""Run every benchmark and write ``BENCHMARKS.md``: the machine, one section per topic, every target met or not.
+"""Run the benchmarks, keep each script's result with its provenance, and render ``BENCHMARKS.md`` from them.
 
-    .venv/bin/python -m benchmarks.run [--quick] [--out BENCHMARKS.md] [--json-dir DIR] [--only build,map]
-    .venv/bin/python -m benchmarks.run --render DIR/run.json     # rewrite the document from a saved run
-    .venv/bin/python -m benchmarks.run --with scale=DIR/scale.json   # take one script's result from an earlier run
+    .venv/bin/python -m benchmarks.run [--quick] [--only build,map] [--json-dir DIR]   # measure, save, render
+    .venv/bin/python -m benchmarks.run --render                # re-render from benchmarks/results/ only
+    .venv/bin/python -m benchmarks.run --with scale=FILE.json  # take one script's result from an earlier run
 
 Each script runs as its own subprocess, one after another (never two at once: they measure one core), with its
-``--out`` JSON; its stdout (Markdown) becomes its section, and the targets of issues 3, 4, 6 and 7 are read from
-the JSON. A script may list its own targets as ``"targets": [{"issue", "target", "value", "met"}]`` in its JSON;
-for ``bench_map.py`` and ``bench_loader.py`` they are derived here from their numbers. l5kit rows need the l5kit
-venv (``$L5KIT_VENV``, else ``/root/l5kit-venv``, else ``~/.cache/lyftprep/l5kit-venv``); without one they are
-skipped with a message, as is ``bench_loader.py`` while it does not exist.
+``--out`` JSON. Its result (that JSON, its stdout Markdown, the run's date, commit and load average: see
+``benchmarks/provenance.py``) is written to ``benchmarks/results/<name>.json``, which is committed; the
+document and the README's headline table (between its ``benchmarks:headline`` markers) are rendered from those
+files alone, so ``--render`` reproduces them byte for byte (``tests/test_benchmarks_render.py`` checks it).
+Goals are in ``benchmarks/goals.py``; a script may list its own targets as ``"targets": [{"issue", "target",
+"value", "met"}]`` in its JSON; for ``bench_map.py`` they are derived here. l5kit rows need the l5kit venv
+(``$L5KIT_VENV``, else ``/root/l5kit-venv``, else ``~/.cache/lyftprep/l5kit-venv``); without one they are
+skipped with a message.
 """
 
 from __future__ import annotations
@@ -26,7 +29,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import benchmarks
-from benchmarks import REPO
+from benchmarks import REPO, goals
+from benchmarks.provenance import RESULTS, provenance, read_results, read_unmeasured, write_result
 
 
 @dataclass
@@ -51,9 +55,12 @@ BENCHES = (
     Bench("object_store", "bench_object_store.py", "Caches on object storage: bucket vs local disk (issue 13)", [],
           ["--quick"]),
 )  # fmt: skip
-MAP_TARGET_MS = 1.0
-MAP_TARGET_SPEEDUP = 5.0
-LOADER_TARGETS = {"trackfree": 15.0, "hybrid": 15.0, "trackbased": 6.0}
+LOADER_TARGETS = goals.LOADER_VS_L5KIT_V7  # older saved loader runs only; bench_loader.py lists its own
+README = REPO / "README.md"
+HEADLINE = (
+    "<!-- benchmarks:headline (rendered by python -m benchmarks.run --render) -->",
+    "<!-- /benchmarks:headline -->",
+)
 TIMEOUT_S = 90 * 60  # bench_scale builds 16,265 scenes
 
 
@@ -120,13 +127,18 @@ def run_bench(b: Bench, quick: bool, json_dir: Path, l5py: Path | None) -> dict:
 
 
 def reused(b: Bench, path: Path) -> dict:
-    """A script's result from an earlier run's JSON: its Markdown re-rendered by the script's ``markdown``."""
+    """A script's result from an earlier run: a saved result file (its provenance kept, marked reused) or a bare
+    ``--out`` JSON (its Markdown re-rendered by the script's ``markdown``; no provenance: said so)."""
     import importlib
 
-    data = json.loads(path.read_text())
+    doc = json.loads(path.read_text())
+    if "provenance" in doc:
+        return {**doc, "provenance": {**doc["provenance"], "reused_from": path.name}}
     module = importlib.import_module(f"benchmarks.{b.script.removesuffix('.py')}")
     return {"name": b.name, "script": b.script, "args": ["(from", f"{path.name})"], "rc": 0, "seconds": 0.0,
-            "markdown": module.markdown(data), "notes": [], "stderr_tail": "", "data": data}  # fmt: skip
+            "markdown": module.markdown(doc), "notes": [], "stderr_tail": "", "data": doc,
+            "provenance": {"reused_from": path.name, "date": "unknown", "commit": "unknown", "dirty": None,
+                           "run_id": f"reused:{path.name}", "loadavg_start": None, "loadavg_end": None}}  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------------------ targets
@@ -150,7 +162,8 @@ def map_targets(data: dict | None) -> list[dict]:
             worst = max(worst, ms)
     out.append(
         _target(3, "map crop ≤ 1 ms per frame, one core, whatever the density (consecutive frames, nearest = the "
-                "loader's default)", "; ".join(cells), worst <= MAP_TARGET_MS if cells else None)
+                "loader's default)", "; ".join(cells),
+                goals.judge(worst, goals.MAP_CROP_MS, at_least=False) if cells else None)
     )  # fmt: skip
     whole = rows.get("dense", {}).get("lyftprep_crop_whole_route_every_10m")
     if whole:
@@ -158,7 +171,8 @@ def map_targets(data: dict | None) -> list[dict]:
         out.append(
             _target(3, "same, dense map, frames 10 m apart along the whole ~20 km route (tile cache mostly cold)",
                     f"{ms:.2f} ms (p95 {whole['nearest']['frame_p95_ms']:.2f}; linear "
-                    f"{whole['linear']['median_ms_per_frame']:.2f})", ms <= MAP_TARGET_MS)
+                    f"{whole['linear']['median_ms_per_frame']:.2f})",
+                    goals.judge(ms, goals.MAP_CROP_MS, at_least=False))
         )  # fmt: skip
     dense = rows.get("dense")
     sp = dense.get("speedup_nearest", {}).get("vs_rasterize") if dense else None
@@ -171,7 +185,7 @@ def map_targets(data: dict | None) -> list[dict]:
         lin = dense.get("speedup_linear", {}).get("vs_rasterize")
         out.append(
             _target(3, "map crop ≥ 5× faster than l5kit's `SemanticRasterizer.rasterize` on the dense map",
-                    f"{sp:.1f}× ({l5:.2f} vs {ms:.2f} ms; linear {lin:.1f}×)", sp >= MAP_TARGET_SPEEDUP)
+                    f"{sp:.1f}× ({l5:.2f} vs {ms:.2f} ms; linear {lin:.1f}×)", goals.judge(sp, goals.MAP_VS_L5KIT))
         )  # fmt: skip
     return out
 
@@ -209,9 +223,9 @@ def loader_targets(result: dict) -> list[dict]:
     name = "`ShardDataset` samples/s ≥ {t:.0f}× l5kit's `EgoDataset.__getitem__`, {ref} ({kind}{extra})"
     refs_named = (("box_debug", "box-only"), ("py_semantic", "py_semantic = boxes + map"))
     if not data:
-        why = result.get("skipped") or "no JSON"
-        return [_target(7, name.format(t=t, ref="", kind=k, extra=""), f"not measured ({why})", None)
-                for k, t in LOADER_TARGETS.items()]  # fmt: skip
+        why = result.get("skipped") or "no result"
+        return [_target(12, f"loading ≥ {t:g}× l5kit's box-only `EgoDataset` sample per core, CPU time ({k})",
+                        f"not measured ({why})", None) for k, t in goals.LOADER_VS_L5KIT.items()]  # fmt: skip
     if isinstance(data.get("targets"), list):
         return [{**t, "issue": t.get("issue", 7)} for t in data["targets"]]
     refs = data.get("l5kit_reference_samples_per_s") or {}
@@ -232,7 +246,7 @@ def loader_targets(result: dict) -> list[dict]:
             best = max(judged or [v for _, v in rows])
             extra = f"; l5kit {ref:.1f} samples/s"
             out.append(_target(7, name.format(t=t, ref=ref_label, kind=kind, extra=extra),
-                               f"{cells} (best with 1–2 workers {best:.1f}×)", best >= t))  # fmt: skip
+                               f"{cells} (best with 1–2 workers {best:.1f}×)", goals.judge(best, t)))  # fmt: skip
     if not out:
         out = [_target(7, name.format(t=t, ref="", kind=k, extra=""), "no l5kit reference in bench_loader.py's JSON",
                        None) for k, t in LOADER_TARGETS.items()]  # fmt: skip
@@ -249,8 +263,9 @@ def _shift_headings(md: str, top: int = 3) -> str:
     return re.sub(r"^(#+) ", lambda m: "#" * (len(m.group(1)) + shift) + " ", md, flags=re.M)
 
 
-def _met_cell(met: bool | None) -> str:
-    return "not measured" if met is None else ("✅ met" if met else "❌ not met")
+def _met_cell(met: bool | str | None) -> str:
+    v = goals.verdict_of(met)
+    return {None: "not measured", goals.MET: "✅ met", goals.EDGE: "⚠️ at the edge", goals.MISSED: "❌ not met"}[v]
 
 
 def machine_section(machine: dict, l5_versions: dict | None, l5py: Path | None) -> list[str]:
@@ -280,12 +295,35 @@ def machine_section(machine: dict, l5_versions: dict | None, l5py: Path | None) 
     return lines
 
 
-def document(
-    results: list[dict], machine: dict, quick: bool, total_s: float, l5py: Path | None, rendered: bool = False
-) -> str:
-    by = {r["name"]: r for r in results}
+def _load(values) -> str:
+    return ", ".join(f"{x:.2f}" for x in values) if values else "unknown"
+
+
+def runs_section(by: dict[str, dict], unmeasured: dict[str, dict]) -> list[str]:
+    """When, at which commit and under which load each section was measured; which ones an earlier run gave."""
+    latest = max((r["provenance"].get("run_id", "") for r in by.values()), default="")
+    lines = ["## Runs", "", "| section | run date | commit | load average (start → end) | |", "|---|---|---|---|---|"]
+    for b in BENCHES:
+        r = by.get(b.name)
+        if r is None:
+            u = unmeasured.get(b.name, {})
+            why = f" ({u['why']})" if u.get("why") else ""
+            lines.append(f"| {b.name} | not measured since {u.get('since', 'ever')}{why} | | | |")
+            continue
+        p = r["provenance"]
+        commit = p.get("commit", "unknown") + (" + uncommitted changes" if p.get("dirty") else "")
+        how = "quick run" if p.get("quick") else "full run"
+        if p.get("reused_from"):
+            how += f"; reused from {p['reused_from']}, not rerun"
+        elif p.get("run_id") != latest:
+            how += f"; from an earlier run ({p.get('run_id')}), not rerun in the latest ({latest})"
+        load = f"{_load(p.get('loadavg_start'))} → {_load(p.get('loadavg_end'))}"
+        lines.append(f"| {b.name} | {p.get('date', 'unknown')} | {commit} | {load} | {how} |")
+    return lines
+
+
+def collect_targets(by: dict[str, dict]) -> list[dict]:
     build = (by.get("build") or {}).get("data") or {}
-    l5_versions = ((build.get("real") or {}).get("l5kit_versions")) or None
     targets: list[dict] = []
     targets += map_targets((by.get("map") or {}).get("data"))
     targets += [t for t in build.get("targets", []) if t["issue"] == 4]
@@ -294,33 +332,39 @@ def document(
     for name, r in by.items():  # any other script that lists its own targets in its JSON
         if name not in ("map", "build", "loader") and isinstance((r.get("data") or {}).get("targets"), list):
             targets += r["data"]["targets"]
-    cmd = "python -m benchmarks.run" + (" --quick" if quick else "")
+    return targets
+
+
+def document(by: dict[str, dict], unmeasured: dict[str, dict], l5py: Path | None = None) -> str:
+    build = (by.get("build") or {}).get("data") or {}
+    l5_versions = ((build.get("real") or {}).get("l5kit_versions")) or None
+    newest = max(by.values(), key=lambda r: r["provenance"].get("date", ""), default=None)
     lines = [
         "# Benchmarks",
         "",
-        f"Written by `{cmd}` (see `benchmarks/README.md`) in {total_s / 60:.0f} min"
-        + (" (verdicts re-derived from the same run's saved numbers with `--render`)" if rendered else "")
-        + ". Everything is measured on one "
-        "core unless a row says otherwise (OpenCV, BLAS and zarr at one thread). The machine is shared with other "
-        "work and noisy (20–50 % run to run): lyftprep and l5kit run back to back in the same run, in alternating "
-        "rounds where a script allows it, every figure is a median of repeated passes after a warm-up, and the "
-        "ratios compare numbers taken minutes apart on the same machine. Treat the ratios as the result and the "
-        "milliseconds as this machine's.",
+        "Rendered by `python -m benchmarks.run --render` from the results in `benchmarks/results/` (each written by "
+        "the run that measured it: its date, commit and load are in the table below; see `benchmarks/README.md`). "
+        "Goals are in `benchmarks/goals.py`: a goal is met only when the whole spread over passes clears it, at the "
+        "edge when only part of it does. Everything is measured on one core unless a row says otherwise (OpenCV, "
+        "BLAS and zarr at one thread). The machine is shared with other work and noisy (20–50 % run to run): "
+        "lyftprep and l5kit run back to back in the same run, in alternating rounds where a script allows it. Treat "
+        "the ratios as the result and the milliseconds as this machine's.",
         "",
-        *machine_section(machine, l5_versions, l5py),
+        *runs_section(by, unmeasured),
         "",
-        "## Targets",
-        "",
-        "| issue | target | measured | |",
-        "|---:|---|---|---|",
     ]
-    for t in targets:
+    if newest is not None and newest["provenance"].get("machine"):
+        lines += [*machine_section(newest["provenance"]["machine"], l5_versions, l5py), ""]
+    lines += ["## Targets", "", "| issue | target | measured | |", "|---:|---|---|---|"]
+    for t in collect_targets(by):
         lines.append(f"| {t['issue']} | {t['target']} | {t['value']} | {_met_cell(t['met'])} |")
     for b in BENCHES:
         r = by.get(b.name)
-        if r is None:
-            continue
         lines += ["", f"## {b.topic}", ""]
+        if r is None:
+            u = unmeasured.get(b.name, {})
+            lines.append(f"Not measured since {u.get('since', 'ever')}: no result in `benchmarks/results/`.")
+            continue
         if r.get("skipped"):
             lines.append(f"Skipped: {r['skipped']}.")
             continue
@@ -334,58 +378,92 @@ def document(
     return "\n".join(lines) + "\n"
 
 
+def headline(by: dict[str, dict], unmeasured: dict[str, dict]) -> str:
+    """The README's headline table: every goal, what was measured and the verdict, and when."""
+    lines = ["| goal (issue) | measured | verdict |", "|---|---|---|"]
+    for t in collect_targets(by):
+        lines.append(f"| {t['target']} ({t['issue']}) | {t['value']} | {_met_cell(t['met'])} |")
+    missing = [b.name for b in BENCHES if b.name not in by]
+    if missing:
+        since = sorted({unmeasured.get(n, {}).get("since", "ever") for n in missing})
+        lines += ["", f"Not measured since {', '.join(since)}: {', '.join(missing)} (no result in "
+                  "`benchmarks/results/`)."]  # fmt: skip
+    dated = sorted({(r["provenance"].get("date", "unknown"), r["provenance"].get("commit", "unknown"))
+                    for r in by.values()})  # fmt: skip
+    if dated:
+        lines += ["", "Measured " + "; ".join(f"{d} at {c}" for d, c in dated) + " (BENCHMARKS.md: each section's "
+                  "run and load)."]  # fmt: skip
+    return "\n".join(lines)
+
+
+def with_headline(readme: str, table: str) -> str:
+    """``readme`` with the text between the headline markers replaced by ``table``."""
+    start, end = HEADLINE
+    i, j = readme.find(start), readme.find(end)
+    if i < 0 or j < i:
+        raise ValueError(f"README.md has no {start!r} … {end!r} markers")
+    return readme[: i + len(start)] + "\n" + table + "\n" + readme[j:]
+
+
+def render(folder: Path = RESULTS, readme: str | None = None) -> tuple[str, str]:
+    """(BENCHMARKS.md, README.md) as rendered from the result files in ``folder`` alone."""
+    by = read_results(folder)
+    for r in by.values():  # bench_build's verdicts and tables, re-derived from its numbers by this code
+        if r.get("name") == "build" and r.get("data"):
+            from benchmarks import bench_build
+
+            r["data"] = bench_build.refresh(r["data"])
+            r["markdown"] = bench_build.markdown(r["data"])
+    unmeasured = read_unmeasured(folder)
+    l5 = ((by.get("build") or {}).get("provenance") or {}).get("l5kit_python")
+    text = document(by, unmeasured, Path(l5) if l5 else None)
+    return text, with_headline(README.read_text() if readme is None else readme, headline(by, unmeasured))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="a shorter run of every script (fewer repeats and scales)")
     ap.add_argument("--out", type=Path, default=REPO / "BENCHMARKS.md", help="the Markdown to write")
-    ap.add_argument("--json-dir", type=Path, help="keep each script's JSON here (default: a temporary folder)")
+    ap.add_argument("--results", type=Path, default=RESULTS, help="the result files (read and written)")
+    ap.add_argument(
+        "--json-dir", type=Path, help="keep each script's raw --out JSON here (default: a temporary folder)"
+    )
     ap.add_argument("--only", help="comma-separated subset of: " + ",".join(b.name for b in BENCHES))
-    ap.add_argument("--render", type=Path, metavar="RUN_JSON", help="only rewrite --out from a saved run.json")
+    ap.add_argument("--render", action="store_true", help="only rewrite --out and README.md from --results")
     ap.add_argument(
         "--with",
         dest="reuse",
         action="append",
         default=[],
         metavar="NAME=JSON",
-        help="use a script's saved --out JSON (and its Markdown, re-rendered) instead of running it; repeatable",
+        help="use a script's saved result (or --out JSON) instead of running it; repeatable",
     )
     args = ap.parse_args(argv)
-    if args.render:  # re-render a previous run (e.g. after changing how targets are judged), measuring nothing
-        saved = json.loads(args.render.read_text())
-        for r in saved["results"]:  # bench_build's verdicts and tables, re-derived from its numbers by this code
-            if r.get("name") == "build" and r.get("data"):
-                from benchmarks import bench_build
-
-                r["data"] = bench_build.refresh(r["data"])
-                r["markdown"] = bench_build.markdown(r["data"])
-        l5 = Path(saved["l5kit_python"]) if saved.get("l5kit_python") else None
-        text = document(saved["results"], saved["machine"], saved["quick"], saved["total_s"], l5, rendered=True)
-        args.out.write_text(text)
-        print(f"wrote {args.out} from {args.render}", file=sys.stderr)
-        return 0
-    only = set(args.only.split(",")) if args.only else None
-    machine = benchmarks.machine_info()
-    l5py = benchmarks.find_l5kit_python()
-    if l5py is None:
-        print(f"({benchmarks.l5kit_missing_message()})", file=sys.stderr)
-    t0 = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix="lyftprep-bench-") as tmp:
-        json_dir = args.json_dir or Path(tmp)
-        json_dir.mkdir(parents=True, exist_ok=True)
+    if not args.render:
+        only = set(args.only.split(",")) if args.only else None
+        l5py = benchmarks.find_l5kit_python()
+        if l5py is None:
+            print(f"({benchmarks.l5kit_missing_message()})", file=sys.stderr)
+        run_id = benchmarks.machine_info()["date"]
         reuse = dict(item.split("=", 1) for item in args.reuse)
-        results = [
-            reused(b, Path(reuse[b.name])) if b.name in reuse else run_bench(b, args.quick, json_dir, l5py)
-            for b in BENCHES
-            if only is None or b.name in only or b.name in reuse
-        ]
-        total_s = time.perf_counter() - t0
-        saved = {"machine": machine, "quick": args.quick, "total_s": total_s, "results": results,
-                 "l5kit_python": str(l5py) if l5py else None}  # fmt: skip
-        (json_dir / "run.json").write_text(json.dumps(saved, indent=1, default=str))
-    text = document(results, machine, args.quick, total_s, l5py)
+        with tempfile.TemporaryDirectory(prefix="lyftprep-bench-") as tmp:
+            json_dir = args.json_dir or Path(tmp)
+            json_dir.mkdir(parents=True, exist_ok=True)
+            for b in BENCHES:
+                if b.name in reuse:
+                    r = reused(b, Path(reuse[b.name]))
+                    write_result(r, r.pop("provenance"), args.results)
+                elif only is None or b.name in only:
+                    machine = benchmarks.machine_info()
+                    r = run_bench(b, args.quick, json_dir, l5py)
+                    prov = provenance(run_id, machine, args.quick, [round(x, 2) for x in os.getloadavg()])
+                    prov["l5kit_python"] = str(l5py) if l5py else None
+                    write_result(r, prov, args.results)
+    text, readme = render(args.results)
     args.out.write_text(text)
-    print(f"wrote {args.out}", file=sys.stderr)
-    return 0 if all(r.get("rc", 0) == 0 for r in results) else 1
+    README.write_text(readme)
+    print(f"wrote {args.out} and the headline of {README} from {args.results}", file=sys.stderr)
+    return 0
 
 
 if __name__ == "__main__":

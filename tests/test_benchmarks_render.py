@@ -1,0 +1,60 @@
+"""BENCHMARKS.md and the README's headline table are what ``python -m benchmarks.run --render`` makes of the
+committed results in ``benchmarks/results/``: nothing in them is typed by hand or left over from a run whose
+numbers were not kept. And a goal is met only when the whole spread of its passes clears it."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from benchmarks import REPO, goals
+from benchmarks.provenance import RESULTS, read_results, write_result
+from benchmarks.run import BENCHES, render
+
+
+def test_benchmarks_md_and_the_readme_headline_rerender_identically():
+    text, readme = render(RESULTS)
+    assert text == (REPO / "BENCHMARKS.md").read_text(), "BENCHMARKS.md differs: run python -m benchmarks.run --render"
+    assert readme == (REPO / "README.md").read_text(), "README's headline differs: python -m benchmarks.run --render"
+
+
+def test_every_committed_result_says_where_it_came_from():
+    for name, doc in read_results(RESULTS).items():
+        p = doc["provenance"]
+        assert name in {b.name for b in BENCHES}, name
+        assert p["date"] and p["commit"] and "loadavg_start" in p and "loadavg_end" in p, name
+        assert len(json.dumps(doc)) < 256 * 1024, f"{name}: a result file should stay small"
+
+
+def test_a_result_renders_with_its_run_and_a_missing_one_says_since_when(tmp_path):
+    (tmp_path / "unmeasured.json").write_text(json.dumps({"map": {"since": "abc1234"}}))
+    prov = {"run_id": "2026-01-01 00:00 UTC", "date": "2026-01-01 00:00 UTC", "commit": "0123456789ab",
+            "dirty": True, "quick": True, "loadavg_start": [3.0, 2.0, 1.0], "loadavg_end": [4.0, 3.0, 2.0]}  # fmt: skip
+    result = {"name": "tracker", "script": "bench_tracker.py", "args": ["--repeats", "2"], "rc": 0, "seconds": 3.0,
+              "markdown": "### Speed\n\n| a |\n|---|\n| 1 |", "notes": [], "stderr_tail": "",
+              "data": {"targets": [{"issue": 9, "target": "x ≥ 2×", "value": "2.1×", "met": goals.EDGE}]}}  # fmt: skip
+    write_result(result, prov, tmp_path)
+    readme = "# r\n<!-- benchmarks:headline (rendered by python -m benchmarks.run --render) -->\nold\n"
+    readme += "<!-- /benchmarks:headline -->\ntail\n"
+    text, new_readme = render(tmp_path, readme=readme)
+    assert "| tracker | 2026-01-01 00:00 UTC | 0123456789ab + uncommitted changes | 3.00, 2.00, 1.00 → 4.00," in text
+    assert "| map | not measured since abc1234 |" in text and "| build | not measured since ever |" in text
+    assert "| 9 | x ≥ 2× | 2.1× | ⚠️ at the edge |" in text
+    assert "old" not in new_readme and new_readme.endswith("<!-- /benchmarks:headline -->\ntail\n")
+    assert "| x ≥ 2× (9) | 2.1× | ⚠️ at the edge |" in new_readme
+
+
+@pytest.mark.parametrize(
+    ("values", "goal", "at_least", "want"),
+    [
+        ([15.2, 15.8, 16.4], 15.0, True, goals.MET),
+        ([14.6, 15.2, 15.9], 15.0, True, goals.EDGE),  # the loader's runs around its 15× goal
+        ([13.0, 14.9], 15.0, True, goals.MISSED),
+        ([0.8, 0.9, 1.1], 1.0, False, goals.EDGE),  # a ceiling (ms)
+        (24_100, 45_000, False, goals.MET),  # measured once
+        ([], 1.0, True, None),
+    ],
+)
+def test_a_goal_is_met_only_when_the_whole_spread_clears_it(values, goal, at_least, want):
+    assert goals.judge(values, goal, at_least=at_least) == want
