@@ -417,7 +417,10 @@ def render(folder: Path = RESULTS, readme: str | None = None) -> tuple[str, str]
     unmeasured = read_unmeasured(folder)
     l5 = ((by.get("build") or {}).get("provenance") or {}).get("l5kit_python")
     text = document(by, unmeasured, Path(l5) if l5 else None)
-    return text, with_headline(README.read_text() if readme is None else readme, headline(by, unmeasured))
+    from benchmarks.study_readme import with_summary
+
+    readme = with_headline(README.read_text() if readme is None else readme, headline(by, unmeasured))
+    return text, with_summary(readme)
 
 
 def main(argv: list[str] | None = None) -> int:

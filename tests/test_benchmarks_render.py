@@ -37,11 +37,15 @@ def test_a_result_renders_with_its_run_and_a_missing_one_says_since_when(tmp_pat
     write_result(result, prov, tmp_path)
     readme = "# r\n<!-- benchmarks:headline (rendered by python -m benchmarks.run --render) -->\nold\n"
     readme += "<!-- /benchmarks:headline -->\ntail\n"
+    readme += (
+        "<!-- study:small (rendered by python -m benchmarks.run --render from docs/study_small/results.json) -->\n"
+    )
+    readme += "<!-- /study:small -->\n"
     text, new_readme = render(tmp_path, readme=readme)
     assert "| tracker | 2026-01-01 00:00 UTC | 0123456789ab + uncommitted changes | 3.00, 2.00, 1.00 → 4.00," in text
     assert "| map | not measured since abc1234 |" in text and "| build | not measured since ever |" in text
     assert "| 9 | x ≥ 2× | 2.1× | ⚠️ at the edge |" in text
-    assert "old" not in new_readme and new_readme.endswith("<!-- /benchmarks:headline -->\ntail\n")
+    assert "old" not in new_readme and "<!-- /benchmarks:headline -->\ntail\n" in new_readme
     assert "| x ≥ 2× (9) | 2.1× | ⚠️ at the edge |" in new_readme
 
 
