@@ -4,13 +4,30 @@ numbers were not kept. And a goal is met only when the whole spread of its passe
 
 from __future__ import annotations
 
+import importlib
 import json
+import os
+from pathlib import Path
 
 import pytest
 
-from benchmarks import REPO, goals
-from benchmarks.provenance import RESULTS, read_results, write_result
-from benchmarks.run import BENCHES, render
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _bench(name: str):
+    """A ``benchmarks`` module; importing that package pins OMP/BLAS threads in ``os.environ`` (for its scripts),
+    which this test process's later tests must not inherit."""
+    saved = dict(os.environ)
+    try:
+        return importlib.import_module(name)
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+
+
+goals, provenance, run = _bench("benchmarks.goals"), _bench("benchmarks.provenance"), _bench("benchmarks.run")
+RESULTS, read_results, write_result = provenance.RESULTS, provenance.read_results, provenance.write_result
+BENCHES, render = run.BENCHES, run.render
 
 
 def test_benchmarks_md_and_the_readme_headline_rerender_identically():
