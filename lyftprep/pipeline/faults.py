@@ -56,5 +56,5 @@ def _pause(point: str, nth: int) -> None:
     if not host or not port.isdigit():
         raise RuntimeError(f"LYFTPREP_FAULT=pause:{point} needs LYFTPREP_FAULT_SIGNAL=host:port, got {address!r}")
     with socket.create_connection((host, int(port))) as conn:
-        conn.sendall(f"paused {point}:{nth} pid {os.getpid()}\n".encode())
+        conn.sendall(f"paused {point}:{nth} pid {os.getpid()} sid {os.getsid(0)}\n".encode())
         conn.recv(1)  # the test's answer (or its closing the connection) lets the build go on

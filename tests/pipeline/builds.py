@@ -69,7 +69,8 @@ class Builds:
         self.paused: list[socket.socket] = []
         self._server = socket.create_server(("127.0.0.1", 0))
         self.address = "{}:{}".format(*self._server.getsockname())
-        self._by_pid: dict[int, Build] = {}
+        self._lock = threading.Lock()
+        self._by_sid: dict[int, Build] = {}  # a build runs in its own session: its id is the CLI's pid
         threading.Thread(target=self._accept, name="pause-listener", daemon=True).start()
 
     def _accept(self) -> None:
@@ -78,30 +79,25 @@ class Builds:
                 conn, _ = self._server.accept()
             except OSError:  # closed at the end of the test
                 return
-            words = conn.makefile("r").readline().split()  # "paused <point>:<n> pid <pid>"
-            pid = int(words[-1]) if len(words) == 4 else -1
-            owner = self._by_pid.get(pid) or self._owner_of(pid)
+            words = conn.makefile("r").readline().split()  # "paused <point>:<n> pid <pid> sid <session>"
+            with self._lock:  # a build is registered under the same lock it is started under
+                owner = self._by_sid.get(int(words[5])) if len(words) == 6 and words[5].isdigit() else None
+            if owner is None:  # killed before it said where it stood, or not one of these builds: no event
+                conn.close()
+                continue
             self.paused.append(conn)
-            self.events.put(Event(owner, "paused", words[1] if len(words) > 1 else "", conn))
-
-    def _owner_of(self, pid: int) -> Build:
-        """The build whose session holds ``pid`` (a Dask worker of it); the latest build when it cannot tell."""
-        with contextlib.suppress(OSError):
-            sid = os.getsid(pid)
-            for b in self.started:
-                if b.proc.pid == sid:
-                    return b
-        return self.started[-1]
+            self.events.put(Event(owner, "paused", words[1], conn))
 
     def start(self, name: str, catalog: Path, cache: Path | str, workers: int = 0, fault: str | None = None) -> Build:
         env = build_env(fault, LYFTPREP_FAULT_SIGNAL=self.address)
-        proc = subprocess.Popen(
-            build_command(catalog, cache, workers), env=env, start_new_session=True, stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT, text=True,
-        )  # fmt: skip
-        build = Build(name, proc)
-        self.started.append(build)
-        self._by_pid[proc.pid] = build
+        with self._lock:
+            proc = subprocess.Popen(
+                build_command(catalog, cache, workers), env=env, start_new_session=True, stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT, text=True,
+            )  # fmt: skip
+            build = Build(name, proc)
+            self.started.append(build)
+            self._by_sid[proc.pid] = build
 
         def read() -> None:
             for line in proc.stdout:
