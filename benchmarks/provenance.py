@@ -33,12 +33,13 @@ def git_commit(repo: Path = REPO) -> dict:
     return {"commit": commit, "dirty": dirty}
 
 
-def provenance(run_id: str, machine: dict, quick: bool, loadavg_end: list[float]) -> dict:
+def provenance(run_id: str, machine: dict, quick: bool, loadavg_end: list[float], commit: dict) -> dict:
+    """``machine`` and ``commit`` (:func:`git_commit`) as they were when the script started."""
     return {
         "format": FORMAT,
         "run_id": run_id,
         "date": machine["date"],
-        **git_commit(),
+        **commit,
         "quick": quick,
         "loadavg_start": machine.get("loadavg"),
         "loadavg_end": loadavg_end,

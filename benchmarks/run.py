@@ -30,7 +30,7 @@ from pathlib import Path
 
 import benchmarks
 from benchmarks import REPO, goals
-from benchmarks.provenance import RESULTS, provenance, read_results, read_unmeasured, write_result
+from benchmarks.provenance import RESULTS, git_commit, provenance, read_results, read_unmeasured, write_result
 
 
 @dataclass
@@ -457,9 +457,9 @@ def main(argv: list[str] | None = None) -> int:
                     r = reused(b, Path(reuse[b.name]))
                     write_result(r, r.pop("provenance"), args.results)
                 elif only is None or b.name in only:
-                    machine = benchmarks.machine_info()
+                    machine, commit = benchmarks.machine_info(), git_commit()  # the code that runs, not what is later
                     r = run_bench(b, args.quick, json_dir, l5py)
-                    prov = provenance(run_id, machine, args.quick, [round(x, 2) for x in os.getloadavg()])
+                    prov = provenance(run_id, machine, args.quick, [round(x, 2) for x in os.getloadavg()], commit)
                     prov["l5kit_python"] = str(l5py) if l5py else None
                     write_result(r, prov, args.results)
     text, readme = render(args.results)
