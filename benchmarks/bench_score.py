@@ -74,7 +74,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--agents", type=int, default=100_000)
     ap.add_argument("--l5kit-python", default=os.environ.get("L5KIT_PY", "/work/l5kit-venv/bin/python"))
-    ap.add_argument("--json", help="also write the results here")
+    ap.add_argument("--json", "--out", dest="json", help="also write the results here (benchmarks.run passes --out)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
