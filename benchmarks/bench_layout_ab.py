@@ -1,9 +1,11 @@
 #!/usr/bin/env python
 """The cache layout against an earlier one, side by side in one run (issue 24): bytes, build CPU, loading CPU.
 
-    .venv/bin/python benchmarks/bench_layout_ab.py --baseline DIR [--rounds 2] [--passes 5] [--out result.json]
+    .venv/bin/python benchmarks/bench_layout_ab.py [--baseline DIR | --baseline-rev REV] [--rounds 2] [--passes 5]
+        [--out result.json]
 
-``DIR`` (and ``--current DIR``, default this checkout) is a checkout of the code
+``DIR`` (and ``--current DIR``, default this checkout) is a checkout of the code (default: ``REV``'s, by default
+871fecd, main before the compact cache, checked out into a temporary folder)
 (``git archive <commit> | tar -x -C DIR``; then ``ln -s ../schemas DIR/lyftprep/schemas``, since the package
 maps ``schemas/`` to ``lyftprep.schemas`` at install).
 Each round runs one fresh process per code version, the versions taken in turn, each importing its own lyftprep
@@ -35,6 +37,7 @@ HERE = Path(__file__).resolve().parents[1]
 SAMPLE = Path(os.environ.get("LYFTPREP_SHARED", HERE.parent / "shared")) / "data" / "lyft-sample"
 LOAD_SETTINGS = ("none", "idswitch-p0.01-1", "tracker-lyft-10hz")
 KINDS = ("trackfree", "hybrid", "trackbased")
+BASELINE_REV = "871fecd"  # main before the compact cache (issue 24)
 
 
 def _worker(code: Path, out: Path, passes: int, with_sample: bool) -> None:
@@ -132,7 +135,8 @@ def _summary(runs: list[dict]) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--baseline", type=Path, required=True)
+    ap.add_argument("--baseline", type=Path, help="a checkout of the earlier code (default: --baseline-rev's)")
+    ap.add_argument("--baseline-rev", default=BASELINE_REV, help="the commit to check out when --baseline is absent")
     ap.add_argument("--current", type=Path, default=HERE, help="the code to compare (default: this checkout)")
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--passes", type=int, default=5)
@@ -144,6 +148,21 @@ def main(argv: list[str] | None = None) -> int:
     if args.worker is not None:
         _worker(args.worker, args.worker_out, args.passes, args.with_sample)
         return 0
+    with tempfile.TemporaryDirectory(prefix="lyftprep-ab-base-") as base:
+        if args.baseline is None:
+            args.baseline = _checkout(args.baseline_rev, Path(base))
+        return _compare(args)
+
+
+def _checkout(rev: str, folder: Path) -> Path:
+    """``rev``'s tree in ``folder`` (``git archive``), importable as it would be installed."""
+    tar = subprocess.run(["git", "-C", str(HERE), "archive", rev], check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(folder)], input=tar, check=True)
+    (folder / "lyftprep" / "schemas").symlink_to("../schemas")
+    return folder
+
+
+def _compare(args: argparse.Namespace) -> int:
     codes = {"baseline": args.baseline.resolve(), "current": args.current.resolve()}
     runs: dict[str, list[dict]] = {k: [] for k in codes}
     env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}

@@ -62,6 +62,8 @@ BENCHES = (
     Bench("bucket_epoch", "bench_bucket_epoch.py", "Epochs from a bucket ten times the local cache (issue 25)", [],
           ["--skip-delayed-uniform"]),
     Bench("perception", "bench_perception.py", "Detection noise → tracker → tracking scores (issue 26)", [], []),
+    Bench("layout_ab", "bench_layout_ab.py", "Compact cache: bytes, loading and build against the layout before it "
+          "(issue 24)", [], ["--rounds", "1", "--passes", "2"]),
 )  # fmt: skip
 LOADER_TARGETS = goals.LOADER_VS_L5KIT_V7  # older saved loader runs only; bench_loader.py lists its own
 README = REPO / "README.md"
