@@ -42,7 +42,6 @@ BASELINE_REV = "871fecd"  # main before the compact cache (issue 24)
 
 def _worker(code: Path, out: Path, passes: int, with_sample: bool) -> None:
     sys.path.insert(0, str(code))
-    sys.path.insert(1, str(HERE))  # this repo's benchmarks package (its account() reads either layout)
     import cv2
     import torch
 
@@ -50,12 +49,16 @@ def _worker(code: Path, out: Path, passes: int, with_sample: bool) -> None:
 
     if not lyftprep.__file__.startswith(str(code)):
         raise SystemExit(f"lyftprep imported from {lyftprep.__file__}, not {code}")
+    # lyftprep is now bound to ``code``; this repo's benchmarks package (its byte accounting reads either layout)
+    sys.path.remove(str(code))
+    sys.path.insert(0, str(HERE))
     cv2.setNumThreads(1)
     torch.set_num_threads(1)
     import numpy as np
 
     import benchmarks
-    from benchmarks.bench_build import account, default_catalog_parts, write_catalog
+    from benchmarks.buildbench.common import default_catalog_parts, write_catalog
+    from benchmarks.buildbench.sizes import account
     from lyftprep.catalog import Catalog
     from lyftprep.pipeline.config import load_catalog
     from lyftprep.pipeline.runner import run_build
