@@ -40,12 +40,25 @@ STAGING_PREFIX = "lyftprep-staging-"
 BLOCK = 8 * 2**20
 
 
+_INSTALLED: dict[str, dict[str, Any]] = {}  # protocol -> the options this module last put into fsspec's config
+
+
 def _apply_defaults(protocol: str, options: StorageOptions) -> None:
+    """Make ``options`` fsspec's defaults for ``protocol`` in this process (what zarr's readers of a store in the
+    bucket use), replacing those an earlier cache installed: the latest cache's endpoint and credentials win, never
+    a stale one (a process that opens caches with other options one after the other). Options a user set in
+    fsspec's own config are left alone."""
     import fsspec.config
 
     conf = fsspec.config.conf.setdefault(protocol, {})
+    for k, v in _INSTALLED.pop(protocol, {}).items():
+        if k in conf and conf[k] is v:
+            del conf[k]
+    installed = {}
     for k, v in options.items():
-        conf.setdefault(k, v)
+        if k not in conf:
+            conf[k] = installed[k] = v
+    _INSTALLED[protocol] = installed
 
 
 class RemoteCacheFS(CacheFS):

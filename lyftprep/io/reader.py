@@ -63,7 +63,9 @@ class _VoidDtypeStore(WrapperStore):
 
 def _base_store(path: str) -> Any:
     if is_url(path):
-        return FsspecStore.from_url(path, read_only=True)
+        # A filesystem of its own: fsspec's instance cache keys on the arguments only, so a cached one would keep
+        # the endpoint and credentials of the environment it was first made in (a stale endpoint after a change)
+        return FsspecStore.from_url(path, read_only=True, storage_options={"skip_instance_cache": True})
     local = path.removeprefix("file://")
     if not os.path.isdir(local):
         raise StoreError(location(store=path), "no such zarr store (not a directory)")
