@@ -23,6 +23,9 @@ train:
 evaluate:
   source: validate                # the paper reports "on the validation dataset"; scoring the training source is
   allow_train_source: false       # refused unless this is true
+  # lyft_source: validate_chopped_100   # + l5kit's metrics on the chopped set ("Lyft metrics" in the report): a
+  #                                     # source with ground_truth:, which `lyftprep init` records once
+  #                                     # `lyftprep chop DATASET_DIR/scenes/validate.zarr` has written it
   protocol: paper                 # paper: agents with all H = 50 future steps, FDE at step H (5 s);
                                   # available: lyftprep's earlier rule (any future step, FDE at the last one)
   noise: all                      # every setting the catalog declares (none, trackers, the sweep, the modes)

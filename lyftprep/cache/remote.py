@@ -52,7 +52,7 @@ def _apply_defaults(protocol: str, options: StorageOptions) -> None:
 
     conf = fsspec.config.conf.setdefault(protocol, {})
     for k, v in _INSTALLED.pop(protocol, {}).items():
-        if k in conf and conf[k] is v:
+        if k in conf and conf[k] == v:
             del conf[k]
     installed = {}
     for k, v in options.items():

@@ -27,9 +27,21 @@ DUMMY_ENV = {
 def moto_server(start_timeout_s: float = 30.0) -> Iterator[str]:
     """A running moto S3 server (``python -m moto.server``, its own process: it does not compete with the test
     for the GIL) on 127.0.0.1 and a free port; yields its endpoint URL. Stopped (and waited for) at the end."""
-    with loopback_process(lambda port: ["-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
-                          "moto's server", start_timeout_s) as url:  # fmt: skip
-        yield url
+    import copy
+
+    import fsspec.config
+
+    from lyftprep.cache import remote
+
+    saved = copy.deepcopy(fsspec.config.conf)
+    try:
+        with loopback_process(lambda port: ["-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+                              "moto's server", start_timeout_s) as url:  # fmt: skip
+            yield url
+    finally:  # the caches opened against this server put their endpoint into fsspec's process-wide defaults
+        fsspec.config.conf.clear()
+        fsspec.config.conf.update(saved)
+        remote._INSTALLED.clear()
 
 
 @contextlib.contextmanager
