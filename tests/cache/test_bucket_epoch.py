@@ -1,7 +1,8 @@
 """Training from a bucket ten times bigger than the local cache's bound (issue 25), against moto's S3 API on
 loopback behind a counting proxy (tests/cache/proxy.py): two shuffled epochs of the sampler
 ``ShardDataset.epoch_sampler`` picks, through ``ShardLoader`` with 2 workers, fetch every shard file once per
-epoch (within 1.25× of the shard bytes an epoch reads: the goal, 1.1×, is not met yet) and the local cache never holds more than 1.1× its bound:
+epoch (within 1.25× of the shard bytes an epoch reads: the goal, 1.1×, is not met yet) and the local cache
+never holds more than 1.1× its bound:
 the bytes of its files and their allocated blocks. (Evicted files that a worker still has open until its next
 read hold blocks beyond that; bench_bucket_epoch.py reports that figure, which this test does not bound.) Counts
 only: ``benchmarks/bench_bucket_epoch.py`` times the same scenario. The bucket's objects are a local build
