@@ -96,7 +96,10 @@ class PrefetchSampler:
                         stop.wait(POLL_S)
                     if stop.is_set():
                         return
-                    inflight.append((path, pool.submit(self._fetch_one, path)))
+                    try:
+                        inflight.append((path, pool.submit(self._fetch_one, path)))
+                    except RuntimeError:  # the interpreter is exiting (no new futures): nothing left to prefetch for
+                        return
             while inflight and not stop.is_set():
                 stop.wait(POLL_S)
                 self._settle(inflight, waiting)

@@ -30,6 +30,7 @@ collection).
 
 from __future__ import annotations
 
+import os
 import queue
 import threading
 import traceback
@@ -134,9 +135,13 @@ def _fill_batch(dataset, views: dict, layout: dict, direct: list[str], slot: int
     return in_slot, small
 
 
-def _worker_main(dataset, shm_name, layout, batch_size, slots, tasks, results, worker_id, threads) -> None:
+def _worker_main(dataset, shm_name, layout, batch_size, slots, tasks, results, worker_id, threads, environ) -> None:
     from lyftprep.torch.workers import worker_init
 
+    # The forkserver's environment is the one it started with (maybe long before this loader, e.g. before a
+    # training script set its bucket credentials): take the loader's, so a worker reads what the loader would
+    os.environ.clear()
+    os.environ.update(environ)
     worker_init(worker_id, threads)
     shm = shared_memory.SharedMemory(name=shm_name)
     views = _views(shm.buf, layout, batch_size, slots)
@@ -255,7 +260,7 @@ class ShardLoader:
             q = ctx.Queue()
             self._tasks.append(q)
             args = (self.dataset, shm.name, layout, self.batch_size, self.slots, q, self._results, w)
-            p = ctx.Process(target=_worker_main, args=(*args, self.worker_threads), daemon=True)
+            p = ctx.Process(target=_worker_main, args=(*args, self.worker_threads, dict(os.environ)), daemon=True)
             p.start()
             self._procs.append(p)
         self._finalizer = weakref.finalize(self, _cleanup, list(self._procs), list(self._tasks), list(self._blocks))
