@@ -28,7 +28,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
     add_noise_option(d, many=False, default="none", help="the noise setting (one; default: none)")
     q = csub.add_parser("query", help="agent rows matching a SQL WHERE expression")
     q.add_argument("expr", help='e.g. "speed_mps > 3 and nn_dist_m < 4"')
-    add_source_option(q, help="the source(s) to query; repeatable: several give one table with a 'source' column")
+    add_source_option(
+        q,
+        help="a source to query; repeat the flag for several (one table with a 'source' column)",
+        one_per_flag=True,
+    )
     add_noise_option(q, many=False, default="none", help="the noise setting (one; default: none)")
     for sp in (ls, d, q):
         add_catalog_options(sp, nested=True)

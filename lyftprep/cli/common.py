@@ -101,9 +101,16 @@ def noise_list(names: Sequence[str] | None, default: Sequence[str] | None = None
     return list(dict.fromkeys(names))
 
 
-def add_source_option(p: argparse.ArgumentParser, help: str) -> None:
-    """``--source NAME``, repeatable and accumulating like ``--noise`` (``--source a b --source c`` is a, b, c)."""
-    p.add_argument("--source", dest="source", nargs="+", action="extend", metavar="NAME", default=None, help=help)
+def add_source_option(p: argparse.ArgumentParser, help: str, one_per_flag: bool = False) -> None:
+    """``--source NAME``, repeatable and accumulating like ``--noise`` (``--source a b --source c`` is a, b, c).
+
+    ``one_per_flag`` for a command with a positional argument (``catalog query EXPR``): a flag taking several
+    names would swallow the positional (``--source a "speed_mps > 3"``), so there each flag takes one name.
+    """
+    if one_per_flag:
+        p.add_argument("--source", dest="source", action="append", metavar="NAME", default=None, help=help)
+    else:
+        p.add_argument("--source", dest="source", nargs="+", action="extend", metavar="NAME", default=None, help=help)
 
 
 def source_list(names: Sequence[str] | None) -> list[str] | None:

@@ -121,6 +121,13 @@ def test_build_builds_only_the_named_sources(download, tmp_path, capsys):
     assert code == 0, text
     header, *lines = text.strip().splitlines()
     assert header.startswith("source,") and {line.split(",")[0] for line in lines} == {"train", "validate"}
+    # the expression after --source is the expression, not a second source name
+    code, text = _run(capsys, "catalog", "--catalog", out, "query", "--source", "train", "speed_mps >= 0",
+                      "--format", "csv")  # fmt: skip
+    assert code == 0, text
+    header, *lines = text.strip().splitlines()
+    split = header.split(",").index("split")
+    assert lines and {line.split(",")[split] for line in lines} == {"train"}, text
     code, text = _run(capsys, "catalog", "--catalog", out, "describe", "--source", "train", "--source", "validate")
     assert code == 0 and "source train," in text and "source validate," in text, text
     code, text = _run(capsys, "gc", "--catalog", out, "--source", "train", "--dry-run")
