@@ -33,6 +33,7 @@ from __future__ import annotations
 import os
 import queue
 import threading
+import time
 import traceback
 import weakref
 from collections import deque
@@ -43,6 +44,9 @@ import numpy as np
 import torch
 
 from lyftprep.torch.dataset import collate
+
+# How often a wait for a batch checks that the workers are alive (a liveness poll, not a synchronisation)
+_LIVENESS_POLL_S = 1.0
 
 SLOT_KEYS = ("image", "map")  # the large fixed-shape arrays that go through the slots
 CHANNELS_LAST = ("map",)  # (3, H, W) per sample, stored (H, W, 3): the map crop's own layout
@@ -290,13 +294,25 @@ class ShardLoader:
             self._free[w].append(slot)
 
     def _receive(self, pending: dict) -> None:
-        try:
-            item = self._results.get(timeout=self.timeout_s)
-        except queue.Empty:
-            dead = [i for i, p in enumerate(self._procs) if not p.is_alive()]
-            raise RuntimeError(
-                f"ShardLoader: no batch for {self.timeout_s:.0f} s" + (f"; worker(s) {dead} died" if dead else "")
-            ) from None
+        """The next result; a worker that died (killed, out of memory, ``os._exit``) fails the pass at once.
+
+        A dead worker never answers, so a plain ``get(timeout_s)`` waited the whole timeout (5 minutes by
+        default) before saying so; the wait is cut into short polls that check the workers between them.
+        """
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            try:
+                item = self._results.get(timeout=min(_LIVENESS_POLL_S, max(deadline - time.monotonic(), 0.0)))
+                break
+            except queue.Empty:
+                dead = {i: p.exitcode for i, p in enumerate(self._procs) if not p.is_alive()}
+                if dead:
+                    codes = ", ".join(f"worker {i} exit code {c}" for i, c in dead.items())
+                    raise RuntimeError(
+                        f"ShardLoader: {codes} (-9: killed, e.g. out of memory); its batches will never come"
+                    ) from None
+                if time.monotonic() >= deadline:
+                    raise RuntimeError(f"ShardLoader: no batch for {self.timeout_s:.0f} s") from None
         pending[item[0]] = item
 
     # ---- iteration -----------------------------------------------------------------------------------------

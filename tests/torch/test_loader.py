@@ -168,6 +168,22 @@ def test_worker_errors_reach_the_caller(small_catalog):
         list(loader)
 
 
+class _Dies(_Wrapped):
+    def __getitem__(self, i):
+        if i == 5:
+            os._exit(7)  # a worker killed mid-pass (out of memory, a segfault in a library): no traceback comes back
+        return self.ds[i]
+
+
+def test_a_dead_worker_fails_the_pass_and_names_itself(small_catalog):
+    """Before its first batch or later: the caller gets an error naming the worker and its exit code, not a
+    wait for the whole timeout (set far beyond the test's run here, so only the liveness check can end it)."""
+    ds = _Dies(ShardDataset(small_catalog, "syn", "none", inputs="trackfree"))
+    with ShardLoader(ds, 4, None, workers=2, timeout_s=3600) as loader:
+        with pytest.raises(RuntimeError, match=r"worker \d exit code 7"):
+            list(loader)
+
+
 def test_close_frees_the_shared_memory(small_catalog):
     ds = ShardDataset(small_catalog, "syn", "none", inputs="trackfree")
     loader = ShardLoader(ds, 4, None, workers=2)
