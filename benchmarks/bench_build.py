@@ -32,8 +32,12 @@
 Each part is its own module in ``benchmarks/buildbench/`` (``per_frame`` 1 and 2, ``sizes`` 3, ``scaling`` 4,
 ``report`` the Markdown and targets, ``common`` the catalogs and l5kit runs they share); this script runs them.
 Timings are medians of repeated passes after a warm-up; the machine is shared and noisy (20–50 %), so l5kit and
-lyftprep run back to back in alternating rounds and both wall-clock and CPU time are reported. Nothing here
-asserts a timing. Prints Markdown; ``--out`` writes everything as JSON.
+lyftprep run back to back in alternating rounds and both wall-clock and CPU time are reported. Every ratio is
+reported with its spread (min / median / max): one ratio per pass, pass *i* of l5kit's round against pass *i* of
+lyftprep's in the same round (``goals.paired_ratios``); each further setting's fraction of ``none`` per pass; the
+CLI path's marginal per round (against the in-process median); the scaling's growth per round. A goal is met only
+when the whole spread clears it (``benchmarks/goals.py``). Nothing here asserts a timing. Prints Markdown;
+``--out`` writes everything as JSON.
 """
 
 from __future__ import annotations
@@ -53,7 +57,7 @@ import time
 import benchmarks
 from benchmarks import SAMPLE_DIR
 from benchmarks.buildbench.common import default_catalog_parts  # noqa: F401  (bench_scale uses it)
-from benchmarks.buildbench.per_frame import cli_path, real_scene
+from benchmarks.buildbench.per_frame import QUICK_CLI_SCALES, cli_path, real_scene
 from benchmarks.buildbench.report import markdown, refresh, targets  # noqa: F401  (run.py renders with them)
 from benchmarks.buildbench.scaling import QUICK_SCALES, SCALES, run_sampled, scaling  # noqa: F401  (bench_scale)
 from benchmarks.buildbench.sizes import cache_bytes
@@ -63,8 +67,15 @@ from benchmarks.buildbench.sizes import cache_bytes
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, help="write the results as JSON here")
-    ap.add_argument("--quick", action="store_true", help="1 round, 2 passes, scales 1–8: a few minutes")
-    ap.add_argument("--rounds", type=int, help="alternating l5kit/lyftprep rounds (default 3; quick 1)")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="2 rounds, 2 passes, scales 1–8, the CLI path at 16× and 32× with 2 workers only",
+    )
+    ap.add_argument(
+        "--rounds", type=int, help="alternating l5kit/lyftprep rounds, also of the CLI path (default 3; quick 2)"
+    )
+    ap.add_argument("--scaling-rounds", type=int, default=2, help="rounds of the scaling runs (default 2)")
     ap.add_argument("--repeats", type=int, help="timed passes per round (default 3; quick 2)")
     ap.add_argument("--scales", help="scene counts of the scaling runs (default 1,2,4,8,16,32,64; quick 1,2,4,8)")
     ap.add_argument("--workers", default="1,2", help="embedded worker counts of the scaling runs")
@@ -72,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip-scaling", action="store_true")
     ap.add_argument("--skip-bytes", action="store_true")
     args = ap.parse_args(argv)
-    rounds = args.rounds or (1 if args.quick else 3)
+    rounds = args.rounds or (2 if args.quick else 3)
     repeats = args.repeats or (2 if args.quick else 3)
     scales = tuple(int(s) for s in args.scales.split(",")) if args.scales else (QUICK_SCALES if args.quick else SCALES)
     worker_counts = tuple(int(w) for w in args.workers.split(","))
@@ -102,7 +113,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"(real scene: {time.perf_counter() - t0:.0f} s)", file=sys.stderr)
             t0 = time.perf_counter()
             (tmp / "cli").mkdir()
-            res["cli"] = cli_path(tmp / "cli", rounds)
+            res["cli"] = (
+                cli_path(tmp / "cli", rounds, (2,), QUICK_CLI_SCALES) if args.quick else cli_path(tmp / "cli", rounds)
+            )
             print(f"(CLI path: {time.perf_counter() - t0:.0f} s)", file=sys.stderr)
         if not args.skip_bytes:
             t0 = time.perf_counter()
@@ -112,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.skip_scaling:
             t0 = time.perf_counter()
             (tmp / "scaling").mkdir()
-            res["scaling"] = scaling(tmp / "scaling", scales, worker_counts)
+            res["scaling"] = scaling(tmp / "scaling", scales, worker_counts, args.scaling_rounds)
             print(f"(scaling: {time.perf_counter() - t0:.0f} s)", file=sys.stderr)
     res["suite_s"] = time.perf_counter() - t_start
     res["targets"] = targets(res)

@@ -15,7 +15,8 @@ Each case is timed in **frame order** and in **random order** (one seeded permut
 shuffled training loader's access pattern), nearest (the loader's default) and linear, 512² at 0.25 m/px. Per
 row: a fresh raster object per side, one warm-up pass (tiles decoded and cached; the two sides' images are
 compared there, bit for bit), then ``--passes`` passes alternating before / after; the median pass is reported
-(ms per crop, and the fastest pass). All single-threaded (OpenCV at one thread, BLAS at one thread). Prints a
+(ms per crop, and the fastest pass), and the speed-up per pass (each "after" pass over the "before" pass just
+before it) as its median and spread. All single-threaded (OpenCV at one thread, BLAS at one thread). Prints a
 Markdown table; ``--out`` writes the numbers as JSON. Not a test: nothing here asserts a duration.
 """
 
@@ -39,7 +40,7 @@ import time  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from benchmarks import SAMPLE_DIR  # noqa: E402
+from benchmarks import SAMPLE_DIR, goals  # noqa: E402
 from benchmarks.bench_map import raster_from_world  # noqa: E402
 from lyftprep.maps import crop as after_module  # noqa: E402
 from lyftprep.maps.dense import generate_dense_map, light_cycle_faces  # noqa: E402
@@ -74,8 +75,12 @@ def time_row(path: Path, interp: str, mats, states, order, passes: int) -> dict:
             times[side].append(1e3 * one_pass(rasters[side], mats, states, order, out[side]) / len(order))
     row = {"interpolation": interp, "n_crops": len(order), "identical": identical}
     for side in SIDES:
-        row[side] = {"median_ms": round(statistics.median(times[side]), 4), "min_ms": round(min(times[side]), 4)}
-    row["speedup"] = round(row["before"]["median_ms"] / row["after"]["median_ms"], 2)
+        row[side] = {"median_ms": round(statistics.median(times[side]), 4), "min_ms": round(min(times[side]), 4),
+                     "passes_ms": [round(t, 4) for t in times[side]]}  # fmt: skip
+    # one speed-up per pass: each "after" pass against the "before" pass just before it
+    per_pass = goals.paired_ratios([times["before"]], [times["after"]])
+    row["speedup"] = round(statistics.median(per_pass), 2)
+    row["speedup_spread"] = goals.spread(per_pass)
     return row
 
 
@@ -117,16 +122,24 @@ def dense_case(cache: Path, tmp: Path, n_frames: int, start_m: float, passes: in
     return case(f"dense map ({len(idx)} route frames)", path, mats, states, passes)
 
 
+def _speedup(row: dict) -> str:
+    s = row.get("speedup_spread")
+    if not s or s["n"] == 1:
+        return f"{row['speedup']:.2f}×"
+    return f"{s['median']:.2f}× ({s['min']:.2f}–{s['max']:.2f})"
+
+
 def markdown(rows: list[dict]) -> str:
     lines = [
-        "| case | interpolation | order | before ms/crop (fastest) | after ms/crop (fastest) | speed-up | identical |",
+        "| case | interpolation | order | before ms/crop (fastest) | after ms/crop (fastest) | speed-up per pass, "
+        "median (min–max) | identical |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         b, a = r["before"], r["after"]
         lines.append(
             f"| {r['case']} | {r['interpolation']} | {r['order']} | {b['median_ms']:.3f} ({b['min_ms']:.3f}) | "
-            f"{a['median_ms']:.3f} ({a['min_ms']:.3f}) | {r['speedup']:.2f}× | {'yes' if r['identical'] else 'NO'} |"
+            f"{a['median_ms']:.3f} ({a['min_ms']:.3f}) | {_speedup(r)} | {'yes' if r['identical'] else 'NO'} |"
         )
     return "\n".join(lines)
 

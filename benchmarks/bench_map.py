@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Per-frame map cost: lyftprep's global-raster crop vs l5kit's ``SemanticRasterizer``, one core, same frames.
 
-    .venv/bin/python benchmarks/bench_map.py [--out result.json] [--dense-frames 600] [--repeats 3]
+    .venv/bin/python benchmarks/bench_map.py [--out result.json] [--dense-frames 600] [--rounds 3] [--repeats 3]
 
 Two cases:
 
@@ -14,13 +14,19 @@ lyftprep rows: ``MapRaster.crop`` (uint8 RGB, light state applied) in frame orde
 tiles are decoded and cached then; the build and the first decode are reported separately). l5kit rows come from
 ``benchmarks/l5kit_semantic.py`` run by the l5kit venv's python (``/root/l5kit-venv/bin/python``, or
 ``$L5KIT_PYTHON``); without it they are skipped with a message. All single-threaded (OpenCV, BLAS at 1 thread).
-Prints a Markdown table; ``--out`` writes the numbers as JSON.
+``--rounds`` alternating rounds per case (l5kit's process: its warm-up and ``--repeats`` passes; then lyftprep's
+warm-up and ``--repeats`` passes); every ms and speed-up is reported with its spread over the passes (a speed-up
+per pass: pass *i* of l5kit's round over pass *i* of lyftprep's). Prints a Markdown table; ``--out`` writes the
+numbers as JSON.
 """
 
 from __future__ import annotations
 
 import os
+import sys
 
+if __package__ in (None, ""):  # run as a script: make the repo (and so `benchmarks`) importable
+    sys.path.insert(0, str(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_v] = "1"
 
@@ -29,7 +35,6 @@ import json  # noqa: E402
 import shutil  # noqa: E402
 import statistics  # noqa: E402
 import subprocess  # noqa: E402
-import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -37,6 +42,7 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
+from benchmarks import goals  # noqa: E402
 from lyftprep.maps.crop import MapRaster  # noqa: E402
 from lyftprep.maps.dense import generate_dense_map, light_cycle_faces  # noqa: E402
 from lyftprep.maps.raster import RasterParams, build_or_reuse  # noqa: E402
@@ -82,6 +88,7 @@ def time_crops(raster: MapRaster, mats: list[np.ndarray], states: list[np.ndarra
         "n_frames": n,
         "first_pass_ms_per_frame": round(1e3 * first / n, 4),
         "median_ms_per_frame": round(1e3 * statistics.median(passes) / n, 4),
+        "passes_ms_per_frame": [round(1e3 * p / n, 4) for p in passes],
         "frame_p50_ms": round(1e3 * float(np.median(best)), 4),
         "frame_p95_ms": round(1e3 * float(np.percentile(best, 95)), 4),
         "frame_max_ms": round(1e3 * float(best.max()), 4),
@@ -118,7 +125,37 @@ def rotations(yaw: np.ndarray) -> np.ndarray:
     return r
 
 
-def case(name, pb, meta, w2e, trans, yaw, faces, repeats, tmp, cache) -> dict:
+def _pooled(rounds: list[dict]) -> dict:
+    """One interpolation's crop timings over every round: the first round's cold pass and per-frame spread, the
+    median and spread of every timed pass."""
+    passes = [p for r in rounds for p in r["passes_ms_per_frame"]]
+    return {
+        **rounds[0],
+        "median_ms_per_frame": round(statistics.median(passes), 4),
+        "passes_ms_per_frame": passes,
+        "passes_ms_per_round": [r["passes_ms_per_frame"] for r in rounds],
+        "spread_ms_per_frame": goals.spread(passes),
+        "tiles_decoded": rounds[-1]["tiles_decoded"],
+    }
+
+
+def _pooled_l5kit(rounds: list[dict | None]) -> dict | None:
+    got = [r for r in rounds if r is not None]
+    if not got:
+        return None
+    out = {"n_frames": got[0]["n_frames"], "mapapi_init_s": got[0]["mapapi_init_s"], "map": got[0]["map"]}
+    for key in ("rasterize", "render_semantic_map"):
+        per_round = [[1e3 * s / r["n_frames"] for s in r[key]["passes_s"]] if r else [] for r in rounds]
+        passes = [p for rnd in per_round for p in rnd]
+        out[key] = {
+            "median_ms_per_frame": round(statistics.median(passes), 4),
+            "passes_ms_per_round": per_round,
+            "spread_ms_per_frame": goals.spread(passes),
+        }
+    return out
+
+
+def case(name, pb, meta, w2e, trans, yaw, faces, rounds, repeats, tmp, cache) -> dict:
     t0 = time.perf_counter()
     path = build_or_reuse(pb, w2e, cache, RasterParams())
     build_s = time.perf_counter() - t0
@@ -127,9 +164,14 @@ def case(name, pb, meta, w2e, trans, yaw, faces, repeats, tmp, cache) -> dict:
     t0 = time.perf_counter()
     states = [raster.encode_faces(f, np.ones(len(f), dtype=bool)) for f in faces]
     encode_ms = 1e3 * (time.perf_counter() - t0) / len(faces)
-    ours = {
-        interp: time_crops(MapRaster(path, interpolation=interp), mats, states, repeats) for interp in INTERPOLATIONS
-    }
+    rasters = {interp: MapRaster(path, interpolation=interp) for interp in INTERPOLATIONS}
+    ours_rounds: dict[str, list[dict]] = {interp: [] for interp in INTERPOLATIONS}
+    l5_rounds: list[dict | None] = []
+    for _ in range(rounds):  # alternating: l5kit's process, then lyftprep's passes
+        l5_rounds.append(l5kit_timing(Path(pb), Path(meta), trans, rotations(yaw), pad_faces(faces), repeats, tmp))
+        for interp in INTERPOLATIONS:
+            ours_rounds[interp].append(time_crops(rasters[interp], mats, states, repeats))
+    ours = {interp: _pooled(ours_rounds[interp]) for interp in INTERPOLATIONS}
     raster._ensure()
     row = {
         "case": name,
@@ -140,25 +182,33 @@ def case(name, pb, meta, w2e, trans, yaw, faces, repeats, tmp, cache) -> dict:
         "tiles_stored": raster.attrs["build"]["tiles_rgb"],
         "tiles_total": raster.attrs["build"]["tiles_total"],
         "light_state_encode_ms_per_frame": round(encode_ms, 4),
+        "rounds": rounds,
+        "repeats": repeats,
         "lyftprep_crop": ours,
         "frames_with_lit_lights": int(sum(len(s) > 0 for s in states)),
     }
-    l5 = l5kit_timing(Path(pb), Path(meta), trans, rotations(yaw), pad_faces(faces), repeats, tmp)
+    l5 = _pooled_l5kit(l5_rounds)
     if l5 is not None:
         row["l5kit"] = l5
         for interp in INTERPOLATIONS:
-            ms = ours[interp]["median_ms_per_frame"]
-            row[f"speedup_{interp}"] = {
-                "vs_rasterize": round(l5["rasterize"]["median_ms_per_frame"] / ms, 2),
-                "vs_render_semantic_map": round(l5["render_semantic_map"]["median_ms_per_frame"] / ms, 2),
+            theirs = {k: l5[k]["passes_ms_per_round"] for k in ("rasterize", "render_semantic_map")}
+            per_pass = {
+                "vs_rasterize": goals.paired_ratios(theirs["rasterize"], ours[interp]["passes_ms_per_round"]),
+                "vs_render_semantic_map": goals.paired_ratios(
+                    theirs["render_semantic_map"], ours[interp]["passes_ms_per_round"]
+                ),
             }
+            row[f"speedup_{interp}"] = {k: round(statistics.median(v), 2) for k, v in per_pass.items() if v}
+            row[f"speedup_{interp}_passes"] = per_pass
+            row[f"speedup_{interp}_spread"] = {k: goals.spread(v) for k, v in per_pass.items()}
     return row
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--rounds", type=int, default=3, help="alternating l5kit / lyftprep rounds per case")
+    ap.add_argument("--repeats", type=int, default=3, help="timed passes per side and round")
     ap.add_argument("--dense-frames", type=int, default=600, help="consecutive route frames timed on both sides")
     ap.add_argument("--dense-start-m", type=float, default=5000.0, help="where along the route they start")
     ap.add_argument("--skip-map-a", action="store_true")
@@ -182,7 +232,7 @@ def main() -> int:
                 rows.append(
                     case(
                         "map A + real scene", SAMPLE / "maps" / "map_a.pb", SAMPLE / "meta.json", w2e,
-                        scene.ego_translation_m, scene.ego_yaw_rad, faces, args.repeats, tmp, cache,
+                        scene.ego_translation_m, scene.ego_yaw_rad, faces, args.rounds, args.repeats, tmp, cache,
                     )
                 )  # fmt: skip
         w2e = read_meta(SAMPLE / "meta.json") if (SAMPLE / "meta.json").is_file() else np.eye(4)
@@ -197,7 +247,9 @@ def main() -> int:
         xy, yaw = dense.route_xy_m[idx], dense.route_yaw_rad[idx]
         faces = light_cycle_faces(dense, xy)
         trans = np.concatenate([xy, np.zeros((len(idx), 1))], axis=1)
-        row = case("dense map (15,242 elements)", pb, meta, w2e, trans, yaw, faces, args.repeats, tmp, cache)
+        row = case(
+            "dense map (15,242 elements)", pb, meta, w2e, trans, yaw, faces, args.rounds, args.repeats, tmp, cache
+        )
         v = dense.vmap
         row["dense_map"] = {
             "elements": len(v.lanes) + len(v.crosswalks) + len(v.traffic_lights) + len(v.faces),
@@ -227,37 +279,65 @@ def main() -> int:
     return 0
 
 
+def _spread_cell(s: dict | None, fmt: str, unit: str = "") -> str:
+    if not s:
+        return "–"
+    mid = fmt.format(s["median"]) + unit
+    return mid if s["n"] == 1 else f"{mid} ({fmt.format(s['min'])}–{fmt.format(s['max'])})"
+
+
+def _ms_cell(timing: dict) -> str:
+    """Median ms per frame (min–max over passes); older results without passes: the median alone."""
+    s = timing.get("spread_ms_per_frame") or goals.spread([timing["median_ms_per_frame"]])
+    return _spread_cell(s, "{:.3f}")
+
+
+def _speedup_cell(row: dict, interp: str, key: str) -> str:
+    s = (row.get(f"speedup_{interp}_spread") or {}).get(key) or goals.spread([row[f"speedup_{interp}"][key]])
+    return _spread_cell(s, "{:.1f}", "×")
+
+
 def markdown(result: dict) -> str:
     rows = result["rows"]
-    lines = [
-        "| case | frames | crop | lyftprep ms/frame (p50 / p95) | l5kit rasterize ms/frame | l5kit render_semantic_map"
-        " ms/frame | speed-up vs rasterize | vs render | raster build s | raster MB (tiles stored/total) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+    rounds = {(r.get("rounds", 1), r.get("repeats")) for r in rows}
+    lines = []
+    if rounds:
+        (n_rounds, repeats), *_ = sorted(rounds, key=str)
+        lines += [
+            f"{n_rounds} alternating round(s) per case of l5kit's process then lyftprep's crops, {repeats} timed "
+            "passes each after a warm-up; each cell: the median over every pass (min–max), a speed-up per pass "
+            "(pass *i* of l5kit's round over pass *i* of lyftprep's); p50 / p95: frames of lyftprep's fastest pass.",
+            "",
+        ]
+    lines += [
+        "| case | frames | crop | lyftprep ms/frame (min–max) | p50 / p95 | l5kit rasterize ms/frame | l5kit "
+        "render_semantic_map ms/frame | speed-up vs rasterize | vs render | raster build s | raster MB (tiles "
+        "stored/total) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         l5 = r.get("l5kit")
         for interp in INTERPOLATIONS:
             o = r["lyftprep_crop"][interp]
             if l5:
-                sp = r[f"speedup_{interp}"]
                 l5_cells = (
-                    f"{l5['rasterize']['median_ms_per_frame']:.3f} | "
-                    f"{l5['render_semantic_map']['median_ms_per_frame']:.3f} | "
-                    f"{sp['vs_rasterize']:.1f}× | {sp['vs_render_semantic_map']:.1f}× | "
+                    f"{_ms_cell(l5['rasterize'])} | {_ms_cell(l5['render_semantic_map'])} | "
+                    f"{_speedup_cell(r, interp, 'vs_rasterize')} | "
+                    f"{_speedup_cell(r, interp, 'vs_render_semantic_map')} | "
                 )
             else:
                 l5_cells = "skipped | skipped | – | – | "
             lines.append(
-                f"| {r['case']} | {o['n_frames']} | {interp} | {o['median_ms_per_frame']:.3f} "
-                f"({o['frame_p50_ms']:.3f} / {o['frame_p95_ms']:.3f}) | {l5_cells}"
+                f"| {r['case']} | {o['n_frames']} | {interp} | {_ms_cell(o)} | "
+                f"{o['frame_p50_ms']:.3f} / {o['frame_p95_ms']:.3f} | {l5_cells}"
                 f"{r['raster_build_s']:.2f} | {r['raster_bytes'] / 1e6:.2f} ({r['tiles_stored']}/{r['tiles_total']}) |"
             )
         if "lyftprep_crop_whole_route_every_10m" in r:
             for interp, w in r["lyftprep_crop_whole_route_every_10m"].items():
                 lines.append(
                     f"| dense map, whole route every 10 m, lyftprep only (first pass, tiles cold: "
-                    f"{w['first_pass_ms_per_frame']:.3f}) | {w['n_frames']} | {interp} | "
-                    f"{w['median_ms_per_frame']:.3f} ({w['frame_p50_ms']:.3f} / {w['frame_p95_ms']:.3f}) | | | | | | |"
+                    f"{w['first_pass_ms_per_frame']:.3f}) | {w['n_frames']} | {interp} | {_ms_cell(w)} | "
+                    f"{w['frame_p50_ms']:.3f} / {w['frame_p95_ms']:.3f} | | | | | | |"
                 )
     return "\n".join(lines)
 

@@ -90,17 +90,17 @@ def loader_pass(catalog: Path, cache: str, workers: int, batch: int, local_cache
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="small features, 4 scenes, one repeat and pass")
+    ap.add_argument("--quick", action="store_true", help="small features, 4 scenes, two rounds and passes")
     ap.add_argument("--scenes", type=int, default=None)
-    ap.add_argument("--repeats", type=int, default=None, help="build rounds (default 3; --quick 1)")
-    ap.add_argument("--passes", type=int, default=None, help="loader epochs per row (default 3; --quick 1)")
+    ap.add_argument("--repeats", type=int, default=None, help="build rounds (default 3; --quick 2)")
+    ap.add_argument("--passes", type=int, default=None, help="loader epochs per row (default 3; --quick 2)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--batch-size", type=int, default=4)
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     scenes = args.scenes or (4 if args.quick else 8)
-    repeats = args.repeats or (1 if args.quick else 3)
-    passes = args.passes or (1 if args.quick else 3)
+    repeats = args.repeats or (2 if args.quick else 3)
+    passes = args.passes or (2 if args.quick else 3)
     features = QUICK if args.quick else STUDY
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-objstore-"))
@@ -144,29 +144,39 @@ def main() -> None:
         args.out.write_text(json.dumps(result, indent=1))
 
 
+def _spread(values: list[float]) -> str:
+    """Median (min–max) of per-round ratios: each the bucket's round against the local one beside it."""
+    vals = sorted(values)
+    mid = f"{statistics.median(vals):.2f}×"
+    return mid if len(vals) == 1 else f"{mid} ({vals[0]:.2f}–{vals[-1]:.2f})"
+
+
 def markdown(res: dict) -> str:
     workers, batch = res["workers"], res["batch_size"]
     b_local, b_bucket = (statistics.median(res["build_s"][k]) for k in ("local", "bucket"))
+    b_ratios = [b / a for a, b in zip(res["build_s"]["local"], res["build_s"]["bucket"])]
     f = res["features"]
     lines = [
         f"Synthetic source, {res['scenes']} scenes × 248 frames, one shard per scene, {f['raster_size_px'][0]}² "
         f"rasters, P = {f['history_steps']}, H = {f['future_steps']}, settings `none` + `idswitch-p0.02-N`; "
-        f"S3 = moto's server on 127.0.0.1 (medians of {res['repeats']} build rounds and {res['passes']} loader "
-        "epochs; a shared, noisy 2-core machine).",
+        f"S3 = moto's server on 127.0.0.1 (medians of {res['repeats']} alternating build rounds and "
+        f"{res['passes']} alternating loader epochs; each ratio one per round or epoch, its median (min–max); a "
+        "shared, noisy 2-core machine).",
         "",
         "| build (in-process, one core) | local disk | bucket | bucket / local |",
         "|---|---:|---:|---:|",
         f"| whole catalog: inputs, map raster, shards, indices | {b_local:.1f} s | {b_bucket:.1f} s | "
-        f"{b_bucket / b_local:.2f}× |",
+        f"{_spread(b_ratios)} |",
         "",
         f"| loader: `ShardLoader`, {workers} workers, batch {batch}, track-free | samples/s | vs local | open |",
         "|---|---:|---:|---:|",
     ]
-    local = statistics.median(r["samples_per_s"] for r in res["loader"]["local"])
+    local = res["loader"]["local"]
     for name, runs in res["loader"].items():
         rate = statistics.median(r["samples_per_s"] for r in runs)
         opened = statistics.median(r["open_s"] for r in runs)
-        lines.append(f"| {name} | {rate:.0f} | {rate / local:.2f}× | {opened:.2f} s |")
+        vs = _spread([r["samples_per_s"] / a["samples_per_s"] for a, r in zip(local, runs)])
+        lines.append(f"| {name} | {rate:.0f} | {vs} | {opened:.2f} s |")
     return "\n".join(lines)
 
 

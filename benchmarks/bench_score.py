@@ -4,10 +4,13 @@
 Writes a ground truth and a 3-mode prediction CSV for ``--agents`` agents × 50 steps (offsets drawn with a fixed
 seed; 20 % of the agents lose their last steps, as in chopped sets), then runs, each in its own process, timed
 from outside and with its peak RSS from ``getrusage``: ``lyftprep score GT PRED`` and a small l5kit script that
-calls ``compute_metrics_csv`` with the same eight metrics (in the l5kit venv, ``--l5kit-python``). Both print
-their metrics; the script checks they agree to 1e-6 relative before printing times and the ratio.
+calls ``compute_metrics_csv`` with the same eight metrics (in the l5kit venv, ``--l5kit-python``; by default the
+one ``benchmarks.find_l5kit_python`` finds, as ``benchmarks.run`` passes it). Both print their metrics; the
+script checks they agree to 1e-6 relative before it reports. ``--rounds`` alternating rounds (l5kit, then
+lyftprep, on the same two files): the speed-up is one per round, reported as its median and spread. Prints
+Markdown; ``--out`` writes the numbers as JSON.
 
-    .venv/bin/python benchmarks/bench_score.py --agents 100000 --l5kit-python /work/l5kit-venv/bin/python
+    .venv/bin/python benchmarks/bench_score.py --agents 100000 [--rounds 3] [--out result.json]
 """
 
 from __future__ import annotations
@@ -15,13 +18,20 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+if __package__ in (None, ""):  # run as a script: make the repo (and so `benchmarks`) importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
 import numpy as np
+
+import benchmarks  # its import sets the BLAS thread variables the children inherit
+from benchmarks import goals
 
 L5KIT_SCRIPT = """
 import json, sys
@@ -73,9 +83,13 @@ def run_timed(cmd: list[str]) -> tuple[float, float, dict]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--agents", type=int, default=100_000)
-    ap.add_argument("--l5kit-python", default=os.environ.get("L5KIT_PY", "/work/l5kit-venv/bin/python"))
+    ap.add_argument("--rounds", type=int, default=3, help="alternating l5kit / lyftprep rounds")
+    found = os.environ.get("L5KIT_PYTHON") or benchmarks.find_l5kit_python()
+    ap.add_argument("--l5kit-python", default=str(found) if found else None, help="the l5kit venv's python")
     ap.add_argument("--json", "--out", dest="json", help="also write the results here (benchmarks.run passes --out)")
     args = ap.parse_args()
+    if not args.l5kit_python:
+        raise SystemExit(f"error: {benchmarks.l5kit_missing_message()} (or pass --l5kit-python)")
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         # the inputs are made in a child too: Linux children start with their parent's peak RSS (getrusage
@@ -88,28 +102,69 @@ def main() -> int:
         subprocess.run([sys.executable, "-c", make], check=True, cwd=Path(__file__).resolve().parents[1])
         gt, pred = folder / "gt.csv", folder / "pred.csv"
         write_s = time.perf_counter() - t0
-        ours_s, ours_mb, ours = run_timed([sys.executable, "-c", LYFTPREP_SCRIPT, "score", str(gt), str(pred)])
-        l5_s, l5_mb, theirs = run_timed([args.l5kit_python, "-c", L5KIT_SCRIPT, str(gt), str(pred)])
+        runs: dict[str, list] = {"l5kit": [], "lyftprep": []}
+        for _ in range(args.rounds):
+            l5_s, l5_mb, theirs = run_timed([args.l5kit_python, "-c", L5KIT_SCRIPT, str(gt), str(pred)])
+            ours_s, ours_mb, ours = run_timed([sys.executable, "-c", LYFTPREP_SCRIPT, "score", str(gt), str(pred)])
+            for name, value in theirs["metrics"].items():
+                np.testing.assert_allclose(ours["metrics"][name], value, rtol=1e-6, err_msg=name)
+            runs["l5kit"].append({"wall_s": l5_s, "peak_mib": l5_mb})
+            runs["lyftprep"].append({"wall_s": ours_s, "peak_mib": ours_mb})
         sizes = {p.name: p.stat().st_size / 2**20 for p in (gt, pred)}
-    for name, value in theirs["metrics"].items():
-        np.testing.assert_allclose(ours["metrics"][name], value, rtol=1e-6, err_msg=name)
+    speedups = [a["wall_s"] / b["wall_s"] for a, b in zip(runs["l5kit"], runs["lyftprep"])]
+    memory = [b["peak_mib"] / a["peak_mib"] for a, b in zip(runs["l5kit"], runs["lyftprep"])]
     result = {
         "agents": args.agents,
         "modes": 3,
         "steps": 50,
+        "rounds": args.rounds,
         "csv_mib": sizes,
         "write_both_csvs_s": write_s,
-        "lyftprep_score_s": ours_s,
-        "lyftprep_peak_mib": ours_mb,
-        "l5kit_compute_metrics_csv_s": l5_s,
-        "l5kit_peak_mib": l5_mb,
-        "speedup": l5_s / ours_s,
+        "runs": runs,
+        "lyftprep_score_s": statistics.median(r["wall_s"] for r in runs["lyftprep"]),
+        "lyftprep_peak_mib": max(r["peak_mib"] for r in runs["lyftprep"]),
+        "l5kit_compute_metrics_csv_s": statistics.median(r["wall_s"] for r in runs["l5kit"]),
+        "l5kit_peak_mib": max(r["peak_mib"] for r in runs["l5kit"]),
+        "speedup": statistics.median(speedups),
+        "speedup_spread": goals.spread(speedups),
+        "peak_ratio_spread": goals.spread(memory),
         "metrics_agree_1e-6": True,
     }
-    print(json.dumps(result, indent=1))
+    print(markdown(result))
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
     return 0
+
+
+def _cell(s: dict, fmt: str = "{:.1f}") -> str:
+    mid = fmt.format(s["median"]) + "×"
+    return mid if s["n"] == 1 else f"{mid} ({fmt.format(s['min'])}–{fmt.format(s['max'])}, {s['n']} rounds)"
+
+
+def markdown(r: dict) -> str:
+    """The section: both tools' wall time and peak RSS, and the ratio per round (median, min–max)."""
+    sizes = ", ".join(f"{k} {v:.0f} MiB" for k, v in r["csv_mib"].items())
+    l5, ours = r["runs"]["l5kit"], r["runs"]["lyftprep"]
+    walls = {k: [x["wall_s"] for x in v] for k, v in r["runs"].items()}
+    return "\n".join(
+        [
+            f"One ground truth and one prediction CSV in l5kit's layouts: {r['agents']:,} agents × {r['modes']} "
+            f"modes × {r['steps']} steps ({sizes}; 20 % of the agents lose their last steps, the prediction rows "
+            "shuffled). "
+            f"{r['rounds']} alternating rounds, each tool in a fresh process of its own, timed from outside (start-up "
+            "and imports included), peak RSS from the process's own `getrusage`; l5kit 1.5.0 in its venv with the same "
+            "eight metrics; every metric agrees to 1e-6 relative in every round.",
+            "",
+            f"| {r['agents']:,} agents | wall s per round | median | peak RSS MiB (max) |",
+            "|---|---|---:|---:|",
+            f"| l5kit 1.5.0 `compute_metrics_csv` | {', '.join(f'{w:.1f}' for w in walls['l5kit'])} | "
+            f"{statistics.median(walls['l5kit']):.1f} | {max(x['peak_mib'] for x in l5):.0f} |",
+            f"| `lyftprep score` | {', '.join(f'{w:.1f}' for w in walls['lyftprep'])} | "
+            f"{statistics.median(walls['lyftprep']):.1f} | {max(x['peak_mib'] for x in ours):.0f} |",
+            f"| l5kit ÷ lyftprep, per round | **{_cell(r['speedup_spread'])} faster** | | "
+            f"{_cell(r['peak_ratio_spread'], '{:.2f}')} the memory |",
+        ]
+    )
 
 
 # `lyftprep score` in-process in a fresh interpreter, reporting its own peak RSS (getrusage of the parent's

@@ -22,8 +22,9 @@ BUILD_VS_L5KIT = 4.0  # × l5kit's box-only EgoDataset.__getitem__, one core
 NONE_SAMPLE_BYTES = 45_000  # one `none` sample on disk
 EXTRA_SETTING_BYTES = 2_000  # each further noise setting, per sample
 
-# issue 6: the cache against the raw data
+# issue 6: the cache against the raw data, and a flat per-scene build cost
 CACHE_VS_RAW = 1.0
+FLAT_MARGINAL_GROWTH = 1.3  # the last doubling's marginal CPU per scene ÷ the earlier doublings' median
 
 # issue 12: the CLI path and the loader
 CLI_VS_IN_PROCESS = 1.15  # CLI marginal CPU per frame ÷ the in-process figure
@@ -54,6 +55,17 @@ def spread(values: Iterable[float]) -> dict[str, float] | None:
     if not vals:
         return None
     return {"min": vals[0], "median": statistics.median(vals), "max": vals[-1], "n": len(vals)}
+
+
+def paired_ratios(numerator: Iterable[Iterable[float]], denominator: Iterable[Iterable[float]]) -> list[float]:
+    """One ratio per pass: pass *i* of round *r* of the numerator over pass *i* of round *r* of the denominator.
+
+    Rounds alternate the two sides, so a pass is paired with its counterpart measured minutes from it (the same
+    spell of the machine's load); passes without a counterpart, or with a zero denominator, are left out."""
+    out = []
+    for num, den in zip(numerator, denominator):
+        out += [a / b for a, b in zip(num, den) if a is not None and b is not None and b > 0]
+    return out
 
 
 def judge(values: Iterable[float] | float | None, goal: float, at_least: bool = True) -> str | None:

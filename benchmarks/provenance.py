@@ -19,14 +19,19 @@ from benchmarks import REPO
 RESULTS = REPO / "benchmarks" / "results"
 UNMEASURED = "unmeasured.json"  # {name: {"since": commit, "why": text}} for sections without a result file
 FORMAT = 1
+# what a run itself writes (its results, the rendered documents, bench_scale's figure): a change there does not
+# make the code that measured "uncommitted changes" (else every section after the first of a run would say so)
+OUTPUTS = ("benchmarks/results", "BENCHMARKS.md", "README.md", "docs/img")
 
 
 def git_commit(repo: Path = REPO) -> dict:
-    """The checkout's commit (short) and whether tracked files differ from it; unknown outside a checkout."""
+    """The checkout's commit (short) and whether tracked files other than a run's ``OUTPUTS`` differ from it;
+    unknown outside a checkout."""
     try:
         commit = subprocess.run(["git", "-C", str(repo), "rev-parse", "--short=12", "HEAD"], capture_output=True,
                                 text=True, check=True).stdout.strip()  # fmt: skip
-        dirty = bool(subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+        dirty = bool(subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no", "--",
+                                     ".", *(f":(exclude){p}" for p in OUTPUTS)],
                                     capture_output=True, text=True, check=True).stdout.strip())  # fmt: skip
     except (OSError, subprocess.CalledProcessError):
         return {"commit": "unknown", "dirty": None}

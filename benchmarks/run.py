@@ -47,7 +47,9 @@ BENCHES = (
     Bench("build", "bench_build.py", "Build: per-frame cost, noise settings, bytes, scaling (issues 4, 6)", [],
           ["--quick"]),
     Bench("map", "bench_map.py", "Map crops vs l5kit's SemanticRasterizer (issue 3)", [],
-          ["--repeats", "1", "--dense-frames", "200"]),
+          ["--rounds", "2", "--repeats", "2", "--dense-frames", "200"]),
+    Bench("crop", "bench_crop.py", "Map crop: today's `MapRaster.crop` against the frozen reference it replaced",
+          [], ["--passes", "3", "--dense-frames", "200"]),
     Bench("loader", "bench_loader.py", "Loader: every input form, per core and with 1–2 workers, vs l5kit (issue 12)",
           [], ["--passes", "1", "--l5kit-repeats", "1", "--no-dataloader"]),
     Bench("tracker", "bench_tracker.py", "Tracking and identity noise (speed, scores)", [], ["--repeats", "2"]),
@@ -58,7 +60,7 @@ BENCHES = (
     Bench("inspect", "bench_inspect.py", "inspect at full size: peak memory against store length (issue 21)", [],
           ["--quick"]),
     Bench("score", "bench_score.py", "`lyftprep score` vs l5kit's `compute_metrics_csv` (issue 22)", [],
-          ["--agents", "20000"]),
+          ["--agents", "20000", "--rounds", "2"]),
     Bench("bucket_epoch", "bench_bucket_epoch.py", "Epochs from a bucket ten times the local cache (issue 25)", [],
           ["--skip-delayed-uniform"]),
     Bench("perception", "bench_perception.py", "Detection noise → tracker → tracking scores (issue 26)", [], []),
@@ -156,33 +158,42 @@ def _target(issue: int, target: str, value: str, met: bool | None) -> dict:
     return {"issue": issue, "target": target, "value": value, "met": met}
 
 
+def _passes(timing: dict) -> list[float]:
+    """A crop timing's per-pass ms (an older result without them: its median, a spread of one)."""
+    return timing.get("passes_ms_per_frame") or [timing["median_ms_per_frame"]]
+
+
+def _ms_text(timing: dict) -> str:
+    return goals.spread_text(goals.spread(_passes(timing)), "{:.2f}", " ms")
+
+
 def map_targets(data: dict | None) -> list[dict]:
-    """Issue 3: ≤ 1 ms per frame whatever the density (the loader's default nearest crop), ≥ 5× on the dense map."""
+    """Issue 3: ≤ 1 ms per frame whatever the density (the loader's default nearest crop), ≥ 5× on the dense map;
+    each judged on the spread of its passes."""
     if not data:
         return [_target(3, "map crop ≤ 1 ms per frame, one core, whatever the density", "not measured", None),
                 _target(3, "map crop ≥ 5× faster than l5kit on the dense map", "not measured", None)]  # fmt: skip
     rows = {("dense" if "dense" in r["case"] else "map_a"): r for r in data["rows"]}
     out = []
-    cells, worst = [], 0.0
+    cells, passes = [], []
     for key, label in (("map_a", "map A"), ("dense", "dense map")):
         if key in rows:
-            ms = rows[key]["lyftprep_crop"]["nearest"]["median_ms_per_frame"]
-            lin = rows[key]["lyftprep_crop"]["linear"]["median_ms_per_frame"]
-            cells.append(f"{label} {ms:.2f} ms (linear {lin:.2f})")
-            worst = max(worst, ms)
+            near, lin = rows[key]["lyftprep_crop"]["nearest"], rows[key]["lyftprep_crop"]["linear"]
+            cells.append(f"{label} {_ms_text(near)} (linear {goals.spread(_passes(lin))['median']:.2f})")
+            passes += _passes(near)
     out.append(
         _target(3, "map crop ≤ 1 ms per frame, one core, whatever the density (consecutive frames, nearest = the "
                 "loader's default)", "; ".join(cells),
-                goals.judge(worst, goals.MAP_CROP_MS, at_least=False) if cells else None)
+                goals.judge(passes, goals.MAP_CROP_MS, at_least=False) if cells else None)
     )  # fmt: skip
     whole = rows.get("dense", {}).get("lyftprep_crop_whole_route_every_10m")
     if whole:
-        ms = whole["nearest"]["median_ms_per_frame"]
+        near = whole["nearest"]
         out.append(
             _target(3, "same, dense map, frames 10 m apart along the whole ~20 km route (tile cache mostly cold)",
-                    f"{ms:.2f} ms (p95 {whole['nearest']['frame_p95_ms']:.2f}; linear "
+                    f"{_ms_text(near)} (p95 {near['frame_p95_ms']:.2f}; linear "
                     f"{whole['linear']['median_ms_per_frame']:.2f})",
-                    goals.judge(ms, goals.MAP_CROP_MS, at_least=False))
+                    goals.judge(_passes(near), goals.MAP_CROP_MS, at_least=False))
         )  # fmt: skip
     dense = rows.get("dense")
     sp = dense.get("speedup_nearest", {}).get("vs_rasterize") if dense else None
@@ -193,9 +204,11 @@ def map_targets(data: dict | None) -> list[dict]:
         l5 = dense["l5kit"]["rasterize"]["median_ms_per_frame"]
         ms = dense["lyftprep_crop"]["nearest"]["median_ms_per_frame"]
         lin = dense.get("speedup_linear", {}).get("vs_rasterize")
+        sp_passes = (dense.get("speedup_nearest_passes") or {}).get("vs_rasterize") or [sp]
         out.append(
             _target(3, "map crop ≥ 5× faster than l5kit's `SemanticRasterizer.rasterize` on the dense map",
-                    f"{sp:.1f}× ({l5:.2f} vs {ms:.2f} ms; linear {lin:.1f}×)", goals.judge(sp, goals.MAP_VS_L5KIT))
+                    f"{goals.spread_text(goals.spread(sp_passes))} ({l5:.2f} vs {ms:.2f} ms, medians; linear "
+                    f"{lin:.1f}×)", goals.judge(sp_passes, goals.MAP_VS_L5KIT))
         )  # fmt: skip
     return out
 

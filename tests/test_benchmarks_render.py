@@ -79,3 +79,49 @@ def test_a_result_renders_with_its_run_and_a_missing_one_says_since_when(tmp_pat
 )
 def test_a_goal_is_met_only_when_the_whole_spread_clears_it(values, goal, at_least, want):
     assert goals.judge(values, goal, at_least=at_least) == want
+
+
+def test_paired_ratios_pair_each_pass_with_its_counterpart_of_the_same_round():
+    # round 1: 10/5, 12/4; round 2 lost its numerator (l5kit failed): nothing paired; round 3: 9/3 (extra pass unpaired)
+    got = goals.paired_ratios([[10.0, 12.0], [], [9.0]], [[5.0, 4.0], [2.0, 2.0], [3.0, 1.0]])
+    assert got == [2.0, 3.0, 3.0]
+    assert goals.paired_ratios([[1.0]], [[0.0]]) == []  # a zero denominator is left out, not infinite
+
+
+def test_build_targets_are_judged_on_the_spread_of_their_passes():
+    report = _bench("benchmarks.buildbench.report")
+    # one pass per round below the 4x goal: at the edge, whatever the median
+    res = {"real": {"ratio_passes": {"build_vs_ego_box": [3.9, 4.6, 5.0]}, "ratios": {"build_vs_ego_box": 4.6}}}
+    (t,) = report.targets(res)
+    assert t["met"] == goals.EDGE and "min 3.9" in t["value"] and "max 5.0" in t["value"]
+    res["real"]["ratio_passes"]["build_vs_ego_box"] = [4.1, 4.6, 5.0]
+    assert report.targets(res)[0]["met"] == goals.MET
+    # an older saved run with one ratio and no passes: a spread of one
+    (t,) = report.targets({"real": {"ratios": {"build_vs_ego_box": 3.0}}})
+    assert t["met"] == goals.MISSED and "one pass" in t["value"]
+
+
+def test_scaling_is_flat_only_when_every_round_is():
+    scaling = _bench("benchmarks.buildbench.scaling")
+
+    def runs(rnd: int, last_cpu: float) -> list[dict]:  # CPU-s of 1, 2, 4, 8 scenes: 1 CPU-s a scene, then the last
+        return [{"round": rnd, "scenes": n, "workers": 1, "cpu_s": c, "wall_s": c}
+                for n, c in ((1, 1.0), (2, 2.0), (4, 4.0), (8, last_cpu))]  # fmt: skip
+
+    flat = scaling.flatness(runs(0, 8.0) + runs(1, 4.0 + 4 * 1.5), [1])["1"]  # growth 1.0 and 1.5 against 1.3
+    assert flat["verdict"] == goals.EDGE and flat["cpu_growth_spread"]["n"] == 2
+    assert scaling.flatness(runs(0, 8.0) + runs(1, 8.4), [1])["1"]["verdict"] == goals.MET
+
+
+def test_map_targets_judge_the_crop_and_the_speed_up_on_their_passes():
+    def timing(passes):
+        return {"median_ms_per_frame": sorted(passes)[len(passes) // 2], "passes_ms_per_frame": passes,
+                "frame_p95_ms": 1.0}  # fmt: skip
+
+    dense = {"case": "dense map", "lyftprep_crop": {"nearest": timing([0.8, 0.9, 1.2]), "linear": timing([2.0])},
+             "l5kit": {"rasterize": {"median_ms_per_frame": 8.0}},
+             "speedup_nearest": {"vs_rasterize": 8.9}, "speedup_nearest_passes": {"vs_rasterize": [7.0, 8.9, 10.0]},
+             "speedup_linear": {"vs_rasterize": 4.0}}  # fmt: skip
+    crop, speed = run.map_targets({"rows": [dense]})
+    assert crop["met"] == goals.EDGE  # one pass of three over 1 ms
+    assert speed["met"] == goals.MET and "min 7.0" in speed["value"]

@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from benchmarks import SAMPLE_DIR, median, ratio
+from benchmarks import SAMPLE_DIR, goals, median
 from benchmarks.buildbench.common import (
     _frame_spec,
     _pool_l5kit,
@@ -113,17 +113,23 @@ def real_scene(tmp: Path, rounds: int, repeats: int, l5py: Path | None, agents: 
     w, h = cfg.features.raster_size_px
     shutil.rmtree(warm.cache, ignore_errors=True)
 
-    l5_rounds: list[dict] = []
-    none_runs, all_runs, alone_runs, crop_passes = [], [], [], []
+    # per round: l5kit's passes (None when its round failed), then lyftprep's; each list is per round, per pass
+    l5_by_round: list[dict | None] = []
+    none_by_round: list[list] = []
+    all_by_round: list[list] = []
+    alone_by_round: list[dict[str, list]] = []
+    crop_by_round: list[list[float]] = []
     for r in range(rounds):
-        if l5py is not None:
-            got = run_l5kit(l5py, _frame_spec(frames), repeats, agents and r == 0, tmp)
-            if got is not None:
-                l5_rounds.append(got)
+        l5_by_round.append(
+            run_l5kit(l5py, _frame_spec(frames), repeats, agents and r == 0, tmp) if l5py is not None else None
+        )
         _run_timed(dataclasses.replace(job_none, cache=str(tmp / "warmup")))  # warm-up after l5kit ran
+        none_by_round.append([])
+        all_by_round.append([])
+        alone_by_round.append({name: [] for name in INCREMENTAL_SETTINGS})
         for i in range(repeats):
-            none_runs.append(_run_timed(dataclasses.replace(job_none, cache=str(tmp / f"none-{r}-{i}"))))
-            all_runs.append(_run_timed(dataclasses.replace(job_all, cache=str(tmp / f"all-{r}-{i}"))))
+            none_by_round[r].append(_run_timed(dataclasses.replace(job_none, cache=str(tmp / f"none-{r}-{i}"))))
+            all_by_round[r].append(_run_timed(dataclasses.replace(job_all, cache=str(tmp / f"all-{r}-{i}"))))
             for name in INCREMENTAL_SETTINGS:
                 job = dataclasses.replace(
                     job_all,
@@ -132,14 +138,18 @@ def real_scene(tmp: Path, rounds: int, repeats: int, l5py: Path | None, agents: 
                     tracks=(settings[name],),
                     identity=(settings[name],),
                 )
-                alone_runs.append((name, *_run_timed(job)))
+                alone_by_round[r][name].append(_run_timed(job)[2])
         for m, tl in crops:  # warm-up: tiles decoded and cached
             raster.crop(m, tl, size_px=(w, h))
+        crop_by_round.append([])
         for _ in range(repeats):
             t0 = time.perf_counter()
             for m, tl in crops:
                 raster.crop(m, tl, size_px=(w, h))
-            crop_passes.append(time.perf_counter() - t0)
+            crop_by_round[r].append(time.perf_counter() - t0)
+    none_runs = [x for rnd in none_by_round for x in rnd]
+    all_runs = [x for rnd in all_by_round for x in rnd]
+    crop_passes = [x for rnd in crop_by_round for x in rnd]
 
     stage_ms = {
         k: 1e3 * median(s[k] for _, _, s in none_runs) / n for k in ("scenes", "tracks:none", "static", "identity:none")
@@ -156,67 +166,108 @@ def real_scene(tmp: Path, rounds: int, repeats: int, l5py: Path | None, agents: 
         "all_settings_ms_per_frame": 1e3 * median(w for w, _, _ in all_runs) / n,
         "all_settings_count": len(job_all.tracks),
         "none_wall_s_per_pass": [w for w, _, _ in none_runs],
+        "none_wall_s_per_round": [[w for w, _, _ in rnd] for rnd in none_by_round],
     }
     ours["none_plus_map_ms_per_frame"] = ours["none_ms_per_frame"] + ours["map_crop_ms_per_frame"]
+    l5_rounds = [x for x in l5_by_round if x is not None]
     l5 = _pool_l5kit(l5_rounds) if l5_rounds else {}
     out: dict = {"lyftprep": ours, "l5kit": l5, "l5kit_rounds": len(l5_rounds), "rounds": rounds, "repeats": repeats}
     if l5_rounds:
         out["l5kit_versions"] = l5_rounds[0].get("versions")
     if l5:
-        box = l5["ego_getitem_box_debug"]
-        out["ratios"] = {
-            "build_vs_ego_box": ratio(box["ms_per_item"], ours["none_ms_per_frame"]),
-            "build_vs_ego_box_cpu": ratio(box["cpu_ms_per_item"], ours["none_cpu_ms_per_frame"]),
-            "static_stage_vs_box_rasterize": ratio(l5["box_rasterize"]["ms_per_item"], stage_ms["static"]),
-        }
-        if "semantic_rasterize" in l5:
-            out["ratios"]["build_plus_map_vs_ego_box_plus_semantic"] = ratio(
-                box["ms_per_item"] + l5["semantic_rasterize"]["ms_per_item"], ours["none_plus_map_ms_per_frame"]
-            )
-    # part 2: each further setting
-    none_in_all = median(_none_seconds(s) for _, _, s in all_runs)
-    none_alone = median(_none_seconds(s) for _, _, s in none_runs)
+        passes = _ratio_passes(l5_by_round, none_by_round, crop_by_round, n)
+        out["ratio_passes"] = passes
+        out["ratio_spreads"] = {k: goals.spread(v) for k, v in passes.items()}
+        out["ratios"] = {k: s["median"] for k, s in out["ratio_spreads"].items() if s}
+    # part 2: each further setting, as a fraction of `none`: one value per pass (the same task's `none` for the
+    # in-task fraction; the `none` task of the same round and pass for *alone*)
     rows = []
     for s in job_all.tracks[1:]:
         tr = median(x[f"tracks:{s.name}"] for _, _, x in all_runs)
         idn = median(x[f"identity:{s.name}"] for _, _, x in all_runs)
+        fractions = [(x[f"tracks:{s.name}"] + x[f"identity:{s.name}"]) / _none_seconds(x) for _, _, x in all_runs]
         row = {
             "setting": s.name,
             "kind": s.kind,
             "tracks_ms_per_frame": 1e3 * tr / n,
             "identity_ms_per_frame": 1e3 * idn / n,
-            "fraction_of_none": (tr + idn) / none_in_all,
+            "fraction_of_none": median(fractions),
+            "fraction_of_none_spread": goals.spread(fractions),
         }
-        alone = [x for name, _, _, x in alone_runs if name == s.name]
-        if alone:
-            a = median(x["scenes"] + x[f"tracks:{s.name}"] + x[f"identity:{s.name}"] for x in alone)
-            row["alone_ms_per_frame"] = 1e3 * a / n
-            row["alone_fraction_of_none"] = a / none_alone
+        if s.name in INCREMENTAL_SETTINGS:
+            alone = [[x["scenes"] + x[f"tracks:{s.name}"] + x[f"identity:{s.name}"] for x in rnd[s.name]]
+                     for rnd in alone_by_round]  # fmt: skip
+            nones = [[_none_seconds(x) for _, _, x in rnd] for rnd in none_by_round]
+            alone_fr = goals.paired_ratios(alone, nones)
+            row["alone_ms_per_frame"] = 1e3 * median(x for rnd in alone for x in rnd) / n
+            row["alone_fraction_of_none"] = median(alone_fr)
+            row["alone_fraction_of_none_spread"] = goals.spread(alone_fr)
         rows.append(row)
+    all_vs_none = goals.paired_ratios([[c for _, c, _ in rnd] for rnd in all_by_round],
+                                      [[c for _, c, _ in rnd] for rnd in none_by_round])  # fmt: skip
     out["noise"] = {
-        "none_ms_per_frame_in_all_task": 1e3 * none_in_all / n,
+        "none_ms_per_frame_in_all_task": 1e3 * median(_none_seconds(s) for _, _, s in all_runs) / n,
         "settings": rows,
-        "all_vs_none_cpu": median(c for _, c, _ in all_runs) / median(c for _, c, _ in none_runs),
+        "all_vs_none_cpu": median(all_vs_none),
+        "all_vs_none_cpu_passes": all_vs_none,
+        "all_vs_none_cpu_spread": goals.spread(all_vs_none),
     }
     return out
+
+
+def _ratio_passes(l5_by_round: list, none_by_round: list, crop_by_round: list, n: int) -> dict[str, list[float]]:
+    """l5kit ÷ lyftprep per frame, one ratio per pass: pass *i* of each side in one round (``goals.paired_ratios``)."""
+
+    def l5(key: str, field: str = "wall_s_per_repeat") -> list[list[float] | None]:
+        out = []
+        for rnd in l5_by_round:
+            m = (rnd or {}).get("results", {}).get(key)
+            out.append([1e3 * x / m["n_items"] for x in m[field]] if m else [])
+        return out
+
+    def ours(fn) -> list[list[float]]:
+        return [[1e3 * fn(run) / n for run in rnd] for rnd in none_by_round]
+
+    box, box_cpu, sem = (
+        l5("ego_getitem_box_debug"),
+        l5("ego_getitem_box_debug", "cpu_s_per_repeat"),
+        l5("semantic_rasterize"),
+    )
+    wall, cpu = ours(lambda x: x[0]), ours(lambda x: x[1])
+    crop = [[1e3 * c / n for c in rnd] for rnd in crop_by_round]
+    passes = {
+        "build_vs_ego_box": goals.paired_ratios(box, wall),
+        "build_vs_ego_box_cpu": goals.paired_ratios(box_cpu, cpu),
+        "static_stage_vs_box_rasterize": goals.paired_ratios(l5("box_rasterize"), ours(lambda x: x[2]["static"])),
+    }
+    if any(sem):
+        passes["build_plus_map_vs_ego_box_plus_semantic"] = goals.paired_ratios(
+            [[a + b for a, b in zip(x, y)] for x, y in zip(box, sem)],
+            [[a + b for a, b in zip(x, y)] for x, y in zip(wall, crop)],
+        )
+    return {k: v for k, v in passes.items() if v}
 
 
 # ---------------------------------------------------------------------------------------------------- 1b: CLI path
 # Both sizes span at least two shards (8 scenes each), so both runs start every embedded worker and the start-up
 # cancels out of the marginal (at 4 scenes a single shard would start one worker of two).
 CLI_SCALES = (16, 48)
+QUICK_CLI_SCALES = (16, 32)
 
 
-def cli_path(tmp: Path, rounds: int, worker_counts: tuple[int, ...] = (2, 1)) -> dict:
-    """``lyftprep build --noise none`` as users run it: fresh processes, the real scene repeated 16× and 48×
+def cli_path(
+    tmp: Path, rounds: int, worker_counts: tuple[int, ...] = (2, 1), scales: tuple[int, int] = CLI_SCALES
+) -> dict:
+    """``lyftprep build --noise none`` as users run it: fresh processes, the real scene repeated ``scales`` times
     (shards of the default size), marginal CPU (user + system of the whole process tree) per frame between the
-    two sizes, so start-up (interpreter, imports, cluster, map raster) cancels out."""
+    two sizes, so start-up (interpreter, imports, cluster, map raster) cancels out; one marginal per round (the
+    two sizes of one round run back to back)."""
     from lyftprep.synth.repeat import repeat_store
 
     features, _ = default_catalog_parts()
     frames = {}
     catalogs = {}
-    for n in CLI_SCALES:
+    for n in scales:
         spec = {
             "store": repeat_store(SAMPLE_DIR / "single_scene.zarr", tmp / f"real-x{n}.zarr", n),
             "map": str(SAMPLE_DIR / "maps" / "map_a.pb"),
@@ -227,7 +278,7 @@ def cli_path(tmp: Path, rounds: int, worker_counts: tuple[int, ...] = (2, 1)) ->
     runs: dict[str, list[dict]] = {}
     for _ in range(rounds):
         for w in worker_counts:
-            for n in CLI_SCALES:  # interleaved, so a noisy spell hits every size alike
+            for n in scales:  # interleaved, so a noisy spell hits every size alike
                 shutil.rmtree(tmp / f"cache-cli-{n}", ignore_errors=True)
                 usage: dict = {}
                 cmd = [sys.executable, "-m", "lyftprep", "build", "--catalog", str(catalogs[n]), "--workers", str(w),
@@ -237,14 +288,16 @@ def cli_path(tmp: Path, rounds: int, worker_counts: tuple[int, ...] = (2, 1)) ->
                 if rc != 0:
                     raise SystemExit(f"error: {' '.join(cmd)} failed:\n{(tmp / 'cli.log').read_text()[-2000:]}")
                 runs.setdefault(f"{n}:{w}", []).append({"cpu_s": cpu, "wall_s": time.perf_counter() - t0, **usage})
-    a, b = CLI_SCALES
-    out: dict = {"scales": list(CLI_SCALES), "rounds": rounds, "runs": runs, "workers": {}}
+    a, b = scales
+    out: dict = {"scales": list(scales), "rounds": rounds, "runs": runs, "workers": {}}
     for w in worker_counts:
         lo, hi = runs[f"{a}:{w}"], runs[f"{b}:{w}"]
         d = frames[b] - frames[a]
+        per_round = [1e3 * (y["cpu_s"] - x["cpu_s"]) / d for x, y in zip(lo, hi)]
         out["workers"][str(w)] = {
-            "marginal_cpu_ms_per_frame": 1e3 * (median(r["cpu_s"] for r in hi) - median(r["cpu_s"] for r in lo)) / d,
-            "marginal_sys_ms_per_frame": 1e3 * (median(r["sys_s"] for r in hi) - median(r["sys_s"] for r in lo)) / d,
+            "marginal_cpu_ms_per_frame": median(per_round),
+            "marginal_cpu_ms_per_frame_rounds": per_round,
+            "marginal_sys_ms_per_frame": 1e3 * median(y["sys_s"] - x["sys_s"] for x, y in zip(lo, hi)) / d,
             "wall_s": {str(a): median(r["wall_s"] for r in lo), str(b): median(r["wall_s"] for r in hi)},
         }
     return out

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 
 from benchmarks import goals, ratio
-from benchmarks.buildbench.scaling import FLAT_CRITERION, flatness
+from benchmarks.buildbench.scaling import FLAT_CRITERION, FLAT_MARGINAL_GROWTH, flatness
 from benchmarks.goals import judge
 
 
@@ -28,21 +28,65 @@ def _x(v) -> str:
     return "–" if v is None else f"{v:.1f}×"
 
 
-def _met(ok: bool | None) -> str:
-    return "not measured" if ok is None else ("**met**" if ok else "**not met**")
+def _met(verdict: bool | str | None) -> str:
+    v = goals.verdict_of(verdict)
+    return "not measured" if v is None else f"**{v}**"
+
+
+def _sx(s: dict | None, fmt: str = "{:.1f}", unit: str = "×", what: str = "passes") -> str:
+    """A spread as a table cell: "8.5× (7.9–9.1, 4 passes)"."""
+    if not s:
+        return "–"
+    mid = fmt.format(s["median"]) + unit
+    if s["n"] == 1:
+        return f"{mid} (one pass)"
+    return f"{mid} ({fmt.format(s['min'])}–{fmt.format(s['max'])}, {s['n']} {what})"
+
+
+def _ratio_passes(real: dict, key: str) -> list[float]:
+    """The per-pass ratios of ``key`` (an older saved run without them: its one ratio, a spread of one)."""
+    got = (real.get("ratio_passes") or {}).get(key)
+    if got:
+        return got
+    v = (real.get("ratios") or {}).get(key)
+    return [] if v is None else [v]
+
+
+def _pct(row: dict, key: str) -> str:
+    sp = row.get(f"{key}_spread")
+    if sp:
+        return _sx({k: 100 * v if k != "n" else v for k, v in sp.items()}, "{:.1f}", " %")
+    return _f(row.get(key) and 100 * row[key], ".1f", " %")
+
+
+def _all_vs_none(nz: dict) -> list[float]:
+    return nz.get("all_vs_none_cpu_passes") or [nz["all_vs_none_cpu"]]
+
+
+def _ratio_cell(real: dict, key: str) -> str:
+    return _sx(goals.spread(_ratio_passes(real, key)))
+
+
+def _cli_ratios(cli_w: dict, num: float | None, den: float | None) -> list[float]:
+    """Per CLI round: ``num`` ÷ that round's marginal (``den`` None) or that round's marginal ÷ ``den``."""
+    per_round = cli_w.get("marginal_cpu_ms_per_frame_rounds") or [cli_w["marginal_cpu_ms_per_frame"]]
+    if den is None:
+        return [v for v in (ratio(num, m) for m in per_round) if v is not None]
+    return [v for v in (ratio(m, den) for m in per_round) if v is not None]
 
 
 def markdown(res: dict) -> str:
     out: list[str] = []
     real = res.get("real")
     if real:
-        o, l5, ra = real["lyftprep"], real.get("l5kit", {}), real.get("ratios", {})
+        o, l5 = real["lyftprep"], real.get("l5kit", {})
         out += [
             "### Build cost per frame, real scene (one core)",
             "",
             f"{o['n_samples']} samples (frames {o['frames'][0]}–{o['frames'][1]}), 512² at 0.25 m/px, P = 11, "
             f"H = 50; {real['rounds']} alternating rounds of l5kit then lyftprep, {real['repeats']} timed passes "
-            "each after a warm-up; medians of all passes.",
+            "each after a warm-up; ms are medians of all passes; each ratio is one per pass (pass *i* of l5kit's "
+            "round over pass *i* of lyftprep's), its median (min–max).",
             "",
             "| what | lyftprep ms/frame | l5kit ms/frame | l5kit ÷ lyftprep |",
             "|---|---:|---:|---:|",
@@ -51,17 +95,18 @@ def markdown(res: dict) -> str:
         out.append(
             "| **all three models' inputs + targets, `none`, computed and written** vs `EgoDataset.__getitem__` "
             f"(box_debug) | {o['none_ms_per_frame']:.2f} | {_f(box and box['ms_per_item'])} | "
-            f"**{_x(ra.get('build_vs_ego_box'))}** |"
+            f"**{_ratio_cell(real, 'build_vs_ego_box')}** |"
         )
         out.append(
             f"| same, CPU time | {o['none_cpu_ms_per_frame']:.2f} | {_f(box and box['cpu_ms_per_item'])} | "
-            f"{_x(ra.get('build_vs_ego_box_cpu'))} |"
+            f"{_ratio_cell(real, 'build_vs_ego_box_cpu')} |"
         )
         st = o["none_stage_ms_per_frame"]
         br = l5.get("box_rasterize")
         out.append(
             f"| static stage only (label rasters, targets, agents; written) vs `BoxRasterizer.rasterize` | "
-            f"{st['static']:.2f} | {_f(br and br['ms_per_item'])} | {_x(ra.get('static_stage_vs_box_rasterize'))} |"
+            f"{st['static']:.2f} | {_f(br and br['ms_per_item'])} | "
+            f"{_ratio_cell(real, 'static_stage_vs_box_rasterize')} |"
         )
         sem = l5.get("semantic_rasterize")
         out.append(
@@ -69,7 +114,7 @@ def markdown(res: dict) -> str:
             f"+ `SemanticRasterizer.rasterize` ({_f(sem and sem['ms_per_item'])}) | "
             f"{o['none_plus_map_ms_per_frame']:.2f} | "
             f"{_f(box and sem and box['ms_per_item'] + sem['ms_per_item'])} | "
-            f"{_x(ra.get('build_plus_map_vs_ego_box_plus_semantic'))} |"
+            f"{_ratio_cell(real, 'build_plus_map_vs_ego_box_plus_semantic')} |"
         )
         es = l5.get("ego_getitem_semantic_debug")
         if es:
@@ -99,7 +144,7 @@ def markdown(res: dict) -> str:
             "",
             f"In a task building all settings (`none` = {nz['none_ms_per_frame_in_all_task']:.2f} ms/frame there; the "
             "sample structure is computed once and shared); *alone* = a task building only that setting (scene read "
-            "and structure included), as when one setting is added later.",
+            "and structure included), as when one setting is added later. Fractions: one per pass, median (min–max).",
             "",
             "| setting | tracks ms/frame | identity ms/frame | fraction of `none` | alone ms/frame | alone fraction |",
             "|---|---:|---:|---:|---:|---:|",
@@ -107,8 +152,8 @@ def markdown(res: dict) -> str:
         for s in nz["settings"]:
             out.append(
                 f"| {s['setting']} | {s['tracks_ms_per_frame']:.3f} | {s['identity_ms_per_frame']:.3f} | "
-                f"{100 * s['fraction_of_none']:.1f} % | {_f(s.get('alone_ms_per_frame'), '.3f')} | "
-                f"{_f(s.get('alone_fraction_of_none') and 100 * s['alone_fraction_of_none'], '.1f', ' %')} |"
+                f"{_pct(s, 'fraction_of_none')} | {_f(s.get('alone_ms_per_frame'), '.3f')} | "
+                f"{_pct(s, 'alone_fraction_of_none')} |"
             )
     cl = res.get("cli")
     if cl and real:
@@ -122,7 +167,8 @@ def markdown(res: dict) -> str:
             f"`lyftprep build --noise none` in a fresh process per run (embedded Dask cluster), the real scene "
             f"repeated {a}× and {b}× (shards of the default size); marginal CPU per frame = (CPU of the {b}× run "
             f"− CPU of the {a}× run) ÷ the {246 * (b - a)} frames between them, user + system of the whole process "
-            f"tree (driver and workers), so start-up cancels out; medians of {cl['rounds']} interleaved rounds.",
+            f"tree (driver and workers), so start-up cancels out; one marginal per round ({cl['rounds']} interleaved "
+            "rounds): its median (min–max), the ratios against the in-process and l5kit medians.",
             "",
             "| path | CPU ms/frame | of which system | ÷ in-process | l5kit box-only ÷ this (CPU) |",
             "|---|---:|---:|---:|---:|",
@@ -130,11 +176,13 @@ def markdown(res: dict) -> str:
             f"{_x(ratio(box and box['cpu_ms_per_item'], o['none_cpu_ms_per_frame']))} |",
         ]
         for w, c in cl["workers"].items():
+            inproc = o["none_cpu_ms_per_frame"]
+            marginals = c.get("marginal_cpu_ms_per_frame_rounds") or [c["marginal_cpu_ms_per_frame"]]
             out.append(
-                f"| **`lyftprep build`, {w} worker(s)** | **{c['marginal_cpu_ms_per_frame']:.2f}** | "
+                f"| **`lyftprep build`, {w} worker(s)** | **{_sx(goals.spread(marginals), '{:.2f}', '', 'rounds')}** | "
                 f"{c['marginal_sys_ms_per_frame']:.2f} | "
-                f"{_x(ratio(c['marginal_cpu_ms_per_frame'], o['none_cpu_ms_per_frame']))} | "
-                f"**{_x(ratio(box and box['cpu_ms_per_item'], c['marginal_cpu_ms_per_frame']))}** |"
+                f"{_sx(goals.spread(_cli_ratios(c, None, inproc)), '{:.2f}', '×', 'rounds')} | "
+                f"**{_sx(goals.spread(_cli_ratios(c, box and box['cpu_ms_per_item'], None)), what='rounds')}** |"
             )
         if box:
             out.append(
@@ -142,7 +190,8 @@ def markdown(res: dict) -> str:
             )
         nz = real["noise"]
         out += ["", f"All {o['all_settings_count']} settings of `catalog.yaml` in one task: "
-                f"**{nz['all_vs_none_cpu']:.2f}×** the CPU of `none` alone (in-process, the same shard)."]  # fmt: skip
+                f"**{_sx(goals.spread(_all_vs_none(nz)), '{:.2f}')}** the CPU of `none` alone (in-process, the same "
+                "shard; one ratio per pass)."]  # fmt: skip
     by = res.get("bytes")
     if by:
         out += ["", "### Bytes", ""]
@@ -216,17 +265,18 @@ def markdown(res: dict) -> str:
             "seconds summed over tasks; map s = the one-off global map raster inside the wall. Peak RSS: the "
             "kernel's high-water mark (VmHWM) of each worker process and of the driver, sampled every 50 ms.",
             "",
-            "| scenes | workers | agent rows | wall s | of which map s | wall s/scene | CPU s/scene | worker-s/scene |"
-            " peak RSS per worker MB | driver peak RSS MB |",
-            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+            "| round | scenes | workers | agent rows | wall s | of which map s | wall s/scene | CPU s/scene | "
+            "worker-s/scene | peak RSS per worker MB | driver peak RSS MB |",
+            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
         ]
         for r in sc["runs"]:
             if r.get("failed"):
-                out.append(f"| {r['scenes']} | {r['workers']} | failed | | | | | | | |")
+                out.append(f"| {r.get('round', 0) + 1} | {r['scenes']} | {r['workers']} | failed | | | | | | | |")
                 continue
             peaks = "/".join(f"{p / 2**20:.0f}" for p in sorted(r["worker_peak_rss_bytes"]))
             out.append(
-                f"| {r['scenes']} | {r['workers']} | {r['agent_rows']:,} | {r['wall_s']:.1f} | "
+                f"| {r.get('round', 0) + 1} | {r['scenes']} | {r['workers']} | {r['agent_rows']:,} | "
+                f"{r['wall_s']:.1f} | "
                 f"{r['map_raster_s']:.1f} | "
                 f"{r['wall_s_per_scene']:.2f} | {r['cpu_s_per_scene']:.2f} | {r['worker_s_per_scene']:.2f} | "
                 f"{peaks} | "
@@ -240,16 +290,21 @@ def markdown(res: dict) -> str:
                 f"{max(loads):.1f}. Other sessions' work shares these cores, so a second worker only helps as far "
                 "as a core is free.",
             ]
-        out += ["", f"Flat per-scene cost ({sc['criterion']}):", ""]
+        out += ["", f"Flat per-scene cost ({sc['criterion']}; judged on every round):", ""]
         for w, f in sc["flat"].items():
-            cells = ", ".join(
-                f"{a}→{b}: {c:.2f} ({wl:.2f})"
-                for (a, b), c, wl in zip(f["doublings"], f["cpu_marginal_s_per_scene"], f["wall_marginal_s_per_scene"])
-            )
-            out.append(
-                f"- {w} worker(s), one more scene costs CPU-s (wall s): {cells}; last ÷ median of the earlier: "
-                f"{_f(f['cpu_growth'])}× CPU ({_f(f['wall_growth'])}× wall) → {_met(f['flat'])}"
-            )
+            for k, fr in enumerate(f.get("rounds") or [f]):
+                cells = ", ".join(
+                    f"{a}→{b}: {c:.2f} ({wl:.2f})"
+                    for (a, b), c, wl in zip(
+                        fr["doublings"], fr["cpu_marginal_s_per_scene"], fr["wall_marginal_s_per_scene"]
+                    )
+                )
+                out.append(
+                    f"- {w} worker(s), round {k + 1}, one more scene costs CPU-s (wall s): {cells}; last ÷ median of "
+                    f"the earlier: {_f(fr['cpu_growth'])}× CPU ({_f(fr['wall_growth'])}× wall)"
+                )
+            growth = _sx(_growth_spread(f), "{:.2f}", "×", "rounds")
+            out.append(f"- {w} worker(s): CPU growth {growth} → {_met(_flat_verdict(f))}")
         if sc["speedup_2_vs_1"]:
             sp = ", ".join(f"N = {n}: {v:.2f}×" for n, v in sc["speedup_2_vs_1"].items())
             out.append(f"- 2 workers vs 1 (wall): {sp}")
@@ -259,29 +314,31 @@ def markdown(res: dict) -> str:
 def targets(res: dict) -> list[dict]:
     """This script's targets, each with its measured value and whether it is met (None: not measured)."""
     out = []
-    ra = (res.get("real") or {}).get("ratios", {})
-    v = ra.get("build_vs_ego_box")
+    real, cl = res.get("real") or {}, res.get("cli")
+    passes = _ratio_passes(real, "build_vs_ego_box")
     out.append(
         {"issue": 4, "target": "build (compute + write, all three models' inputs + targets) ≥ 4× faster than "
-         "l5kit's box-only `EgoDataset.__getitem__`, one core", "value": _x(v),
-         "met": judge(v, goals.BUILD_VS_L5KIT)}
+         "l5kit's box-only `EgoDataset.__getitem__`, one core", "value": goals.spread_text(goals.spread(passes)),
+         "met": judge(passes, goals.BUILD_VS_L5KIT)}
     )  # fmt: skip
-    real, cl = res.get("real") or {}, res.get("cli")
     box = real.get("l5kit", {}).get("ego_getitem_box_debug")
     if real and cl:
         inproc = real["lyftprep"]["none_cpu_ms_per_frame"]
         two = cl["workers"].get("2") or next(iter(cl["workers"].values()))
-        r = ratio(two["marginal_cpu_ms_per_frame"], inproc)
+        rs = _cli_ratios(two, None, inproc)
         out.append({"issue": 12, "target": "CLI marginal CPU per frame ≤ 1.15× the in-process figure",
-                    "value": f"{two['marginal_cpu_ms_per_frame']:.2f} vs {inproc:.2f} ms: {_x(r)}",
-                    "met": judge(r, goals.CLI_VS_IN_PROCESS, at_least=False)})  # fmt: skip
-        v = ratio(box and box["cpu_ms_per_item"], two["marginal_cpu_ms_per_frame"])
+                    "value": f"{two['marginal_cpu_ms_per_frame']:.2f} vs {inproc:.2f} ms: "
+                    f"{goals.spread_text(goals.spread(rs), '{:.2f}').replace('passes', 'rounds')}",
+                    "met": judge(rs, goals.CLI_VS_IN_PROCESS, at_least=False)})  # fmt: skip
+        vs = _cli_ratios(two, box and box["cpu_ms_per_item"], None)
         out.append({"issue": 12, "target": "`none` via the CLI ≥ 6× l5kit's box-only sample per frame (CPU)",
-                    "value": _x(v), "met": judge(v, goals.CLI_VS_L5KIT)})  # fmt: skip
-    if real:
-        v = real["noise"]["all_vs_none_cpu"]
+                    "value": goals.spread_text(goals.spread(vs)).replace("passes", "rounds"),
+                    "met": judge(vs, goals.CLI_VS_L5KIT)})  # fmt: skip
+    if real.get("noise"):
+        vs = _all_vs_none(real["noise"])
         out.append({"issue": 12, "target": "the default catalog's 14 settings ≤ 2× the cost of `none` alone",
-                    "value": f"{v:.2f}×", "met": judge(v, goals.ALL_SETTINGS_VS_NONE, at_least=False)})  # fmt: skip
+                    "value": goals.spread_text(goals.spread(vs), "{:.2f}"),
+                    "met": judge(vs, goals.ALL_SETTINGS_VS_NONE, at_least=False)})  # fmt: skip
     for k, label in (("real", "real scene"), ("sample", "8-scene synthetic sample")):
         b = (res.get("bytes") or {}).get(k)
         if not b:
@@ -309,13 +366,26 @@ def targets(res: dict) -> list[dict]:
     if sc and sc["flat"]:
         vals = "; ".join(
             f"{w} worker(s): one more scene {f['cpu_marginal_s_per_scene'][-1]:.2f} CPU-s at N = "
-            f"{f['doublings'][-1][0]}→{f['doublings'][-1][1]}, {_f(f['cpu_growth'])}× the earlier doublings' median "
-            f"(wall {_f(f['wall_growth'])}×)"
+            f"{f['doublings'][-1][0]}→{f['doublings'][-1][1]} (first round), growth over the earlier doublings' "
+            f"median {_sx(_growth_spread(f), '{:.2f}', '×', 'rounds')}"
             for w, f in sc["flat"].items()
         )
+        growths = [g for f in sc["flat"].values() for g in _growths(f)]
         out.append(
             {"issue": 6, "target": f"flat per-scene build cost, 1 → {max(r['scenes'] for r in sc['runs'])} scenes, "
-             "1 and 2 workers", "value": vals,
-             "met": goals.MET if all(f["flat"] for f in sc["flat"].values()) else goals.MISSED}
+             f"1 and 2 workers (CPU growth ≤ {FLAT_MARGINAL_GROWTH}× in every round)", "value": vals,
+             "met": judge(growths, FLAT_MARGINAL_GROWTH, at_least=False)}
         )  # fmt: skip
     return out
+
+
+def _growths(f: dict) -> list[float]:
+    return [r["cpu_growth"] for r in f.get("rounds") or [f] if r.get("cpu_growth") is not None]
+
+
+def _growth_spread(f: dict) -> dict | None:
+    return goals.spread(_growths(f))
+
+
+def _flat_verdict(f: dict) -> str | None:
+    return judge(_growths(f), FLAT_MARGINAL_GROWTH, at_least=False)

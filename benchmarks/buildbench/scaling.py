@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from benchmarks import REPO, median, ratio
+from benchmarks import REPO, goals, median, ratio
 from benchmarks.buildbench.common import default_catalog_parts, write_catalog
 
 SCALING_SETTINGS = ("none", "idswitch-p0.01-1", "tracker-lyft-10hz")
@@ -24,7 +24,7 @@ QUICK_SCALES = (1, 2, 4, 8)
 # earlier doublings that start at N >= 4 (below that the start-up of the cluster and its workers dominates; the
 # median, because a small-N marginal is a difference of two runs whose ~2-4 CPU-s of start-up varies by itself):
 # flat when the ratio is at most FLAT_MARGINAL_GROWTH. The same ratio for wall time is reported beside it.
-FLAT_MARGINAL_GROWTH = 1.3
+FLAT_MARGINAL_GROWTH = goals.FLAT_MARGINAL_GROWTH
 FLAT_CRITERION = (
     f"the marginal CPU-s of one more scene over the last doubling of N is at most {FLAT_MARGINAL_GROWTH}× the median "
     "marginal over the earlier doublings from N ≥ 4"
@@ -125,7 +125,8 @@ def run_sampled(
     return proc.returncode, peaks, cpu_s
 
 
-def scaling(tmp: Path, scales: tuple[int, ...], worker_counts: tuple[int, ...]) -> dict:
+def scaling(tmp: Path, scales: tuple[int, ...], worker_counts: tuple[int, ...], rounds: int = 1) -> dict:
+    """``rounds`` alternating rounds of every (scenes, workers) run: flatness is judged per round, on the spread."""
     from lyftprep.io import open_store
     from lyftprep.synth import generate_dataset
 
@@ -141,57 +142,60 @@ def scaling(tmp: Path, scales: tuple[int, ...], worker_counts: tuple[int, ...]) 
         agent_rows[n] = int(store.read_frames(f1 - 1, f1)["agent_index_interval"][0][1])
     spec = {"store": str(paths["scenes"]), "map": str(paths["map"]), "meta": str(paths["meta"])}
     runs = []
-    for n in scales:
-        for w in worker_counts:  # interleaved, so a noisy spell hits both worker counts alike
-            cache = tmp / f"cache-scale-{n}-{w}"
-            cat = write_catalog(
-                tmp / f"scale-{n}-{w}.yaml", cache, "synthetic", {**spec, "max_scenes": n}, features,
-                list(SCALING_SETTINGS),
-            )  # fmt: skip
-            out = tmp / f"scale-{n}-{w}.json"
-            code = f"from benchmarks.buildbench.scaling import _driver; _driver({str(cat)!r}, {w}, {str(out)!r})"
-            load = os.getloadavg()[0]
-            rc, peaks, cpu_s = run_sampled([sys.executable, "-c", code])
-            shutil.rmtree(cache, ignore_errors=True)
-            if rc != 0 or not out.exists():
-                runs.append({"scenes": n, "workers": w, "failed": True})
-                continue
-            r = json.loads(out.read_text())
-            worker_peaks = [p["peak_rss_bytes"] for p in peaks.values() if p["kind"] == "worker"]
-            driver_peak = [p["peak_rss_bytes"] for p in peaks.values() if p["kind"] == "driver"]
-            stage_s = sum(r["stage_worker_s"].values())
-            runs.append(
-                {
-                    "scenes": n,
-                    "workers": w,
-                    "samples": n * 246,
-                    "agent_rows": agent_rows[n],
-                    "wall_s": r["wall_s"],
-                    "cpu_s": cpu_s,
-                    "wall_s_per_scene": r["wall_s"] / n,
-                    "cpu_s_per_scene": cpu_s / n,
-                    "worker_s_per_scene": stage_s / n,
-                    "map_raster_s": r["map_raster_s"],
-                    "stage_worker_s": r["stage_worker_s"],
-                    "ran": r["ran"],
-                    "failures": r["failures"],
-                    "worker_peak_rss_bytes": worker_peaks,
-                    "driver_peak_rss_bytes": driver_peak[0] if driver_peak else None,
-                    "rusage_children_maxrss_bytes": r["maxrss_children_bytes"],
-                    "rusage_driver_maxrss_bytes": r["maxrss_self_bytes"],
-                    "loadavg_1min_before": load,
-                }
-            )
+    # interleaved, so a noisy spell hits both worker counts (and every scene count of a round) alike
+    for rnd, n, w in ((rnd, n, w) for rnd in range(rounds) for n in scales for w in worker_counts):
+        cache = tmp / f"cache-scale-{n}-{w}"
+        cat = write_catalog(
+            tmp / f"scale-{n}-{w}.yaml", cache, "synthetic", {**spec, "max_scenes": n}, features,
+            list(SCALING_SETTINGS),
+        )  # fmt: skip
+        out = tmp / f"scale-{rnd}-{n}-{w}.json"
+        code = f"from benchmarks.buildbench.scaling import _driver; _driver({str(cat)!r}, {w}, {str(out)!r})"
+        load = os.getloadavg()[0]
+        rc, peaks, cpu_s = run_sampled([sys.executable, "-c", code])
+        shutil.rmtree(cache, ignore_errors=True)
+        if rc != 0 or not out.exists():
+            runs.append({"round": rnd, "scenes": n, "workers": w, "failed": True})
+            continue
+        r = json.loads(out.read_text())
+        worker_peaks = [p["peak_rss_bytes"] for p in peaks.values() if p["kind"] == "worker"]
+        driver_peak = [p["peak_rss_bytes"] for p in peaks.values() if p["kind"] == "driver"]
+        stage_s = sum(r["stage_worker_s"].values())
+        runs.append(
+            {
+                "round": rnd,
+                "scenes": n,
+                "workers": w,
+                "samples": n * 246,
+                "agent_rows": agent_rows[n],
+                "wall_s": r["wall_s"],
+                "cpu_s": cpu_s,
+                "wall_s_per_scene": r["wall_s"] / n,
+                "cpu_s_per_scene": cpu_s / n,
+                "worker_s_per_scene": stage_s / n,
+                "map_raster_s": r["map_raster_s"],
+                "stage_worker_s": r["stage_worker_s"],
+                "ran": r["ran"],
+                "failures": r["failures"],
+                "worker_peak_rss_bytes": worker_peaks,
+                "driver_peak_rss_bytes": driver_peak[0] if driver_peak else None,
+                "rusage_children_maxrss_bytes": r["maxrss_children_bytes"],
+                "rusage_driver_maxrss_bytes": r["maxrss_self_bytes"],
+                "loadavg_1min_before": load,
+            }
+        )
     flat = flatness(runs, worker_counts)
     speedup = {}
     for n in scales:
-        by_w = {r["workers"]: r for r in runs if r["scenes"] == n and not r.get("failed")}
-        if 1 in by_w and 2 in by_w:
-            speedup[str(n)] = by_w[1]["wall_s"] / by_w[2]["wall_s"]
+        by_w = {(r["round"], r["workers"]): r["wall_s"] for r in runs if r["scenes"] == n and not r.get("failed")}
+        pairs = [by_w[(k, 1)] / by_w[(k, 2)] for k in range(rounds) if (k, 1) in by_w and (k, 2) in by_w]
+        if pairs:
+            speedup[str(n)] = median(pairs)
     return {
         "settings": list(SCALING_SETTINGS),
         "frames_per_scene": 248,
         "generate_s": gen_s,
+        "rounds": rounds,
         "runs": runs,
         "flat": flat,
         "speedup_2_vs_1": speedup,
@@ -200,28 +204,48 @@ def scaling(tmp: Path, scales: tuple[int, ...], worker_counts: tuple[int, ...]) 
 
 
 def flatness(runs: list[dict], worker_counts) -> dict:
-    """Per worker count: the marginal cost of one more scene over each doubling of N, and the flatness verdict."""
+    """Per worker count and round: the marginal cost of one more scene over each doubling of N; the verdict on the
+    spread of the rounds' growth (``goals.judge``: met only when every round's last doubling is flat)."""
     flat = {}
     for w in worker_counts:
-        ok = {r["scenes"]: r for r in runs if r["workers"] == int(w) and not r.get("failed")}
-        steps = list(zip(sorted(ok), sorted(ok)[1:]))
-        if len(steps) < 2:
+        per_round = []
+        for rnd in sorted({r.get("round", 0) for r in runs}):
+            ok = {r["scenes"]: r for r in runs
+                  if r["workers"] == int(w) and r.get("round", 0) == rnd and not r.get("failed")}  # fmt: skip
+            f = _round_flatness(ok)
+            if f is not None:
+                per_round.append(f)
+        if not per_round:
             continue  # one doubling: nothing to compare it with
-
-        def marginal(d, key, ok=ok):
-            return (ok[d[1]][key] - ok[d[0]][key]) / (d[1] - d[0])
-
-        earlier = [d for d in steps[:-1] if d[0] >= 4] or steps[:-1]
-        cpu_ref = median(marginal(d, "cpu_s") for d in earlier)
-        wall_ref = median(marginal(d, "wall_s") for d in earlier)
-        cpu_last, wall_last = marginal(steps[-1], "cpu_s"), marginal(steps[-1], "wall_s")
+        growth = [f["cpu_growth"] for f in per_round if f["cpu_growth"] is not None]
         flat[str(w)] = {
-            "doublings": [list(d) for d in steps],
-            "cpu_marginal_s_per_scene": [marginal(d, "cpu_s") for d in steps],
-            "wall_marginal_s_per_scene": [marginal(d, "wall_s") for d in steps],
-            "reference": [list(d) for d in earlier],
-            "cpu_growth": ratio(cpu_last, cpu_ref),
-            "wall_growth": ratio(wall_last, wall_ref),
-            "flat": cpu_ref > 0 and cpu_last <= FLAT_MARGINAL_GROWTH * cpu_ref,
+            **per_round[0],
+            "rounds": per_round,
+            "cpu_growth": median(growth),
+            "cpu_growth_spread": goals.spread(growth),
+            "wall_growth": median(f["wall_growth"] for f in per_round),
+            "verdict": goals.judge(growth, FLAT_MARGINAL_GROWTH, at_least=False),
         }
     return flat
+
+
+def _round_flatness(ok: dict[int, dict]) -> dict | None:
+    steps = list(zip(sorted(ok), sorted(ok)[1:]))
+    if len(steps) < 2:
+        return None
+
+    def marginal(d, key):
+        return (ok[d[1]][key] - ok[d[0]][key]) / (d[1] - d[0])
+
+    earlier = [d for d in steps[:-1] if d[0] >= 4] or steps[:-1]
+    cpu_ref = median(marginal(d, "cpu_s") for d in earlier)
+    wall_ref = median(marginal(d, "wall_s") for d in earlier)
+    cpu_last, wall_last = marginal(steps[-1], "cpu_s"), marginal(steps[-1], "wall_s")
+    return {
+        "doublings": [list(d) for d in steps],
+        "cpu_marginal_s_per_scene": [marginal(d, "cpu_s") for d in steps],
+        "wall_marginal_s_per_scene": [marginal(d, "wall_s") for d in steps],
+        "reference": [list(d) for d in earlier],
+        "cpu_growth": ratio(cpu_last, cpu_ref) if cpu_ref > 0 else None,
+        "wall_growth": ratio(wall_last, wall_ref),
+    }
