@@ -125,3 +125,23 @@ def test_map_targets_judge_the_crop_and_the_speed_up_on_their_passes():
     crop, speed = run.map_targets({"rows": [dense]})
     assert crop["met"] == goals.EDGE  # one pass of three over 1 ms
     assert speed["met"] == goals.MET and "min 7.0" in speed["value"]
+
+
+@pytest.mark.slow
+def test_every_section_runs_through_benchmarks_run_with_its_quick_options():
+    """run.py drops a quick option a script does not offer (scripts change under it); a section whose script lost
+    one would silently run its full length, or fail: every listed option must be in the script's ``--help``."""
+    import re
+    import subprocess
+    import sys
+
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    for b in BENCHES:
+        script = REPO / "benchmarks" / b.script
+        assert script.is_file(), b.script
+        res = subprocess.run([sys.executable, str(script), "--help"], capture_output=True, text=True, env=env,
+                             cwd=REPO, timeout=300)  # fmt: skip
+        assert res.returncode == 0, f"{b.script} --help: {res.stderr[-800:]}"
+        offered = set(re.findall(r"--[\w-]+", res.stdout))
+        wanted = {a for a in [*b.args, *b.quick_args] if a.startswith("--")} | {"--out"}
+        assert wanted <= offered, f"{b.script} lacks {sorted(wanted - offered)}"
