@@ -260,7 +260,8 @@ def main() -> int:
             "route_km": round(dense.route_length_m / 1000, 2),
             "generate_s": round(gen_s, 2),
         }
-        # the whole route, every 10th frame (lyftprep only): the cost does not depend on where the ego is
+        # the whole route, every 10th frame (lyftprep only, --repeats passes): the cost does not depend on where the
+        # ego is
         full = np.arange(0, len(dense.route_xy_m), 10)
         path = build_or_reuse(pb, w2e, cache)
         fxy = dense.route_xy_m[full]
@@ -268,7 +269,8 @@ def main() -> int:
         mats = [raster_from_world(fxy[k], float(dense.route_yaw_rad[full[k]])) for k in range(len(full))]
         states = [MapRaster(path).encode_faces(f, np.ones(len(f), dtype=bool)) for f in ffaces]
         row["lyftprep_crop_whole_route_every_10m"] = {
-            interp: time_crops(MapRaster(path, interpolation=interp), mats, states, 1) for interp in INTERPOLATIONS
+            interp: time_crops(MapRaster(path, interpolation=interp), mats, states, args.repeats)
+            for interp in INTERPOLATIONS
         }
         rows.append(row)
         shutil.rmtree(cache, ignore_errors=True)
@@ -288,7 +290,7 @@ def _spread_cell(s: dict | None, fmt: str, unit: str = "") -> str:
 
 def _ms_cell(timing: dict) -> str:
     """Median ms per frame (min–max over passes); older results without passes: the median alone."""
-    s = timing.get("spread_ms_per_frame") or goals.spread([timing["median_ms_per_frame"]])
+    s = goals.spread(timing.get("passes_ms_per_frame") or [timing["median_ms_per_frame"]])
     return _spread_cell(s, "{:.3f}")
 
 
