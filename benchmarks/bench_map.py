@@ -290,7 +290,9 @@ def _spread_cell(s: dict | None, fmt: str, unit: str = "") -> str:
 
 def _ms_cell(timing: dict) -> str:
     """Median ms per frame (min–max over passes); older results without passes: the median alone."""
-    s = goals.spread(timing.get("passes_ms_per_frame") or [timing["median_ms_per_frame"]])
+    s = timing.get("spread_ms_per_frame") or goals.spread(
+        timing.get("passes_ms_per_frame") or [timing["median_ms_per_frame"]]
+    )
     return _spread_cell(s, "{:.3f}")
 
 
