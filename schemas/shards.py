@@ -4,8 +4,8 @@ A per-sample tensor is a zarr 3 array of shape ``(n_samples, *inner)``: one inne
 the chunks of a shard's samples in one zarr shard (the sharding codec), and all the arrays of a group in one
 uncompressed zip file (a zarr 3 group that ``zarr.storage.ZipStore`` opens), so a shard of thousands of samples
 is one file per group and a sample is one ranged read per array. Ragged dimensions (agents ``A``, pool rows
-``R``, boxes ``B``, slots ``S``, lit light groups ``T``, label blocks ``L``) are padded to the shard's maximum;
-the true counts are columns of the sample index (``L``'s: the non-zero ``label_block_numbers``). Tables are
+``R``, boxes ``B``, slots ``S``, lit light groups ``T``, label rows ``L``) are padded to the shard's maximum;
+the true counts are columns of the sample index (``L``'s: the non-zero ``label_slots``). Tables are
 Parquet (zstd).
 See ``README.md`` here for the layout in words; bump a group's ``version`` whenever its bytes change meaning.
 """
@@ -86,24 +86,35 @@ EGO_COLUMNS = ("x_m", "y_m", "avail")
 # Identity-free tensors of every sample of a shard (written once per source, whatever the noise settings).
 STATIC = ArrayGroup(
     name="static",
-    version=4,
+    version=5,
     doc="identity-free per-sample tensors",
     arrays=(
         ArrayField(
-            "label_blocks",
-            "label",  # uint8, or uint16 when a shard has a sample with more than 255 slots
-            ("L", 16, 16),
-            "the non-empty 16 x 16 blocks of the (P, H, W) label stack: per history step k (frame t-k), the slot "
-            "of the box covering each pixel (0: none); occupancy is labels > 0; drawn with the present frame's "
-            "raster_from_world; blocks not stored are all 0 (lyftprep.features.label_blocks)",
-        ),
-        ArrayField(
-            "label_block_numbers",
+            "label_steps",
             "block_number",  # uint16 while P * Hb * Wb < 65,535 (the study's 11 x 32 x 32 = 11,264), else int32
             ("L",),
-            "first differences of 1 + each stored block's number, k * Hb * Wb + block row * Wb + block col (Hb, "
-            "Wb = ceil(H / 16), ceil(W / 16)), ascending (so every entry is >= 1 and their running sum is the "
-            "number); 0 pads the shard's L",
+            "the (P, H, W) label stack's non-empty 16 x 16 blocks as rows (lyftprep.features.label_bits): rows "
+            "0 .. n-1 one per block in ascending block number k * Hb * Wb + block row * Wb + block col (Hb, Wb = "
+            "ceil(H / 16), ceil(W / 16)), then one per further slot of a block holding several, ascending; first "
+            "differences of 1 + each row's block number, modular in the dtype (the running sum ascends strictly "
+            "over the block rows); 0 pads the shard's L",
+        ),
+        ArrayField(
+            "label_slots",
+            "label",  # uint8, or uint16 when a shard has a sample with more than 255 slots
+            ("L",),
+            "each row's slot (>= 1): a block row's is the block's greatest slot, a further row's another slot of "
+            "the block; per history step k (frame t-k) the stack holds the slot of the box covering each pixel "
+            "(0: none), drawn with the present frame's raster_from_world; 0 pads (so the rows are the non-zero "
+            "entries)",
+        ),
+        ArrayField(
+            "label_bits",
+            "uint8",
+            ("L", 32),
+            "each row's pixels of its block holding its slot, 16 x 16 row-major as np.packbits bits; a block is "
+            "the sum of its rows' bits times their slots (the rows of a block are disjoint); blocks not stored "
+            "are all 0",
         ),
         ArrayField(
             "agents",
@@ -139,9 +150,11 @@ STATIC = ArrayGroup(
         ),
         ArrayField(
             "boxes",
-            "int32",
+            "pool_index",  # int16 while the shard's pool rows, slots and steps fit it, else int32
             ("B", len(BOX_COLUMNS)),
-            "every box drawn in labels: history step, slot, pool index of its row (-2: the AV)",
+            "every box drawn in labels: history step, slot, pool index of its row (-2: the AV); stored as first "
+            "differences along the boxes, modular in the dtype (a running sum gives the values; "
+            "lyftprep.features.index_deltas)",
             BOX_COLUMNS,
         ),
         ArrayField(
@@ -149,14 +162,15 @@ STATIC = ArrayGroup(
         ),
         ArrayField(
             "history_index",
-            "int32",
+            "pool_index",
             ("A", "P"),
             "pool index of agent a's row at t-k under the dataset's identities (-1: absent): what every noise "
-            "setting's diff edits",
+            "setting's diff edits; stored as first differences along the steps k, modular in the dtype (a running "
+            "sum gives the values; lyftprep.features.index_deltas)",
         ),
         ArrayField(
             "box_link",
-            "int32",
+            "pool_index",
             ("B",),
             "pool index (step 0) of the row at t holding the box's dataset identity (-1: absent at t, -2: the AV): "
             "what every noise setting's diff edits",

@@ -55,6 +55,9 @@ def resolve_dtype(group: ArrayGroup, name: str, dims: Mapping[str, int]) -> np.d
     dtype = group.field(name).dtype
     if dtype == "label":
         return np.dtype(np.uint8 if int(dims.get("S", 0)) <= 255 else np.uint16)
+    if dtype == "pool_index":  # pool indices, slots, steps (and their modular differences) of the shard
+        big = max(int(dims.get("R", 0)), int(dims.get("S", 0)), int(dims.get("P", 0))) + 2
+        return np.dtype(np.int16 if big <= np.iinfo(np.int16).max else np.int32)
     if dtype == "block_number":  # a label block's number (or a difference of two) fits uint16 in common rasters
         hb, wb = -(-int(dims.get("H", 0)) // 16), -(-int(dims.get("W", 0)) // 16)
         return np.dtype(np.uint16 if int(dims.get("P", 0)) * hb * wb < 65_535 else np.int32)

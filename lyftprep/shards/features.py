@@ -15,6 +15,8 @@ import polars as pl
 
 from lyftprep.features.compose import identity_diff
 from lyftprep.features.config import FeatureParams
+from lyftprep.features.index_deltas import narrowed, to_deltas
+from lyftprep.features.label_bits import encode_block_list
 from lyftprep.features.samples import (
     IdentityBlock,
     IdentitySample,
@@ -133,7 +135,11 @@ def _split_diff(setting: np.ndarray, truth: np.ndarray, offsets: np.ndarray) -> 
     return np.split(d, cut[1:-1])
 
 
-def _static_arrays(s: StaticSample, tl_state: np.ndarray, truth: IdentitySample) -> dict[str, np.ndarray]:
+def _static_arrays(
+    s: StaticSample, tl_state: np.ndarray, truth: IdentitySample, index_dtype: np.dtype
+) -> dict[str, np.ndarray]:
+    """One sample's static arrays as stored: label blocks as bit rows (:mod:`lyftprep.features.label_bits`),
+    boxes and history indices as first differences in ``index_dtype`` (:mod:`lyftprep.features.index_deltas`)."""
     agents = np.column_stack([s.xy, s.yaw, s.extent, s.speed_mps, s.nn_dist_m]).astype(np.float32)
     ids = np.column_stack(
         [s.agent_row, s.track_id, s.label.astype(np.int64), s.cell.astype(np.int64), s.cell_rank.astype(np.int64)]
@@ -141,19 +147,21 @@ def _static_arrays(s: StaticSample, tl_state: np.ndarray, truth: IdentitySample)
     targets = np.concatenate([s.targets, s.targets_yaw[..., None]], axis=-1)
     boxes = np.column_stack([s.box_step.astype(np.int32), s.box_slot, s.box_pool]).astype(np.int32)
     ego = np.column_stack([s.ego_xy, s.ego_avail.astype(np.float32)]).astype(np.float32)
+    steps, slots, bits = encode_block_list(s.label_block_numbers, s.label_blocks)
     return {
-        "label_blocks": s.label_blocks,
-        "label_block_numbers": np.diff(s.label_block_numbers.astype(np.int64) + 1, prepend=0),  # 0 pads
+        "label_steps": steps,  # modular: the writer's cast to the stored dtype wraps as the reader's sum does
+        "label_slots": slots,
+        "label_bits": bits,
         "agents": agents.reshape(-1, 7),
         "agent_ids": ids.reshape(-1, 6),
         "targets": targets,
         "targets_avail": s.targets_avail,
         "pool_xy": s.pool_xy,
-        "boxes": boxes.reshape(-1, 3),
+        "boxes": to_deltas(boxes.reshape(-1, 3), 0, index_dtype),
         "ego": ego,
         "tl_state": tl_state,
-        "history_index": truth.history_index,
-        "box_link": truth.box_link,
+        "history_index": to_deltas(truth.history_index, 1, index_dtype),
+        "box_link": narrowed(truth.box_link, index_dtype),
     }
 
 
@@ -180,7 +188,7 @@ def write_static_shard(
     offset = 0
     for scene, frames, lights in zip(scenes, plan.frames, plan.light_states):
         for s, tl in zip(static_samples(scene, params, frames, reuse_labels=True), lights):
-            writer.add(_static_arrays(s, tl, truth.sample(offset)))
+            writer.add(_static_arrays(s, tl, truth.sample(offset), writer.dtype("boxes")))
             t = s.frame_index
             a = s.agent_row.size
             samples["store_index"].append(store_index)

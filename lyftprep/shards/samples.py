@@ -24,6 +24,8 @@ from lyftprep.features.compose import (
     compose_history,
 )
 from lyftprep.features.geometry import invert_rigid, pose_matrices
+from lyftprep.features.index_deltas import from_deltas
+from lyftprep.features.label_bits import decode_block_list
 from lyftprep.features.label_blocks import from_blocks
 from lyftprep.features.trajectories import agent_states
 from lyftprep.schemas.shards import AGENT_FLOAT_COLUMNS, AGENT_INT_COLUMNS
@@ -32,7 +34,7 @@ from lyftprep.shards.arrays import ArrayGroupReader
 INPUTS = ("trackfree", "trackbased", "hybrid")
 # what a sample reads from each group (one read_many per group file: one open-file lookup for all of them)
 _AGENT_ARRAYS = ("agents", "agent_ids", "targets", "targets_avail", "pool_xy", "history_index")
-_BLOCK_ARRAYS = ("label_block_numbers", "label_blocks")
+_BLOCK_ARRAYS = ("label_steps", "label_slots", "label_bits")
 _BOX_ARRAYS = ("boxes", "ego", "box_link")  # track-based inputs only
 _F = {name: i for i, name in enumerate(AGENT_FLOAT_COLUMNS)}
 _I = {name: i for i, name in enumerate(AGENT_INT_COLUMNS)}
@@ -298,7 +300,7 @@ class SampleReader:
         targets = arrays["targets"][:a]
         pool_xy = arrays["pool_xy"][:r]
         xy = agents[:, [_F["x_m"], _F["y_m"]]]
-        history_index = apply_identity_diff(arrays["history_index"], ident["diff"])[:a]
+        history_index = apply_identity_diff(from_deltas(arrays["history_index"], 1), ident["diff"])[:a]
         history, history_avail = compose_history(xy, pool_xy, history_index)
         sample = {
             "sample_id": sid,
@@ -326,19 +328,15 @@ class SampleReader:
     def _box_vectors(self, rec, arrays: dict, ident: dict, pool_xy: np.ndarray):
         """(P, slots + 1, 2) displacement vectors per step and slot (track-based inputs only)."""
         b = int(rec["n_boxes"])
-        box_link = apply_identity_diff(arrays["box_link"], ident["diff"], boxes=True)[:b]
-        boxes, ego = arrays["boxes"][:b], arrays["ego"]
+        box_link = apply_identity_diff(arrays["box_link"].astype(np.int32), ident["diff"], boxes=True)[:b]
+        boxes, ego = from_deltas(arrays["boxes"][:b], 0), arrays["ego"]
         p, n_slots = self.params.history_steps, int(rec["n_slots"])
         return compose_box_vectors(p, n_slots, pool_xy, ego[:, :2], boxes[:, 0], boxes[:, 1], boxes[:, 2], box_link)
 
     def _label_blocks(self, arrays: dict) -> tuple[np.ndarray, np.ndarray]:
-        """(block numbers (n,) int32, blocks (n, 16, 16)) of a sample's label stack: its stored blocks, the
-        shard's padding cut (stored as first differences of the 1-based numbers, every one >= 1; 0 pads)."""
-        steps = arrays["label_block_numbers"]
-        n = int(np.count_nonzero(steps))
-        numbers = np.cumsum(steps[:n], dtype=np.int32)
-        numbers -= 1
-        return numbers, arrays["label_blocks"][:n]
+        """(block numbers (n,) int32, blocks (n, 16, 16)) of a sample's label stack, from its stored bit rows
+        (:mod:`lyftprep.features.label_bits`; the shard's padding cut)."""
+        return decode_block_list(arrays["label_steps"], arrays["label_slots"], arrays["label_bits"])
 
     def _labels(self, arrays: dict, out: np.ndarray | None = None) -> np.ndarray:
         """The dense (P, H, W) label stack, composed from its blocks (into ``out`` when given)."""
@@ -350,7 +348,7 @@ class SampleReader:
         """Dense track-free/hybrid image: map RGB, then occupancy 0/255 (uint8 labels are composed straight into
         the image and thresholded in place)."""
         image = self._new_image(out)
-        u8 = arrays["label_blocks"].dtype == np.uint8
+        u8 = arrays["label_slots"].dtype == np.uint8
         labels = self._labels(arrays, out=image[3:] if u8 else None)
         self._map_chw(sid, image[:3], wfb, tl)
         occupancy_u8(labels, image[3:])
