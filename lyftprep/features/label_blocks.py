@@ -3,7 +3,8 @@
 A sample's (P, H, W) label stack is ~1 % non-zero pixels, clustered in boxes: on the real scene ~600 of the
 11,264 blocks of a 11 × 512² stack hold any, ~150 kB of its 2.9 MB. Decoding the dense stack is bound by
 writing those 2.9 MB (~0.35 ms of zstd a sample, a quarter of a compact sample's load); decoding the blocks
-costs ~0.2 ms with the reads (BENCHMARKS.md, loader breakdown). So shards keep the blocks and their numbers,
+costs ~0.2 ms with the reads (BENCHMARKS.md, loader breakdown). So shards keep the blocks and their numbers
+(stored as bit rows, :mod:`lyftprep.features.label_bits`),
 the dense forms are composed from them (a memset and one scatter: about what the dense decode cost, still
 2.9 MB written), and the compact form ships them to the model's device, where
 :func:`lyftprep.torch.models.compose_labels` scatters them: the loader's core never writes the dense stack.
