@@ -54,33 +54,30 @@ def encode_block_list(
     if n and numbers[-1] + 1 > np.iinfo(step_dtype).max:
         raise ValueError(f"block number {numbers[-1]} does not fit {step_dtype}")
     flat = blocks.reshape(n, _PIXELS)
-    occupied = flat != 0
-    slots = flat.max(axis=1)  # the one per-block reduction; every other step is elementwise or on few blocks
-    # the blocks holding another slot than their greatest: from the pixels that differ (few), not per block
-    odd = flat != slots[:, None]
-    odd &= occupied
-    marked = np.zeros(n, dtype=bool)
-    marked[np.flatnonzero(odd) // _PIXELS] = True
-    multi = np.flatnonzero(marked)
+    slots = flat.max(axis=1)  # the one per-block reduction; the rest is elementwise or on few blocks
+    top = flat == slots[:, None]
+    bits = np.packbits(top.reshape(-1)).reshape(n, ROW_BYTES)  # each block's greatest slot's pixels
+    occupied = np.packbits((flat != 0).reshape(-1)).reshape(n, ROW_BYTES)
+    # the blocks holding another slot too: their occupancy differs from their greatest slot's pixels
+    multi = np.flatnonzero((occupied != bits).view(np.uint64).any(axis=1))
+    empty = slots == 0
+    if empty.any():  # an empty block: one row of slot 1 and no bits
+        bits[empty] = 0
+        slots[empty] = 1
     rows = np.arange(n)
     if multi.size:
         sub = flat[multi]
         width = int(slots[multi].max()) + 1
         if multi.size * width <= _MAX_COUNTS:  # each multi-slot block's pixel count per slot value
             keys = (np.arange(multi.size)[:, None] * width + sub).reshape(-1)
-            counts = np.bincount(keys, minlength=multi.size * width)
-            owner, values = np.divmod(np.flatnonzero(counts), width)
+            owner, values = np.divmod(np.flatnonzero(np.bincount(keys, minlength=multi.size * width)), width)
         else:  # wide uint16 slots: the distinct (block, slot) pairs by sorting
             owner, values = np.divmod(np.unique(np.arange(multi.size)[:, None] * width + sub), width)
         more = (values != 0) & (values != slots[multi][owner])  # the further slots, ascending within a block
         owner, values = owner[more], values[more].astype(flat.dtype)
-        occupied[multi] = sub == slots[multi][:, None]  # a multi-slot block's own row: its greatest slot's pixels
         rows = np.concatenate([rows, multi[owner]])
         slots = np.concatenate([slots, values])
-        bits = np.concatenate([np.packbits(occupied, axis=1), np.packbits(sub[owner] == values[:, None], axis=1)])
-    else:
-        bits = np.packbits(occupied, axis=1)
-    slots[:n][slots[:n] == 0] = 1  # an empty block: one row of slot 1 and no bits
+        bits = np.concatenate([bits, np.packbits(sub[owner] == values[:, None], axis=1)])
     steps = np.diff(numbers[rows] + 1, prepend=0).astype(step_dtype)  # modular where a further row starts
     return steps, slots, bits
 
