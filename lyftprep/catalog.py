@@ -242,6 +242,16 @@ class Catalog:
             identity.append(self._part("identity", noise, shard["key"], n["fingerprint"], "identity.zarr.zip", idx))
         return tuple(static), tuple(identity)
 
+    def detection_paths(self, source: str, noise: str) -> tuple[str, ...]:
+        """Local paths of a detection-noise setting's per-shard noisy rows (its tracks stage's ``tracks.parquet``,
+        DETECTIONS columns), by ``shard_index`` (fetched through :attr:`shard_fetch` from an object store)."""
+        idx = self.source_index(source)
+        by_key = {s["key"]: s for s in self.noise_index(idx.name, noise)["shards"]}
+        return tuple(
+            self._part("tracks", noise, s["key"], by_key[s["key"]]["tracks_fingerprint"], "tracks.parquet", idx)
+            for s in idx.shards
+        )
+
     def _part(self, stage: str, setting: str | None, shard: str, fp: str, part: str, idx: SourceIndex) -> str:
         return self.fs.reader_path(layout.part_key(idx.name, stage, setting, shard, fp, part))
 

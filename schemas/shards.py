@@ -194,6 +194,74 @@ IDENTITY = ArrayGroup(
     ),
 )
 
+SEEN_COLUMNS = ("speed_mps", "nn_dist_m")
+
+# A detection-noise setting's per-sample group (issue 26): what its noisy detections change in the inputs, as
+# differences from the static group where they can be (the label blocks), and the setting's own small indices
+# into its noisy pool (the pool itself is gathered at load from the setting's per-shard detections table, never
+# stored per sample). The sample's agents and targets stay the static group's (pipelines/PROTOCOL.md).
+DETECTION = ArrayGroup(
+    name="detections",
+    version=1,
+    doc="per detection-noise setting: its boxes, indices into its noisy pool, and its changed label blocks",
+    arrays=(
+        ArrayField(
+            "counts", "int32", (3,), "boxes B', highest slot, changed label blocks", ("n_boxes", "n_slots", "n_changed")
+        ),
+        ArrayField(
+            "boxes",
+            "int16",
+            ("BD", len(BOX_COLUMNS)),
+            "every box drawn in the noisy labels: history step, slot, index of its row in the noisy pool (-2: the "
+            "AV); slots number the union of the static window's dataset ids and the noisy rows' ids, so a "
+            "missed or jittered box keeps its static slot",
+            BOX_COLUMNS,
+        ),
+        ArrayField(
+            "box_link",
+            "int16",
+            ("BD",),
+            "noisy-pool index (step 0) of the row at t holding the box's identity under the setting (-1: absent, "
+            "-2: the AV)",
+        ),
+        ArrayField(
+            "history_index",
+            "int16",
+            ("A", "P"),
+            "noisy-pool index of each static agent's history at t-k, followed from its own present detection by "
+            "the setting's identities (-1: absent; the whole row -1 where the present detection is missing)",
+        ),
+        ArrayField(
+            "present",
+            "int8",
+            ("A",),
+            "how many noisy rows of frame t are the agent's own present detection (0: missing, >1: duplicated)",
+        ),
+        ArrayField(
+            "seen",
+            "float32",
+            ("A", len(SEEN_COLUMNS)),
+            "present speed along the setting's identities and nearest-neighbour distance among the noisy "
+            "detections at t, of each agent's present detection (NaN: none)",
+            SEEN_COLUMNS,
+        ),
+        ArrayField(
+            "block_changes",
+            "block_number",
+            ("LD",),
+            "first differences of 1 + the number of every label block whose content differs from the static "
+            "group's (ascending, as label_block_numbers; 0 pads the shard's LD)",
+        ),
+        ArrayField(
+            "changed_blocks",
+            "label",
+            ("LD", 16, 16),
+            "the new contents of those blocks (all 0: the block is empty under the setting), encoded by "
+            "lyftprep.features.label_diff.encode_changed (today the raw slots)",
+        ),
+    ),
+)
+
 SAMPLE_INDEX = Table(
     name="samples",
     version=2,
@@ -288,6 +356,42 @@ TRACKS = Table(
     ),
 )
 
+# One detection-noise setting's noisy rows of a shard's scenes (per shard, written by its tracks stage as its
+# tracks.parquet): the tracks table's columns, then the boxes the setting reports. Stored once per shard, not per
+# sample: a sample's noisy pool (frames t … t − P + 1) is gathered from it at load.
+DETECTIONS = Table(
+    name="detections",
+    version=1,
+    doc="one row per noisy detection of the scenes: its source row, identity and box",
+    sort_by=("store_index", "scene_index", "frame_index"),
+    delta_columns=("frame_index",),
+    columns=(
+        *TRACKS.columns[:3],
+        ColumnField("agent_row", "Int64", "global row in agents of the row it was made from (-1: a false positive)"),
+        ColumnField("track_id_true", "Int64", "dataset id of that row (-1: a false positive)"),
+        *TRACKS.columns[5:],  # track_id, confirmed
+        ColumnField("x_m", "Float64", "world centroid"),
+        ColumnField("y_m", "Float64", "world centroid"),
+        ColumnField("yaw_rad", "Float32", "world heading"),
+        ColumnField("length_m", "Float32", "extent"),
+        ColumnField("width_m", "Float32", "extent"),
+        ColumnField("label_pass", "Boolean", "passes the label filter (drawn, scored as a detection)"),
+    ),
+)
+
+AGENT_DETECTION_INDEX = Table(
+    name="agents_detection",
+    version=1,
+    doc="per detection-noise setting and (sample, agent): what its noisy detections show of the agent",
+    sort_by=("sample_id", "agent_index"),
+    columns=(
+        *AGENT_NOISE_INDEX.columns,
+        ColumnField("present_detections", "Int16", "the agent's own detections at t (0: missing, 2+: duplicated)"),
+        ColumnField("seen_speed_mps", "Float32", "present speed of its detection (null: none, or no past)", True),
+        ColumnField("seen_nn_dist_m", "Float32", "nearest-neighbour distance among the detections (null)", True),
+    ),
+)
+
 # What a sample reader keeps in memory per sample: a flat record (no Python object per sample), written beside
 # the sample index by the index stage and memory-mapped by readers, so DataLoader workers share its pages.
 # world_from_bev is rebuilt from the ego pose (the same function built it); the rest locates the sample's chunks.
@@ -310,7 +414,7 @@ READER_RECORD = (
 )
 READER_VERSION = 1
 
-ARRAY_GROUPS = {g.name: g for g in (STATIC, IDENTITY)}
+ARRAY_GROUPS = {g.name: g for g in (STATIC, IDENTITY, DETECTION)}
 # recorded in every index.json: a reader refuses an index whose shards hold another layout (and names the rebuild)
 GROUP_VERSIONS = {g.name: g.version for g in ARRAY_GROUPS.values()}
-TABLES = {t.name: t for t in (SAMPLE_INDEX, AGENT_INDEX, AGENT_NOISE_INDEX, TRACKS)}
+TABLES = {t.name: t for t in (SAMPLE_INDEX, AGENT_INDEX, AGENT_NOISE_INDEX, TRACKS, DETECTIONS, AGENT_DETECTION_INDEX)}

@@ -344,7 +344,9 @@ def _noise_entries(path: str, base: Path, obj: Any, key: str, depth: int = 0) ->
     return out
 
 
-def _noise(path: str, base: Path, obj: Any) -> tuple[tuple[NoiseSetting, ...], int]:
+def _noise(
+    path: str, base: Path, obj: Any, hooks: dict[str, str] | None = None
+) -> tuple[tuple[NoiseSetting, ...], int]:
     obj = _mapping(path, "noise", obj)
     _check_keys(path, "noise", obj, {"seed", "settings"})
     seed = _int(path, "noise.seed", obj.get("seed", 0), minimum=0)
@@ -359,7 +361,7 @@ def _noise(path: str, base: Path, obj: Any) -> tuple[tuple[NoiseSetting, ...], i
         else:
             raise _fail(path, where, f"expected a setting name or a mapping with 'name', got {entry!r}")
         try:
-            setting = NoiseSetting.parse(name, seed=s_seed, **overrides)
+            setting = NoiseSetting.parse(name, seed=s_seed, hooks=hooks, **overrides)
         except CatalogError as exc:
             raise _fail(path, where, f"{name!r}: {exc.problem}") from None
         if name in settings and settings[name] != setting:
@@ -456,7 +458,7 @@ def load_catalog(
     options = {**_storage_options(path, doc.get("storage_options")), **(storage_options or {})}
     shards = _mapping(path, "shards", doc.get("shards"))
     _check_keys(path, "shards", shards, {"scenes_per_shard", "samples_per_shard", "max_agent_rows_per_shard"})
-    noise, seed = _noise(path, base, doc.get("noise"))
+    noise, seed = _noise(path, base, doc.get("noise"), _noise_hooks(path, doc.get("noise_hooks")))
     sources = _sources(path, base, doc.get("sources"))
     return CatalogConfig(
         path=str(Path(path).resolve()),

@@ -19,6 +19,9 @@ DEFAULTS: dict[str, float] = {
     "tracks:none": 0.33e-6,
     "tracks:idswitch": 0.32e-6,
     "tracks:tracker": 5.9e-6,
+    # not measured: a detection-noise setting runs its noise, then (at most) a tracker; the tracker's cost until
+    # a build of the cache measures its own (BUILD.json)
+    "tracks:detection": 5.9e-6,
     "static": 2.9e-3,  # s per sample: rasters, targets, pool, map state, encode
     "identity": 0.08e-3,  # s per sample and setting
     "task": 0.05,  # s per shard task: fixed costs (zarr metadata, Parquet footers, manifests, fsync)

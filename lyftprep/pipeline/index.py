@@ -23,6 +23,7 @@ from lyftprep.cache.manifest import StageOutput, read_manifest
 from lyftprep.errors import BuildError
 from lyftprep.pipeline.faults import fault_point
 from lyftprep.schemas.shards import (
+    AGENT_DETECTION_INDEX,
     AGENT_INDEX,
     AGENT_NOISE_INDEX,
     GROUP_VERSIONS,
@@ -165,6 +166,7 @@ def write_index(cfg: CatalogConfig, fs: CacheFS, sp: SourcePlan) -> list[dict]:
 def write_noise_index(cfg: CatalogConfig, fs: CacheFS, sp: SourcePlan, setting: NoiseSetting) -> None:
     """One setting's per-agent columns (history steps, switched) for the whole source, and its shard table."""
     name = setting.name
+    table = AGENT_DETECTION_INDEX if setting.kind == "detection" else AGENT_NOISE_INDEX
     manifests = _manifests(fs, sp, "identity", name, f"noise index {sp.name}/{name}")
     bases = sample_bases(_manifests(fs, sp, "static", None, f"noise index {sp.name}/{name}"))
     out = StageOutput(
@@ -176,7 +178,7 @@ def write_noise_index(cfg: CatalogConfig, fs: CacheFS, sp: SourcePlan, setting: 
         for i, spec in enumerate(sp.shards):
             df = _read_part(fs, sp, "identity", name, spec, spec.identity_fp[name], "agents_noise.parquet")
             df = df.with_columns((pl.col("offset").cast(pl.Int64) + int(bases[i])).alias("sample_id"))
-            yield df.select(AGENT_NOISE_INDEX.names)
+            yield df.select(table.names)
 
     staging = out.staging("agents_noise.parquet")
     n = _stream(staging, rows())

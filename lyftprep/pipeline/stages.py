@@ -25,8 +25,11 @@ from lyftprep.io import open_store
 from lyftprep.pipeline.faults import fault_point
 from lyftprep.pipeline.plan import ShardJob, quarantine_record
 from lyftprep.scene import Scene
-from lyftprep.schemas.shards import TRACKS
+from lyftprep.schemas.shards import DETECTIONS, TRACKS
+from lyftprep.shards.detections import detections_frame, noisy_rows, write_detection_shard
 from lyftprep.shards.features import ShardPlan, plan_shard, true_identities, write_identity_shard, write_static_shard
+from lyftprep.tracking.composition import run_setting
+from lyftprep.tracking.perception import apply_parts
 from lyftprep.tracking.settings import NoiseSetting, assign_identities
 from lyftprep.tracking.table import tracks_frame
 
@@ -171,11 +174,21 @@ class ShardTask:
     def build_tracks(self, setting: NoiseSetting) -> int:
         out = self.output("tracks", setting.name, self.job.shard.tracks_fp[setting.name])
         tables, stats = [], []
+        detection = setting.kind == "detection"
         for scene in self.scenes:
-            ident = assign_identities(scene, setting)
-            tables.append(tracks_frame(scene, ident, self.job.shard.store_index))
-            stats.append({"scene_index": scene.scene_index, **{k: _jsonable(v) for k, v in ident.stats.items()}})
-        df = pl.concat(tables) if tables else pl.DataFrame(schema=TRACKS.polars_schema())
+            if detection:  # the noisy rows and their identities (DETECTIONS: the tracks columns, then the boxes)
+                det, ident = run_setting(scene, setting)
+                thr = setting.identity.label_threshold
+                store = self.job.shard.store_index
+                tables.append(detections_frame(scene, det, ident.track_id, ident.confirmed, store, thr))
+                ident_stats = {**det.stats, **ident.stats}
+            else:
+                ident = assign_identities(scene, setting)
+                tables.append(tracks_frame(scene, ident, self.job.shard.store_index))
+                ident_stats = ident.stats
+            stats.append({"scene_index": scene.scene_index, **{k: _jsonable(v) for k, v in ident_stats.items()}})
+        table = DETECTIONS if detection else TRACKS
+        df = pl.concat(tables) if tables else pl.DataFrame(schema=table.polars_schema())
         staging = out.staging("tracks.parquet")
         _write_tracks_parquet(df, staging)
         out.add("tracks.parquet", staging)
@@ -226,6 +239,8 @@ class ShardTask:
         j = self.job
         out = self.output("identity", setting.name, j.shard.identity_fp[setting.name])
         tracks = self.tracks_of(setting.name)
+        if setting.kind == "detection":
+            return self._build_detection(setting, out, tracks)
         ids = []
         by_scene = tracks.partition_by("scene_index", as_dict=True, maintain_order=True)
         for scene in self.scenes:
@@ -240,12 +255,41 @@ class ShardTask:
         plan, truth = self.structure()
         features = out.staging("identity.zarr.zip")
         rows = write_identity_shard(features, self.scenes, ids, j.params, plan, truth)
-        out.add("identity.zarr.zip", features)
-        staging = out.staging("agents_noise.parquet")
-        _write_parquet(rows, staging)
-        out.add("agents_noise.parquet", staging)
-        m = out.publish({"agents": rows.height}, {"setting": setting.name, "dims": plan.dims})
-        return int(m["bytes"])
+        return _publish_identity(out, features, rows, setting, plan)
+
+    def _build_detection(self, setting: NoiseSetting, out: StageOutput, table: pl.DataFrame) -> int:
+        """A detection-noise setting's per-sample group from its noisy rows: the noise is re-applied (pure and
+        seeded: cheap), the identities (a tracker's, say: not cheap) are the table's."""
+        j = self.job
+        by_scene = table.partition_by("scene_index", as_dict=True, maintain_order=True)
+        noisy = []
+        for scene in self.scenes:
+            det = apply_parts(scene, list(setting.parts), setting.seed)
+            sub = by_scene.get((scene.scene_index,))
+            n = 0 if sub is None else sub.height
+            src = np.zeros(0, np.int64) if sub is None else sub["agent_row"].to_numpy()
+            expected = np.where(det.source_row >= 0, det.source_row + scene.agent_row0, -1)
+            if n != det.scene.n_agents or not np.array_equal(src, expected):
+                raise CacheError(
+                    f"detections of scene {scene.scene_index} (setting {setting.name})",
+                    f"{n} rows that do not match the setting's {det.scene.n_agents} noisy rows; rerun `lyftprep build`",
+                )
+            track_id = np.zeros(0, np.int64) if sub is None else sub["track_id"].to_numpy()
+            noisy.append((noisy_rows(scene, det), det.source_row, track_id))
+        plan, truth = self.structure()
+        features = out.staging("identity.zarr.zip")
+        rows = write_detection_shard(features, self.scenes, noisy, j.params, list(plan.structures), plan.dims, truth)
+        return _publish_identity(out, features, rows, setting, plan)
+
+
+def _publish_identity(out: StageOutput, features: str, rows: pl.DataFrame, setting: NoiseSetting, plan) -> int:
+    """An identity stage's outputs (its group and its per-agent rows) added and published; the bytes written."""
+    out.add("identity.zarr.zip", features)
+    staging = out.staging("agents_noise.parquet")
+    _write_parquet(rows, staging)
+    out.add("agents_noise.parquet", staging)
+    m = out.publish({"agents": rows.height}, {"setting": setting.name, "dims": plan.dims})
+    return int(m["bytes"])
 
 
 def failure_record(job: ShardJob, stage: str, exc: BaseException, trace: str = "") -> dict:

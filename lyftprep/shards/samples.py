@@ -25,6 +25,7 @@ from lyftprep.features.compose import (
 )
 from lyftprep.features.geometry import invert_rigid, pose_matrices
 from lyftprep.features.label_blocks import from_blocks
+from lyftprep.features.label_diff import apply_block_difference, decode_changed
 from lyftprep.features.trajectories import agent_states
 from lyftprep.schemas.shards import AGENT_FLOAT_COLUMNS, AGENT_INT_COLUMNS
 from lyftprep.shards.arrays import ArrayGroupReader
@@ -37,6 +38,9 @@ _BOX_ARRAYS = ("boxes", "ego", "box_link")  # track-based inputs only
 _F = {name: i for i, name in enumerate(AGENT_FLOAT_COLUMNS)}
 _I = {name: i for i, name in enumerate(AGENT_INT_COLUMNS)}
 _NO_LIGHTS = np.zeros(0, dtype=np.int32)
+# a detection-noise setting's group (schemas DETECTION): read whole for every input kind
+_DETECTION_ARRAYS = ("counts", "boxes", "box_link", "history_index", "present", "seen", "block_changes",
+                     "changed_blocks")  # fmt: skip
 
 
 class SampleReader:
@@ -78,6 +82,10 @@ class SampleReader:
         self.source, self.noise, self.inputs, self.compact = idx.name, noise, inputs, compact
         self.params = catalog.config.features
         self._static_paths, self._identity_paths = catalog.shard_paths(idx.name, noise)
+        # a detection-noise setting: its per-shard noisy rows give the sample's pool (lyftprep.shards.detections)
+        self._detection = catalog.config.setting(noise).kind == "detection"
+        self._detection_paths = catalog.detection_paths(idx.name, noise) if self._detection else ()
+        self._tables: dict[int, object] = {}
         self._fetch = catalog.shard_fetch  # None on a local cache; else brings a shard into the local cache
         self._records_path = catalog.reader_records_path(idx.name)
         self._records = _load_records(self._records_path)
@@ -103,6 +111,7 @@ class SampleReader:
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state["_readers"] = {}
+        state["_tables"] = {}
         state["_map"] = None
         state["_records"] = None  # re-mapped from its file in the other process, never pickled
         return state
@@ -234,6 +243,8 @@ class SampleReader:
         sid = self.sample_id(i)
         rec = self._records[sid]
         arrays, ident = self._read_arrays(rec)
+        if self._detection:
+            arrays.update({k: ident[k] for k in ("counts", "block_changes", "changed_blocks")})
         wfb = self.world_from_bev(sid)
         sample, pool_xy = self._agents_part(sid, rec, arrays, ident, wfb)
         if self.inputs == "hybrid":
@@ -258,7 +269,10 @@ class SampleReader:
         shard = int(rec["shard_index"])
         st, ident = self._reader(self._static_paths[shard]), self._reader(self._identity_paths[shard])
         names = _AGENT_ARRAYS + _BLOCK_ARRAYS
-        ident_names: tuple[str, ...] = ("diff",)
+        ident_names: tuple[str, ...] = _DETECTION_ARRAYS if self._detection else ("diff",)
+        if self._detection:
+            names = tuple(n for n in names if n not in ("pool_xy", "history_index", "boxes", "box_link"))
+            names += ("ego",) if "ego" not in names else ()
         if self.inputs == "trackbased":
             names += _BOX_ARRAYS
         if self._map_args is not None and int(rec["n_lights"]):
@@ -296,10 +310,20 @@ class SampleReader:
         agents = arrays["agents"][:a]
         ids = arrays["agent_ids"][:a]
         targets = arrays["targets"][:a]
-        pool_xy = arrays["pool_xy"][:r]
         xy = agents[:, [_F["x_m"], _F["y_m"]]]
-        history_index = apply_identity_diff(arrays["history_index"], ident["diff"])[:a]
-        history, history_avail = compose_history(xy, pool_xy, history_index)
+        speed = agents[:, _F["speed_mps"]].copy()
+        if self._detection:
+            pool_xy = self._noisy_pool(rec, wfb)
+            history_index = ident["history_index"][:a].astype(np.int32)
+            # relative to the agent's own present detection (the model never sees the true present position)
+            present = history_index[:, 0] if history_index.shape[1] else np.full(a, -1, dtype=np.int32)
+            ref = np.where((present >= 0)[:, None], pool_xy[np.maximum(present, 0)] if pool_xy.size else xy, xy)
+            history, history_avail = compose_history(ref.astype(np.float32), pool_xy, history_index)
+            speed = ident["seen"][:a, 0].copy()
+        else:
+            pool_xy = arrays["pool_xy"][:r]
+            history_index = apply_identity_diff(arrays["history_index"], ident["diff"])[:a]
+            history, history_avail = compose_history(xy, pool_xy, history_index)
         sample = {
             "sample_id": sid,
             "scene_index": int(rec["scene_index"]),
@@ -310,7 +334,7 @@ class SampleReader:
             "agents_xy": np.ascontiguousarray(xy),
             "agents_yaw": agents[:, _F["yaw_rad"]].copy(),
             "agents_extent": agents[:, [_F["length_m"], _F["width_m"]]].copy(),
-            "agents_speed": agents[:, _F["speed_mps"]].copy(),
+            "agents_speed": speed,
             "agents_track_id": ids[:, _I["track_id"]].copy(),
             "agents_label": ids[:, _I["label"]].copy(),
             "agents_cell": ids[:, [_I["cell_row"], _I["cell_col"]]].copy(),
@@ -323,8 +347,35 @@ class SampleReader:
         }
         return sample, pool_xy
 
+    def _noisy_pool(self, rec, wfb: np.ndarray) -> np.ndarray:
+        """A detection-noise sample's pool from its shard's noisy rows (each shard's table read once)."""
+        from lyftprep.shards.detections import DetectionTable
+
+        shard = int(rec["shard_index"])
+        table = self._tables.get(shard)
+        if table is None:
+            import polars as pl
+
+            path = self._detection_paths[shard]
+            if self._fetch is not None:
+                self._fetch(path)
+            try:
+                df = pl.read_parquet(path, columns=["scene_index", "frame_index", "x_m", "y_m"])
+            except (OSError, pl.exceptions.ComputeError) as exc:
+                raise CacheError(f"cache file '{path}'", f"unreadable ({exc}); rerun `lyftprep build`") from None
+            self._tables.clear()  # one shard's table at a time: shard-aware epochs read a shard's samples together
+            table = self._tables[shard] = DetectionTable(df)
+        return table.pool_xy(int(rec["scene_index"]), int(rec["frame_index"]), self.params.history_steps,
+                             invert_rigid(wfb))  # fmt: skip
+
     def _box_vectors(self, rec, arrays: dict, ident: dict, pool_xy: np.ndarray):
         """(P, slots + 1, 2) displacement vectors per step and slot (track-based inputs only)."""
+        if self._detection:
+            n_boxes, n_slots, _ = (int(v) for v in ident["counts"])
+            boxes = ident["boxes"][:n_boxes].astype(np.int64)
+            link = ident["box_link"][:n_boxes].astype(np.int64)
+            p, ego = self.params.history_steps, arrays["ego"]
+            return compose_box_vectors(p, n_slots, pool_xy, ego[:, :2], boxes[:, 0], boxes[:, 1], boxes[:, 2], link)
         b = int(rec["n_boxes"])
         box_link = apply_identity_diff(arrays["box_link"], ident["diff"], boxes=True)[:b]
         boxes, ego = arrays["boxes"][:b], arrays["ego"]
@@ -338,7 +389,12 @@ class SampleReader:
         n = int(np.count_nonzero(steps))
         numbers = np.cumsum(steps[:n], dtype=np.int32)
         numbers -= 1
-        return numbers, arrays["label_blocks"][:n]
+        blocks = arrays["label_blocks"][:n]
+        if "block_changes" in arrays:  # a detection-noise setting's changed blocks, put over the static ones
+            m = int(arrays["counts"][2])
+            changed = np.cumsum(arrays["block_changes"][:m], dtype=np.int32) - 1
+            return apply_block_difference(numbers, blocks, changed, decode_changed(arrays["changed_blocks"][:m]))
+        return numbers, blocks
 
     def _labels(self, arrays: dict, out: np.ndarray | None = None) -> np.ndarray:
         """The dense (P, H, W) label stack, composed from its blocks (into ``out`` when given)."""
@@ -350,7 +406,10 @@ class SampleReader:
         """Dense track-free/hybrid image: map RGB, then occupancy 0/255 (uint8 labels are composed straight into
         the image and thresholded in place)."""
         image = self._new_image(out)
-        u8 = arrays["label_blocks"].dtype == np.uint8
+        u8 = (
+            arrays["label_blocks"].dtype == np.uint8
+            and arrays.get("changed_blocks", _NO_LIGHTS[:0].view(np.uint8)).dtype == np.uint8
+        )
         labels = self._labels(arrays, out=image[3:] if u8 else None)
         self._map_chw(sid, image[:3], wfb, tl)
         occupancy_u8(labels, image[3:])

@@ -5,7 +5,8 @@ identities with the last part (the dataset's ids where the name has none, a swit
 the noisy boxes), and scores those identities against the clean scene's (``scoring.score_tracks``): ground truth
 are the clean rows that pass the label filter, at their true positions; hypotheses are the noisy rows that pass
 the filter (with their possibly confused labels) and are confirmed, at their noisy positions. No cache is
-involved: these settings are not buildable yet (issue 24).
+involved here; the cache builds them as noise settings of kind ``detection`` (``NoiseSetting.parse`` of such a
+name, :func:`run_setting`; lyftprep.shards.detections).
 """
 
 from __future__ import annotations
@@ -48,6 +49,14 @@ def run_composition(scene: Scene, comp: Composition) -> tuple[Detections, Identi
     """The noisy detections of ``scene`` and their identities under ``comp`` (pure, seeded)."""
     det = apply_parts(scene, comp.parts, comp.seed)
     return det, assign_identities(det.scene, comp.identity)
+
+
+def run_setting(scene: Scene, setting: NoiseSetting) -> tuple[Detections, Identities]:
+    """:func:`run_composition` of a catalog setting of kind ``detection`` (its parts, seed and identity source)."""
+    if setting.kind != "detection":
+        raise ValueError(f"noise setting {setting.name!r} is not a detection-noise setting")
+    det = apply_parts(scene, list(setting.parts), setting.seed)
+    return det, assign_identities(det.scene, setting.identity)
 
 
 # The ground-truth agents a detection-noise setting leaves scored without their own present detection

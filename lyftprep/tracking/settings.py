@@ -22,9 +22,9 @@ from lyftprep.tracking.kalman import track_scene
 from lyftprep.tracking.perception import NoisePart, is_detection_noise, parse_part
 from lyftprep.tracking.presets import PRESETS
 
-KINDS = ("none", "idswitch", "tracker")
+KINDS = ("none", "idswitch", "tracker", "detection")
 # Bump when an algorithm changes its output for the same parameters (part of every fingerprint).
-ALGORITHM_VERSION = {"none": 1, "idswitch": 1, "tracker": 1}
+ALGORITHM_VERSION = {"none": 1, "idswitch": 1, "tracker": 1, "detection": 1}
 
 _IDSWITCH = re.compile(r"idswitch-p(?P<p>[0-9]+(?:\.[0-9]+)?)-(?P<mode>[12N])")
 _TRACKER = re.compile(r"tracker-(?P<preset>[a-z0-9][a-z0-9-]*)")
@@ -58,21 +58,22 @@ class NoiseSetting:
     seed: int = 0
     radius_m: float = 5.0
     label_threshold: float = DEFAULT_FILTER_THRESHOLD  # which rows are detections (tracker classes, partners)
+    # ``detection``: the noise parts in order and the identity source run on the noisy detections (the name)
+    parts: tuple[NoisePart, ...] = ()
+    identity: NoiseSetting | None = None
 
     @classmethod
-    def parse(cls, name: str, seed: int = 0, **overrides) -> NoiseSetting:
-        """A setting from its catalog name; ``overrides`` set other fields (e.g. ``radius_m=3.0``)."""
+    def parse(cls, name: str, seed: int = 0, hooks: dict[str, str] | None = None, **overrides) -> NoiseSetting:
+        """A setting from its catalog name; ``overrides`` set other fields (e.g. ``radius_m=3.0``); ``hooks``: the
+        catalog's ``noise_hooks:`` for a detection-noise composition's ``hook(<name>)`` parts."""
         where = f"noise setting {name!r}"
         if not isinstance(name, str):
             raise CatalogError(where, "a noise setting name must be a string")
         if is_detection_noise(name):
-            parse_detection_noise(name, seed)  # a bad part is named first
-            raise CatalogError(
-                where,
-                "detection-noise settings are not buildable yet: they change the occupancy and the other "
-                "identity-free features, whose storage waits for the cache-size schema bump (issue 24). Run them "
-                "directly with lyftprep.tracking.composition (noise -> identities -> tracking scores)",
-            )
+            parts, identity = parse_detection_noise(name, seed, hooks)  # a bad part is named
+            if overrides:
+                raise CatalogError(where, f"a detection-noise setting takes no fields, got {sorted(overrides)}")
+            return cls(name=name, kind="detection", seed=int(seed), parts=tuple(parts), identity=identity)
         if name == "none":
             setting = cls(name=name, kind="none", seed=seed)
         elif m := _IDSWITCH.fullmatch(name):
@@ -117,6 +118,9 @@ class NoiseSetting:
     def fingerprint(self) -> str:
         """A stable string of everything that affects this setting's output (not the name itself)."""
         v = ALGORITHM_VERSION[self.kind]
+        if self.kind == "detection":
+            noise = "+".join(p.fingerprint() for p in self.parts)
+            return f"detnoise/v{v}/{noise}/seed={self.seed}/identity={self.identity.fingerprint()}"
         if self.kind == "none":
             return f"none/v{v}"
         if self.kind == "idswitch":
@@ -170,7 +174,15 @@ class Identities:
 
 
 def assign_identities(scene: Scene, setting: NoiseSetting) -> Identities:
-    """The stage function: identities of ``scene``'s agent rows under ``setting`` (pure, no I/O)."""
+    """The stage function: identities of ``scene``'s agent rows under ``setting`` (pure, no I/O). A
+    detection-noise setting's identities belong to its noisy rows, not the scene's: see
+    :func:`lyftprep.tracking.composition.run_composition`."""
+    if setting.kind == "detection":
+        raise CatalogError(
+            f"noise setting {setting.name!r}",
+            "a detection-noise setting identifies its noisy detections, not the scene's rows: use "
+            "lyftprep.tracking.composition.run_composition",
+        )
     if setting.kind == "none":
         return Identities(
             track_id=np.asarray(scene.track_id, dtype=np.int64).copy(),

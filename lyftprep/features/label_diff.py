@@ -1,0 +1,57 @@
+"""A label stack stored as the blocks where it differs from another: what a detection-noise setting keeps.
+
+A setting that changes the detections changes the occupancy, but only where a box was missed, added or moved:
+a missed box touches the 1-4 blocks it covered at each step it appears in, so storing the changed 16 × 16
+blocks (:mod:`lyftprep.features.label_blocks`) of the noisy stack against the static group's costs a few blocks
+a sample, not a copy. A block that empties under the setting is stored as a block of zeros.
+
+``encode_changed`` / ``decode_changed`` are the boundary where the changed blocks' bytes are encoded: today
+the raw slot values (zstd'd per sample by the shard writer), to be replaced by the label-block encoding of the
+static group (bits) without touching the difference itself.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def block_difference(
+    base_numbers: np.ndarray, base_blocks: np.ndarray, numbers: np.ndarray, blocks: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(numbers (n,) int32 ascending, blocks (n, 16, 16)) of every block whose content under (``numbers``,
+    ``blocks``) differs from (``base_numbers``, ``base_blocks``); a block present only in the base comes back
+    as zeros. Blocks come in the wider of the two dtypes."""
+    dtype = np.promote_types(base_blocks.dtype, blocks.dtype)
+    union = np.union1d(base_numbers, numbers).astype(np.int64)
+    a = np.zeros((union.size, *base_blocks.shape[1:]), dtype=dtype)
+    b = np.zeros_like(a)
+    a[np.searchsorted(union, base_numbers)] = base_blocks
+    b[np.searchsorted(union, numbers)] = blocks
+    changed = (a != b).reshape(union.size, -1).any(axis=1)
+    return union[changed].astype(np.int32), np.ascontiguousarray(b[changed])
+
+
+def apply_block_difference(
+    base_numbers: np.ndarray, base_blocks: np.ndarray, numbers: np.ndarray, blocks: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The stack's non-empty blocks after the changes (``numbers``, ``blocks``) replace the base's: the inverse
+    of :func:`block_difference` (the base returned as it is when nothing changed)."""
+    if numbers.size == 0:
+        return base_numbers, base_blocks
+    dtype = np.promote_types(base_blocks.dtype, blocks.dtype)
+    keep = ~np.isin(base_numbers, numbers)
+    nonempty = blocks.reshape(blocks.shape[0], -1).any(axis=1)
+    all_numbers = np.concatenate([base_numbers[keep], numbers[nonempty]]).astype(np.int32)
+    all_blocks = np.concatenate([base_blocks[keep].astype(dtype, copy=False), blocks[nonempty].astype(dtype)])
+    order = np.argsort(all_numbers, kind="stable")
+    return all_numbers[order], np.ascontiguousarray(all_blocks[order])
+
+
+def encode_changed(blocks: np.ndarray) -> np.ndarray:
+    """The stored form of a sample's changed blocks (raw slots today; see the module docstring)."""
+    return blocks
+
+
+def decode_changed(stored: np.ndarray) -> np.ndarray:
+    """The changed blocks from their stored form (the inverse of :func:`encode_changed`)."""
+    return stored
