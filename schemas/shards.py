@@ -60,6 +60,9 @@ class Table:
     # integer columns that run in order (consecutive rows, frames): written with Parquet's DELTA_BINARY_PACKED
     # encoding, which stores them in ~0 bytes a row where dictionary + zstd took ~1.6 (the tracks table's agent_row)
     delta_columns: tuple[str, ...] = field(default_factory=tuple)
+    # float columns written with Parquet's BYTE_STREAM_SPLIT encoding (no dictionary): a value's bytes grouped
+    # by position, so zstd finds the shared exponents (world positions: 209 B a sample against 382 on the real scene)
+    split_columns: tuple[str, ...] = field(default_factory=tuple)
 
     @property
     def names(self) -> list[str]:
@@ -196,40 +199,28 @@ IDENTITY = ArrayGroup(
 
 SEEN_COLUMNS = ("speed_mps", "nn_dist_m")
 
-# A detection-noise setting's per-sample group (issue 26): what its noisy detections change in the inputs, as
-# differences from the static group where they can be (the label blocks), and the setting's own small indices
-# into its noisy pool (the pool itself is gathered at load from the setting's per-shard detections table, never
-# stored per sample). The sample's agents and targets stay the static group's (pipelines/PROTOCOL.md).
+# A detection-noise setting's per-sample group (issue 26): what its noisy detections change in the inputs and
+# cannot be recomputed cheaply from its per-shard detections table (DETECTIONS: the noisy pool, the boxes' pool
+# indices, links and the agents' history are computed from it at load): the label blocks as differences from the
+# static group, the boxes' slots, what each agent's detection shows. Agents and targets stay the static group's
+# (pipelines/PROTOCOL.md).
 DETECTION = ArrayGroup(
     name="detections",
     version=1,
-    doc="per detection-noise setting: its boxes, indices into its noisy pool, and its changed label blocks",
+    doc="per detection-noise setting: its boxes' slots, its agents' present detections, its changed label blocks",
     arrays=(
         ArrayField(
             "counts", "int32", (3,), "boxes B', highest slot, changed label blocks", ("n_boxes", "n_slots", "n_changed")
         ),
         ArrayField(
-            "boxes",
-            "int16",
-            ("BD", len(BOX_COLUMNS)),
-            "every box drawn in the noisy labels: history step, slot, index of its row in the noisy pool (-2: the "
-            "AV); slots number the union of the static window's dataset ids and the noisy rows' ids, so a "
-            "missed or jittered box keeps its static slot",
-            BOX_COLUMNS,
-        ),
-        ArrayField(
-            "box_link",
+            "box_slot",
             "int16",
             ("BD",),
-            "noisy-pool index (step 0) of the row at t holding the box's identity under the setting (-1: absent, "
-            "-2: the AV)",
-        ),
-        ArrayField(
-            "history_index",
-            "int16",
-            ("A", "P"),
-            "noisy-pool index of each static agent's history at t-k, followed from its own present detection by "
-            "the setting's identities (-1: absent; the whole row -1 where the present detection is missing)",
+            "slot of every box drawn in the noisy labels, in the order the window index gives them (per history "
+            "step the AV's, then the step's noisy rows passing the filter: lyftprep.shards.detections); slots "
+            "number the union of the static window's dataset ids and the noisy rows' ids, so a missed or moved "
+            "box keeps its static slot. Boxes' pool indices, box links and the agents' history are not stored: "
+            "the reader computes them from the setting's detections table with the build's function",
         ),
         ArrayField(
             "present",
@@ -364,7 +355,8 @@ DETECTIONS = Table(
     version=1,
     doc="one row per noisy detection of the scenes: its source row, identity and box",
     sort_by=("store_index", "scene_index", "frame_index"),
-    delta_columns=("frame_index",),
+    delta_columns=("frame_index", "agent_row"),
+    split_columns=("x_m", "y_m"),
     columns=(
         *TRACKS.columns[:3],
         ColumnField("agent_row", "Int64", "global row in agents of the row it was made from (-1: a false positive)"),
@@ -372,9 +364,6 @@ DETECTIONS = Table(
         *TRACKS.columns[5:],  # track_id, confirmed
         ColumnField("x_m", "Float64", "world centroid"),
         ColumnField("y_m", "Float64", "world centroid"),
-        ColumnField("yaw_rad", "Float32", "world heading"),
-        ColumnField("length_m", "Float32", "extent"),
-        ColumnField("width_m", "Float32", "extent"),
         ColumnField("label_pass", "Boolean", "passes the label filter (drawn, scored as a detection)"),
     ),
 )

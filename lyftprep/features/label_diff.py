@@ -5,9 +5,13 @@ a missed box touches the 1-4 blocks it covered at each step it appears in, so st
 blocks (:mod:`lyftprep.features.label_blocks`) of the noisy stack against the static group's costs a few blocks
 a sample, not a copy. A block that empties under the setting is stored as a block of zeros.
 
-``encode_changed`` / ``decode_changed`` are the boundary where the changed blocks' bytes are encoded: today
-the raw slot values (zstd'd per sample by the shard writer), to be replaced by the label-block encoding of the
-static group (bits) without touching the difference itself.
+``encode_changed`` / ``decode_changed`` are the boundary where the changed blocks' bytes are encoded, given the
+base stack (so an encoding may refer to it): today the raw slot values, zstd'd per sample (level 1) by the shard
+writer. Measured on the real scene (frame 100): XOR with the base block stored fewer non-zero pixels but
+compressed worse (jitter-0.3m's 549 changed blocks 5,859 → 6,712 B; drop-p0.1's 46 blocks 199 → 611 B: scattered
+edge pixels and whole dropped boxes), so it is not used; occupancy bits (``np.packbits``, 90 % of the changed
+blocks hold one slot) took 2,735 B and zstd level 9 on the raw slots 3,710 B. The static group's label-block
+encoding (bits) is meant to replace these two functions without touching the difference itself.
 """
 
 from __future__ import annotations
@@ -47,11 +51,14 @@ def apply_block_difference(
     return all_numbers[order], np.ascontiguousarray(all_blocks[order])
 
 
-def encode_changed(blocks: np.ndarray) -> np.ndarray:
-    """The stored form of a sample's changed blocks (raw slots today; see the module docstring)."""
+def encode_changed(base_numbers: np.ndarray, base_blocks: np.ndarray, numbers: np.ndarray,
+                   blocks: np.ndarray) -> np.ndarray:  # fmt: skip
+    """The stored form of a sample's changed blocks (``numbers``, ``blocks``) against the base stack (raw slots
+    today; see the module docstring)."""
     return blocks
 
 
-def decode_changed(stored: np.ndarray) -> np.ndarray:
+def decode_changed(base_numbers: np.ndarray, base_blocks: np.ndarray, numbers: np.ndarray,
+                   stored: np.ndarray) -> np.ndarray:  # fmt: skip
     """The changed blocks from their stored form (the inverse of :func:`encode_changed`)."""
     return stored

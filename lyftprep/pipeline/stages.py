@@ -26,7 +26,7 @@ from lyftprep.pipeline.faults import fault_point
 from lyftprep.pipeline.plan import ShardJob, quarantine_record
 from lyftprep.scene import Scene
 from lyftprep.schemas.shards import DETECTIONS, TRACKS
-from lyftprep.shards.detections import detections_frame, noisy_rows, write_detection_shard
+from lyftprep.shards.detections import detections_frame, noisy_rows, scene_rows, write_detection_shard
 from lyftprep.shards.features import ShardPlan, plan_shard, true_identities, write_identity_shard, write_static_shard
 from lyftprep.tracking.composition import run_setting
 from lyftprep.tracking.perception import apply_parts
@@ -115,19 +115,21 @@ def _write_parquet(df: pl.DataFrame, path: str) -> None:
     df.write_parquet(path, compression="zstd", compression_level=3, statistics=True)
 
 
-def _write_tracks_parquet(df: pl.DataFrame, path: str) -> None:
+def _write_tracks_parquet(df: pl.DataFrame, path: str, table=TRACKS) -> None:
     """The tracks table, one per setting: its in-order columns delta-encoded, the ids dictionary-encoded, zstd at
-    a higher level (a setting's largest file: about half the default writer's bytes on the real scene)."""
+    a higher level (a setting's largest file: about half the default writer's bytes on the real scene); a
+    detection-noise setting's (DETECTIONS) with its positions byte-stream-split."""
     import pyarrow.parquet as pq
 
-    delta = [c for c in TRACKS.delta_columns if c in df.columns]
+    delta = [c for c in table.delta_columns if c in df.columns]
+    split = [c for c in table.split_columns if c in df.columns]
     pq.write_table(
         df.to_arrow(),
         path,
         compression="zstd",
         compression_level=9,
-        use_dictionary=[c for c in df.columns if c not in delta],
-        column_encoding=dict.fromkeys(delta, "DELTA_BINARY_PACKED"),
+        use_dictionary=[c for c in df.columns if c not in delta and c not in split],
+        column_encoding={**dict.fromkeys(delta, "DELTA_BINARY_PACKED"), **dict.fromkeys(split, "BYTE_STREAM_SPLIT")},
         write_statistics=True,
     )
 
@@ -190,7 +192,7 @@ class ShardTask:
         table = DETECTIONS if detection else TRACKS
         df = pl.concat(tables) if tables else pl.DataFrame(schema=table.polars_schema())
         staging = out.staging("tracks.parquet")
-        _write_tracks_parquet(df, staging)
+        _write_tracks_parquet(df, staging, table)
         out.add("tracks.parquet", staging)
         fault_point("tracks.before-manifest")
         m = out.publish({"tracks": df.height}, {"setting": setting.name, "stats": stats})
@@ -275,7 +277,8 @@ class ShardTask:
                     f"{n} rows that do not match the setting's {det.scene.n_agents} noisy rows; rerun `lyftprep build`",
                 )
             track_id = np.zeros(0, np.int64) if sub is None else sub["track_id"].to_numpy()
-            noisy.append((noisy_rows(scene, det), det.source_row, track_id))
+            thr = setting.identity.label_threshold
+            noisy.append((noisy_rows(scene, det), scene_rows(scene, det, track_id, thr)))
         plan, truth = self.structure()
         features = out.staging("identity.zarr.zip")
         rows = write_detection_shard(features, self.scenes, noisy, j.params, list(plan.structures), plan.dims, truth)

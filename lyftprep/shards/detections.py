@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import polars as pl
@@ -29,7 +30,7 @@ from lyftprep.features.config import FeatureParams
 from lyftprep.features.geometry import transform_points
 from lyftprep.features.label_blocks import candidate_blocks, to_blocks
 from lyftprep.features.label_diff import block_difference, encode_changed
-from lyftprep.features.rasters import AV_SLOT, SampleBoxes, sample_boxes
+from lyftprep.features.rasters import AV_SLOT, SampleBoxes
 from lyftprep.features.samples import (
     AV_LINK,
     NO_LINK,
@@ -37,8 +38,6 @@ from lyftprep.features.samples import (
     SampleStructure,
     SceneGeometry,
     _nearest_neighbour,
-    _pool,
-    _pool_index,
     _speeds,
 )
 from lyftprep.features.trajectories import TrackLookup
@@ -69,25 +68,131 @@ def detections_frame(scene: Scene, det: Detections, track_id: np.ndarray, confir
             "confirmed": np.asarray(confirmed, dtype=bool),
             "x_m": d.centroid_m[:, 0].astype(np.float64),
             "y_m": d.centroid_m[:, 1].astype(np.float64),
-            "yaw_rad": d.yaw_rad.astype(np.float32),
-            "length_m": d.extent_m[:, 0].astype(np.float32),
-            "width_m": d.extent_m[:, 1].astype(np.float32),
             "label_pass": d.label_pass(label_threshold),
         },
         schema=DETECTIONS.polars_schema(),
     )
 
 
-def _slotted_boxes(noisy: Scene, t: int, params: FeatureParams, static_boxes: SampleBoxes) -> SampleBoxes:
-    """The noisy rows' boxes of sample ``t`` with slots over the union of the static window's ids and the noisy
-    rows' (``noisy.track_id``: the source rows' dataset ids, a false positive's fresh one), so a box keeps its
-    static slot and the label stack changes only where the boxes do."""
-    nb = sample_boxes(noisy, t, params)
-    agent = nb.row >= 0
-    tid = np.where(agent, noisy.track_id[np.maximum(nb.row, 0)], -1)
+@dataclass(frozen=True)
+class SceneRows:
+    """One scene's noisy rows as the table stores them (storage order: frame, then row)."""
+
+    offsets: np.ndarray  # (n_frames + 1,) int64: frame f's rows are offsets[f]:offsets[f + 1]
+    source_row: np.ndarray  # (N,) int64: global agents row it was made from (-1: a false positive)
+    track_id: np.ndarray  # (N,) int64: the setting's identity
+    slot_id: np.ndarray  # (N,) int64: the dataset id of its source row (a false positive: a fresh id above them)
+    label_pass: np.ndarray  # (N,) bool
+    xy: np.ndarray  # (N, 2) float64 world centroids
+
+    @classmethod
+    def of_table(cls, df: pl.DataFrame, n_frames: int | None = None) -> SceneRows:
+        frame = df["frame_index"].to_numpy()
+        n = int(frame.max(initial=-1)) + 1 if n_frames is None else int(n_frames)
+        return cls(
+            offsets=np.searchsorted(frame, np.arange(n + 1)).astype(np.int64),
+            source_row=df["agent_row"].to_numpy().astype(np.int64),
+            track_id=df["track_id"].to_numpy().astype(np.int64),
+            slot_id=df["track_id_true"].to_numpy().astype(np.int64),
+            label_pass=df["label_pass"].to_numpy().astype(bool),
+            xy=np.column_stack([df["x_m"].to_numpy(), df["y_m"].to_numpy()]).astype(np.float64).reshape(-1, 2),
+        )
+
+
+@dataclass(frozen=True)
+class WindowIndex:
+    """A sample's indices into its noisy pool (frames t … t − P + 1 of the noisy rows, step-major), computed
+    from the table's columns alone, by the build and by the reader alike (so nothing of it is stored)."""
+
+    pool_rows: np.ndarray  # (R',) rows of the scene's table
+    box_step: np.ndarray  # (B',) the boxes drawn: per step the AV's, then the rows passing the filter
+    box_pool: np.ndarray  # (B',) pool index (AV_LINK: the AV)
+    box_link: np.ndarray  # (B',) pool index (step 0) of the row at t with the box's identity (-1; AV_LINK)
+    history_index: np.ndarray  # (A, P) from each agent's detection shown at t (-1: absent / none shown)
+    present: np.ndarray  # (A,) the agent's own present detections (passing the filter; PROTOCOL.md)
+    present_row: np.ndarray  # (A,) its detection shown at t (a table row; -1: none)
+
+
+def window_index(rows: SceneRows, t: int, p: int, ego_history: bool, agent_rows: np.ndarray,
+                 agent_tracks: np.ndarray) -> WindowIndex:  # fmt: skip
+    """Boxes, box links and the agents' history of sample ``t`` (``agent_rows``, ``agent_tracks``: the static
+    agents' global rows and dataset ids). An agent's *own present detection* is a row of frame t made from its row
+    and passing the filter (counted: ``present``); the detection *shown* for it is the first row of frame t made
+    from its dataset track and passing the filter (its own present detection, or a stale one under latency), and
+    its history follows that row's identity. Identities are looked up as the build's ``TrackLookup`` does: the
+    lowest row of a frame with the id."""
+    n = rows.offsets.size - 1
+    ks = np.arange(p)
+    f = t - ks
+    valid = (f >= 0) & (f < n)
+    fc = np.clip(f, 0, max(n - 1, 0))
+    starts = np.where(valid, rows.offsets[fc], 0)
+    counts = np.where(valid, rows.offsets[fc + 1] - rows.offsets[fc], 0)
+    pool_offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    n_pool = int(pool_offsets[-1])
+    pos = np.arange(n_pool, dtype=np.int64)
+    step_of = np.repeat(ks, counts)
+    pool_rows = np.repeat(starts - pool_offsets[:-1], counts) + pos
+    # boxes: per step (frames t … max(t - P + 1, 0)) the AV's (every step with ego history, else step 0), then
+    # the step's rows that pass the filter, in row order (features.rasters.sample_boxes)
+    steps = int(min(p, t + 1))
+    av_step = ks[:steps] if ego_history else ks[:1]
+    passing = rows.label_pass[pool_rows]
+    key = np.concatenate([av_step * (n_pool + 1), step_of[passing] * (n_pool + 1) + 1 + pos[passing]])
+    order = np.argsort(key, kind="stable")
+    box_step = np.concatenate([av_step, step_of[passing]])[order]
+    box_pool = np.concatenate([np.full(av_step.size, AV_LINK), pos[passing]])[order]
+    # (step, id) -> the step's lowest pool index with that id
+    ids = rows.track_id[pool_rows]
+    uniq, inv = np.unique(ids, return_inverse=True)
+    lk = step_of * (uniq.size + 1) + inv.reshape(-1)
+    lorder = np.argsort(lk, kind="stable")
+    lkeys = lk[lorder]
+
+    def find(step: np.ndarray, tid: np.ndarray) -> np.ndarray:
+        if uniq.size == 0:
+            return np.full(np.shape(tid), NO_LINK, dtype=np.int64)
+        rc = np.minimum(np.searchsorted(uniq, tid), uniq.size - 1)
+        q = step * (uniq.size + 1) + rc
+        at = np.minimum(np.searchsorted(lkeys, q), lkeys.size - 1)
+        hit = (uniq[rc] == tid) & (tid != _NO_ID) & (lkeys[at] == q)
+        return np.where(hit, lorder[at], NO_LINK).astype(np.int64)
+
+    is_av = box_pool == AV_LINK
+    box_id = np.where(is_av, _NO_ID, ids[np.maximum(box_pool, 0)] if n_pool else _NO_ID)
+    box_link = np.where(is_av, AV_LINK, find(np.zeros_like(box_step), box_id))
+    n0 = int(counts[0])
+    own = (rows.source_row[pool_rows[:n0]][None, :] == np.asarray(agent_rows)[:, None]) & passing[None, :n0]
+    present = own.sum(axis=1)
+    shown = (rows.slot_id[pool_rows[:n0]][None, :] == np.asarray(agent_tracks)[:, None]) & passing[None, :n0]
+    first = np.where(shown.any(axis=1), np.argmax(shown, axis=1), -1) if n0 else np.full(len(agent_rows), -1)
+    first_id = np.where(first >= 0, ids[np.maximum(first, 0)] if n_pool else _NO_ID, _NO_ID)
+    history = find(np.broadcast_to(ks, (first.size, p)), np.broadcast_to(first_id[:, None], (first.size, p)))
+    history = np.where(valid[None, :], history, NO_LINK)
+    return WindowIndex(
+        pool_rows=pool_rows,
+        box_step=box_step.astype(np.int64),
+        box_pool=box_pool.astype(np.int64),
+        box_link=box_link.astype(np.int64),
+        history_index=history.astype(np.int64).reshape(-1, p),
+        present=present.astype(np.int64),
+        present_row=np.where(first >= 0, pool_rows[np.maximum(first, 0)] if n0 else -1, -1).astype(np.int64),
+    )
+
+
+_NO_ID = np.iinfo(np.int64).min  # no identity to look up (the AV; an agent without a present detection)
+
+
+def _slots(noisy: Scene, w: WindowIndex, static_boxes: SampleBoxes) -> SampleBoxes:
+    """The window's boxes with slots over the union of the static window's ids and the noisy rows' slot ids
+    (``noisy.track_id``: the source rows' dataset ids, a false positive's fresh one), so a box keeps its static
+    slot and the label stack changes only where the boxes do."""
+    agent = w.box_pool >= 0
+    row = np.where(agent, w.pool_rows[np.maximum(w.box_pool, 0)] if w.pool_rows.size else -1, -1)
+    tid = np.where(agent, noisy.track_id[np.maximum(row, 0)] if noisy.n_agents else -1, -1)
     union = np.union1d(static_boxes.slot_track_id[2:], tid[agent]).astype(np.int64)
     slot = np.where(agent, np.searchsorted(union, tid) + 2, AV_SLOT).astype(np.int64)
-    return SampleBoxes(nb.step, nb.row, slot, int(union.size + 1), np.concatenate([[0, -1], union]).astype(np.int64))
+    return SampleBoxes(w.box_step, row, slot, int(union.size + 1), np.concatenate([[0, -1], union]).astype(np.int64))
 
 
 def _label_blocks(scene: Scene, boxes: SampleBoxes, t: int, params: FeatureParams, rfw: np.ndarray):
@@ -96,72 +201,62 @@ def _label_blocks(scene: Scene, boxes: SampleBoxes, t: int, params: FeatureParam
     return to_blocks(labels, candidate_blocks(fixed, boxes.step, rasters.SUBPIXEL_SHIFT, labels.shape))
 
 
-def _present_detections(noisy: Scene, source_row: np.ndarray, t: int, rows: np.ndarray, threshold: float):
-    """(count (A,), first (A,) noisy row or -1) of each static agent row's own detections in frame t."""
-    r0, r1 = int(noisy.agent_offsets[t]), int(noisy.agent_offsets[t + 1])
-    own = (source_row[r0:r1][None, :] == rows[:, None]) & noisy.label_pass(threshold)[r0:r1][None, :]
-    count = own.sum(axis=1)
-    first = np.where(count > 0, r0 + np.argmax(own, axis=1), -1) if own.shape[1] else np.full(rows.size, -1)
-    return count.astype(np.int64), first.astype(np.int64)
+def scene_rows(scene: Scene, det: Detections, track_id: np.ndarray, label_threshold: float) -> SceneRows:
+    """What the table holds of one scene's noisy rows (without writing it)."""
+    src = det.source_row
+    return SceneRows(
+        offsets=np.asarray(det.scene.agent_offsets, dtype=np.int64),
+        source_row=np.where(src >= 0, src + scene.agent_row0, -1).astype(np.int64),
+        track_id=np.asarray(track_id, dtype=np.int64),
+        slot_id=np.where(src >= 0, scene.track_id[np.maximum(src, 0)], det.scene.track_id).astype(np.int64),
+        label_pass=det.scene.label_pass(label_threshold),
+        xy=np.asarray(det.scene.centroid_m, dtype=np.float64),
+    )
 
 
-def detection_samples(scene: Scene, noisy: Scene, source_row: np.ndarray, track_id: np.ndarray,
-                      params: FeatureParams, structures: list[SampleStructure]):  # fmt: skip
-    """Per sample of the scene: its ``detections`` group arrays (before padding) and its history index.
+def detection_samples(scene: Scene, noisy: Scene, rows: SceneRows, params: FeatureParams,
+                      structures: list[SampleStructure]):  # fmt: skip
+    """Per sample of the scene: its ``detections`` group arrays (before padding) and its window index.
 
-    ``noisy``: the noisy rows, ``track_id`` = their slot ids (:func:`detections_frame`'s ``track_id_true``);
-    ``track_id`` (the argument): the setting's identities of those rows."""
+    ``noisy``: the noisy rows, ``track_id`` = their slot ids (:func:`noisy_rows`); ``rows``: the table's view
+    of them (the setting's identities)."""
     geo = SceneGeometry.of(scene, params)
     p = params.history_steps
-    ks = np.arange(p)
-    track_id = np.asarray(track_id, dtype=np.int64)
-    lookup = TrackLookup(track_id, noisy.agent_frame, noisy.n_frames)
-    identified = dataclasses.replace(noisy, track_id=track_id, _cache={})
+    identified = dataclasses.replace(noisy, track_id=rows.track_id, _cache={})
+    lookup = TrackLookup(rows.track_id, noisy.agent_frame, noisy.n_frames)
     for st in structures:
         t = st.frame
         rfw = geo.raster_from_world[t]
+        w = window_index(rows, t, p, params.render_ego_history, st.rows + scene.agent_row0, scene.track_id[st.rows])
+        if w.pool_rows.size > _I16:
+            raise ValueError(f"scene {scene.scene_index}, frame {t}: {w.pool_rows.size} noisy pool rows exceed int16")
+        boxes = _slots(noisy, w, st.boxes)
         base_numbers, base_blocks = _label_blocks(scene, st.boxes, t, params, rfw)
-        boxes = _slotted_boxes(noisy, t, params, st.boxes)
         numbers, blocks = _label_blocks(noisy, boxes, t, params, rfw)
         changed_numbers, changed = block_difference(base_numbers, base_blocks, numbers, blocks)
-        pool_offsets, pool_row = _pool(noisy, t, p)
-        if pool_row.size > _I16:
-            raise ValueError(f"scene {scene.scene_index}, frame {t}: {pool_row.size} noisy pool rows exceed int16")
-        box_pool = _pool_index(noisy, pool_offsets[boxes.step], t - boxes.step, boxes.row)
-        is_av = boxes.row < 0
-        box_pool = np.where(is_av, AV_LINK, box_pool)
-        present = lookup.rows(np.where(is_av, -1, track_id[np.maximum(boxes.row, 0)]), t)
-        link = _pool_index(noisy, 0, t, np.where(is_av, -1, present))
-        link = np.where(is_av, AV_LINK, link)
-        count, first = _present_detections(noisy, source_row, t, st.rows, params.filter_threshold)
-        seen = first >= 0
-        hist_rows = lookup.rows(track_id[np.maximum(first, 0)][:, None], t - ks[None, :])
-        hist_rows[~seen] = NO_LINK
-        history = _pool_index(noisy, pool_offsets[None, :p], t - ks[None, :], hist_rows)
+        seen = w.present_row >= 0
         speed = np.full(st.rows.size, np.nan, dtype=np.float32)
         nn = np.full(st.rows.size, np.nan, dtype=np.float32)
         if seen.any():
-            speed[seen] = _speeds(identified, lookup, first[seen], t, params)
-            nn[seen] = _nearest_neighbour(noisy, first[seen], t, params)
+            speed[seen] = _speeds(identified, lookup, w.present_row[seen], t, params)
+            nn[seen] = _nearest_neighbour(noisy, w.present_row[seen], t, params)
         yield (
             {
                 "counts": np.array([boxes.step.size, boxes.n_slots, changed_numbers.size], dtype=np.int32),
-                "boxes": np.column_stack([boxes.step, boxes.slot, box_pool]).astype(np.int16).reshape(-1, 3),
-                "box_link": link.astype(np.int16),
-                "history_index": history.astype(np.int16).reshape(-1, p),
-                "present": np.minimum(count, 127).astype(np.int8),
+                "box_slot": boxes.slot.astype(np.int16),
+                "present": np.minimum(w.present, 127).astype(np.int8),
                 "seen": np.column_stack([speed, nn]).astype(np.float32).reshape(-1, 2),
                 "block_changes": np.diff(changed_numbers.astype(np.int64) + 1, prepend=0),
-                "changed_blocks": encode_changed(changed),
+                "changed_blocks": encode_changed(base_numbers, base_blocks, changed_numbers, changed),
             },
-            pool_row,
+            w,
         )
 
 
 def write_detection_shard(
     path: str,
     scenes: Sequence[Scene],
-    noisy: Sequence[tuple[Scene, np.ndarray, np.ndarray]],
+    noisy: Sequence[tuple[Scene, SceneRows]],
     params: FeatureParams,
     structures: Sequence[list[SampleStructure]],
     dims: dict[str, int],
@@ -169,7 +264,7 @@ def write_detection_shard(
 ) -> pl.DataFrame:
     """Write one detection-noise setting's group to the zip ``path``; return its per-agent index rows.
 
-    ``noisy``: per scene (noisy rows with their slot ids, their source rows, the setting's identities);
+    ``noisy``: per scene (noisy rows with their slot ids, the table's view of them);
     ``truth``: the dataset identities' indices (for ``history_switched``)."""
     n_samples = sum(len(s) for s in structures)
     slots = max([dims.get("S", 1), *(int(sl) for sl in _max_slots(scenes, noisy, params, structures))])
@@ -178,14 +273,14 @@ def write_detection_shard(
     cols: dict[str, list] = {c: [] for c in ("offset", "agent_index", "history_steps", "history_switched",
                                              "present_detections", "seen_speed_mps", "seen_nn_dist_m")}  # fmt: skip
     offset = 0
-    for scene, (rows, source_row, track_id), sts in zip(scenes, noisy, structures):
+    for scene, (rows, table), sts in zip(scenes, noisy, structures):
         slot_ids = rows.track_id
-        for st, (arrays, pool_row) in zip(sts, detection_samples(scene, rows, source_row, track_id, params, sts)):
+        for st, (arrays, w) in zip(sts, detection_samples(scene, rows, table, params, sts)):
             writer.add(arrays)
-            hi = arrays["history_index"].astype(np.int64)
+            hi = w.history_index
             a = hi.shape[0]
             true_hi = truth.sample(offset).history_index
-            row_track = slot_ids[pool_row[np.maximum(hi, 0)]]
+            row_track = slot_ids[w.pool_rows[np.maximum(hi, 0)]] if w.pool_rows.size else hi
             other = (hi >= 0) & (row_track != scene.track_id[st.rows][:, None])
             lost = (hi < 0) & (true_hi >= 0)
             cols["offset"].extend([offset] * a)
@@ -204,9 +299,11 @@ def write_detection_shard(
 
 def _max_slots(scenes, noisy, params, structures):
     """Each sample's noisy slot count (the label dtype must hold the noisy stack's slots too)."""
-    for _scene, (rows, _, _), sts in zip(scenes, noisy, structures):
+    for scene, (rows, table), sts in zip(scenes, noisy, structures):
         for st in sts:
-            yield _slotted_boxes(rows, st.frame, params, st.boxes).n_slots
+            agents = st.rows + scene.agent_row0, scene.track_id[st.rows]
+            w = window_index(table, st.frame, params.history_steps, params.render_ego_history, *agents)
+            yield _slots(rows, w, st.boxes).n_slots
 
 
 def noisy_rows(scene: Scene, det: Detections) -> Scene:
@@ -218,22 +315,16 @@ def noisy_rows(scene: Scene, det: Detections) -> Scene:
 
 
 class DetectionTable:
-    """A shard's noisy rows for the reader: per scene, its rows' world centroids and frame offsets."""
+    """A shard's noisy rows for the reader: per scene, its :class:`SceneRows` (the shard's table read once)."""
 
-    def __init__(self, df: pl.DataFrame, n_frames: dict[int, int] | None = None) -> None:
-        self._scenes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        for (scene_index,), sub in df.partition_by("scene_index", as_dict=True, maintain_order=True).items():
-            frame = sub["frame_index"].to_numpy()
-            xy = np.column_stack([sub["x_m"].to_numpy(), sub["y_m"].to_numpy()])
-            last = int(frame.max(initial=-1)) + 1
-            offsets = np.searchsorted(frame, np.arange(last + 1)).astype(np.int64)
-            self._scenes[int(scene_index)] = (xy, offsets)
+    def __init__(self, df: pl.DataFrame) -> None:
+        parts = df.partition_by("scene_index", as_dict=True, maintain_order=True)
+        self._scenes = {int(k[0]): SceneRows.of_table(sub) for k, sub in parts.items()}
+        self._empty = SceneRows.of_table(df.clear())
 
-    def pool_xy(self, scene_index: int, t: int, p: int, bev_from_world: np.ndarray) -> np.ndarray:
-        """(R', 2) float32 BEV positions of the noisy rows of frames t … t − P + 1 (step-major, storage order):
-        the build's pool, computed the build's way."""
-        xy, offsets = self._scenes.get(int(scene_index), (np.zeros((0, 2)), np.zeros(1, dtype=np.int64)))
-        n = offsets.size - 1
-        parts = [np.arange(offsets[f], offsets[f + 1]) for f in range(t, t - p, -1) if 0 <= f < n]
-        rows = np.concatenate(parts).astype(np.int64) if parts else np.zeros(0, dtype=np.int64)
-        return transform_points(xy[rows], bev_from_world).astype(np.float32)
+    def sample(self, scene_index: int, t: int, params: FeatureParams, agent_rows: np.ndarray,
+               agent_tracks: np.ndarray, bev_from_world: np.ndarray):  # fmt: skip
+        """(window index, (R', 2) float32 BEV pool) of sample ``t``: the build's, computed the build's way."""
+        rows = self._scenes.get(int(scene_index), self._empty)
+        w = window_index(rows, t, params.history_steps, params.render_ego_history, agent_rows, agent_tracks)
+        return w, transform_points(rows.xy[w.pool_rows], bev_from_world).astype(np.float32)

@@ -39,8 +39,7 @@ _F = {name: i for i, name in enumerate(AGENT_FLOAT_COLUMNS)}
 _I = {name: i for i, name in enumerate(AGENT_INT_COLUMNS)}
 _NO_LIGHTS = np.zeros(0, dtype=np.int32)
 # a detection-noise setting's group (schemas DETECTION): read whole for every input kind
-_DETECTION_ARRAYS = ("counts", "boxes", "box_link", "history_index", "present", "seen", "block_changes",
-                     "changed_blocks")  # fmt: skip
+_DETECTION_ARRAYS = ("counts", "box_slot", "present", "seen", "block_changes", "changed_blocks")
 
 
 class SampleReader:
@@ -313,11 +312,14 @@ class SampleReader:
         xy = agents[:, [_F["x_m"], _F["y_m"]]]
         speed = agents[:, _F["speed_mps"]].copy()
         if self._detection:
-            pool_xy = self._noisy_pool(rec, wfb)
-            history_index = ident["history_index"][:a].astype(np.int32)
+            window, pool_xy = self._noisy_window(rec, wfb, ids[:, _I["agent_row"]], ids[:, _I["track_id"]])
+            if pool_xy.shape[0] == 0:  # a frame with no detections (latency's first frames): nothing points in
+                pool_xy = np.zeros((1, 2), dtype=np.float32)
+            ident["window"] = window
+            history_index = window.history_index
             # relative to the agent's own present detection (the model never sees the true present position)
             present = history_index[:, 0] if history_index.shape[1] else np.full(a, -1, dtype=np.int32)
-            ref = np.where((present >= 0)[:, None], pool_xy[np.maximum(present, 0)] if pool_xy.size else xy, xy)
+            ref = np.where((present >= 0)[:, None], pool_xy[np.maximum(present, 0)], xy)
             history, history_avail = compose_history(ref.astype(np.float32), pool_xy, history_index)
             speed = ident["seen"][:a, 0].copy()
         else:
@@ -347,8 +349,9 @@ class SampleReader:
         }
         return sample, pool_xy
 
-    def _noisy_pool(self, rec, wfb: np.ndarray) -> np.ndarray:
-        """A detection-noise sample's pool from its shard's noisy rows (each shard's table read once)."""
+    def _noisy_window(self, rec, wfb: np.ndarray, agent_rows: np.ndarray, agent_tracks: np.ndarray):
+        """A detection-noise sample's window index and pool from its shard's noisy rows (each shard's table read
+        once; lyftprep.shards.detections)."""
         from lyftprep.shards.detections import DetectionTable
 
         shard = int(rec["shard_index"])
@@ -360,22 +363,23 @@ class SampleReader:
             if self._fetch is not None:
                 self._fetch(path)
             try:
-                df = pl.read_parquet(path, columns=["scene_index", "frame_index", "x_m", "y_m"])
+                columns = ["scene_index", "frame_index", "agent_row", "track_id", "track_id_true", "label_pass"]
+                columns += ["x_m", "y_m"]
+                df = pl.read_parquet(path, columns=columns)
             except (OSError, pl.exceptions.ComputeError) as exc:
                 raise CacheError(f"cache file '{path}'", f"unreadable ({exc}); rerun `lyftprep build`") from None
             self._tables.clear()  # one shard's table at a time: shard-aware epochs read a shard's samples together
             table = self._tables[shard] = DetectionTable(df)
-        return table.pool_xy(int(rec["scene_index"]), int(rec["frame_index"]), self.params.history_steps,
-                             invert_rigid(wfb))  # fmt: skip
+        t, scene = int(rec["frame_index"]), int(rec["scene_index"])
+        return table.sample(scene, t, self.params, agent_rows, agent_tracks, invert_rigid(wfb))
 
     def _box_vectors(self, rec, arrays: dict, ident: dict, pool_xy: np.ndarray):
         """(P, slots + 1, 2) displacement vectors per step and slot (track-based inputs only)."""
         if self._detection:
             n_boxes, n_slots, _ = (int(v) for v in ident["counts"])
-            boxes = ident["boxes"][:n_boxes].astype(np.int64)
-            link = ident["box_link"][:n_boxes].astype(np.int64)
+            w, slot = ident["window"], ident["box_slot"][:n_boxes].astype(np.int64)
             p, ego = self.params.history_steps, arrays["ego"]
-            return compose_box_vectors(p, n_slots, pool_xy, ego[:, :2], boxes[:, 0], boxes[:, 1], boxes[:, 2], link)
+            return compose_box_vectors(p, n_slots, pool_xy, ego[:, :2], w.box_step, slot, w.box_pool, w.box_link)
         b = int(rec["n_boxes"])
         box_link = apply_identity_diff(arrays["box_link"], ident["diff"], boxes=True)[:b]
         boxes, ego = arrays["boxes"][:b], arrays["ego"]
@@ -393,7 +397,8 @@ class SampleReader:
         if "block_changes" in arrays:  # a detection-noise setting's changed blocks, put over the static ones
             m = int(arrays["counts"][2])
             changed = np.cumsum(arrays["block_changes"][:m], dtype=np.int32) - 1
-            return apply_block_difference(numbers, blocks, changed, decode_changed(arrays["changed_blocks"][:m]))
+            stored = arrays["changed_blocks"][:m]
+            return apply_block_difference(numbers, blocks, changed, decode_changed(numbers, blocks, changed, stored))
         return numbers, blocks
 
     def _labels(self, arrays: dict, out: np.ndarray | None = None) -> np.ndarray:
