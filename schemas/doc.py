@@ -11,7 +11,11 @@ from pathlib import Path
 
 from lyftprep.schemas.shards import ARRAY_GROUPS, TABLES
 
-GROUP_FILES = {"static": "<shard>.<fp>.features.zarr.zip", "identity": "<shard>.<fp>.identity.zarr.zip"}
+GROUP_FILES = {
+    "static": "<shard>.<fp>.features.zarr.zip",
+    "identity": "<shard>.<fp>.identity.zarr.zip",
+    "detections": "<shard>.<fp>.identity.zarr.zip of a detection-noise setting",
+}
 
 BEGIN = "<!-- BEGIN GENERATED FIELD TABLES (python -m lyftprep.schemas.doc --write) -->"
 END = "<!-- END GENERATED FIELD TABLES -->"

@@ -16,4 +16,4 @@ def test_contract_index_columns_are_declared():
         assert col in SAMPLE_INDEX.names
     for col in ("track_id", "label", "speed_mps", "nn_dist_m", "cell_row", "cell_col", "future_steps"):
         assert col in AGENT_INDEX.names
-    assert set(ARRAY_GROUPS) == {"static", "identity"}
+    assert set(ARRAY_GROUPS) == {"static", "identity", "detections"}

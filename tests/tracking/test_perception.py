@@ -178,20 +178,19 @@ def test_names_parse_and_bad_parts_are_named():
     assert not is_detection_noise("tracker-lyft-10hz") and not is_detection_noise("none")
 
 
-def test_the_catalog_says_detection_noise_is_not_buildable_yet(tmp_path):
+def test_the_catalog_parses_detection_noise_settings_and_names_a_bad_one(tmp_path):
     from lyftprep.pipeline.config import load_catalog
 
     for name in ("drop-p0.1+tracker-lyft-10hz", "jitter-0.3m"):
-        with pytest.raises(CatalogError, match="detection-noise settings are not buildable yet"):
-            NoiseSetting.parse(name)
+        setting = NoiseSetting.parse(name, seed=3)
+        assert setting.kind == "detection" and setting.fingerprint() == Composition.parse(name, 3).fingerprint()
     path = tmp_path / "catalog.yaml"
     path.write_text("version: 1\nsources:\n  s: {synthetic: {scenes: 1}}\nnoise:\n  settings: [none, drop-p0.1]\n")
-    with pytest.raises(CatalogError, match="not buildable yet") as exc:
-        load_catalog(path)
-    assert "drop-p0.1" in str(exc.value) and str(path) in str(exc.value)
+    assert load_catalog(path).setting("drop-p0.1").kind == "detection"
     path.write_text("version: 1\nsources:\n  s: {synthetic: {scenes: 1}}\nnoise:\n  settings: [drop-q0.1]\n")
-    with pytest.raises(CatalogError, match=r"'drop-q0\.1' is not a detection-noise family"):
+    with pytest.raises(CatalogError, match=r"'drop-q0\.1' is not a detection-noise family") as exc:
         load_catalog(path)
+    assert str(path) in str(exc.value)
 
 
 def test_user_hooks(scene):
