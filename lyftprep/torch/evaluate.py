@@ -111,6 +111,15 @@ def agent_table(
     return _agent_frame(cols, subset_cols)
 
 
+def with_present_detections(agents: pl.DataFrame, cat, source: str, setting: str) -> pl.DataFrame:
+    """``agents`` with each agent's own present detections under ``setting`` (``present_detections``; exactly 1
+    under a setting that keeps the dataset's boxes): what the missing / duplicated counts of a row count."""
+    if cat.config.setting(setting).kind != "detection":
+        return agents.with_columns(pl.lit(1, dtype=pl.Int16).alias("present_detections"))
+    present = cat.agents(source=source, noise=setting).select("sample_id", "agent_index", "present_detections")
+    return agents.join(present, on=["sample_id", "agent_index"], how="left", maintain_order="left")
+
+
 def summarise(agents: pl.DataFrame, subsets: Sequence[str]) -> list[dict]:
     """Per subset: the scored agents (``agents``), those dropped for a shared cell or a short future, and the
     mean of each metric over the scored ones."""
@@ -122,6 +131,9 @@ def summarise(agents: pl.DataFrame, subsets: Sequence[str]) -> list[dict]:
         row = {"subset": name, "agents": scored.height}
         for status in ("shared_cell", "short_future"):
             row[f"dropped_{status}"] = sel.filter(pl.col("status") == status).height
+        if "present_detections" in scored.columns:  # pipelines/PROTOCOL.md: scored all the same, and counted
+            row["gt_detection_missing"] = scored.filter(pl.col("present_detections") == 0).height
+            row["gt_detection_duplicated"] = scored.filter(pl.col("present_detections") > 1).height
         for k in METRICS:
             row[k.upper()] = float(scored[k].mean()) if scored.height else float("nan")
         rows.append(row)
@@ -207,7 +219,8 @@ def evaluate(
     for setting in noise:
         t0 = time.perf_counter()
         ds = ShardDataset(cat, source, setting, inputs=spec.inputs, compact=compact, subsets=queries)
-        agents = agent_table(model, ds, protocol, batch_size, workers, dev, catalog=cat)
+        agents = with_present_detections(agent_table(model, ds, protocol, batch_size, workers, dev, catalog=cat),
+                                         cat, source, setting)  # fmt: skip
         if per_agent_dir:
             os.makedirs(per_agent_dir, exist_ok=True)
             agents.write_parquet(os.path.join(per_agent_dir, f"{setting}.parquet"))
