@@ -456,7 +456,7 @@ PERCEPTION_COLUMNS = (
 
 def perception_scores(cat, source: str | None, names: Sequence[str]) -> pl.DataFrame:
     """Detection-noise compositions run directly on a source's scenes (``composition.score_compositions``, the
-    catalog's noise seed and ``noise_hooks``): they are not buildable yet, so they are scored as tracking only."""
+    catalog's noise seed and ``noise_hooks``), scored as tracking; a catalog that declares one also builds it."""
     from lyftprep.tracking.composition import score_compositions
 
     scenes = source_scenes(cat, source)

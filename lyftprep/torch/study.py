@@ -312,11 +312,11 @@ def _tracking_section(cat_path: str, source: str, noise: list[str]):
 
 
 def _perception_section(cat_path: str, source: str, names: Sequence[str]):
-    """Tracking under detection noise on the eval source (not trained: such settings are not buildable yet)."""
+    """Tracking under detection noise on the eval source (the compositions run directly on the scenes)."""
     from lyftprep.catalog import Catalog
     from lyftprep.torch.report import Section, perception_scores
 
-    heading = "Tracking under perception noise (eval source; scored as tracking, not trained: not buildable yet)"
+    heading = "Tracking under perception noise (eval source; scored as tracking)"
     try:
         table = perception_scores(Catalog.open(cat_path), source, list(names))
     except Exception as exc:  # the tables above stand on their own; say why this one is missing
@@ -330,18 +330,12 @@ def _perception_section(cat_path: str, source: str, names: Sequence[str]):
 
 
 def _check_noise_names(study: Study, cfg) -> None:
-    """Before anything is built: training settings must be buildable; ``report.perception_noise`` must be
-    detection-noise compositions that parse (with the catalog's ``noise_hooks``)."""
+    """Before anything is built: ``report.perception_noise`` must be detection-noise compositions that parse
+    (with the catalog's ``noise_hooks``). Training settings (detection-noise ones included) must be declared in
+    the catalog (checked by the caller)."""
     from lyftprep.tracking.composition import Composition
     from lyftprep.tracking.perception import is_detection_noise
 
-    for n in study.also_train_noise:
-        if is_detection_noise(n):
-            raise BadInputError(
-                _where(study.path, "train.also_noise"),
-                f"{n!r} is a detection-noise setting: not buildable yet (issue 24), so no model can be trained on "
-                "it; score it as tracking with report.perception_noise",
-            )
     for n in study.perception_noise:
         if not is_detection_noise(n):
             raise BadInputError(

@@ -75,7 +75,7 @@ def test_small_study_end_to_end(tmp_path):
                 assert want.len() == 1 and row[ev] == pytest.approx(want[0], nan_ok=True)
         assert f"Training under noise: {metric}" in text
     assert os.path.exists(tmp_path / "img" / "study_tiny_train_eval.png")
-    # tracking under detection noise (not buildable): scored as tracking on the eval source, its agents counted
+    # tracking under detection noise (run directly on the scenes): scored as tracking on the eval source, its agents counted
     perception = text.split("## Tracking under perception noise")[1]
     rows = {line.split(" | ")[0].strip("| "): line.split(" | ") for line in perception.splitlines() if "drop-p" in line}
     assert list(rows) == ["drop-p0", "drop-p0.5", "drop-p0.5+tracker-lyft-10hz"]
@@ -98,7 +98,7 @@ def test_study_refuses_to_score_its_training_source_before_building(tmp_path):
         run_study(load_study(path, small=True), log=lambda *a: None)
     assert not (tmp_path / "run" / "cache").exists()  # refused before anything was built
     for old, new, key in (
-        ("also_noise: [idswitch-p0.5-N]", "also_noise: [drop-p0.1]", r"train\.also_noise.*not buildable"),
+        ("also_noise: [idswitch-p0.5-N]", "also_noise: [drop-p0.1]", r"unknown noise setting 'drop-p0\.1'"),
         ("perception_noise: [drop-p0,", "perception_noise: [idswitch-p0.1-1,", r"perception_noise.*not a detection"),
         ("perception_noise: [drop-p0,", "perception_noise: [drop-p2,", r"perception_noise.*drop-p2.*\[0, 1\]"),
     ):
