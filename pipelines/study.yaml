@@ -116,8 +116,8 @@ small:
     dir: ../docs/img
     prefix: study_small_
     modes_p: 0.1
-    perception_noise:             # one sweep per new family, scored as tracking on the eval source (detection-noise
-      - drop-p0                   # settings are not buildable yet: not trained or evaluated as prediction)
+    perception_noise:             # one sweep per new family, scored as tracking on the eval source (a catalog that
+      - drop-p0                   # declares one also builds it: train.also_noise may then name it)
       - drop-p0.1
       - drop-p0.2
       - drop-p0.5

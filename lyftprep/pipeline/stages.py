@@ -259,6 +259,30 @@ class ShardTask:
         rows = write_identity_shard(features, self.scenes, ids, j.params, plan, truth)
         return _publish_identity(out, features, rows, setting, plan)
 
+    def _static_blocks(self):
+        """offset → the shard's static label blocks (numbers, blocks), read back from its static output when that
+        is in the cache (label blocks depend on the scenes and the features only, both in the identity stage's
+        fingerprint); None when it is not readable here (the stage then draws them)."""
+        from lyftprep.shards.arrays import ArrayGroupReader
+
+        j = self.job
+        key = layout.part_key(j.source, "static", None, j.shard.key, j.shard.static_fp, "features.zarr.zip")
+        try:
+            if not self.fs.exists(key):
+                return None
+            reader = ArrayGroupReader(self.fs.local(key))
+            reader.read("label_block_numbers", 0)
+        except Exception:  # an unreadable static file is the static stage's to report; draw instead
+            return None
+
+        def blocks(offset: int):
+            got = reader.read_many(("label_block_numbers", "label_blocks"), offset)
+            steps = got["label_block_numbers"]
+            n = int(np.count_nonzero(steps))
+            return np.cumsum(steps[:n], dtype=np.int32) - 1, got["label_blocks"][:n]
+
+        return blocks
+
     def _build_detection(self, setting: NoiseSetting, out: StageOutput, table: pl.DataFrame) -> int:
         """A detection-noise setting's per-sample group from its noisy rows: the noise is re-applied (pure and
         seeded: cheap), the identities (a tracker's, say: not cheap) are the table's."""
@@ -281,7 +305,8 @@ class ShardTask:
             noisy.append((noisy_rows(scene, det), scene_rows(scene, det, track_id, thr)))
         plan, truth = self.structure()
         features = out.staging("identity.zarr.zip")
-        rows = write_detection_shard(features, self.scenes, noisy, j.params, list(plan.structures), plan.dims, truth)
+        rows = write_detection_shard(features, self.scenes, noisy, j.params, list(plan.structures), plan.dims, truth,
+                                     self._static_blocks())  # fmt: skip
         return _publish_identity(out, features, rows, setting, plan)
 
 

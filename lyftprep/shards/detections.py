@@ -215,23 +215,25 @@ def scene_rows(scene: Scene, det: Detections, track_id: np.ndarray, label_thresh
 
 
 def detection_samples(scene: Scene, noisy: Scene, rows: SceneRows, params: FeatureParams,
-                      structures: list[SampleStructure]):  # fmt: skip
+                      structures: list[SampleStructure], static_blocks=None):  # fmt: skip
     """Per sample of the scene: its ``detections`` group arrays (before padding) and its window index.
 
     ``noisy``: the noisy rows, ``track_id`` = their slot ids (:func:`noisy_rows`); ``rows``: the table's view
-    of them (the setting's identities)."""
+    of them (the setting's identities). ``static_blocks``: per sample, the static group's (numbers, blocks)
+    when already stored (read back: a label stack drawn again costs ~a third of the stage), else drawn here."""
     geo = SceneGeometry.of(scene, params)
     p = params.history_steps
     identified = dataclasses.replace(noisy, track_id=rows.track_id, _cache={})
     lookup = TrackLookup(rows.track_id, noisy.agent_frame, noisy.n_frames)
-    for st in structures:
+    for i, st in enumerate(structures):
         t = st.frame
         rfw = geo.raster_from_world[t]
         w = window_index(rows, t, p, params.render_ego_history, st.rows + scene.agent_row0, scene.track_id[st.rows])
         if w.pool_rows.size > _I16:
             raise ValueError(f"scene {scene.scene_index}, frame {t}: {w.pool_rows.size} noisy pool rows exceed int16")
         boxes = _slots(noisy, w, st.boxes)
-        base_numbers, base_blocks = _label_blocks(scene, st.boxes, t, params, rfw)
+        base = static_blocks(i) if static_blocks is not None else None
+        base_numbers, base_blocks = base if base is not None else _label_blocks(scene, st.boxes, t, params, rfw)
         numbers, blocks = _label_blocks(noisy, boxes, t, params, rfw)
         changed_numbers, changed = block_difference(base_numbers, base_blocks, numbers, blocks)
         seen = w.present_row >= 0
@@ -261,11 +263,13 @@ def write_detection_shard(
     structures: Sequence[list[SampleStructure]],
     dims: dict[str, int],
     truth: IdentityBlock,
+    static_blocks=None,
 ) -> pl.DataFrame:
     """Write one detection-noise setting's group to the zip ``path``; return its per-agent index rows.
 
     ``noisy``: per scene (noisy rows with their slot ids, the table's view of them);
-    ``truth``: the dataset identities' indices (for ``history_switched``)."""
+    ``truth``: the dataset identities' indices (for ``history_switched``); ``static_blocks``: sample offset in
+    the shard → the static group's (numbers, blocks), or None to draw them."""
     n_samples = sum(len(s) for s in structures)
     slots = max([dims.get("S", 1), *(int(sl) for sl in _max_slots(scenes, noisy, params, structures))])
     writer = ArrayGroupWriter(DETECTION, n_samples, {"A": dims["A"], "P": dims["P"], "S": slots, "H": dims["H"],
@@ -275,7 +279,9 @@ def write_detection_shard(
     offset = 0
     for scene, (rows, table), sts in zip(scenes, noisy, structures):
         slot_ids = rows.track_id
-        for st, (arrays, w) in zip(sts, detection_samples(scene, rows, table, params, sts)):
+        first = offset
+        blocks = None if static_blocks is None else (lambda i, first=first: static_blocks(first + i))
+        for st, (arrays, w) in zip(sts, detection_samples(scene, rows, table, params, sts, blocks)):
             writer.add(arrays)
             hi = w.history_index
             a = hi.shape[0]

@@ -38,8 +38,8 @@ replaces them). Declare its version with the ``noise_hook(version=...)`` decorat
 ``module:function``, the name it was registered under (if any), its parameters and that version, so a changed
 hook must bump its version.
 
-Not buildable yet: these settings change the occupancy and every other identity-free feature, which needs the
-cache's schema bump of issue 24; ``NoiseSetting.parse`` says so for such names.
+Buildable: ``NoiseSetting.parse`` gives such a name a setting of kind ``detection``; the cache stores its noisy
+rows once per shard and per sample what they change in the inputs (``lyftprep.shards.detections``).
 """
 
 from __future__ import annotations
