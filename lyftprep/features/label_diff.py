@@ -43,7 +43,8 @@ def apply_block_difference(
     if numbers.size == 0:
         return base_numbers, base_blocks
     dtype = np.promote_types(base_blocks.dtype, blocks.dtype)
-    keep = ~np.isin(base_numbers, numbers)
+    at = np.minimum(np.searchsorted(numbers, base_numbers), numbers.size - 1)  # both ascending: no hashing
+    keep = numbers[at] != base_numbers
     nonempty = blocks.reshape(blocks.shape[0], -1).any(axis=1)
     all_numbers = np.concatenate([base_numbers[keep], numbers[nonempty]]).astype(np.int32)
     all_blocks = np.concatenate([base_blocks[keep].astype(dtype, copy=False), blocks[nonempty].astype(dtype)])

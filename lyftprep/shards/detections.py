@@ -19,6 +19,7 @@ table with the build's own functions, so ``drop-p0`` and ``jitter-0m`` load the 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -85,6 +86,12 @@ class SceneRows:
     label_pass: np.ndarray  # (N,) bool
     xy: np.ndarray  # (N, 2) float64 world centroids
 
+    @functools.cached_property
+    def lookup(self) -> TrackLookup:
+        """(setting's id, frame) → row, built once per scene (a sample then costs two binary searches)."""
+        frame = np.repeat(np.arange(self.offsets.size - 1, dtype=np.int64), np.diff(self.offsets))
+        return TrackLookup(self.track_id, frame, self.offsets.size - 1)
+
     @classmethod
     def of_table(cls, df: pl.DataFrame, n_frames: int | None = None) -> SceneRows:
         frame = df["frame_index"].to_numpy()
@@ -142,33 +149,21 @@ def window_index(rows: SceneRows, t: int, p: int, ego_history: bool, agent_rows:
     order = np.argsort(key, kind="stable")
     box_step = np.concatenate([av_step, step_of[passing]])[order]
     box_pool = np.concatenate([np.full(av_step.size, AV_LINK), pos[passing]])[order]
-    # (step, id) -> the step's lowest pool index with that id
     ids = rows.track_id[pool_rows]
-    uniq, inv = np.unique(ids, return_inverse=True)
-    lk = step_of * (uniq.size + 1) + inv.reshape(-1)
-    lorder = np.argsort(lk, kind="stable")
-    lkeys = lk[lorder]
-
-    def find(step: np.ndarray, tid: np.ndarray) -> np.ndarray:
-        if uniq.size == 0:
-            return np.full(np.shape(tid), NO_LINK, dtype=np.int64)
-        rc = np.minimum(np.searchsorted(uniq, tid), uniq.size - 1)
-        q = step * (uniq.size + 1) + rc
-        at = np.minimum(np.searchsorted(lkeys, q), lkeys.size - 1)
-        hit = (uniq[rc] == tid) & (tid != _NO_ID) & (lkeys[at] == q)
-        return np.where(hit, lorder[at], NO_LINK).astype(np.int64)
-
+    lookup = rows.lookup
     is_av = box_pool == AV_LINK
     box_id = np.where(is_av, _NO_ID, ids[np.maximum(box_pool, 0)] if n_pool else _NO_ID)
-    box_link = np.where(is_av, AV_LINK, find(np.zeros_like(box_step), box_id))
+    present_rows = lookup.rows(box_id, t)
+    box_link = np.where(present_rows >= 0, present_rows - starts[0], NO_LINK)
+    box_link = np.where(is_av, AV_LINK, box_link)
     n0 = int(counts[0])
     own = (rows.source_row[pool_rows[:n0]][None, :] == np.asarray(agent_rows)[:, None]) & passing[None, :n0]
     present = own.sum(axis=1)
     shown = (rows.slot_id[pool_rows[:n0]][None, :] == np.asarray(agent_tracks)[:, None]) & passing[None, :n0]
     first = np.where(shown.any(axis=1), np.argmax(shown, axis=1), -1) if n0 else np.full(len(agent_rows), -1)
     first_id = np.where(first >= 0, ids[np.maximum(first, 0)] if n_pool else _NO_ID, _NO_ID)
-    history = find(np.broadcast_to(ks, (first.size, p)), np.broadcast_to(first_id[:, None], (first.size, p)))
-    history = np.where(valid[None, :], history, NO_LINK)
+    hist_rows = lookup.rows(first_id[:, None], f[None, :])  # -1 outside the scene or where the id is absent
+    history = np.where(hist_rows >= 0, pool_offsets[None, :p] + hist_rows - starts[None, :], NO_LINK)
     return WindowIndex(
         pool_rows=pool_rows,
         box_step=box_step.astype(np.int64),

@@ -39,7 +39,7 @@ _F = {name: i for i, name in enumerate(AGENT_FLOAT_COLUMNS)}
 _I = {name: i for i, name in enumerate(AGENT_INT_COLUMNS)}
 _NO_LIGHTS = np.zeros(0, dtype=np.int32)
 # a detection-noise setting's group (schemas DETECTION): read whole for every input kind
-_DETECTION_ARRAYS = ("counts", "box_slot", "present", "seen", "block_changes", "changed_blocks")
+_DETECTION_ARRAYS = ("counts", "seen", "block_changes", "changed_blocks")  # + box_slot, track-based only
 
 
 class SampleReader:
@@ -269,6 +269,8 @@ class SampleReader:
         st, ident = self._reader(self._static_paths[shard]), self._reader(self._identity_paths[shard])
         names = _AGENT_ARRAYS + _BLOCK_ARRAYS
         ident_names: tuple[str, ...] = _DETECTION_ARRAYS if self._detection else ("diff",)
+        if self._detection and self.inputs == "trackbased":
+            ident_names += ("box_slot",)
         if self._detection:
             names = tuple(n for n in names if n not in ("pool_xy", "history_index", "boxes", "box_link"))
             names += ("ego",) if "ego" not in names else ()
