@@ -7,8 +7,9 @@
 Each family of ``lyftprep.tracking.perception`` at a few levels (level 0 first: it equals the clean scene), with
 each identity source: the dataset's ids (the detection noise alone), ``tracker-nuscenes-verbatim`` and
 ``tracker-lyft-10hz`` run on the noisy boxes; plus one composition of several families. Run directly through
-``lyftprep.tracking.composition`` (no cache: these settings are not buildable yet). Scores against the clean
-scene's dataset identities (2 m gate; HOTA as TrackEval). Prints a Markdown table; ``--out`` writes JSON.
+``lyftprep.tracking.composition``. Scores against the clean scene's dataset identities (2 m gate; HOTA as
+TrackEval). Then (unless ``--no-cache``) the settings built into a cache (``benchmarks/perception_cache.py``):
+bytes per sample, build time per frame and loading CPU against ``none``. Prints Markdown; ``--out`` writes JSON.
 """
 
 from __future__ import annotations
@@ -48,6 +49,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--store", default=str(REPO.parent / "shared" / "data" / "lyft-sample" / "single_scene.zarr"))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path)
+    parser.add_argument("--no-cache", action="store_true", help="skip the cache section (bytes, build, loading)")
+    parser.add_argument("--rounds", type=int, default=2, help="cache section: build rounds")
+    parser.add_argument("--passes", type=int, default=3, help="cache section: loading passes")
     args = parser.parse_args(argv)
     scene = open_store(args.store).read_scene(0)
     t0 = time.perf_counter()
@@ -66,9 +70,20 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         cells = [f"{r[c]:.4f}" if isinstance(r[c], float) else str(r[c]) for c in COLUMNS]
         print(f"| {r['family']} | {r['level']} | {r['identity']} | " + " | ".join(cells) + " |")
+    cache = None
+    if not args.no_cache:
+        import tempfile
+
+        from benchmarks import perception_cache
+
+        with tempfile.TemporaryDirectory(prefix="perception-cache-") as tmp:
+            cache = perception_cache.measure(Path(tmp), args.rounds, args.passes)
+        print()
+        print(perception_cache.markdown(cache))
     if args.out:
         keep = [{k: v for k, v in r.items() if not isinstance(v, list)} for r in rows]
-        args.out.write_text(json.dumps({"meta": meta, "rows": keep}, indent=1) + "\n")
+        doc = {"meta": meta, "rows": keep, "cache": cache, "targets": (cache or {}).get("targets", [])}
+        args.out.write_text(json.dumps(doc, indent=1) + "\n")
     return 0
 
 
