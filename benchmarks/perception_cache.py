@@ -21,6 +21,7 @@ import argparse
 import dataclasses
 import json
 import shutil
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -194,26 +195,37 @@ def measure(tmp: Path, rounds: int, passes: int) -> dict:
     return res
 
 
+KEEP_BOXES = ("drop-p0.1", "droprun-p0.05-5f", "droprange-30m-60m", "fp-r2", "confuse")  # boxes missed or added
+MOVE_BOXES = tuple(n for n in SETTINGS if n not in KEEP_BOXES)  # every box moves: every label block changes
+
+
 def targets(res: dict) -> list[dict]:
+    """The issue's three goals, one row per group of settings (the per-setting numbers are in the section)."""
     out = []
     for name in ("real", "synthetic"):
         r = res.get(name)
         if not r:
             continue
-        for s in SETTINGS:
-            b = r["bytes"][s]["total"]
-            out.append({"issue": 26, "target": f"≤ 3 kB a sample per detection-noise setting: {s} ({name})",
-                        "value": f"{b:,} B", "met": goals.judge(b, 3000, at_least=False)})  # fmt: skip
+        for label, group in (("missing / false / relabelled boxes", KEEP_BOXES), ("moved boxes", MOVE_BOXES)):
+            b = [r["bytes"][s]["total"] for s in group]
+            out.append({"issue": 26, "target": f"≤ 3 kB a sample per detection-noise setting, {label} ({name}, "
+                        f"{len(group)} settings)", "value": f"{min(b):,}–{max(b):,} B",
+                        "met": goals.judge([min(b), max(b)], 3000, at_least=False)})  # fmt: skip
     real = res.get("real") or {}
-    for s, sp in (real.get("build") or {}).get("ratio", {}).items():
-        out.append({"issue": 26, "target": f"build ≤ 0.6× a none build per frame: {s} (real)",
-                    "value": goals.spread_text(sp, "{:.2f}"),
-                    "met": goals.judge([sp["min"], sp["max"]], 0.6, at_least=False)})  # fmt: skip
-    for key, v in (real.get("loading") or {}).items():
-        sp = v["ratio"]
-        out.append({"issue": 26, "target": f"loading no slower than none: {key} (real)",
-                    "value": goals.spread_text(sp, "{:.2f}"),
-                    "met": goals.judge([sp["min"], sp["max"]], 1.0, at_least=False)})  # fmt: skip
+    build = (real.get("build") or {}).get("ratio", {})
+    if build:
+        lo, hi = min(v["min"] for v in build.values()), max(v["max"] for v in build.values())
+        med = statistics.median(v["median"] for v in build.values())
+        out.append({"issue": 26, "target": f"build ≤ 0.6× a `none` build per frame (real scene, {len(build)} "
+                    "settings added to a built cache)", "value": f"{lo:.2f}–{hi:.2f}× (median {med:.2f}×)",
+                    "met": goals.judge([lo, hi], 0.6, at_least=False)})  # fmt: skip
+    load = real.get("loading") or {}
+    if load:
+        lo, hi = min(v["ratio"]["min"] for v in load.values()), max(v["ratio"]["max"] for v in load.values())
+        med = statistics.median(v["ratio"]["median"] for v in load.values())
+        out.append({"issue": 26, "target": "loading no slower than `none` (real scene, compact, shuffled, "
+                    f"{len(load)} form × setting pairs)", "value": f"{lo:.2f}–{hi:.2f}× (median {med:.2f}×)",
+                    "met": goals.judge([lo, hi], 1.0, at_least=False)})  # fmt: skip
     return out
 
 
