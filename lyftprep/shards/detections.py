@@ -29,7 +29,7 @@ import polars as pl
 from lyftprep.features import rasters
 from lyftprep.features.config import FeatureParams
 from lyftprep.features.geometry import transform_points
-from lyftprep.features.label_blocks import candidate_blocks, to_blocks
+from lyftprep.features.label_blocks import candidate_blocks, clear_blocks, to_blocks
 from lyftprep.features.label_diff import block_difference, encode_changed
 from lyftprep.features.rasters import AV_SLOT, SampleBoxes
 from lyftprep.features.samples import (
@@ -190,10 +190,22 @@ def _slots(noisy: Scene, w: WindowIndex, static_boxes: SampleBoxes) -> SampleBox
     return SampleBoxes(w.box_step, row, slot, int(union.size + 1), np.concatenate([[0, -1], union]).astype(np.int64))
 
 
-def _label_blocks(scene: Scene, boxes: SampleBoxes, t: int, params: FeatureParams, rfw: np.ndarray):
+def _label_blocks(scene: Scene, boxes: SampleBoxes, t: int, params: FeatureParams, rfw: np.ndarray,
+                  canvases: dict | None = None):  # fmt: skip
+    """(numbers, blocks) of the boxes' label stack. ``canvases`` (dtype → (canvas, its drawn blocks)): one
+    canvas per label dtype, cleared block by block for the next stack (as the static stage does: zeroing a fresh
+    11 × 512² stack a draw cost ~a fifth of this stage). The blocks returned are copies."""
     fixed = rasters.box_fixed_corners(rasters.box_corners_for(scene, boxes, t), rfw)
-    labels = rasters.draw_label_rasters(fixed, boxes, params, rasters.box_areas(scene, boxes))
-    return to_blocks(labels, candidate_blocks(fixed, boxes.step, rasters.SUBPIXEL_SHIFT, labels.shape))
+    dtype = rasters.label_dtype(boxes.n_slots)
+    canvas = None
+    if canvases is not None and dtype in canvases:
+        canvas = clear_blocks(*canvases[dtype])
+    labels = rasters.draw_label_rasters(fixed, boxes, params, rasters.box_areas(scene, boxes), out=canvas,
+                                        out_is_zero=canvas is not None)  # fmt: skip
+    numbers, blocks = to_blocks(labels, candidate_blocks(fixed, boxes.step, rasters.SUBPIXEL_SHIFT, labels.shape))
+    if canvases is not None:
+        canvases[dtype] = (labels, numbers)
+    return numbers, blocks
 
 
 def scene_rows(scene: Scene, det: Detections, track_id: np.ndarray, label_threshold: float) -> SceneRows:
@@ -210,26 +222,29 @@ def scene_rows(scene: Scene, det: Detections, track_id: np.ndarray, label_thresh
 
 
 def detection_samples(scene: Scene, noisy: Scene, rows: SceneRows, params: FeatureParams,
-                      structures: list[SampleStructure], static_blocks=None):  # fmt: skip
+                      structures: list[SampleStructure], static_blocks=None, windows=None):  # fmt: skip
     """Per sample of the scene: its ``detections`` group arrays (before padding) and its window index.
 
     ``noisy``: the noisy rows, ``track_id`` = their slot ids (:func:`noisy_rows`); ``rows``: the table's view
     of them (the setting's identities). ``static_blocks``: per sample, the static group's (numbers, blocks)
-    when already stored (read back: a label stack drawn again costs ~a third of the stage), else drawn here."""
+    when already stored (read back: a label stack drawn again costs ~a third of the stage), else drawn here.
+    ``windows``: per sample, its (window index, slotted boxes) when already computed (:func:`_windows`)."""
     geo = SceneGeometry.of(scene, params)
-    p = params.history_steps
+    windows = windows if windows is not None else _windows(scene, noisy, rows, params, structures)
+    canvases: dict = {}
     identified = dataclasses.replace(noisy, track_id=rows.track_id, _cache={})
     lookup = TrackLookup(rows.track_id, noisy.agent_frame, noisy.n_frames)
     for i, st in enumerate(structures):
         t = st.frame
         rfw = geo.raster_from_world[t]
-        w = window_index(rows, t, p, params.render_ego_history, st.rows + scene.agent_row0, scene.track_id[st.rows])
+        w, boxes = windows[i]
         if w.pool_rows.size > _I16:
             raise ValueError(f"scene {scene.scene_index}, frame {t}: {w.pool_rows.size} noisy pool rows exceed int16")
-        boxes = _slots(noisy, w, st.boxes)
         base = static_blocks(i) if static_blocks is not None else None
-        base_numbers, base_blocks = base if base is not None else _label_blocks(scene, st.boxes, t, params, rfw)
-        numbers, blocks = _label_blocks(noisy, boxes, t, params, rfw)
+        if base is None:
+            base = _label_blocks(scene, st.boxes, t, params, rfw, canvases)
+        base_numbers, base_blocks = base
+        numbers, blocks = _label_blocks(noisy, boxes, t, params, rfw, canvases)
         changed_numbers, changed = block_difference(base_numbers, base_blocks, numbers, blocks)
         seen = w.present_row >= 0
         speed = np.full(st.rows.size, np.nan, dtype=np.float32)
@@ -266,17 +281,18 @@ def write_detection_shard(
     ``truth``: the dataset identities' indices (for ``history_switched``); ``static_blocks``: sample offset in
     the shard → the static group's (numbers, blocks), or None to draw them."""
     n_samples = sum(len(s) for s in structures)
-    slots = max([dims.get("S", 1), *(int(sl) for sl in _max_slots(scenes, noisy, params, structures))])
+    windows = [_windows(sc, rows, table, params, sts) for sc, (rows, table), sts in zip(scenes, noisy, structures)]
+    slots = max([dims.get("S", 1), *(boxes.n_slots for ws in windows for _, boxes in ws)])
     writer = ArrayGroupWriter(DETECTION, n_samples, {"A": dims["A"], "P": dims["P"], "S": slots, "H": dims["H"],
                                                      "W": dims["W"]})  # fmt: skip
     cols: dict[str, list] = {c: [] for c in ("offset", "agent_index", "history_steps", "history_switched",
                                              "present_detections", "seen_speed_mps", "seen_nn_dist_m")}  # fmt: skip
     offset = 0
-    for scene, (rows, table), sts in zip(scenes, noisy, structures):
+    for scene, (rows, table), sts, ws in zip(scenes, noisy, structures, windows):
         slot_ids = rows.track_id
         first = offset
         blocks = None if static_blocks is None else (lambda i, first=first: static_blocks(first + i))
-        for st, (arrays, w) in zip(sts, detection_samples(scene, rows, table, params, sts, blocks)):
+        for st, (arrays, w) in zip(sts, detection_samples(scene, rows, table, params, sts, blocks, ws)):
             writer.add(arrays)
             hi = w.history_index
             a = hi.shape[0]
@@ -298,13 +314,16 @@ def write_detection_shard(
     return pl.DataFrame(cols, schema=schema)
 
 
-def _max_slots(scenes, noisy, params, structures):
-    """Each sample's noisy slot count (the label dtype must hold the noisy stack's slots too)."""
-    for scene, (rows, table), sts in zip(scenes, noisy, structures):
-        for st in sts:
-            agents = st.rows + scene.agent_row0, scene.track_id[st.rows]
-            w = window_index(table, st.frame, params.history_steps, params.render_ego_history, *agents)
-            yield _slots(rows, w, st.boxes).n_slots
+def _windows(scene: Scene, noisy: Scene, rows: SceneRows, params: FeatureParams,
+             structures: list[SampleStructure]) -> list[tuple[WindowIndex, SampleBoxes]]:  # fmt: skip
+    """Each sample's window index and slotted boxes (computed once: the shard's slot count, the label dtype,
+    must be known before the first sample is written)."""
+    out = []
+    for st in structures:
+        agents = st.rows + scene.agent_row0, scene.track_id[st.rows]
+        w = window_index(rows, st.frame, params.history_steps, params.render_ego_history, *agents)
+        out.append((w, _slots(noisy, w, st.boxes)))
+    return out
 
 
 def noisy_rows(scene: Scene, det: Detections) -> Scene:

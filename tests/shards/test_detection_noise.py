@@ -238,3 +238,29 @@ def test_verify_checks_a_detection_settings_outputs(synthetic_catalog, tmp_path,
         assert code == 2 and f"FAULT {victim}" in out.out + out.err
         data[len(data) // 2] ^= 0x01
         victim.write_bytes(bytes(data))
+
+
+def test_the_group_is_the_same_whether_the_static_blocks_are_read_back_or_drawn(real_catalog, real_scene, tmp_path):
+    """The identity stage reads the static label blocks back when the static output is there and draws them
+    otherwise (reusing one canvas): both give the same bytes."""
+    from lyftprep.shards.arrays import ArrayGroupReader
+    from lyftprep.shards.detections import write_detection_shard
+    from lyftprep.shards.features import plan_shard, true_identities
+
+    params = real_catalog.config.features
+    plan = plan_shard([real_scene], params)
+    truth = true_identities([real_scene], params, plan)
+    det, ident = run_setting(real_scene, real_catalog.config.setting(COMPOSITION))
+    noisy = [(noisy_rows(real_scene, det), scene_rows(real_scene, det, ident.track_id, params.filter_threshold))]
+    static = ArrayGroupReader(real_catalog.shard_paths("real", "none")[0][0])
+
+    def blocks(offset: int):
+        got = static.read_many(("label_block_numbers", "label_blocks"), offset)
+        n = int(np.count_nonzero(got["label_block_numbers"]))
+        return np.cumsum(got["label_block_numbers"][:n], dtype=np.int32) - 1, got["label_blocks"][:n]
+
+    args = ([real_scene], noisy, params, list(plan.structures), plan.dims, truth)
+    a = write_detection_shard(str(tmp_path / "drawn.zip"), *args)
+    b = write_detection_shard(str(tmp_path / "read.zip"), *args, blocks)
+    assert a.equals(b)
+    assert (tmp_path / "drawn.zip").read_bytes() == (tmp_path / "read.zip").read_bytes()

@@ -75,7 +75,7 @@ def test_small_study_end_to_end(tmp_path):
                 assert want.len() == 1 and row[ev] == pytest.approx(want[0], nan_ok=True)
         assert f"Training under noise: {metric}" in text
     assert os.path.exists(tmp_path / "img" / "study_tiny_train_eval.png")
-    # tracking under detection noise (run directly on the scenes): scored as tracking on the eval source, its agents counted
+    # tracking under detection noise: scored as tracking on the eval source, its agents counted
     perception = text.split("## Tracking under perception noise")[1]
     rows = {line.split(" | ")[0].strip("| "): line.split(" | ") for line in perception.splitlines() if "drop-p" in line}
     assert list(rows) == ["drop-p0", "drop-p0.5", "drop-p0.5+tracker-lyft-10hz"]
