@@ -82,6 +82,10 @@ def encode_block_list(
     return steps, slots, bits
 
 
+# The stored arrays of a block list, in :func:`decode_block_list`'s argument order (the static group's names)
+LABEL_ARRAYS = ("label_steps", "label_slots", "label_bits")
+
+
 def decode_block_list(steps: np.ndarray, slots: np.ndarray, bits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(numbers (n,) int32 ascending, blocks (n, 16, 16) of ``slots``' dtype): the list
     :func:`encode_block_list` stored, from its arrays as stored (zero-padded rows past the last are ignored)."""

@@ -20,13 +20,17 @@ from lyftprep.cache import layout
 from lyftprep.cache.manifest import StageOutput
 from lyftprep.cache.storage import open_cache_fs
 from lyftprep.errors import BadInputError, CacheError, LockLost, SceneError
+from lyftprep.features.label_bits import LABEL_ARRAYS, decode_block_list
 from lyftprep.features.samples import IdentityBlock
 from lyftprep.io import open_store
 from lyftprep.pipeline.faults import fault_point
 from lyftprep.pipeline.plan import ShardJob, quarantine_record
 from lyftprep.scene import Scene
-from lyftprep.schemas.shards import TRACKS
+from lyftprep.schemas.shards import DETECTIONS, TRACKS
+from lyftprep.shards.detections import detections_frame, noisy_rows, scene_rows, write_detection_shard
 from lyftprep.shards.features import ShardPlan, plan_shard, true_identities, write_identity_shard, write_static_shard
+from lyftprep.tracking.composition import run_setting
+from lyftprep.tracking.perception import apply_parts
 from lyftprep.tracking.settings import NoiseSetting, assign_identities
 from lyftprep.tracking.table import tracks_frame
 
@@ -112,19 +116,21 @@ def _write_parquet(df: pl.DataFrame, path: str) -> None:
     df.write_parquet(path, compression="zstd", compression_level=3, statistics=True)
 
 
-def _write_tracks_parquet(df: pl.DataFrame, path: str) -> None:
+def _write_tracks_parquet(df: pl.DataFrame, path: str, table=TRACKS) -> None:
     """The tracks table, one per setting: its in-order columns delta-encoded, the ids dictionary-encoded, zstd at
-    a higher level (a setting's largest file: about half the default writer's bytes on the real scene)."""
+    a higher level (a setting's largest file: about half the default writer's bytes on the real scene); a
+    detection-noise setting's (DETECTIONS) with its positions byte-stream-split."""
     import pyarrow.parquet as pq
 
-    delta = [c for c in TRACKS.delta_columns if c in df.columns]
+    delta = [c for c in table.delta_columns if c in df.columns]
+    split = [c for c in table.split_columns if c in df.columns]
     pq.write_table(
         df.to_arrow(),
         path,
         compression="zstd",
         compression_level=9,
-        use_dictionary=[c for c in df.columns if c not in delta],
-        column_encoding=dict.fromkeys(delta, "DELTA_BINARY_PACKED"),
+        use_dictionary=[c for c in df.columns if c not in delta and c not in split],
+        column_encoding={**dict.fromkeys(delta, "DELTA_BINARY_PACKED"), **dict.fromkeys(split, "BYTE_STREAM_SPLIT")},
         write_statistics=True,
     )
 
@@ -171,13 +177,23 @@ class ShardTask:
     def build_tracks(self, setting: NoiseSetting) -> int:
         out = self.output("tracks", setting.name, self.job.shard.tracks_fp[setting.name])
         tables, stats = [], []
+        detection = setting.kind == "detection"
         for scene in self.scenes:
-            ident = assign_identities(scene, setting)
-            tables.append(tracks_frame(scene, ident, self.job.shard.store_index))
-            stats.append({"scene_index": scene.scene_index, **{k: _jsonable(v) for k, v in ident.stats.items()}})
-        df = pl.concat(tables) if tables else pl.DataFrame(schema=TRACKS.polars_schema())
+            if detection:  # the noisy rows and their identities (DETECTIONS: the tracks columns, then the boxes)
+                det, ident = run_setting(scene, setting)
+                thr = setting.identity.label_threshold
+                store = self.job.shard.store_index
+                tables.append(detections_frame(scene, det, ident.track_id, ident.confirmed, store, thr))
+                ident_stats = {**det.stats, **ident.stats}
+            else:
+                ident = assign_identities(scene, setting)
+                tables.append(tracks_frame(scene, ident, self.job.shard.store_index))
+                ident_stats = ident.stats
+            stats.append({"scene_index": scene.scene_index, **{k: _jsonable(v) for k, v in ident_stats.items()}})
+        table = DETECTIONS if detection else TRACKS
+        df = pl.concat(tables) if tables else pl.DataFrame(schema=table.polars_schema())
         staging = out.staging("tracks.parquet")
-        _write_tracks_parquet(df, staging)
+        _write_tracks_parquet(df, staging, table)
         out.add("tracks.parquet", staging)
         fault_point("tracks.before-manifest")
         m = out.publish({"tracks": df.height}, {"setting": setting.name, "stats": stats})
@@ -226,6 +242,8 @@ class ShardTask:
         j = self.job
         out = self.output("identity", setting.name, j.shard.identity_fp[setting.name])
         tracks = self.tracks_of(setting.name)
+        if setting.kind == "detection":
+            return self._build_detection(setting, out, tracks)
         ids = []
         by_scene = tracks.partition_by("scene_index", as_dict=True, maintain_order=True)
         for scene in self.scenes:
@@ -240,12 +258,65 @@ class ShardTask:
         plan, truth = self.structure()
         features = out.staging("identity.zarr.zip")
         rows = write_identity_shard(features, self.scenes, ids, j.params, plan, truth)
-        out.add("identity.zarr.zip", features)
-        staging = out.staging("agents_noise.parquet")
-        _write_parquet(rows, staging)
-        out.add("agents_noise.parquet", staging)
-        m = out.publish({"agents": rows.height}, {"setting": setting.name, "dims": plan.dims})
-        return int(m["bytes"])
+        return _publish_identity(out, features, rows, setting, plan)
+
+    def _static_blocks(self):
+        """offset → the shard's static label blocks (numbers, blocks), read back from its static output when that
+        is in the cache (label blocks depend on the scenes and the features only, both in the identity stage's
+        fingerprint); None when it is not readable here (the stage then draws them)."""
+        from lyftprep.shards.arrays import ArrayGroupReader
+
+        j = self.job
+        key = layout.part_key(j.source, "static", None, j.shard.key, j.shard.static_fp, "features.zarr.zip")
+        try:
+            if not self.fs.exists(key):
+                return None
+            reader = ArrayGroupReader(self.fs.local(key))
+            reader.read(LABEL_ARRAYS[0], 0)
+        except Exception:  # an unreadable static file is the static stage's to report; draw instead
+            return None
+
+        def blocks(offset: int):
+            got = reader.read_many(LABEL_ARRAYS, offset)
+            return decode_block_list(*(got[k] for k in LABEL_ARRAYS))
+
+        return blocks
+
+    def _build_detection(self, setting: NoiseSetting, out: StageOutput, table: pl.DataFrame) -> int:
+        """A detection-noise setting's per-sample group from its noisy rows: the noise is re-applied (pure and
+        seeded: cheap), the identities (a tracker's, say: not cheap) are the table's."""
+        j = self.job
+        by_scene = table.partition_by("scene_index", as_dict=True, maintain_order=True)
+        noisy = []
+        for scene in self.scenes:
+            det = apply_parts(scene, list(setting.parts), setting.seed)
+            sub = by_scene.get((scene.scene_index,))
+            n = 0 if sub is None else sub.height
+            src = np.zeros(0, np.int64) if sub is None else sub["agent_row"].to_numpy()
+            expected = np.where(det.source_row >= 0, det.source_row + scene.agent_row0, -1)
+            if n != det.scene.n_agents or not np.array_equal(src, expected):
+                raise CacheError(
+                    f"detections of scene {scene.scene_index} (setting {setting.name})",
+                    f"{n} rows that do not match the setting's {det.scene.n_agents} noisy rows; rerun `lyftprep build`",
+                )
+            track_id = np.zeros(0, np.int64) if sub is None else sub["track_id"].to_numpy()
+            thr = setting.identity.label_threshold
+            noisy.append((noisy_rows(scene, det), scene_rows(scene, det, track_id, thr)))
+        plan, truth = self.structure()
+        features = out.staging("identity.zarr.zip")
+        rows = write_detection_shard(features, self.scenes, noisy, j.params, list(plan.structures), plan.dims, truth,
+                                     self._static_blocks())  # fmt: skip
+        return _publish_identity(out, features, rows, setting, plan)
+
+
+def _publish_identity(out: StageOutput, features: str, rows: pl.DataFrame, setting: NoiseSetting, plan) -> int:
+    """An identity stage's outputs (its group and its per-agent rows) added and published; the bytes written."""
+    out.add("identity.zarr.zip", features)
+    staging = out.staging("agents_noise.parquet")
+    _write_parquet(rows, staging)
+    out.add("agents_noise.parquet", staging)
+    m = out.publish({"agents": rows.height}, {"setting": setting.name, "dims": plan.dims})
+    return int(m["bytes"])
 
 
 def failure_record(job: ShardJob, stage: str, exc: BaseException, trace: str = "") -> dict:
