@@ -28,6 +28,7 @@ from lyftprep.cache.storage import open_cache_fs
 from lyftprep.errors import CacheError, CatalogError
 from lyftprep.pipeline.config import CatalogConfig, load_catalog
 from lyftprep.schemas.shards import GROUP_VERSIONS
+from lyftprep.tracking.table import TRACKS_SCHEMA, apply_tracks_diff
 
 DEFAULT_CATALOG = "catalog.yaml"
 AGENT_KEY = ["sample_id", "agent_index"]  # one agent row; also the order of every agent table
@@ -338,16 +339,22 @@ class Catalog:
         return out
 
     def tracks(self, source: str | None = None, noise: str = "none") -> pl.DataFrame:
-        """One row per agent row of the source's scenes: dataset and setting identities, confirmed flag."""
+        """One row per agent row of the source's scenes: dataset and setting identities, confirmed flag; each
+        shard's setting diff applied to its dataset rows (schemas/TRACKS.md)."""
         idx = self.source_index(source)
         noise = self._noise_name(noise)
+        static_fp = {s["key"]: s["fingerprint"] for s in idx.shards}
         frames = []
         for s in self.noise_index(idx.name, noise)["shards"]:
-            key = layout.part_key(idx.name, "tracks", noise, s["key"], s["tracks_fingerprint"], "tracks.parquet")
-            frames.append(self._scan(key, layout.manifest_key(idx.name, "tracks", noise, s["key"])))
-        return self.collect(
-            pl.concat(frames).sort("store_index", "agent_row"), f"tracks of '{idx.name}' under '{noise}'"
-        )
+            rows_key = layout.part_key(idx.name, "static", None, s["key"], static_fp[s["key"]], "track_rows.parquet")
+            diff_key = layout.part_key(idx.name, "tracks", noise, s["key"], s["tracks_fingerprint"], "tracks.parquet")
+            what = f"tracks of '{idx.name}' under '{noise}'"
+            rows = self.collect(self._scan(rows_key, layout.manifest_key(idx.name, "static", None, s["key"])), what)
+            diff = self.collect(self._scan(diff_key, layout.manifest_key(idx.name, "tracks", noise, s["key"])), what)
+            frames.append(apply_tracks_diff(rows, diff, f"cache files '{self.fs.path(diff_key)}' and its shard's rows"))
+        if not frames:
+            return pl.DataFrame(schema=TRACKS_SCHEMA)
+        return pl.concat(frames).sort("store_index", "agent_row")
 
     def status(self) -> list[dict]:
         """One row per (source, noise setting), every key of :data:`STATUS_SCHEMA` in every row (``lyftprep catalog

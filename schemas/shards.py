@@ -271,20 +271,53 @@ AGENT_NOISE_INDEX = Table(
     ),
 )
 
+# The dataset's side of every agent row: what the tracks table holds for every setting alike.
+_TRACK_ROW_COLUMNS = (
+    ColumnField("store_index", "Int16", "the source's store"),
+    ColumnField("scene_index", "Int32", "scene"),
+    ColumnField("frame_index", "Int32", "scene-relative frame"),
+    ColumnField("agent_row", "Int64", "global row in agents"),
+    ColumnField("track_id_true", "Int64", "dataset id"),
+)
+
+# The tracks table as readers get it (Catalog.tracks; TRACKS.md). Version 3: stored as two tables, rebuilt on
+# read (lyftprep.tracking.table.apply_tracks_diff): the dataset's rows once per shard (TRACK_ROWS, the static
+# stage) and, per setting, only the rows where it differs from them (TRACKS_DIFF).
 TRACKS = Table(
     name="tracks",
-    version=2,
-    doc="one row per agent row of the scenes: the identity a noise setting gives it",
+    version=3,
+    doc="one row per agent row of the scenes: the identity a noise setting gives it (as read: rebuilt from "
+    "track_rows and the setting's tracks_diff)",
     sort_by=("store_index", "scene_index", "agent_row"),
-    delta_columns=("frame_index", "agent_row"),
     columns=(
-        ColumnField("store_index", "Int16", "the source's store"),
-        ColumnField("scene_index", "Int32", "scene"),
-        ColumnField("frame_index", "Int32", "scene-relative frame"),
-        ColumnField("agent_row", "Int64", "global row in agents"),
-        ColumnField("track_id_true", "Int64", "dataset id"),
+        *_TRACK_ROW_COLUMNS,
         ColumnField("track_id", "Int64", "the setting's id"),
         ColumnField("confirmed", "Boolean", "the tracker reports it (always true for synthetic settings)"),
+    ),
+)
+
+TRACK_ROWS = Table(
+    name="track_rows",
+    version=1,
+    doc="per shard (static stage, `<shard>.<fp>.track_rows.parquet`), one row per agent row of its scenes: the "
+    "dataset identities every setting's tracks_diff differs from",
+    sort_by=("scene_index", "agent_row"),
+    delta_columns=("frame_index", "agent_row"),
+    columns=_TRACK_ROW_COLUMNS,
+)
+
+TRACKS_DIFF = Table(
+    name="tracks_diff",
+    version=TRACKS.version,
+    doc="per shard and noise setting (`noise/<setting>/<shard>.<fp>.tracks.parquet`): only the agent rows whose "
+    "setting id differs from the dataset's or that are unconfirmed; every other row has track_id = "
+    "track_id_true, confirmed",
+    sort_by=("agent_row",),
+    delta_columns=("agent_row",),
+    columns=(
+        ColumnField("agent_row", "Int64", "global row in agents (one store per shard: unique in the shard)"),
+        ColumnField("track_id", "Int64", "the setting's id"),
+        ColumnField("confirmed", "Boolean", "the tracker reports it (bit-packed; false runs for trackers only)"),
     ),
 )
 
@@ -311,6 +344,7 @@ READER_RECORD = (
 READER_VERSION = 1
 
 ARRAY_GROUPS = {g.name: g for g in (STATIC, IDENTITY)}
-# recorded in every index.json: a reader refuses an index whose shards hold another layout (and names the rebuild)
-GROUP_VERSIONS = {g.name: g.version for g in ARRAY_GROUPS.values()}
-TABLES = {t.name: t for t in (SAMPLE_INDEX, AGENT_INDEX, AGENT_NOISE_INDEX, TRACKS)}
+# recorded in every index.json: a reader refuses an index whose shards hold another layout (and names the rebuild):
+# the array groups' versions and the tracks tables' (stored per shard, read through the noise index)
+GROUP_VERSIONS = {g.name: g.version for g in ARRAY_GROUPS.values()} | {t.name: t.version for t in (TRACKS, TRACK_ROWS)}
+TABLES = {t.name: t for t in (SAMPLE_INDEX, AGENT_INDEX, AGENT_NOISE_INDEX, TRACKS, TRACK_ROWS, TRACKS_DIFF)}

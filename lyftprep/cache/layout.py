@@ -13,7 +13,7 @@ from __future__ import annotations
 FP_CHARS = 12
 
 # parts of each shard-level stage
-STATIC_PARTS = ("features.zarr.zip", "samples.parquet", "agents.parquet")
+STATIC_PARTS = ("features.zarr.zip", "samples.parquet", "agents.parquet", "track_rows.parquet")
 TRACKS_PARTS = ("tracks.parquet",)
 IDENTITY_PARTS = ("identity.zarr.zip", "agents_noise.parquet")
 STAGE_PARTS = {"static": STATIC_PARTS, "tracks": TRACKS_PARTS, "identity": IDENTITY_PARTS}

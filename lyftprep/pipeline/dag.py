@@ -7,9 +7,11 @@
 * ``scenes`` — a shard's scenes read from the store and validated (in memory only: re-reading the raw zarr is
   cheaper than a second copy of it in the cache); keyed by each scene's digest (store metadata, the scene's
   row ranges, its chunk sizes).
-* ``tracks[setting]`` — identities of every agent row under a noise setting (``tracks.parquet``).
+* ``tracks[setting]`` — identities of every agent row under a noise setting (``tracks.parquet``: the rows where
+  they differ from the dataset's, which the static stage's ``track_rows.parquet`` holds once).
 * ``static`` — identity-free features of the shard's samples (``static.zarr``, ``samples.parquet``,
-  ``agents.parquet``): rasters, targets, agents, the history pool, traffic-light state.
+  ``agents.parquet``, ``track_rows.parquet``): rasters, targets, agents, the history pool, traffic-light state,
+  the dataset identities of every agent row.
 * ``identity[setting]`` — a setting's indices into the static pool (``identity.zarr``, ``agents_noise.parquet``).
 * ``index`` / ``noise_index[setting]`` — the source's Parquet sample and agent indices, merged from the shards,
   with each shard's fingerprint, so readers find everything from the catalog without listing directories.
@@ -29,7 +31,16 @@ from dataclasses import dataclass
 from lyftprep.codestamp import code_stamp
 from lyftprep.features.config import FeatureParams
 from lyftprep.pipeline.fingerprint import digest
-from lyftprep.schemas.shards import AGENT_INDEX, AGENT_NOISE_INDEX, IDENTITY, SAMPLE_INDEX, STATIC, TRACKS
+from lyftprep.schemas.shards import (
+    AGENT_INDEX,
+    AGENT_NOISE_INDEX,
+    GROUP_VERSIONS,
+    IDENTITY,
+    SAMPLE_INDEX,
+    STATIC,
+    TRACK_ROWS,
+    TRACKS,
+)
 from lyftprep.tracking.settings import NoiseSetting
 
 
@@ -48,10 +59,14 @@ STAGES: tuple[Stage, ...] = (
     Stage("tracks", 1 + TRACKS.version * 100, "shard × setting", ("scenes",), ("tracks.parquet",)),
     Stage(
         "static",
-        1 + STATIC.version * 100 + SAMPLE_INDEX.version * 10_000 + AGENT_INDEX.version * 1_000_000,
+        1
+        + STATIC.version * 100
+        + SAMPLE_INDEX.version * 10_000
+        + AGENT_INDEX.version * 1_000_000
+        + TRACK_ROWS.version * 100_000_000,
         "shard",
         ("scenes", "map"),
-        ("static.zarr", "samples.parquet", "agents.parquet"),
+        ("static.zarr", "samples.parquet", "agents.parquet", "track_rows.parquet"),
     ),
     Stage(
         "identity",
@@ -90,7 +105,9 @@ def identity_fingerprint(scenes_fp: str, params: FeatureParams, tracks_fp: str) 
 
 
 def index_fingerprint(static_fps: list[str]) -> str:
-    return _fingerprint("index", static_fps)
+    """Covers the layout versions its ``index.json`` records (readers refuse another), so a bump of a table no
+    static output holds (the tracks diffs) still rewrites the index and its noise indices."""
+    return _fingerprint("index", static_fps, GROUP_VERSIONS)
 
 
 def noise_index_fingerprint(identity_fps: list[str], index_fp: str) -> str:

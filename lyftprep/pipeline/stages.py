@@ -25,10 +25,10 @@ from lyftprep.io import open_store
 from lyftprep.pipeline.faults import fault_point
 from lyftprep.pipeline.plan import ShardJob, quarantine_record
 from lyftprep.scene import Scene
-from lyftprep.schemas.shards import TRACKS
+from lyftprep.schemas.shards import TRACK_ROWS, TRACKS_DIFF, Table
 from lyftprep.shards.features import ShardPlan, plan_shard, true_identities, write_identity_shard, write_static_shard
 from lyftprep.tracking.settings import NoiseSetting, assign_identities
-from lyftprep.tracking.table import tracks_frame
+from lyftprep.tracking.table import TRACKS_SCHEMA, apply_tracks_diff, track_rows_frame, tracks_diff, tracks_frame
 
 
 @dataclass
@@ -112,12 +112,12 @@ def _write_parquet(df: pl.DataFrame, path: str) -> None:
     df.write_parquet(path, compression="zstd", compression_level=3, statistics=True)
 
 
-def _write_tracks_parquet(df: pl.DataFrame, path: str) -> None:
-    """The tracks table, one per setting: its in-order columns delta-encoded, the ids dictionary-encoded, zstd at
-    a higher level (a setting's largest file: about half the default writer's bytes on the real scene)."""
+def _write_tracks_parquet(df: pl.DataFrame, path: str, table: Table) -> None:
+    """A tracks table (the dataset's rows, or a setting's diff): its in-order columns delta-encoded, the ids
+    dictionary-encoded, zstd at a higher level (about half the default writer's bytes on the real scene)."""
     import pyarrow.parquet as pq
 
-    delta = [c for c in TRACKS.delta_columns if c in df.columns]
+    delta = [c for c in table.delta_columns if c in df.columns]
     pq.write_table(
         df.to_arrow(),
         path,
@@ -175,9 +175,9 @@ class ShardTask:
             ident = assign_identities(scene, setting)
             tables.append(tracks_frame(scene, ident, self.job.shard.store_index))
             stats.append({"scene_index": scene.scene_index, **{k: _jsonable(v) for k, v in ident.stats.items()}})
-        df = pl.concat(tables) if tables else pl.DataFrame(schema=TRACKS.polars_schema())
+        df = pl.concat(tables) if tables else pl.DataFrame(schema=TRACKS_SCHEMA)
         staging = out.staging("tracks.parquet")
-        _write_tracks_parquet(df, staging)
+        _write_tracks_parquet(tracks_diff(df), staging, TRACKS_DIFF)
         out.add("tracks.parquet", staging)
         fault_point("tracks.before-manifest")
         m = out.publish({"tracks": df.height}, {"setting": setting.name, "stats": stats})
@@ -198,6 +198,9 @@ class ShardTask:
             staging = out.staging(part)
             _write_parquet(df, staging)
             out.add(part, staging)
+        staging = out.staging("track_rows.parquet")
+        _write_tracks_parquet(self.track_rows(), staging, TRACK_ROWS)
+        out.add("track_rows.parquet", staging)
         fault_point("static.before-publish")
         m = out.publish(
             {"samples": samples.height, "agents": agents.height},
@@ -210,17 +213,24 @@ class ShardTask:
         )
         return int(m["bytes"])
 
+    def track_rows(self) -> pl.DataFrame:
+        """The dataset's rows of the task's scenes (``TRACK_ROWS``), in agent-row order."""
+        rows = [track_rows_frame(scene, self.job.shard.store_index) for scene in self.scenes]
+        return pl.concat(rows) if rows else pl.DataFrame(schema=TRACK_ROWS.polars_schema())
+
     def tracks_of(self, setting: str) -> pl.DataFrame:
+        """The full tracks table of ``setting``: built by this task, or its stored diff applied to the scenes'
+        own rows (the scenes are in memory: the static stage's copy of them is not needed here)."""
         if setting in self.tracks:
             return self.tracks[setting]
         j = self.job
         key = layout.part_key(j.source, "tracks", setting, j.shard.key, j.shard.tracks_fp[setting], "tracks.parquet")
+        what = f"tracks file '{self.fs.path(key)}'"
         try:
-            return pl.read_parquet(self.fs.local(key))
+            diff = pl.read_parquet(self.fs.local(key))
         except (OSError, pl.exceptions.ComputeError) as exc:
-            raise CacheError(
-                f"tracks file '{self.fs.path(key)}'", f"unreadable ({exc}); rerun `lyftprep build`"
-            ) from exc
+            raise CacheError(what, f"unreadable ({exc}); rerun `lyftprep build`") from exc
+        return apply_tracks_diff(self.track_rows(), diff, what)
 
     def build_identity(self, setting: NoiseSetting) -> int:
         j = self.job

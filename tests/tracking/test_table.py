@@ -1,4 +1,5 @@
-"""The tracks table: exactly the declared columns, and a lossless round trip back to identities."""
+"""The tracks table: exactly the declared columns, a lossless round trip back to identities, and its stored form
+(the dataset rows once, each setting as its differences) rebuilding it exactly."""
 
 from __future__ import annotations
 
@@ -9,9 +10,15 @@ import polars as pl
 import pytest
 
 from lyftprep.errors import CacheError
-from lyftprep.schemas.shards import TRACKS
+from lyftprep.schemas.shards import TRACK_ROWS, TRACKS, TRACKS_DIFF
 from lyftprep.tracking import NoiseSetting, assign_identities
-from lyftprep.tracking.table import identities_from_frame, tracks_frame
+from lyftprep.tracking.table import (
+    apply_tracks_diff,
+    identities_from_frame,
+    track_rows_frame,
+    tracks_diff,
+    tracks_frame,
+)
 from tests.tracking.conftest import mixed_scene
 
 
@@ -37,3 +44,30 @@ def test_round_trip(name):
         np.testing.assert_array_equal(back.confirmed, ident.confirmed)
     with pytest.raises(CacheError, match="scene 0"):
         identities_from_frame(scenes[0], table.filter(pl.col("agent_row") != 3))
+
+
+@pytest.mark.parametrize("name", ["none", "idswitch-p0.3-N", "tracker-nuscenes-verbatim"])
+def test_the_stored_diff_rebuilds_the_full_table(name):
+    scenes = [dataclasses.replace(mixed_scene(s), scene_index=s, agent_row0=5000 * s, _cache={}) for s in range(2)]
+    setting = NoiseSetting.parse(name)
+    full = pl.concat([tracks_frame(s, assign_identities(s, setting), store_index=1) for s in scenes])
+    rows = pl.concat([track_rows_frame(s, store_index=1) for s in scenes])
+    assert [(c, str(t)) for c, t in rows.schema.items()] == [(c.name, c.dtype) for c in TRACK_ROWS.columns]
+    diff = tracks_diff(full)
+    assert [(c, str(t)) for c, t in diff.schema.items()] == [(c.name, c.dtype) for c in TRACKS_DIFF.columns]
+    changed = (full["track_id"] != full["track_id_true"]) | ~full["confirmed"]
+    assert diff.height == int(changed.sum()) and diff["agent_row"].is_sorted()
+    if name == "none":
+        assert diff.height == 0
+    elif name.startswith("idswitch"):
+        assert 0 < diff.height < full.height // 2  # a switch setting stores only the rows it switched
+    assert apply_tracks_diff(rows, diff, "shard").equals(full)
+    assert apply_tracks_diff(rows, diff.sample(fraction=1.0, shuffle=True, seed=2), "shard").equals(full)
+
+
+def test_a_diff_naming_a_row_the_shard_lacks_is_refused():
+    scene = mixed_scene(0)
+    rows = track_rows_frame(scene)
+    diff = pl.DataFrame({"agent_row": [scene.n_agents + 7], "track_id": [1], "confirmed": [True]})
+    with pytest.raises(CacheError, match=f"agent row {scene.n_agents + 7}.*lyftprep build"):
+        apply_tracks_diff(rows, diff.cast(TRACKS_DIFF.polars_schema()), "tracks file 'x'")
