@@ -383,7 +383,7 @@ def projection(rows: list[dict], full: dict) -> dict:
     block = scenes_per_shard(ShardConfig(), np.array([per_scene_samples]), np.array([per_scene_rows]))
     shards = -(-full["scenes"] // block)  # blocks of consecutive scenes, as the planner cuts them
     cpu += shards * c["task"]
-    files_per_shard = 4 + 5 * full["settings"]
+    files_per_shard = 5 + 5 * full["settings"]  # static: features, samples, agents, track_rows, manifest
     bytes_ = samples * (c["bytes:static"] + full["settings"] * c["bytes:identity"]) + full[
         "scenes"
     ] * per_scene_rows * (full["settings"] * c["bytes:tracks"])
@@ -469,7 +469,7 @@ def targets(res: dict) -> list[dict]:
         ]  # fmt: skip
     t += [
         {"target": f"≤ {GOALS['files_per_scene']} files + folders per scene at 14 settings, full-length scenes",
-         "value": f"{pj['files_per_scene']:.2f} (train_full projection: 4 + 5 × 14 files per shard of "
+         "value": f"{pj['files_per_scene']:.2f} (train_full projection: 5 + 5 × 14 files per shard of "
                   f"{pj['scenes_per_shard']} scenes)", "met": pj["files_per_scene"] <= GOALS["files_per_scene"]},
         {"target": "train_full cache ≤ 1.5 M inodes", "value": f"{pj['inodes'] / 1e6:.2f} M",
          "met": pj["inodes"] <= GOALS["train_full_inodes"]},

@@ -57,8 +57,9 @@ class Table:
     columns: tuple[ColumnField, ...]
     doc: str
     sort_by: tuple[str, ...] = field(default_factory=tuple)
-    # integer columns that run in order (consecutive rows, frames): written with Parquet's DELTA_BINARY_PACKED
-    # encoding, which stores them in ~0 bytes a row where dictionary + zstd took ~1.6 (the tracks table's agent_row)
+    # integer columns that run in order or in small steps (ids, rows, frames, counts): written with Parquet's
+    # DELTA_BINARY_PACKED encoding, which stores them in ~0 bytes a row where dictionary + zstd took ~1.6 (the
+    # tracks table's agent_row); lyftprep.pipeline.parquet writes every table
     delta_columns: tuple[str, ...] = field(default_factory=tuple)
 
     @property
@@ -199,6 +200,10 @@ SAMPLE_INDEX = Table(
     version=2,
     doc="one row per sample (frame): keys, transforms, counts, and where its tensors are",
     sort_by=("scene_index", "frame_index"),
+    delta_columns=(
+        *("sample_id", "store_index", "scene_index", "frame_index", "timestamp", "shard_index", "offset"),
+        *("n_agents", "n_pool", "n_boxes", "n_slots"),  # counts change little from frame to frame
+    ),
     columns=(
         ColumnField("sample_id", "Int64", "position in the source's sample order (store, scene, frame)"),
         ColumnField("store_index", "Int16", "the source's store (position in its `store` list; 0 for one store)"),
@@ -228,6 +233,8 @@ AGENT_INDEX = Table(
     version=2,
     doc="one row per (sample, agent): the columns catalog queries filter on",
     sort_by=("scene_index", "frame_index", "agent_index"),
+    # "offset": the shard's own table's sample position, which the index turns into sample_id
+    delta_columns=("sample_id", "store_index", "scene_index", "frame_index", "timestamp", "agent_row", "offset"),
     columns=(
         ColumnField("sample_id", "Int64", "the sample's row in the sample index"),
         ColumnField("store_index", "Int16", "the source's store"),
@@ -263,6 +270,7 @@ AGENT_NOISE_INDEX = Table(
     version=1,
     doc="per noise setting and (sample, agent): how the setting's identities changed its history",
     sort_by=("sample_id", "agent_index"),
+    delta_columns=("sample_id", "offset"),
     columns=(
         ColumnField("sample_id", "Int64", "sample"),
         ColumnField("agent_index", "Int32", "agent in the sample"),
@@ -313,7 +321,7 @@ TRACKS_DIFF = Table(
     "setting id differs from the dataset's or that are unconfirmed; every other row has track_id = "
     "track_id_true, confirmed",
     sort_by=("agent_row",),
-    delta_columns=("agent_row",),
+    delta_columns=("agent_row", "track_id"),  # a tracker's ids rise through a scene
     columns=(
         ColumnField("agent_row", "Int64", "global row in agents (one store per shard: unique in the shard)"),
         ColumnField("track_id", "Int64", "the setting's id"),

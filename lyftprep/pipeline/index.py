@@ -1,11 +1,12 @@
 """The ``index`` and ``noise_index`` stages: a source's shard tables merged into its Parquet indices.
 
 Shards are appended one at a time to a streaming Parquet writer (one row group per shard, statistics on every
-column), so the driver's memory stays at one shard's table whatever the number of scenes. Shards come in plan
-order (store, scene) and each is in (scene, frame) order, so ``sample_id`` is the shard's first sample id plus the
-sample's offset in it: no global sort or join. Beside the Parquet sample index, ``readers.npy`` holds the flat
-per-sample record readers memory-map (``schemas.shards.READER_RECORD``). ``index.json``, written last, is the
-index's manifest and its shard table: what readers find every shard file by.
+column, encoded as :mod:`lyftprep.pipeline.parquet` says), so the driver's memory stays at one shard's table
+whatever the number of scenes. Shards come in plan order (store, scene) and each is in (scene, frame) order, so
+``sample_id`` is the shard's first sample id plus the sample's offset in it: no global sort or join. Beside the
+Parquet sample index, ``readers.npy`` holds the flat per-sample record readers memory-map
+(``schemas.shards.READER_RECORD``). ``index.json``, written last, is the index's manifest and its shard table:
+what readers find every shard file by.
 """
 
 from __future__ import annotations
@@ -15,13 +16,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import polars as pl
-import pyarrow.parquet as pq
 
 from lyftprep.cache import layout
 from lyftprep.cache.fs import CacheFS
 from lyftprep.cache.manifest import StageOutput, read_manifest
 from lyftprep.errors import BuildError
 from lyftprep.pipeline.faults import fault_point
+from lyftprep.pipeline.parquet import stream_tables
 from lyftprep.schemas.shards import (
     AGENT_INDEX,
     AGENT_NOISE_INDEX,
@@ -37,23 +38,6 @@ if TYPE_CHECKING:
     from lyftprep.pipeline.plan import ShardSpec, SourcePlan
 
 READER_DTYPE = np.dtype(list(READER_RECORD))
-
-
-def _stream(path: str, tables: Iterable[pl.DataFrame]) -> int:
-    """Write tables one after another into one Parquet file (zstd, statistics); returns the row count."""
-    writer = None
-    rows = 0
-    try:
-        for df in tables:
-            table = df.to_arrow()
-            if writer is None:
-                writer = pq.ParquetWriter(path, table.schema, compression="zstd", write_statistics=True)
-            writer.write_table(table, row_group_size=max(table.num_rows, 1))
-            rows += table.num_rows
-    finally:
-        if writer is not None:
-            writer.close()
-    return rows
 
 
 def _manifests(fs: CacheFS, sp: SourcePlan, stage: str, setting: str | None, what: str) -> list[dict]:
@@ -115,11 +99,11 @@ def write_index(cfg: CatalogConfig, fs: CacheFS, sp: SourcePlan) -> list[dict]:
 
     quarantined = source_quarantine(sp, manifests)
     staging = out.staging("samples.parquet")
-    n_samples = _stream(staging, samples())
+    n_samples = stream_tables(staging, samples(), SAMPLE_INDEX)
     out.add("samples.parquet", staging)
     fault_point("index.mid-write")
     staging = out.staging("agents.parquet")
-    n_agents = _stream(staging, agents())
+    n_agents = stream_tables(staging, agents(), AGENT_INDEX)
     out.add("agents.parquet", staging)
     staging = out.staging("readers.npy")
     with open(staging, "wb") as fh:
@@ -179,7 +163,7 @@ def write_noise_index(cfg: CatalogConfig, fs: CacheFS, sp: SourcePlan, setting: 
             yield df.select(AGENT_NOISE_INDEX.names)
 
     staging = out.staging("agents_noise.parquet")
-    n = _stream(staging, rows())
+    n = stream_tables(staging, rows(), AGENT_NOISE_INDEX)
     out.add("agents_noise.parquet", staging)
     shards = [
         {

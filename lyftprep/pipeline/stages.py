@@ -23,9 +23,10 @@ from lyftprep.errors import BadInputError, CacheError, LockLost, SceneError
 from lyftprep.features.samples import IdentityBlock
 from lyftprep.io import open_store
 from lyftprep.pipeline.faults import fault_point
+from lyftprep.pipeline.parquet import write_table
 from lyftprep.pipeline.plan import ShardJob, quarantine_record
 from lyftprep.scene import Scene
-from lyftprep.schemas.shards import TRACK_ROWS, TRACKS_DIFF, Table
+from lyftprep.schemas.shards import AGENT_INDEX, AGENT_NOISE_INDEX, SAMPLE_INDEX, TRACK_ROWS, TRACKS_DIFF
 from lyftprep.shards.features import ShardPlan, plan_shard, true_identities, write_identity_shard, write_static_shard
 from lyftprep.tracking.settings import NoiseSetting, assign_identities
 from lyftprep.tracking.table import TRACKS_SCHEMA, apply_tracks_diff, track_rows_frame, tracks_diff, tracks_frame
@@ -108,27 +109,6 @@ def read_scenes(store_path: str, scenes: tuple[int, ...], strict: bool = True) -
     return good, bad
 
 
-def _write_parquet(df: pl.DataFrame, path: str) -> None:
-    df.write_parquet(path, compression="zstd", compression_level=3, statistics=True)
-
-
-def _write_tracks_parquet(df: pl.DataFrame, path: str, table: Table) -> None:
-    """A tracks table (the dataset's rows, or a setting's diff): its in-order columns delta-encoded, the ids
-    dictionary-encoded, zstd at a higher level (about half the default writer's bytes on the real scene)."""
-    import pyarrow.parquet as pq
-
-    delta = [c for c in table.delta_columns if c in df.columns]
-    pq.write_table(
-        df.to_arrow(),
-        path,
-        compression="zstd",
-        compression_level=9,
-        use_dictionary=[c for c in df.columns if c not in delta],
-        column_encoding=dict.fromkeys(delta, "DELTA_BINARY_PACKED"),
-        write_statistics=True,
-    )
-
-
 class ShardTask:
     """One shard job being run: its scenes, and what the stages computed that later stages reuse."""
 
@@ -177,7 +157,7 @@ class ShardTask:
             stats.append({"scene_index": scene.scene_index, **{k: _jsonable(v) for k, v in ident.stats.items()}})
         df = pl.concat(tables) if tables else pl.DataFrame(schema=TRACKS_SCHEMA)
         staging = out.staging("tracks.parquet")
-        _write_tracks_parquet(tracks_diff(df), staging, TRACKS_DIFF)
+        write_table(tracks_diff(df), staging, TRACKS_DIFF)
         out.add("tracks.parquet", staging)
         fault_point("tracks.before-manifest")
         m = out.publish({"tracks": df.height}, {"setting": setting.name, "stats": stats})
@@ -194,12 +174,12 @@ class ShardTask:
         )
         fault_point("static.mid-write")
         out.add("features.zarr.zip", features)
-        for part, df in (("samples.parquet", samples), ("agents.parquet", agents)):
+        for part, df, table in (("samples.parquet", samples, SAMPLE_INDEX), ("agents.parquet", agents, AGENT_INDEX)):
             staging = out.staging(part)
-            _write_parquet(df, staging)
+            write_table(df, staging, table)
             out.add(part, staging)
         staging = out.staging("track_rows.parquet")
-        _write_tracks_parquet(self.track_rows(), staging, TRACK_ROWS)
+        write_table(self.track_rows(), staging, TRACK_ROWS)
         out.add("track_rows.parquet", staging)
         fault_point("static.before-publish")
         m = out.publish(
@@ -252,7 +232,7 @@ class ShardTask:
         rows = write_identity_shard(features, self.scenes, ids, j.params, plan, truth)
         out.add("identity.zarr.zip", features)
         staging = out.staging("agents_noise.parquet")
-        _write_parquet(rows, staging)
+        write_table(rows, staging, AGENT_NOISE_INDEX)
         out.add("agents_noise.parquet", staging)
         m = out.publish({"agents": rows.height}, {"setting": setting.name, "dims": plan.dims})
         return int(m["bytes"])

@@ -154,7 +154,7 @@ def test_shards_pack_scenes_to_the_sample_target(tmp_path):
     ]
     assert [s["n_samples"] for s in shards] == [112, 112, 56]
     files = list((tmp_path / "cache" / "sources" / "toy").rglob("*"))
-    assert len([f for f in files if f.is_file()]) == 3 * (4 + 5) + 4 + 2  # 3 shards, the index, the noise index
+    assert len([f for f in files if f.is_file()]) == 3 * (5 + 5) + 4 + 2  # 3 shards, the index, the noise index
     samples = cat.samples()
     assert samples["sample_id"].to_list() == list(range(280))
 
