@@ -5,7 +5,7 @@
         [--out result.json]
 
 ``DIR`` (and ``--current DIR``, default this checkout) is a checkout of the code (default: ``REV``'s, by default
-871fecd, main before the compact cache, checked out into a temporary folder)
+478c231, main before the tracks diffs, checked out into a temporary folder)
 (``git archive <commit> | tar -x -C DIR``; then ``ln -s ../schemas DIR/lyftprep/schemas``, since the package
 maps ``schemas/`` to ``lyftprep.schemas`` at install).
 Each round runs one fresh process per code version, the versions taken in turn, each importing its own lyftprep
@@ -37,7 +37,7 @@ HERE = Path(__file__).resolve().parents[1]
 SAMPLE = Path(os.environ.get("LYFTPREP_SHARED", HERE.parent / "shared")) / "data" / "lyft-sample"
 LOAD_SETTINGS = ("none", "idswitch-p0.01-1", "tracker-lyft-10hz")
 KINDS = ("trackfree", "hybrid", "trackbased")
-BASELINE_REV = "871fecd"  # main before the compact cache (issue 24)
+BASELINE_REV = "478c231"  # main before the tracks diffs and the Parquet encodings (issue 24)
 
 
 def _worker(code: Path, out: Path, passes: int, with_sample: bool) -> None:
@@ -125,6 +125,7 @@ def _summary(runs: list[dict]) -> dict:
                 "none_sample_bytes": a["none_sample_bytes"],
                 "extra_setting_bytes_per_sample": a["extra_setting_bytes_per_sample"],
                 "static_fields_per_sample": {k: v / a["n_samples"] for k, v in a["static_fields"].items()},
+                "index_fields_per_sample": {k: v / a["n_samples"] for k, v in a["index_fields"].items()},
                 "setting_fields_per_sample": {
                     name: {k: v / a["n_samples"] for k, v in st["fields"].items()} for name, st in a["settings"].items()
                 },
