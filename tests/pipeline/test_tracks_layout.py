@@ -126,3 +126,24 @@ def cat_tracks(catalog, name: str) -> pl.DataFrame:
     store = open_store(str(catalog.parent / "data" / "scenes.zarr"))
     setting = load_catalog(catalog).setting(name)
     return pl.concat([tracks_frame(s, assign_identities(s, setting)) for s in map(store.read_scene, range(2))])
+
+
+def test_an_identity_rebuild_reads_the_stored_diff_as_a_fresh_build_computes_it(catalog, tmp_path):
+    """New feature parameters rebuild the identity stage but not the tracks (their fingerprint has no feature
+    parameter): the task then rebuilds each setting's table from its stored diff and the scenes in memory, and
+    what it writes equals a fresh build's."""
+    import yaml
+
+    _build(catalog)
+    doc = yaml.safe_load(catalog.read_text())
+    doc["features"] = {**doc["features"], "history_steps": 4}
+    catalog.write_text(yaml.safe_dump(doc, sort_keys=False))
+    report = run_build(load_catalog(catalog), workers=0, progress=False, log=lambda *_: None)
+    assert report.failures == [] and report.ran["identity"] > 0 and report.ran.get("tracks", 0) == 0, report.ran
+    fresh = tmp_path / "fresh.yaml"
+    fresh.write_text(yaml.safe_dump({**doc, "cache": "cache-fresh"}, sort_keys=False))
+    _build(fresh)
+    for name in SETTINGS:
+        got, want = Catalog.open(catalog).agents("toy", name), Catalog.open(fresh).agents("toy", name)
+        assert got.equals(want), name
+        assert Catalog.open(catalog).tracks("toy", name).equals(Catalog.open(fresh).tracks("toy", name))
