@@ -61,19 +61,21 @@ def resolve_dtype(group: ArrayGroup, name: str, dims: Mapping[str, int]) -> np.d
     return np.dtype(dtype)
 
 
-def encode_shard(chunks: list[bytes], n_chunks: int) -> bytes:
+def encode_shard(chunks: list[bytes | None], n_chunks: int) -> bytes:
     """A zarr ``sharding_indexed`` shard: inner chunks, then the (offset, nbytes) index and its crc32c.
 
-    ``chunks`` are already-encoded inner chunks for positions 0 … len − 1; positions up to ``n_chunks`` that are
-    missing are marked empty (read back as the fill value).
+    ``chunks`` are already-encoded inner chunks for positions 0 … len − 1; a None chunk and the positions up to
+    ``n_chunks`` that are missing are marked empty (read back as the fill value, 0).
     """
     index = np.full((n_chunks, 2), _MAX_U64, dtype="<u8")
     offset = 0
     for i, chunk in enumerate(chunks):
+        if chunk is None:
+            continue
         index[i] = (offset, len(chunk))
         offset += len(chunk)
     raw_index = index.tobytes()
-    return b"".join(chunks) + raw_index + crc32c_value(raw_index).to_bytes(4, "little")
+    return b"".join(c for c in chunks if c is not None) + raw_index + crc32c_value(raw_index).to_bytes(4, "little")
 
 
 # zstd frame format (RFC 8878, 3.1.1.2): a block is a 3-byte little-endian header (bit 0: last block, bits 1-2:
@@ -178,7 +180,7 @@ class ArrayGroupWriter:
         # late arrays' chunks are left as open frames (no content size, no last block) that finish() pads by
         # appending blocks of zeros, instead of decoding and re-encoding every chunk
         self._zstd_open = zstandard.ZstdCompressor(level=ZSTD_LEVEL, write_content_size=False)
-        self._chunks: dict[str, list[bytes]] = {f.name: [] for f in group.arrays}
+        self._chunks: dict[str, list[bytes | None]] = {f.name: [] for f in group.arrays}
         self._added = 0
 
     def dtype(self, name: str) -> np.dtype:
@@ -202,7 +204,9 @@ class ArrayGroupWriter:
 
     def _pad_late(self) -> None:
         """Resolve the late dims (the shard's maximum, at least 1) and close every late chunk's frame with the
-        zeros that pad it to that size (an empty sample's chunk is a frame of zeros)."""
+        zeros that pad it to that size. An empty sample's chunk is not written: its index entry says empty, which
+        zarr and :meth:`ArrayGroupReader.read` read as zeros (a setting's identity diff is empty in most samples:
+        a zstd frame of zeros was ~17 B of its ~45 B a sample)."""
         for name, sym in self._late.items():
             self.dims[sym] = max(self.dims.get(sym, 1), max(self._counts[name], default=1), 1)
         for name, sym in self._late.items():
@@ -210,14 +214,8 @@ class ArrayGroupWriter:
             self._shapes[name] = (n, *self._rest[name])
             row = int(np.prod(self._rest[name], dtype=np.int64)) * self._dtypes[name].itemsize
             chunks = self._chunks[name]
-            empty = None  # an empty sample's chunk, the same bytes for all (most samples of a sparse array)
             for i, count in enumerate(self._counts[name]):
-                if count:
-                    chunks[i] += _zero_blocks((n - count) * row)
-                else:
-                    if empty is None:
-                        empty = self._zstd.compress(bytes(n * row))
-                    chunks[i] = empty
+                chunks[i] = chunks[i] + _zero_blocks((n - count) * row) if count else None
 
     def finish(self, path: str) -> None:
         """Write the zip to ``path`` (every declared sample must have been added)."""

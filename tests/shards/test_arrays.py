@@ -226,3 +226,26 @@ def test_a_damaged_chunk_is_named_not_returned(tmp_path):
     shard_files().forget(str(path))
     with pytest.raises(CacheError, match=r"g\.zip.*'lab'"):
         ArrayGroupReader(str(path)).read("lab", 0)
+
+
+def test_an_empty_late_sample_costs_no_chunk_bytes(tmp_path):
+    """A sample whose late array is empty writes no chunk (its index entry says empty): zarr and the reader
+    read zeros, and the shard is exactly the non-empty chunks longer than an all-empty one."""
+    rows = [np.arange(8, dtype=np.int32).reshape(4, 2), np.zeros((0, 2), np.int32), np.zeros((0, 2), np.int32)]
+    group = ArrayGroup("g", 1, (ArrayField("diff", "int32", ("D", 2), "pairs"),), "test")
+    w = ArrayGroupWriter(group, len(rows), {})
+    for r in rows:
+        w.add({"diff": r})
+    w.finish(str(tmp_path / "g.zip"))
+    reader = ArrayGroupReader(str(tmp_path / "g.zip"))
+    z = zarr.open_group(ZipStore(str(tmp_path / "g.zip"), mode="r"), mode="r")
+    for i, r in enumerate(rows):
+        np.testing.assert_array_equal(reader.read("diff", i)[: len(r)], r)
+        assert not reader.read("diff", i)[len(r) :].any()
+        np.testing.assert_array_equal(z["diff"][i], reader.read("diff", i))
+    with zipfile.ZipFile(tmp_path / "g.zip") as zf:
+        (name,) = [n for n in zf.namelist() if n.startswith("diff/c")]
+        shard = zf.read(name)
+    index = np.frombuffer(shard[-4 - 16 * len(rows) : -4], dtype="<u8").reshape(len(rows), 2)
+    assert (index[1:] == np.iinfo(np.uint64).max).all()  # the empty samples: no chunk
+    assert len(shard) == int(index[0, 1]) + 16 * len(rows) + 4
