@@ -189,7 +189,8 @@ IDENTITY = ArrayGroup(
             "(position, pool index) of every entry where the setting's identities give another row than the "
             "static group's: position 1 + a * P + k for history_index (agent a, step k; -1: absent), "
             "-(1 + box) for box_link (-1: absent at t); history entries ascending, then box entries; (0, 0) pads "
-            "the shard's D (one array, so a sample with no difference costs one empty chunk)",
+            "the shard's D (one array, so a sample with no difference writes no chunk: its shard-index entry is empty, "
+            "read as zeros)",
             DIFF_COLUMNS,
         ),
     ),
