@@ -57,8 +57,9 @@ class Table:
     columns: tuple[ColumnField, ...]
     doc: str
     sort_by: tuple[str, ...] = field(default_factory=tuple)
-    # integer columns that run in order (consecutive rows, frames): written with Parquet's DELTA_BINARY_PACKED
-    # encoding, which stores them in ~0 bytes a row where dictionary + zstd took ~1.6 (the tracks table's agent_row)
+    # integer columns that run in order or in small steps (ids, rows, frames, counts): written with Parquet's
+    # DELTA_BINARY_PACKED encoding, which stores them in ~0 bytes a row where dictionary + zstd took ~1.6 (the
+    # tracks table's agent_row); lyftprep.pipeline.parquet writes every table
     delta_columns: tuple[str, ...] = field(default_factory=tuple)
     # float columns written with Parquet's BYTE_STREAM_SPLIT encoding (no dictionary): a value's bytes grouped
     # by position, so zstd finds the shared exponents (world positions: 209 B a sample against 382 on the real scene)
@@ -205,7 +206,8 @@ IDENTITY = ArrayGroup(
             "(position, pool index) of every entry where the setting's identities give another row than the "
             "static group's: position 1 + a * P + k for history_index (agent a, step k; -1: absent), "
             "-(1 + box) for box_link (-1: absent at t); history entries ascending, then box entries; (0, 0) pads "
-            "the shard's D (one array, so a sample with no difference costs one empty chunk)",
+            "the shard's D (one array, so a sample with no difference writes no chunk: its shard-index entry is empty, "
+            "read as zeros)",
             DIFF_COLUMNS,
         ),
     ),
@@ -272,6 +274,10 @@ SAMPLE_INDEX = Table(
     version=2,
     doc="one row per sample (frame): keys, transforms, counts, and where its tensors are",
     sort_by=("scene_index", "frame_index"),
+    delta_columns=(
+        *("sample_id", "store_index", "scene_index", "frame_index", "timestamp", "shard_index", "offset"),
+        *("n_agents", "n_pool", "n_boxes", "n_slots"),  # counts change little from frame to frame
+    ),
     columns=(
         ColumnField("sample_id", "Int64", "position in the source's sample order (store, scene, frame)"),
         ColumnField("store_index", "Int16", "the source's store (position in its `store` list; 0 for one store)"),
@@ -301,6 +307,8 @@ AGENT_INDEX = Table(
     version=2,
     doc="one row per (sample, agent): the columns catalog queries filter on",
     sort_by=("scene_index", "frame_index", "agent_index"),
+    # "offset": the shard's own table's sample position, which the index turns into sample_id
+    delta_columns=("sample_id", "store_index", "scene_index", "frame_index", "timestamp", "agent_row", "offset"),
     columns=(
         ColumnField("sample_id", "Int64", "the sample's row in the sample index"),
         ColumnField("store_index", "Int16", "the source's store"),
@@ -336,6 +344,7 @@ AGENT_NOISE_INDEX = Table(
     version=1,
     doc="per noise setting and (sample, agent): how the setting's identities changed its history",
     sort_by=("sample_id", "agent_index"),
+    delta_columns=("sample_id", "offset"),
     columns=(
         ColumnField("sample_id", "Int64", "sample"),
         ColumnField("agent_index", "Int32", "agent in the sample"),
@@ -344,20 +353,53 @@ AGENT_NOISE_INDEX = Table(
     ),
 )
 
+# The dataset's side of every agent row: what the tracks table holds for every setting alike.
+_TRACK_ROW_COLUMNS = (
+    ColumnField("store_index", "Int16", "the source's store"),
+    ColumnField("scene_index", "Int32", "scene"),
+    ColumnField("frame_index", "Int32", "scene-relative frame"),
+    ColumnField("agent_row", "Int64", "global row in agents"),
+    ColumnField("track_id_true", "Int64", "dataset id"),
+)
+
+# The tracks table as readers get it (Catalog.tracks; TRACKS.md). Version 3: stored as two tables, rebuilt on
+# read (lyftprep.tracking.table.apply_tracks_diff): the dataset's rows once per shard (TRACK_ROWS, the static
+# stage) and, per setting, only the rows where it differs from them (TRACKS_DIFF).
 TRACKS = Table(
     name="tracks",
-    version=2,
-    doc="one row per agent row of the scenes: the identity a noise setting gives it",
+    version=3,
+    doc="one row per agent row of the scenes: the identity a noise setting gives it (as read: rebuilt from "
+    "track_rows and the setting's tracks_diff)",
     sort_by=("store_index", "scene_index", "agent_row"),
-    delta_columns=("frame_index", "agent_row"),
     columns=(
-        ColumnField("store_index", "Int16", "the source's store"),
-        ColumnField("scene_index", "Int32", "scene"),
-        ColumnField("frame_index", "Int32", "scene-relative frame"),
-        ColumnField("agent_row", "Int64", "global row in agents"),
-        ColumnField("track_id_true", "Int64", "dataset id"),
+        *_TRACK_ROW_COLUMNS,
         ColumnField("track_id", "Int64", "the setting's id"),
         ColumnField("confirmed", "Boolean", "the tracker reports it (always true for synthetic settings)"),
+    ),
+)
+
+TRACK_ROWS = Table(
+    name="track_rows",
+    version=1,
+    doc="per shard (static stage, `<shard>.<fp>.track_rows.parquet`), one row per agent row of its scenes: the "
+    "dataset identities every setting's tracks_diff differs from",
+    sort_by=("scene_index", "agent_row"),
+    delta_columns=("frame_index", "agent_row"),
+    columns=_TRACK_ROW_COLUMNS,
+)
+
+TRACKS_DIFF = Table(
+    name="tracks_diff",
+    version=TRACKS.version,
+    doc="per shard and noise setting (`noise/<setting>/<shard>.<fp>.tracks.parquet`): only the agent rows whose "
+    "setting id differs from the dataset's or that are unconfirmed; every other row has track_id = "
+    "track_id_true, confirmed",
+    sort_by=("agent_row",),
+    delta_columns=("agent_row", "track_id"),  # a tracker's ids rise through a scene
+    columns=(
+        ColumnField("agent_row", "Int64", "global row in agents (one store per shard: unique in the shard)"),
+        ColumnField("track_id", "Int64", "the setting's id"),
+        ColumnField("confirmed", "Boolean", "the tracker reports it (bit-packed; false runs for trackers only)"),
     ),
 )
 
@@ -365,7 +407,7 @@ TRACKS = Table(
 # tracks.parquet): the tracks table's columns, then the boxes the setting reports. Stored once per shard, not per
 # sample: a sample's noisy pool (frames t … t − P + 1) is gathered from it at load.
 DETECTIONS = Table(
-    name="detections",
+    name="detection_rows",
     version=1,
     doc="one row per noisy detection of the scenes: its source row, identity and box",
     sort_by=("store_index", "scene_index", "frame_index"),
@@ -418,6 +460,13 @@ READER_RECORD = (
 READER_VERSION = 1
 
 ARRAY_GROUPS = {g.name: g for g in (STATIC, IDENTITY, DETECTION)}
-# recorded in every index.json: a reader refuses an index whose shards hold another layout (and names the rebuild)
-GROUP_VERSIONS = {g.name: g.version for g in ARRAY_GROUPS.values()}
-TABLES = {t.name: t for t in (SAMPLE_INDEX, AGENT_INDEX, AGENT_NOISE_INDEX, TRACKS, DETECTIONS, AGENT_DETECTION_INDEX)}
+# recorded in every index.json: a reader refuses an index whose shards hold another layout (and names the rebuild):
+# the array groups' versions and the tracks tables' (stored per shard, read through the noise index)
+GROUP_VERSIONS = {g.name: g.version for g in ARRAY_GROUPS.values()} | {
+    t.name: t.version for t in (TRACKS, TRACK_ROWS, DETECTIONS)
+}
+TABLES = {
+    t.name: t
+    for t in (SAMPLE_INDEX, AGENT_INDEX, AGENT_NOISE_INDEX, TRACKS, TRACK_ROWS, TRACKS_DIFF, DETECTIONS,
+              AGENT_DETECTION_INDEX)
+}  # fmt: skip

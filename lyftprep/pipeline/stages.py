@@ -24,15 +24,24 @@ from lyftprep.features.label_bits import LABEL_ARRAYS, decode_block_list
 from lyftprep.features.samples import IdentityBlock
 from lyftprep.io import open_store
 from lyftprep.pipeline.faults import fault_point
+from lyftprep.pipeline.parquet import write_table
 from lyftprep.pipeline.plan import ShardJob, quarantine_record
 from lyftprep.scene import Scene
-from lyftprep.schemas.shards import DETECTIONS, TRACKS
+from lyftprep.schemas.shards import (
+    AGENT_DETECTION_INDEX,
+    AGENT_INDEX,
+    AGENT_NOISE_INDEX,
+    DETECTIONS,
+    SAMPLE_INDEX,
+    TRACK_ROWS,
+    TRACKS_DIFF,
+)
 from lyftprep.shards.detections import detections_frame, noisy_rows, scene_rows, write_detection_shard
 from lyftprep.shards.features import ShardPlan, plan_shard, true_identities, write_identity_shard, write_static_shard
 from lyftprep.tracking.composition import run_setting
 from lyftprep.tracking.perception import apply_parts
 from lyftprep.tracking.settings import NoiseSetting, assign_identities
-from lyftprep.tracking.table import tracks_frame
+from lyftprep.tracking.table import TRACKS_SCHEMA, apply_tracks_diff, track_rows_frame, tracks_diff, tracks_frame
 
 
 @dataclass
@@ -112,29 +121,6 @@ def read_scenes(store_path: str, scenes: tuple[int, ...], strict: bool = True) -
     return good, bad
 
 
-def _write_parquet(df: pl.DataFrame, path: str) -> None:
-    df.write_parquet(path, compression="zstd", compression_level=3, statistics=True)
-
-
-def _write_tracks_parquet(df: pl.DataFrame, path: str, table=TRACKS) -> None:
-    """The tracks table, one per setting: its in-order columns delta-encoded, the ids dictionary-encoded, zstd at
-    a higher level (a setting's largest file: about half the default writer's bytes on the real scene); a
-    detection-noise setting's (DETECTIONS) with its positions byte-stream-split."""
-    import pyarrow.parquet as pq
-
-    delta = [c for c in table.delta_columns if c in df.columns]
-    split = [c for c in table.split_columns if c in df.columns]
-    pq.write_table(
-        df.to_arrow(),
-        path,
-        compression="zstd",
-        compression_level=9,
-        use_dictionary=[c for c in df.columns if c not in delta and c not in split],
-        column_encoding={**dict.fromkeys(delta, "DELTA_BINARY_PACKED"), **dict.fromkeys(split, "BYTE_STREAM_SPLIT")},
-        write_statistics=True,
-    )
-
-
 class ShardTask:
     """One shard job being run: its scenes, and what the stages computed that later stages reuse."""
 
@@ -190,10 +176,14 @@ class ShardTask:
                 tables.append(tracks_frame(scene, ident, self.job.shard.store_index))
                 ident_stats = ident.stats
             stats.append({"scene_index": scene.scene_index, **{k: _jsonable(v) for k, v in ident_stats.items()}})
-        table = DETECTIONS if detection else TRACKS
-        df = pl.concat(tables) if tables else pl.DataFrame(schema=table.polars_schema())
+        empty = DETECTIONS.polars_schema() if detection else TRACKS_SCHEMA
+        df = pl.concat(tables) if tables else pl.DataFrame(schema=empty)
         staging = out.staging("tracks.parquet")
-        _write_tracks_parquet(df, staging, table)
+        # a detection setting's noisy rows are new rows, stored whole; identities are stored as their differences
+        if detection:
+            write_table(df, staging, DETECTIONS)
+        else:
+            write_table(tracks_diff(df), staging, TRACKS_DIFF)
         out.add("tracks.parquet", staging)
         fault_point("tracks.before-manifest")
         m = out.publish({"tracks": df.height}, {"setting": setting.name, "stats": stats})
@@ -210,10 +200,13 @@ class ShardTask:
         )
         fault_point("static.mid-write")
         out.add("features.zarr.zip", features)
-        for part, df in (("samples.parquet", samples), ("agents.parquet", agents)):
+        for part, df, table in (("samples.parquet", samples, SAMPLE_INDEX), ("agents.parquet", agents, AGENT_INDEX)):
             staging = out.staging(part)
-            _write_parquet(df, staging)
+            write_table(df, staging, table)
             out.add(part, staging)
+        staging = out.staging("track_rows.parquet")
+        write_table(self.track_rows(), staging, TRACK_ROWS)
+        out.add("track_rows.parquet", staging)
         fault_point("static.before-publish")
         m = out.publish(
             {"samples": samples.height, "agents": agents.height},
@@ -226,22 +219,33 @@ class ShardTask:
         )
         return int(m["bytes"])
 
-    def tracks_of(self, setting: str) -> pl.DataFrame:
-        if setting in self.tracks:
-            return self.tracks[setting]
+    def track_rows(self) -> pl.DataFrame:
+        """The dataset's rows of the task's scenes (``TRACK_ROWS``), in agent-row order."""
+        rows = [track_rows_frame(scene, self.job.shard.store_index) for scene in self.scenes]
+        return pl.concat(rows) if rows else pl.DataFrame(schema=TRACK_ROWS.polars_schema())
+
+    def tracks_of(self, setting: NoiseSetting) -> pl.DataFrame:
+        """The full tracks table of ``setting``: built by this task, or read back: an identity setting's stored
+        diff applied to the scenes' own rows (the scenes are in memory: the static stage's copy of them is not
+        needed here), a detection setting's noisy rows (DETECTIONS) as stored."""
+        if setting.name in self.tracks:
+            return self.tracks[setting.name]
         j = self.job
-        key = layout.part_key(j.source, "tracks", setting, j.shard.key, j.shard.tracks_fp[setting], "tracks.parquet")
+        fp = j.shard.tracks_fp[setting.name]
+        key = layout.part_key(j.source, "tracks", setting.name, j.shard.key, fp, "tracks.parquet")
+        what = f"tracks file '{self.fs.path(key)}'"
         try:
-            return pl.read_parquet(self.fs.local(key))
+            stored = pl.read_parquet(self.fs.local(key))
         except (OSError, pl.exceptions.ComputeError) as exc:
-            raise CacheError(
-                f"tracks file '{self.fs.path(key)}'", f"unreadable ({exc}); rerun `lyftprep build`"
-            ) from exc
+            raise CacheError(what, f"unreadable ({exc}); rerun `lyftprep build`") from exc
+        if setting.kind == "detection":
+            return stored
+        return apply_tracks_diff(self.track_rows(), stored, what)
 
     def build_identity(self, setting: NoiseSetting) -> int:
         j = self.job
         out = self.output("identity", setting.name, j.shard.identity_fp[setting.name])
-        tracks = self.tracks_of(setting.name)
+        tracks = self.tracks_of(setting)
         if setting.kind == "detection":
             return self._build_detection(setting, out, tracks)
         ids = []
@@ -313,7 +317,7 @@ def _publish_identity(out: StageOutput, features: str, rows: pl.DataFrame, setti
     """An identity stage's outputs (its group and its per-agent rows) added and published; the bytes written."""
     out.add("identity.zarr.zip", features)
     staging = out.staging("agents_noise.parquet")
-    _write_parquet(rows, staging)
+    write_table(rows, staging, AGENT_DETECTION_INDEX if setting.kind == "detection" else AGENT_NOISE_INDEX)
     out.add("agents_noise.parquet", staging)
     m = out.publish({"agents": rows.height}, {"setting": setting.name, "dims": plan.dims})
     return int(m["bytes"])
