@@ -2,15 +2,16 @@
 
 A cold epoch from an object store is bounded by the network only if the next shards arrive while the current
 ones are read. :class:`PrefetchSampler` wraps any sampler (``EpochSampler`` included; ``ShardLoader`` and a
-torch ``DataLoader`` iterate it in the main process): when an iteration starts it takes the epoch's order and
-starts a background thread that fetches the shard files of the upcoming samples into the machine's local
-cache, in the order they are first needed, ``threads`` at a time (a store's latency is per request). It stays
-at most ``ahead`` files ahead of the readers (fetching or fetched and not yet opened): a fetched file counts
-as used once any process on the machine has opened it (opening marks a local copy used, see
-:mod:`lyftprep.cache.mirror`), so the bound holds whichever loader and however many worker processes read.
-Readers never wait for the thread: a shard it has not fetched yet is fetched by the reader that needs it (the
-per-file lock makes the two share one download), and a thread fallen behind the readers skips the shards they
-have passed instead of fetching again what they used and the cache dropped. On a local cache it is a plain pass-through.
+torch ``DataLoader`` iterate it in the main process, drawing indices as they hand batches to their workers):
+when an iteration starts it takes the epoch's order and starts a background thread that fetches the shard files
+of the upcoming samples into the machine's local cache, in the order they are first needed, ``threads`` at a
+time (a store's latency is per request). Where the readers are is where the iteration is (the position of the
+last index drawn: the loader's batches in flight are behind it by a few batches), so the thread never guesses
+it: a shard whose samples have all been drawn is never fetched by it (its readers have it, or fetch it
+themselves), one being drawn now is fetched at once, and the shards not yet reached hold at most ``ahead`` files
+(what the local cache's bound must leave room for beside the shards being read: :func:`shard_window`). Readers
+never wait for the thread: a shard it has not fetched yet is fetched by the reader that needs it (the per-file
+lock makes the two share one download). On a local cache it is a plain pass-through.
 """
 
 from __future__ import annotations
@@ -18,17 +19,16 @@ from __future__ import annotations
 import contextlib
 import os
 import threading
-import time
 from collections import deque
 from collections.abc import Iterable, Iterator
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 
 import numpy as np
 
-POLL_S = 0.05
-BACKDATE_S = 0.05
-LOOK = 8  # shards after the next one whose opens tell that the readers have passed it
-FORGET_S = 30.0  # a fetched shard nobody opened for this long no longer holds a place in the window
+MANIFESTS_AHEAD = 16  # shards past the next one whose manifests are read ahead (a fetch then takes one request)
+POLL_S = 0.01  # how often the thread looks at the iteration's position while it waits for it
+DEFAULT_AHEAD = 4  # files
+DEFAULT_THREADS = 4
 
 
 class PrefetchSampler:
@@ -39,11 +39,14 @@ class PrefetchSampler:
     through, so it drops in where the sampler was.
     """
 
-    def __init__(self, sampler: Iterable[int], dataset, catalog, ahead: int = 4, threads: int = 4) -> None:
+    def __init__(self, sampler: Iterable[int], dataset, catalog, ahead: int = DEFAULT_AHEAD,
+                 threads: int = DEFAULT_THREADS) -> None:  # fmt: skip
         self.sampler, self.ahead, self.threads = sampler, max(1, int(ahead)), max(1, int(threads))
         self._fetch = catalog.shard_fetch
+        self._learn = getattr(catalog.fs, "learn_reader_path", None)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._pos = 0  # indices of the current pass drawn so far
         self.fetched = 0  # shard files this process's thread fetched or found present (for tests, benchmarks)
         if self._fetch is None:
             return
@@ -66,74 +69,99 @@ class PrefetchSampler:
         order = np.fromiter(iter(self.sampler), dtype=np.int64)
         self.stop()
         self._stop = threading.Event()
+        self._pos = 0
         self._thread = threading.Thread(
-            target=self._run, args=(self.first_needed(order), self._stop), name="lyftprep-prefetch", daemon=True
+            target=self._run, args=(self.plan(order), self._stop), name="lyftprep-prefetch", daemon=True
         )
         self._thread.start()
-        for i in order:
-            yield int(i)
+        try:
+            for k, i in enumerate(order.tolist()):
+                self._pos = k + 1
+                yield i
+        finally:
+            self._pos = order.size  # a pass ended or left early: nothing more is needed
 
     def first_needed(self, order: np.ndarray) -> list[int]:
         """The shards of ``order`` (dataset positions), each once, in the order they are first needed."""
-        shards = self._shard_of[order] if order.size else np.zeros(0, dtype=np.int64)
-        _, first = np.unique(shards, return_index=True)
-        return [int(shards[k]) for k in np.sort(first)]
+        return [s for s, _, _ in self.plan(order)]
 
-    def _run(self, shards: list[int], stop: threading.Event) -> None:
-        waiting: deque[tuple[str, float]] = deque()  # (path, mtime when fetched): fetched, not yet opened
-        inflight: list[tuple[str, Future]] = []
-        start = time.time()
-        with ThreadPoolExecutor(self.threads, thread_name_prefix="lyftprep-prefetch") as pool:
-            for i, shard in enumerate(shards):
-                if self._passed(shards, i, start):
-                    continue
-                for path in self._paths[shard]:
-                    while not stop.is_set():
-                        self._settle(inflight, waiting)
-                        _drop_used(waiting)
-                        if len(waiting) + len(inflight) < self.ahead:
-                            break
-                        stop.wait(POLL_S)
-                    if stop.is_set():
-                        return
-                    try:
-                        inflight.append((path, pool.submit(self._fetch_one, path)))
-                    except RuntimeError:  # the interpreter is exiting (no new futures): nothing left to prefetch for
-                        return
+    def plan(self, order: np.ndarray) -> list[tuple[int, int, int]]:
+        """(shard, first position, last position in ``order``) of each shard ``order`` reads, by first position."""
+        if not order.size:
+            return []
+        shards = self._shard_of[order]
+        uniq, first = np.unique(shards, return_index=True)
+        _, last_rev = np.unique(shards[::-1], return_index=True)
+        last = order.size - 1 - last_rev
+        by_first = np.argsort(first, kind="stable")
+        return [(int(uniq[k]), int(first[k]), int(last[k])) for k in by_first]
+
+    def _run(self, plan: list[tuple[int, int, int]], stop: threading.Event) -> None:
+        pool = ThreadPoolExecutor(self.threads, thread_name_prefix="lyftprep-prefetch")
+        learn = None if self._learn is None else ThreadPoolExecutor(self.threads, thread_name_prefix="lyftprep-learn")
+        try:
+            inflight = self._schedule(plan, stop, pool, learn)
             while inflight and not stop.is_set():
-                stop.wait(POLL_S)
-                self._settle(inflight, waiting)
+                inflight = self._settle(inflight, stop)
+        except RuntimeError:  # the interpreter is exiting (no new futures): nothing left to prefetch for
+            return
+        finally:
+            for p in (pool, learn):  # a stopped pass's queued fetches are not needed
+                if p is not None:
+                    p.shutdown(wait=True, cancel_futures=True)
 
-    def _fetch_one(self, path: str) -> float | None:
-        """Fetch one file; the mtime it was left with (None: failed; the reader that needs it fetches it and
-        reports what is wrong)."""
+    def _schedule(self, plan: list[tuple[int, int, int]], stop: threading.Event, pool: ThreadPoolExecutor,
+                  learn: ThreadPoolExecutor | None) -> set[Future]:  # fmt: skip
+        """Submit the plan's files as the iteration's position allows (see the module doc), and the manifest reads
+        of the :data:`MANIFESTS_AHEAD` shards after them (``learn``); the fetches running."""
+        ahead: deque[tuple[int, int]] = deque()  # (first position, files) of shards submitted, not yet reached
+        inflight: set[Future] = set()
+        learned = 0
+        for j, (shard, first, last) in enumerate(plan):
+            if learn is not None:
+                for s, _, _ in plan[max(learned, j + 1) : j + 1 + MANIFESTS_AHEAD]:
+                    for path in self._paths[s]:
+                        learn.submit(self._learn_one, path)
+                learned = max(learned, j + 1 + MANIFESTS_AHEAD)
+            files = self._paths[shard]
+            while not stop.is_set():
+                pos = self._pos
+                while ahead and ahead[0][0] < pos:
+                    ahead.popleft()
+                if last < pos or first < pos or not ahead or sum(n for _, n in ahead) + len(files) <= self.ahead:
+                    break
+                inflight = self._settle(inflight, stop)
+            if stop.is_set():
+                break
+            if last < self._pos:  # every sample of it drawn already: its readers have it or fetch it themselves
+                continue
+            inflight |= {pool.submit(self._fetch_one, path, last) for path in files}
+            ahead.append((first, len(files)))
+        return inflight
+
+    def _settle(self, inflight: set[Future], stop: threading.Event) -> set[Future]:
+        """Wait a little (for a fetch to end, or the position to move); the fetches still running."""
+        if inflight:
+            done, running = wait(inflight, timeout=POLL_S, return_when=FIRST_COMPLETED)
+            self.fetched += sum(1 for f in done if f.result())
+            return running
+        stop.wait(POLL_S)
+        return inflight
+
+    def _learn_one(self, path: str) -> None:
+        with contextlib.suppress(Exception):  # a missing manifest: the fetch reports it, naming the file
+            self._learn(path)
+
+    def _fetch_one(self, path: str, last: int) -> bool:
+        """Fetch one file, unless the iteration has drawn every sample of its shard while it queued; False when
+        skipped or failed (the reader that needs it fetches it and reports what is wrong)."""
+        if last < self._pos:
+            return False
         try:
             self._fetch(path)
-            # backdated by a little more than a file-time tick (coarse on Linux): a later open moves it; by no more,
-            # or the local cache's LRU would take it for the oldest file and evict it before its use
-            fetched = time.time() - BACKDATE_S
-            os.utime(path, (fetched, fetched))
-            return fetched
+            return True
         except Exception:
-            return None
-
-    def _settle(self, inflight: list[tuple[str, Future]], waiting: deque[tuple[str, float]]) -> None:
-        """Move finished fetches from ``inflight`` to ``waiting``."""
-        keep = []
-        for path, future in inflight:
-            if not future.done():
-                keep.append((path, future))
-            elif future.result() is not None:
-                waiting.append((path, future.result()))
-                self.fetched += 1
-        inflight[:] = keep
-
-    def _passed(self, shards: list[int], i: int, start: float) -> bool:
-        """Whether the readers are past shard ``shards[i]``: it is not local while one of the next :data:`LOOK`
-        was opened during this pass (a prefetch fallen behind would fetch again what they used and dropped)."""
-        if _mtime(self._paths[shards[i]][0]) is not None:
             return False
-        return any((_mtime(self._paths[s][0]) or 0.0) >= start for s in shards[i + 1 : i + 1 + LOOK])
 
     def stop(self) -> None:
         """Stop the prefetch thread (at the next file)."""
@@ -206,23 +234,3 @@ def shard_window(dataset, catalog, ahead: int = 4) -> int | None:
             f"{2 + extra} shards of up to {int(largest):,} bytes: raise LYFTPREP_LOCAL_CACHE_BYTES",
         )
     return window
-
-
-def _mtime(path: str) -> float | None:
-    try:
-        return os.stat(path).st_mtime
-    except FileNotFoundError:
-        return None
-
-
-def _drop_used(waiting: deque[tuple[str, float]]) -> None:
-    """Forget the fetched files some reader has opened since (their mtime moved), that were evicted, or that
-    nobody opened for :data:`FORGET_S` (a touch lost to a race must not stall the window)."""
-    keep = deque()
-    now = time.time()
-    while waiting:
-        path, fetched = waiting.popleft()
-        with contextlib.suppress(FileNotFoundError):
-            if os.stat(path).st_mtime <= fetched and now - fetched < FORGET_S:
-                keep.append((path, fetched))
-    waiting.extend(keep)

@@ -24,7 +24,9 @@ import hashlib
 import os
 import shutil
 import tempfile
+import threading
 import uuid
+from collections import OrderedDict
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
@@ -38,6 +40,7 @@ from lyftprep.errors import CacheError
 
 STAGING_PREFIX = "lyftprep-staging-"
 BLOCK = 8 * 2**20
+MANIFESTS_KEPT = 4096  # shard manifests remembered per process (~1-2 kB each)
 
 
 _INSTALLED: dict[str, dict[str, Any]] = {}  # protocol -> the options this module last put into fsspec's config
@@ -81,6 +84,7 @@ class RemoteCacheFS(CacheFS):
         self._base = ""
         self._pid = 0
         self._staging: str | None = None
+        self._manifests = _Recent(MANIFESTS_KEPT)
         if self.storage_options:
             _apply_defaults(self.protocol, self.storage_options)
 
@@ -88,11 +92,13 @@ class RemoteCacheFS(CacheFS):
         return f"RemoteCacheFS({self.root!r})"
 
     def __getstate__(self) -> dict:
-        return {k: v for k, v in self.__dict__.items() if k not in ("_fs", "_staging")} | {"_fs": None, "_pid": 0}
+        skip = ("_fs", "_staging", "_manifests")
+        return {k: v for k, v in self.__dict__.items() if k not in skip} | {"_fs": None, "_pid": 0}
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
         self._staging = None
+        self._manifests = _Recent(MANIFESTS_KEPT)
         if self.storage_options:
             _apply_defaults(self.protocol, self.storage_options)
 
@@ -243,10 +249,21 @@ class RemoteCacheFS(CacheFS):
         folder = self.mirror.folder(self.root)
         self.local(os.path.relpath(path, folder).replace(os.sep, "/"))
 
-    def _listed(self, key: str) -> dict:
-        """The manifest record (bytes, sha256) of ``key``: what a local copy must match."""
+    def learn_reader_path(self, path: str) -> None:
+        """Read the manifest record of a :meth:`reader_path` ahead of its fetch (what a prefetch does for the
+        shards after the ones it fetches: their fetches then take one request)."""
+        self._listed(os.path.relpath(path, self.mirror.folder(self.root)).replace(os.sep, "/"))
+
+    def _listed(self, key: str, fresh: bool = False) -> dict:
+        """The manifest record (bytes, sha256) of ``key``: what a local copy must match. A shard's manifest is
+        read once per process (both files of a shard, and every refetch, share it: one request a fetch instead of
+        two), anew when ``fresh`` or when it does not name ``key``."""
         manifest_key, name = layout.manifest_of(key)
-        m = read_manifest(self, manifest_key)
+        m = None if fresh else self._manifests.get(manifest_key)
+        if m is None or name not in m["files"]:
+            m = read_manifest(self, manifest_key)
+            if m is not None:
+                self._manifests.put(manifest_key, m)
         info = None if m is None else m["files"].get(name)
         if info is None:
             raise CacheError(
@@ -272,8 +289,18 @@ class RemoteCacheFS(CacheFS):
         path = self.reader_path(key)
         if self.mirror.touch(path):
             return path
+        with self.mirror.locked_path(path):  # another's download of it in flight: wait for it, ask nothing
+            if self.mirror.touch(path):
+                return path
+        evictable = layout.is_shard_part(key)
         info = self._listed(key)
-        return self.mirror.get(path, self._download(key, info), evictable=layout.is_shard_part(key), size=info["bytes"])
+        try:
+            return self.mirror.get(path, self._download(key, info), evictable=evictable, size=info["bytes"])
+        except CacheError:  # the object differs from a manifest read earlier: replaced since? check against a fresh one
+            fresh = self._listed(key, fresh=True)
+            if fresh == info:
+                raise
+            return self.mirror.get(path, self._download(key, fresh), evictable=evictable, size=fresh["bytes"])
 
     def local_folder(self, prefix: str) -> str:
         """Every file of the folder output at ``prefix`` (a map raster), fetched once and checked against its
@@ -351,3 +378,21 @@ def _check_copy(where: str, tmp: str, info: dict) -> None:
         raise CacheError(f"cache object '{where}'", f"size {size} != manifest {info['bytes']}; run `lyftprep verify`")
     if sha256_path(tmp) != info["sha256"]:
         raise CacheError(f"cache object '{where}'", "sha256 differs from its manifest (corrupt); run `lyftprep verify`")
+
+
+class _Recent:
+    """A bounded, thread-safe map of the latest ``limit`` entries (prefetch threads and readers share it)."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit, self._items, self._lock = limit, OrderedDict(), threading.Lock()
+
+    def get(self, key: str) -> Any:
+        with self._lock:
+            return self._items.get(key)
+
+    def put(self, key: str, value: Any) -> None:
+        with self._lock:
+            self._items[key] = value
+            self._items.move_to_end(key)
+            while len(self._items) > self.limit:
+                self._items.popitem(last=False)

@@ -22,14 +22,16 @@ available (the CPU-only build: nothing to pin for). ``map`` tensors are channels
 (B, H, W, 3) memory: the crop is warped straight into the slot, with no transposing copy.
 
 Order is deterministic: batch ``k`` of a pass is built by worker ``k % workers``. The sampler is iterated in this
-process, so ``EpochSampler.set_epoch`` and a resumed position take effect at the next pass, exactly as with a
-DataLoader. Workers start from a forkserver (:func:`lyftprep.torch.workers.worker_context`), set their thread pools
+process, a batch at a time as batches are dispatched (a prefetching sampler sees where the readers are), so
+``EpochSampler.set_epoch`` and a resumed position take effect at the next pass, exactly as with a DataLoader.
+Workers start from a forkserver (:func:`lyftprep.torch.workers.worker_context`), set their thread pools
 (:func:`lyftprep.torch.workers.worker_init`, ``worker_threads`` each) and persist until :meth:`close` (or garbage
 collection).
 """
 
 from __future__ import annotations
 
+import itertools
 import os
 import queue
 import threading
@@ -135,7 +137,8 @@ def _fill_batch(dataset, views: dict, layout: dict, direct: list[str], slot: int
     return in_slot, small
 
 
-def _worker_main(dataset, shm_name, layout, batch_size, slots, tasks, results, worker_id, threads, environ) -> None:
+def _worker_main(dataset, shm_name, layout, batch_size, slots, tasks, results, worker_id, threads, environ,
+                 ready=None) -> None:  # fmt: skip
     from lyftprep.torch.workers import worker_init
 
     # The forkserver's environment is the one it started with (maybe long before this loader, e.g. before a
@@ -146,6 +149,8 @@ def _worker_main(dataset, shm_name, layout, batch_size, slots, tasks, results, w
     shm = shared_memory.SharedMemory(name=shm_name)
     views = _views(shm.buf, layout, batch_size, slots)
     direct = _direct_keys(dataset, layout)
+    if ready is not None:
+        ready.set()
     try:
         while True:
             task = tasks.get()
@@ -236,6 +241,7 @@ class ShardLoader:
         self._released: deque[tuple[int, int]] = deque()
         self._results = None
         self._finalizer = None
+        self._ready: list = []
 
     def __len__(self) -> int:
         n = len(self.sampler) if self.sampler is not None else len(self.dataset)
@@ -260,10 +266,21 @@ class ShardLoader:
             q = ctx.Queue()
             self._tasks.append(q)
             args = (self.dataset, shm.name, layout, self.batch_size, self.slots, q, self._results, w)
-            p = ctx.Process(target=_worker_main, args=(*args, self.worker_threads, dict(os.environ)), daemon=True)
+            ready = ctx.Event()
+            self._ready.append(ready)
+            p = ctx.Process(
+                target=_worker_main, args=(*args, self.worker_threads, dict(os.environ), ready), daemon=True
+            )
             p.start()
             self._procs.append(p)
         self._finalizer = weakref.finalize(self, _cleanup, list(self._procs), list(self._tasks), list(self._blocks))
+
+    def wait_ready(self, timeout_s: float | None = None) -> bool:
+        """Start the workers and wait until each has imported and set up (what a first batch would otherwise
+        include: seconds on a loaded machine); False when ``timeout_s`` (default: the loader's) ran out first."""
+        self._start()
+        timeout = self.timeout_s if timeout_s is None else timeout_s
+        return all(r.wait(timeout) for r in self._ready)
 
     def close(self) -> None:
         """Stop the workers and free the shared memory (also done at garbage collection). Batches the caller
@@ -271,7 +288,7 @@ class ShardLoader:
         self._views.clear()
         if self._finalizer is not None:
             self._finalizer()
-        self._procs, self._tasks, self._blocks, self._finalizer = [], [], [], None
+        self._procs, self._tasks, self._blocks, self._finalizer, self._ready = [], [], [], None, []
 
     def __enter__(self) -> ShardLoader:
         return self
@@ -300,22 +317,16 @@ class ShardLoader:
         pending[item[0]] = item
 
     # ---- iteration -----------------------------------------------------------------------------------------
-    def _index_batches(self) -> list[np.ndarray]:
-        """The pass's batches as views of one int64 order array (8 bytes a sample: no Python int per index)."""
-        if self.sampler is None:
-            order = np.arange(len(self.dataset), dtype=np.int64)
-        else:
-            order = np.fromiter(iter(self.sampler), dtype=np.int64)
-        batches = [order[i : i + self.batch_size] for i in range(0, order.size, self.batch_size)]
-        if self.drop_last and batches and len(batches[-1]) < self.batch_size:
-            batches.pop()
-        return batches
+    def _index_batches(self) -> _Batches:
+        """The pass's batches, drawn from the sampler as they are dispatched (see :class:`_Batches`)."""
+        indices = iter(range(len(self.dataset))) if self.sampler is None else iter(self.sampler)
+        return _Batches(indices, self.batch_size, self.drop_last)
 
-    def _dispatch(self, batches: list[np.ndarray], dispatched: int, wanted: int) -> int:
+    def _dispatch(self, batches: _Batches, dispatched: int, wanted: int) -> int:
         """Send batches, in order, to workers with a free slot; the batch the caller waits for (``wanted``) goes
         without a slot when the caller holds every slot of its worker. Returns the new dispatch count."""
         self._collect_released()
-        while dispatched < len(batches):
+        while not batches.done:
             w = dispatched % self.workers
             if self._free[w]:
                 slot = self._free[w].popleft()
@@ -323,7 +334,12 @@ class ShardLoader:
                 slot = None
             else:
                 break
-            self._tasks[w].put((dispatched, slot, batches[dispatched]))
+            batch = batches.next()
+            if batch is None:
+                if slot is not None:
+                    self._free[w].appendleft(slot)
+                break
+            self._tasks[w].put((dispatched, slot, batch))
             dispatched += 1
         return dispatched
 
@@ -361,15 +377,19 @@ class ShardLoader:
         self._start()
         batches = self._index_batches()
         pending: dict[int, tuple] = {}
-        dispatched = received = 0
+        dispatched = received = k = 0
         try:
-            for k in range(len(batches)):
+            while True:
                 dispatched = self._dispatch(batches, dispatched, k)
+                if k >= dispatched:  # the sampler ran out
+                    break
                 while k not in pending:
                     self._receive(pending)
                 received += 1
                 yield self._batch(pending.pop(k))
+                k += 1
         finally:
+            batches.close()
             # a pass left early (break, error): collect what is still in flight so the next pass starts clean
             while received + len(pending) < dispatched and self._procs:
                 try:
@@ -379,3 +399,31 @@ class ShardLoader:
             for item in pending.values():
                 self._give_back(item[1], item[2])
             pending.clear()
+
+
+class _Batches:
+    """A pass's batches, drawn from the sampler's iterator one batch at a time as workers take them (an int64
+    array each), not all at its start: a sampler that prefetches (:class:`~lyftprep.cache.prefetch.PrefetchSampler`)
+    then knows where the readers are, as with a DataLoader, which also draws lazily."""
+
+    def __init__(self, indices: Iterator[int], batch_size: int, drop_last: bool) -> None:
+        self._indices, self.batch_size, self.drop_last = indices, batch_size, drop_last
+        self.done = False
+
+    def next(self) -> np.ndarray | None:
+        """The next batch (None: none left; the last may be short unless ``drop_last``)."""
+        if self.done:
+            return None
+        batch = np.fromiter(itertools.islice(self._indices, self.batch_size), dtype=np.int64)
+        if batch.size < self.batch_size:
+            self.done = True
+            if batch.size == 0 or self.drop_last:
+                return None
+        return batch
+
+    def close(self) -> None:
+        """End the sampler's iteration (a pass left early: a prefetching sampler's thread then stops fetching)."""
+        self.done = True
+        close = getattr(self._indices, "close", None)
+        if close is not None:
+            close()

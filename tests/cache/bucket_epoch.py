@@ -143,8 +143,8 @@ def run_epochs(catalog: Path, url: str, proxy: str, local_cache: str, bound: int
                epochs: int = 2, batch_size: int = 4, workers: int = 2, seed: int = 0,
                prefetch: bool = True) -> Run:  # fmt: skip
     """``epochs`` shuffled epochs of ``ShardDataset.epoch_sampler(order=order)`` through a ``ShardLoader`` of
-    ``workers`` processes (started before any clock), from a local cache at ``local_cache`` of ``bound`` bytes;
-    ``prefetch=False``: the same order without its prefetch thread (every shard fetched by the reader)."""
+    ``workers`` processes (started and set up before any clock), from a local cache at ``local_cache`` of ``bound``
+    bytes; ``prefetch=False``: the same order without its prefetch thread (every shard fetched by the reader)."""
     from lyftprep.catalog import Catalog
     from lyftprep.torch import ShardDataset
     from lyftprep.torch.loader import ShardLoader
@@ -156,7 +156,8 @@ def run_epochs(catalog: Path, url: str, proxy: str, local_cache: str, bound: int
         sampler = getattr(sampler, "sampler", sampler)
     run = Run(sampler.order, sampler.window, bound, sampler.per_rank)
     with ShardLoader(ds, batch_size, sampler=sampler, workers=workers) as loader:
-        loader._start()
+        if not loader.wait_ready():
+            raise RuntimeError("the loader's workers did not start")
         usage = CacheUsage(local_cache, [p.pid for p in loader._procs] + [os.getpid()])
         fetch_stats(proxy, reset=True)
         with usage:

@@ -1,8 +1,7 @@
 """Training from a bucket ten times bigger than the local cache's bound (issue 25), against moto's S3 API on
 loopback behind a counting proxy (tests/cache/proxy.py): two shuffled epochs of the sampler
 ``ShardDataset.epoch_sampler`` picks, through ``ShardLoader`` with 2 workers, fetch every shard file once per
-epoch (within 1.25× of the shard bytes an epoch reads: the goal, 1.1×, is not met yet) and the local cache
-never holds more than 1.1× its bound:
+epoch (within 1.1× of the shard bytes an epoch reads) and the local cache never holds more than 1.1× its bound:
 the bytes of its files and their allocated blocks. (Evicted files that a worker still has open until its next
 read hold blocks beyond that; bench_bucket_epoch.py reports that figure, which this test does not bound.) Counts
 only: ``benchmarks/bench_bucket_epoch.py`` times the same scenario. The bucket's objects are a local build
@@ -47,10 +46,7 @@ def test_two_shuffled_epochs_fetch_each_shard_once_and_stay_within_the_bound(buc
     for epoch in run.epochs:
         assert epoch.samples == run.per_epoch
         assert epoch.shards_fetched == len(parts)  # every shard file, in each epoch
-        # issue 25's goal is 1.1x the bytes an epoch reads; main measures 1.12-1.13x (227-228 GETs for 200 files:
-        # a few files are evicted before their reader gets to them and fetched again) -- the goal is open; this
-        # bound still fails a regression towards the uniform order's refetching (16.9x)
-        assert epoch.shard_bytes <= 1.25 * total, (epoch.shard_bytes / total, epoch.shard_gets)
+        assert epoch.shard_bytes <= 1.1 * total, (epoch.shard_bytes / total, epoch.shard_gets)
     assert run.usage_samples >= 10
     assert run.max_files <= 1.1 * bound and run.max_listed_disk <= 1.1 * bound, (
         run.max_files / bound,
