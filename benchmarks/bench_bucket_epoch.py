@@ -3,8 +3,8 @@
 (``ShardDataset.epoch_sampler``: ``EpochSampler(order="shard_blocks")`` prefetched) against the uniform shuffle,
 beside a warm local epoch, on moto's S3 API on loopback, directly and behind a delaying proxy.
 
-    .venv/bin/python benchmarks/bench_bucket_epoch.py [--scenes 100] [--epochs 2] [--latency-ms 20] [--mbps 20]
-        [--workers 2] [--batch-size 2] [--uniform-epochs 1] [--out result.json]
+    .venv/bin/python benchmarks/bench_bucket_epoch.py [--scenes 100] [--epochs 3] [--latency-ms 20] [--mbps 20]
+        [--workers 2] [--batch-size 2] [--uniform-epochs 1] [--uniform-samples 300] [--out result.json]
 
 The catalog: a store of ``--scenes`` small scenes (20 frames, the tests' 128² features, setting ``none``), one shard
 each, built once on local disk and uploaded into a bucket. Every row reads it back through ``tests/cache/proxy.py``
@@ -13,9 +13,11 @@ all response bodies through one ``--mbps`` MB/s link) with ``ShardLoader`` (``--
 the clock), a fresh local cache of 10 % of the shard bytes an epoch reads, and a thread sampling what the local
 cache holds (its files, and on disk: allocated blocks plus evicted files a reader still has open). Rows: ``warm
 local`` (a local cache with room for everything, filled by one epoch first: every read a local file); ``shard-
-aware`` (the window ``shard_window`` picks); ``shard-aware, no prefetch`` (the same order, the reader fetching each
-shard itself: what the prefetch thread hides); ``uniform`` (``order="uniform"``, ``--uniform-epochs``: it refetches
-nearly a shard per sample). ``fetched`` is GET bytes of shard files over the shard bytes an epoch reads. A shared,
+aware`` (the window ``shard_window`` picks; ``--epochs`` passes); ``shard-aware, no prefetch`` (the same order,
+the reader fetching each shard itself: what the prefetch thread hides); ``uniform`` (``order="uniform"``,
+``--uniform-epochs`` of ``--uniform-samples`` samples each: it refetches nearly a shard per sample, so a whole
+epoch takes minutes; its rate and bytes per sample read are what compare). ``fetched`` is GET bytes of shard
+files over the shard bytes of the samples read. A shared,
 noisy 2-core machine: compare rows of one run only. ``files`` / ``blocks`` / ``+open``: the most the local cache
 held over its bound, as file bytes, as allocated blocks, and with the blocks of evicted files a worker still had
 open.
@@ -38,6 +40,8 @@ import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+import numpy as np  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
@@ -49,8 +53,9 @@ from tests.cache.s3 import DUMMY_ENV, S3, moto_server, new_bucket  # noqa: E402
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenes", type=int, default=100)
-    ap.add_argument("--epochs", type=int, default=2)
+    ap.add_argument("--epochs", type=int, default=3)
     ap.add_argument("--uniform-epochs", type=int, default=1)
+    ap.add_argument("--uniform-samples", type=int, default=300, help="a uniform epoch stops after these samples")
     ap.add_argument("--latency-ms", type=float, default=20.0)
     ap.add_argument("--mbps", type=float, default=20.0, help="the delayed link's MB/s")
     ap.add_argument("--workers", type=int, default=2)
@@ -92,15 +97,17 @@ def main() -> None:
                 print(f"({name}: window {run.window}, {eps}, disk {run.max_disk / run.bound:.2f}x bound)",
                       file=sys.stderr)  # fmt: skip
 
-            row("warm local", plain, bound=20 * total, epochs=2, order="uniform")
+            row("warm local", plain, bound=20 * total, epochs=3, order="uniform")
             row("shard-aware", plain, bound=bound, epochs=args.epochs)
             if not args.skip_plain_uniform:
-                row("uniform", plain, bound=bound, epochs=args.uniform_epochs, order="uniform")
-            row("delayed: warm local", delayed, bound=20 * total, epochs=2, order="uniform")
+                row("uniform", plain, bound=bound, epochs=args.uniform_epochs, order="uniform",
+                    max_samples=args.uniform_samples)  # fmt: skip
+            row("delayed: warm local", delayed, bound=20 * total, epochs=3, order="uniform")
             row("delayed: shard-aware", delayed, bound=bound, epochs=args.epochs)
-            row("delayed: shard-aware, no prefetch", delayed, bound=bound, epochs=args.epochs, prefetch=False)
+            row("delayed: shard-aware, no prefetch", delayed, bound=bound, epochs=min(2, args.epochs), prefetch=False)
             if not args.skip_delayed_uniform:
-                row("delayed: uniform", delayed, bound=bound, epochs=args.uniform_epochs, order="uniform")
+                row("delayed: uniform", delayed, bound=bound, epochs=args.uniform_epochs, order="uniform",
+                    max_samples=args.uniform_samples)  # fmt: skip
             result["rows"] = rows
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -115,26 +122,35 @@ def markdown(res: dict) -> str:
         f"{res['scenes']} shards ({res['parts']} shard files, {total / 1e6:.1f} MB an epoch reads), local cache "
         f"bound {bound / 1e6:.2f} MB (10 %), `ShardLoader` {res['workers']} workers, batch {res['batch_size']}; "
         f"moto on 127.0.0.1 through a counting proxy; `delayed`: +{res['latency_ms']:g} ms a request and one "
-        f"{res['mbps']:g} MB/s link. Build and upload: {res['build_s']:.0f} s.",
+        f"{res['mbps']:g} MB/s link. Build and upload: {res['build_s']:.0f} s. `vs warm`: seconds per sample over "
+        "the median warm local epoch's (the warm rows' first epoch fills the cache and is not counted); `fetched`: "
+        "GET bytes of shard files over the shard bytes of the samples read.",
         "",
-        "| run | order (window) | epoch | s | samples/s | vs warm | fetched | GETs | files | blocks | +open |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| run | order (window) | epoch | samples | s | samples/s | vs warm | fetched | GETs | files | blocks "
+        "| +open |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     warm: dict[bool, float] = {}
     for r in res["rows"]:
-        delayed = r["name"].startswith("delayed")
         if r["name"].endswith("warm local"):
-            warm[delayed] = r["epochs"][-1]["seconds"]
+            rates = [e["samples"] / e["seconds"] for e in r["epochs"][1:]]
+            warm[r["name"].startswith("delayed")] = float(np.median(rates))
+    summary = []
+    for r in res["rows"]:
+        delayed = r["name"].startswith("delayed")
+        ratios = []
         for k, e in enumerate(r["epochs"]):
             if r["name"].endswith("warm local") and k == 0:
                 continue  # the filling epoch
             rate = e["samples"] / e["seconds"]
-            vs = e["seconds"] / warm[delayed] if delayed in warm else float("nan")
+            vs = warm[delayed] / rate if delayed in warm else float("nan")
+            ratios.append(vs)
+            read = total * e["samples"] / r["per_epoch"]
             window = f" ({r['window']})" if r["window"] else ""
             fits = r["bound"] > total
             lines.append(
-                f"| {r['name']} | {r['order']}{window} | {k + 1} | {e['seconds']:.1f} | {rate:.0f} | {vs:.2f}× | "
-                f"{e['shard_bytes'] / total:.2f}× | {e['shard_gets']} | "
+                f"| {r['name']} | {r['order']}{window} | {k + 1} | {e['samples']} | {e['seconds']:.1f} | {rate:.0f} | "
+                f"{vs:.2f}× | {e['shard_bytes'] / read:.2f}× | {e['shard_gets']} | "
                 + (
                     "– | – | – |"
                     if fits
@@ -142,6 +158,11 @@ def markdown(res: dict) -> str:
                     f"{r['max_disk'] / r['bound']:.2f} |"
                 )
             )
+        summary.append(
+            f"| {r['name']} | {len(ratios)} | {min(ratios):.2f}× | {float(np.median(ratios)):.2f}× | "
+            f"{max(ratios):.2f}× |"
+        )
+    lines += ["", "| run | epochs | vs warm: min | median | max |", "|---|---:|---:|---:|---:|", *summary]
     return "\n".join(lines)
 
 

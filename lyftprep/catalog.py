@@ -251,6 +251,12 @@ class Catalog:
         the files are there; from an object store: fetch it whole into the local cache)."""
         return self.fs.reader_fetch
 
+    @property
+    def shard_ranges(self):
+        """What a reader of a few samples calls with a path of :meth:`shard_paths` that has no local copy: (its
+        size, a reader of its byte ranges in the object store); None on a local cache."""
+        return self.fs.reader_ranges
+
     def reader_records_path(self, source: str | None = None) -> str:
         """The memory-mappable per-sample records of a source (``readers.npy``), a local file."""
         return self.fs.local(self.source_index(source).part("readers.npy"))

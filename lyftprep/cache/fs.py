@@ -67,6 +67,12 @@ class CacheFS:
         """Called with a :meth:`reader_path` before it is opened, to bring it onto local disk (None: local)."""
         return None
 
+    @property
+    def reader_ranges(self) -> Callable[[str], tuple[int, Callable[[int, int], bytes]]] | None:
+        """Called with a :meth:`reader_path` that has no local copy: (its size, a ``read(start, end)`` of its
+        bytes where it lies), for readers of a few samples (None: local, every file is there)."""
+        return None
+
     def local_folder(self, prefix: str) -> str:
         """A local folder holding the folder output at ``prefix`` (a map raster)."""
         raise NotImplementedError

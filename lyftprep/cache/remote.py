@@ -244,6 +244,31 @@ class RemoteCacheFS(CacheFS):
     def reader_fetch(self) -> Callable[[str], None]:
         return self.fetch_reader_path
 
+    @property
+    def reader_ranges(self) -> Callable[[str], tuple[int, Callable[[int, int], bytes]]]:
+        return self.reader_range
+
+    def reader_range(self, path: str) -> tuple[int, Callable[[int, int], bytes]]:
+        """(size, ``read(start, end)``) of a :meth:`reader_path`'s object, read by ranged GETs where it lies. The
+        size is its manifest's; what the reads return is checked by the reader (the zip tail's consistency, each
+        shard index's crc32c, each chunk's decoded size), not against the file's sha256, which needs all of it."""
+        key = os.path.relpath(path, self.mirror.folder(self.root)).replace(os.sep, "/")
+        size = int(self._listed(key)["bytes"])
+        full, where = self.full(key), self.path(key)
+
+        def read(start: int, end: int) -> bytes:
+            try:
+                data = self.fs.cat_file(full, start=start, end=end)
+            except FileNotFoundError:
+                raise CacheError(
+                    f"cache object '{where}'", "missing although its manifest names it; run `lyftprep verify`"
+                ) from None
+            if len(data) != end - start:
+                raise CacheError(f"cache object '{where}'", f"shorter than its manifest's {size:,} bytes")
+            return data
+
+        return size, read
+
     def fetch_reader_path(self, path: str) -> None:
         """Bring a :meth:`reader_path` onto local disk (what shard readers call before opening it)."""
         folder = self.mirror.folder(self.root)

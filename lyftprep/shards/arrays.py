@@ -17,12 +17,13 @@ without that comment (rewritten by another tool) is read through zarr.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import os
 import threading
 import zipfile
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -35,7 +36,7 @@ from zarr.storage import MemoryStore
 
 from lyftprep.errors import CacheError
 from lyftprep.schemas.shards import ArrayGroup
-from lyftprep.shards.files import OpenFile, read_exact, shard_files
+from lyftprep.shards.files import OpenFile, RangedFile, ranged_files, read_exact, shard_files
 
 ZSTD_LEVEL = 1
 LAYOUT_FORMAT = "lyftprep-zarr-zip"
@@ -317,11 +318,11 @@ class GroupLayout:
 def parse_layout(entry: OpenFile) -> GroupLayout | None:
     """The layout recorded in a group file's zip comment (None: no such comment; read it through zarr)."""
     tail_len = min(entry.size, 4096)  # our comment is ~1-2 kB: one small read, a larger one only when needed
-    tail = os.pread(entry.fd, tail_len, entry.size - tail_len)
+    tail = entry.pread(tail_len, entry.size - tail_len)
     at = tail.rfind(_EOCD)
     if (at < 0 or at + 22 + int.from_bytes(tail[at + 20 : at + 22], "little") != len(tail)) and tail_len < entry.size:
         tail_len = min(entry.size, 22 + 65_535)
-        tail = os.pread(entry.fd, tail_len, entry.size - tail_len)
+        tail = entry.pread(tail_len, entry.size - tail_len)
         at = tail.rfind(_EOCD)
     if at < 0 or len(tail) < at + 22:
         raise CacheError(f"shard file '{entry.path}'", "not a zip file (no end-of-central-directory record)")
@@ -349,28 +350,43 @@ class ArrayGroupReader:
     """Random access to one sample of a group file's arrays. Holds only the path (pickles into workers); the
     descriptor comes from the process's bounded open-file cache (:mod:`lyftprep.shards.files`). ``fetch``
     (a remote cache's :attr:`~lyftprep.catalog.Catalog.shard_fetch`) brings the file onto local disk whenever it
-    is (re)opened."""
+    is (re)opened. ``ranges`` (:attr:`~lyftprep.catalog.Catalog.shard_ranges`): while the file has no local copy,
+    a sample is read as byte ranges of the remote object instead (its zip tail once, each array's shard index
+    once, then one range per array a sample reads), never fetching the file: random access to a few samples."""
 
-    def __init__(self, path: str, fetch: Callable[[str], None] | None = None) -> None:
+    def __init__(self, path: str, fetch: Callable[[str], None] | None = None, ranges: Callable | None = None) -> None:
         self.path = str(path)
         self.fetch = fetch
+        self.ranges = ranges
         self._zarr: Any = None
 
     def __getstate__(self) -> dict:
-        return {"path": self.path, "fetch": self.fetch}
+        return {"path": self.path, "fetch": self.fetch, "ranges": self.ranges}
 
     def __setstate__(self, state: dict) -> None:
-        self.__init__(state["path"], state.get("fetch"))
+        self.__init__(state["path"], state.get("fetch"), state.get("ranges"))
+
+    @contextlib.contextmanager
+    def _opened(self) -> Iterator[OpenFile]:
+        """The file, pinned: its ranged reader while it has no local copy (``ranges``), else the local copy
+        (fetched first from a remote cache)."""
+        if self.ranges is not None and not os.path.exists(self.path):
+            entry = ranged_files().get(self.path, parse_layout, self.ranges)
+            if entry.parsed is not None:  # (a file without the layout comment is fetched and read through zarr)
+                yield entry
+                return
+        with shard_files().open(self.path, parse_layout, self.fetch) as entry:
+            yield entry
 
     @property
     def attrs(self) -> dict:
-        with shard_files().open(self.path, parse_layout, self.fetch) as entry:
+        with self._opened() as entry:
             if entry.parsed is not None:
                 return entry.parsed.attrs
         return dict(self._zarr_group().attrs)
 
     def dtype(self, name: str) -> np.dtype:
-        with shard_files().open(self.path, parse_layout, self.fetch) as entry:
+        with self._opened() as entry:
             if entry.parsed is not None:
                 return self._array_layout(entry.parsed, name).dtype
         return np.dtype(self._zarr_group()[name].dtype)
@@ -395,7 +411,7 @@ class ArrayGroupReader:
         sample = int(sample)
         out = out or {}
         try:
-            with shard_files().open(self.path, parse_layout, self.fetch) as entry:
+            with self._opened() as entry:
                 if entry.parsed is None:
                     return {name: self._read_zarr(name, sample, out.get(name)) for name in names}
                 return {name: self._read_fast(entry, name, sample, out.get(name)) for name in names}
@@ -420,7 +436,13 @@ class ArrayGroupReader:
             if crc32c_value(raw[:-4]) != int.from_bytes(raw[-4:], "little"):
                 raise CacheError(f"shard file '{self.path}', array '{name}'", "index checksum mismatch (corrupt file)")
             entry.checked.add(name)
-        raw = read_exact(entry, 16, index_at + 16 * sample, f"array '{name}' index entry")
+            if isinstance(entry, RangedFile):
+                entry.indices[name] = raw
+        kept = entry.indices.get(name) if isinstance(entry, RangedFile) else None
+        if kept is not None:
+            raw = kept[16 * sample : 16 * sample + 16]
+        else:
+            raw = read_exact(entry, 16, index_at + 16 * sample, f"array '{name}' index entry")
         offset, nbytes = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:], "little")
         if offset == _EMPTY_CHUNK:
             out.fill(0)
@@ -454,4 +476,5 @@ class ArrayGroupReader:
 
     def close(self) -> None:
         shard_files().forget(self.path)
+        ranged_files().forget(self.path)
         self._zarr = None

@@ -41,10 +41,65 @@ class OpenFile:
     closed: bool = False
     mirrored: bool = False  # a remote cache's local copy, which its eviction may unlink
 
+    def pread(self, nbytes: int, offset: int) -> bytes:
+        return os.pread(self.fd, nbytes, offset)
+
     def close(self) -> None:
         if not self.closed:
             self.closed = True
             os.close(self.fd)
+
+
+@dataclass
+class RangedFile(OpenFile):
+    """A file read by byte ranges where it lies (a remote cache's object, never fetched whole): ``read(start,
+    end)`` returns those bytes. The shard indices it has verified are kept (``indices``), so a sample then costs
+    one ranged read per array, not two."""
+
+    read: Callable[[int, int], bytes] | None = None
+    indices: dict[str, bytes] = field(default_factory=dict)
+
+    def pread(self, nbytes: int, offset: int) -> bytes:
+        end = min(self.size, offset + nbytes)
+        return self.read(offset, end) if end > offset else b""  # type: ignore[misc]
+
+    def close(self) -> None:
+        self.closed = True
+
+
+class RangedFiles:
+    """The process's :class:`RangedFile` of each path, with what was parsed from it (bounded, least recently
+    used dropped first; emptied after a fork: the readers it holds belong to the parent's event loop)."""
+
+    def __init__(self, limit: int = PARSED_LIMIT) -> None:
+        self.limit = limit
+        self._files: OrderedDict[str, RangedFile] = OrderedDict()
+        self._lock = threading.Lock()
+        self._pid = os.getpid()
+
+    def get(self, path: str, parse: Callable[[OpenFile], Any],
+            ranges: Callable[[str], tuple[int, Callable[[int, int], bytes]]]) -> RangedFile:  # fmt: skip
+        """The ranged file at ``path`` (``ranges(path)``: its size and its reader), parsed on first use."""
+        with self._lock:
+            if self._pid != os.getpid():
+                self._files, self._pid = OrderedDict(), os.getpid()
+            entry = self._files.get(path)
+            if entry is not None:
+                self._files.move_to_end(path)
+                return entry
+        size, read = ranges(path)
+        entry = RangedFile(path, -1, int(size), read=read)
+        entry.parsed = parse(entry)
+        with self._lock:
+            entry = self._files.setdefault(path, entry)
+            self._files.move_to_end(path)
+            while len(self._files) > self.limit:
+                self._files.popitem(last=False)
+        return entry
+
+    def forget(self, path: str) -> None:
+        with self._lock:
+            self._files.pop(path, None)
 
 
 class OpenFileCache:
@@ -202,11 +257,22 @@ def shard_files() -> OpenFileCache:
     return _CACHE
 
 
+_RANGED: RangedFiles | None = None
+
+
+def ranged_files() -> RangedFiles:
+    """The process's one table of shard files read by byte ranges."""
+    global _RANGED
+    if _RANGED is None:
+        _RANGED = RangedFiles()
+    return _RANGED
+
+
 def read_exact(entry: OpenFile, nbytes: int, offset: int, what: str) -> bytes:
     """``nbytes`` at ``offset`` of an open file, or an error naming ``what`` when the file is shorter."""
     from lyftprep.errors import CacheError
 
-    raw = os.pread(entry.fd, nbytes, offset)
+    raw = entry.pread(nbytes, offset)
     if len(raw) != nbytes:
         raise CacheError(f"shard file '{entry.path}'", f"truncated: {what} needs bytes {offset}..{offset + nbytes}")
     return raw

@@ -30,6 +30,7 @@ from lyftprep.schemas.shards import AGENT_FLOAT_COLUMNS, AGENT_INT_COLUMNS
 from lyftprep.shards.arrays import ArrayGroupReader
 
 INPUTS = ("trackfree", "trackbased", "hybrid")
+READS = ("whole", "ranged")
 # what a sample reads from each group (one read_many per group file: one open-file lookup for all of them)
 _AGENT_ARRAYS = ("agents", "agent_ids", "targets", "targets_avail", "pool_xy", "history_index")
 _BLOCK_ARRAYS = ("label_block_numbers", "label_blocks")
@@ -52,6 +53,13 @@ class SampleReader:
     It ships ~0.95 MB a sample at 512² (P = 11; the map 0.79, the blocks ~0.15 on the real scene) against
     3.7 MB (track-free) or 25 MB (track-based), and never writes the 2.9 MB label stack on the loader's core.
     ``with_map=False`` leaves the map channels white (255) — for sources without a map.
+    ``reads`` (an object-store cache; a local one reads its files): ``"whole"`` (default) fetches each shard file
+    whole into the local cache first and checks it against its manifest's sha256 (passes over whole shards:
+    training and evaluation epochs, with a prefetcher ahead); ``"ranged"`` reads a sample whose shard has no
+    local copy as byte ranges of the remote object, one per array it reads (random access to a few samples: a
+    few kB each, no whole shard), checked by the zip tail's consistency, each shard index's crc32c and each
+    chunk's decoded size (not the file's sha256, which needs all of it). A shard already local is read locally
+    either way.
     ``map_interpolation``: the crop's warp, ``"nearest"`` (default: ≥ 5× faster than l5kit's rasteriser on a
     map of the real one's density, ≥ 96 % of pixels within 40 of l5kit's) or ``"linear"`` (closer to l5kit's
     sub-pixel lines, ≥ 98 %, ~2× slower); see benchmarks/ and schemas/MAP.md.
@@ -71,14 +79,19 @@ class SampleReader:
         with_map: bool = True,
         sample_ids: np.ndarray | None = None,
         map_interpolation: str = "nearest",
+        reads: str = "whole",
     ) -> None:
         if inputs not in INPUTS:
             raise CatalogError(f"inputs={inputs!r}", f"expected one of {', '.join(INPUTS)}")
+        if reads not in READS:
+            raise CatalogError(f"reads={reads!r}", f"expected one of {', '.join(READS)}")
         idx = catalog.source_index(source)
         self.source, self.noise, self.inputs, self.compact = idx.name, noise, inputs, compact
         self.params = catalog.config.features
         self._static_paths, self._identity_paths = catalog.shard_paths(idx.name, noise)
         self._fetch = catalog.shard_fetch  # None on a local cache; else brings a shard into the local cache
+        self._ranges = catalog.shard_ranges  # None on a local cache; else reads a remote shard's byte ranges
+        self.reads = reads
         self._records_path = catalog.reader_records_path(idx.name)
         self._records = _load_records(self._records_path)
         n = self._records.shape[0]
@@ -134,8 +147,14 @@ class SampleReader:
     def _reader(self, folder: str) -> ArrayGroupReader:
         r = self._readers.get(folder)
         if r is None:
-            r = self._readers[folder] = ArrayGroupReader(folder, self._fetch)
+            ranges = self._ranges if self.reads == "ranged" else None
+            r = self._readers[folder] = ArrayGroupReader(folder, self._fetch, ranges)
         return r
+
+    def use_whole_shards(self) -> None:
+        """Fetch shard files whole from now on (``reads="whole"``): what a pass over whole shards wants."""
+        self.reads = "whole"
+        self._readers = {}
 
     def map_raster(self):
         if self._map is None and self._map_args is not None:

@@ -81,6 +81,10 @@ class ShardDataset(torch.utils.data.Dataset):
     and, track-based, ``box_vectors`` instead of the dense
     ``image``, for :class:`lyftprep.torch.models.InputComposer` to compose on the model's device (the models do it
     when a batch has no ``image``). ``sample_ids`` restricts to given samples (intersected with ``query``).
+    ``reads`` (an object-store cache): ``"auto"`` reads a sample whose shard is not local as byte ranges of the
+    remote object (random access, ``ds[i]``: a few kB a sample) until :meth:`epoch_sampler` is called, which
+    switches to fetching whole shards ahead of the readers (a pass over whole shards); ``"ranged"`` /
+    ``"whole"`` fix one (:class:`~lyftprep.shards.samples.SampleReader`).
     """
 
     def __init__(
@@ -94,8 +98,12 @@ class ShardDataset(torch.utils.data.Dataset):
         subsets: Mapping[str, str] | None = None,
         with_map: bool = True,
         sample_ids: Sequence[int] | np.ndarray | None = None,
+        reads: str = "auto",
     ) -> None:
+        if reads not in ("auto", "ranged", "whole"):
+            raise ValueError(f"ShardDataset: reads={reads!r}, expected 'auto', 'ranged' or 'whole'")
         self.query = query
+        self._reads = reads
         self._selected: AgentSelection | None = None
         keep = None if sample_ids is None else np.asarray(sample_ids, dtype=np.int64)
         if query is not None:
@@ -106,7 +114,14 @@ class ShardDataset(torch.utils.data.Dataset):
             name: AgentSelection.of(catalog.query_lazy(expr, source, noise)) for name, expr in (subsets or {}).items()
         }
         self.reader = SampleReader(
-            catalog, source, noise, inputs=inputs, compact=compact, with_map=with_map, sample_ids=keep
+            catalog,
+            source,
+            noise,
+            inputs=inputs,
+            compact=compact,
+            with_map=with_map,
+            sample_ids=keep,
+            reads="whole" if reads == "whole" else "ranged",
         )
         self.source, self.noise, self.inputs, self.compact = self.reader.source, noise, inputs, compact
         self.params = self.reader.params
@@ -134,7 +149,8 @@ class ShardDataset(torch.utils.data.Dataset):
         largest ``window`` that keeps the window, the prefetched files and a download in flight within the bound
         (:func:`lyftprep.cache.prefetch.shard_window`), so each shard is fetched once per epoch. From a bucket it
         comes wrapped in a :class:`~lyftprep.cache.prefetch.PrefetchSampler` (``ahead`` files ahead of the
-        readers; call its ``stop()`` at the end), which passes ``set_epoch`` / ``state_dict`` / … through."""
+        readers; call its ``stop()`` at the end), which passes ``set_epoch`` / ``state_dict`` / … through. With
+        ``reads="auto"`` the dataset then fetches whole shards (call it before handing the dataset to workers)."""
         from lyftprep.cache import prefetch
         from lyftprep.torch.sampler import ORDERS, EpochSampler
 
@@ -155,6 +171,8 @@ class ShardDataset(torch.utils.data.Dataset):
             sampler = EpochSampler(len(self), **kw)
         if catalog.shard_fetch is None:
             return sampler
+        if self._reads == "auto":
+            self.reader.use_whole_shards()
         return prefetch.PrefetchSampler(sampler, self, catalog, ahead=ahead)
 
     def __len__(self) -> int:

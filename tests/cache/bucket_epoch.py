@@ -141,7 +141,7 @@ class Run:
 
 def run_epochs(catalog: Path, url: str, proxy: str, local_cache: str, bound: int, order: str = "auto",
                epochs: int = 2, batch_size: int = 4, workers: int = 2, seed: int = 0,
-               prefetch: bool = True) -> Run:  # fmt: skip
+               prefetch: bool = True, max_samples: int | None = None) -> Run:  # fmt: skip
     """``epochs`` shuffled epochs of ``ShardDataset.epoch_sampler(order=order)`` through a ``ShardLoader`` of
     ``workers`` processes (started and set up before any clock), from a local cache at ``local_cache`` of ``bound``
     bytes; ``prefetch=False``: the same order without its prefetch thread (every shard fetched by the reader)."""
@@ -166,6 +166,8 @@ def run_epochs(catalog: Path, url: str, proxy: str, local_cache: str, bound: int
                 t0, n = time.perf_counter(), 0
                 for batch in loader:
                     n += int(batch["sample_id"].shape[0])
+                    if max_samples is not None and n >= max_samples:
+                        break
                 seconds = time.perf_counter() - t0
                 if hasattr(sampler, "stop"):
                     sampler.stop()
