@@ -109,11 +109,40 @@ def main() -> None:
                 row("delayed: uniform", delayed, bound=bound, epochs=args.uniform_epochs, order="uniform",
                     max_samples=args.uniform_samples)  # fmt: skip
             result["rows"] = rows
+            result["targets"] = targets(result)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     print(markdown(result))
     if args.out:
         args.out.write_text(json.dumps(result, indent=1))
+
+
+def vs_warm(res: dict, name: str) -> list[float]:
+    """Seconds per sample of each epoch of row ``name`` over the median warm local epoch's (same proxy)."""
+    prefix = "delayed: " if name.startswith("delayed") else ""
+    warm = [e["samples"] / e["seconds"] for r in _rows(res, f"{prefix}warm local") for e in r["epochs"][1:]]
+    if not warm:
+        return []
+    base = float(np.median(warm))
+    return [base / (e["samples"] / e["seconds"]) for r in _rows(res, name) for e in r["epochs"]]
+
+
+def targets(res: dict) -> list[dict]:
+    """Issue 25's goals for the shard-aware rows, judged on the spread of their epochs."""
+    from benchmarks import goals
+
+    out = []
+    for name in ("shard-aware", "delayed: shard-aware"):
+        fetched = [e["shard_bytes"] / res["epoch_bytes"] for r in _rows(res, name) for e in r["epochs"]]
+        ratios = vs_warm(res, name)
+        g = goals.BUCKET_EPOCH
+        out.append({"issue": 25, "target": f"{name}: fetched ≤ {g['fetched']:g}× the shard bytes an epoch reads",
+                    "value": goals.spread_text(goals.spread(fetched), "{:.2f}"),
+                    "met": goals.judge(fetched, g["fetched"], at_least=False)})  # fmt: skip
+        out.append({"issue": 25, "target": f"{name}: epoch time ≤ {g['vs_warm']:g}× a warm local epoch's",
+                    "value": goals.spread_text(goals.spread(ratios), "{:.2f}"),
+                    "met": goals.judge(ratios, g["vs_warm"], at_least=False)})  # fmt: skip
+    return out
 
 
 def markdown(res: dict) -> str:
@@ -163,7 +192,70 @@ def markdown(res: dict) -> str:
             f"{max(ratios):.2f}× |"
         )
     lines += ["", "| run | epochs | vs warm: min | median | max |", "|---|---:|---:|---:|---:|", *summary]
-    return "\n".join(lines)
+    return "\n".join([*lines, "", *projection(res)])
+
+
+# train_full (issue 25's figures: BENCHMARKS.md's scale and build sections): shards, samples a shard, bytes a sample
+# reads today and after the cache-size issue, the default local bound and what it keeps besides shards
+TRAIN_FULL = {"shards": 16_800, "per_shard": 2_048, "sample_bytes": 24e3, "compact_sample_bytes": 18e3,
+              "bound": 32 * 2**30, "kept": 3e9}  # fmt: skip
+LINKS_GBPS = (1, 10, 25)
+
+
+def _rows(res: dict, name: str) -> list[dict]:
+    return [r for r in res["rows"] if r["name"] == name]
+
+
+def projection(res: dict) -> list[str]:
+    """train_full from a bucket at a few link speeds, from this run's measured ratios (fetched bytes of the
+    shard-aware order, refetches per sample of the uniform one) and shard_window's rule for the window."""
+    shard_aware = [e for r in _rows(res, "shard-aware") + _rows(res, "delayed: shard-aware") for e in r["epochs"]]
+    if not shard_aware:
+        return []
+    fetched = max(e["shard_bytes"] for e in shard_aware) / res["epoch_bytes"]  # the worst epoch
+    tf = TRAIN_FULL
+    shard = tf["per_shard"] * tf["sample_bytes"]
+    extra = -(-4 // 2) + 1  # PrefetchSampler's 4 files ahead (two shards) and one download (shard_window)
+    window = (int((tf["bound"] - tf["kept"]) // shard) - extra) // 2
+    uniform = [e for r in _rows(res, "uniform") + _rows(res, "delayed: uniform") for e in r["epochs"]]
+    files_per_shard = res["parts"] / res["scenes"]  # a sample reads two files of its shard
+    miss = 1 - tf["bound"] / (tf["shards"] * shard)  # a uniform sample's shard is local with this chance only
+    lines = [
+        f"**Projection for train_full on a bucket** ({tf['shards']:,} shards of ~{tf['per_shard']:,} samples, "
+        f"~{tf['sample_bytes'] / 1e3:.0f} kB read a sample (~{shard / 1e6:.0f} MB a shard, "
+        f"~{tf['shards'] * shard / 1e9:.0f} GB an epoch; ~{tf['compact_sample_bytes'] / 1e3:.0f} kB after the "
+        f"cache-size issue), the default {tf['bound'] / 2**30:.0f} GiB local bound, ~{tf['kept'] / 1e9:.0f} GB of it "
+        f"indices and map rasters): `shard_window` gives K = {window} shards (two blocks of "
+        f"~{window * shard / 1e9:.0f} GB beside 4 prefetched files and one download), a block of "
+        f"~{window * tf['per_shard'] / 1e3:.0f} k samples. The shard-aware order fetched at most {fetched:.2f}× the "
+        "shard bytes an epoch reads in this run, so a sample costs that much transfer; the uniform order's sample "
+        f"lands in a shard that is not local with probability ~{miss:.2f} and fetches the whole shard.",
+    ]
+    if uniform:
+        gets = sum(e["shard_gets"] for e in uniform) / files_per_shard
+        samples = sum(e["samples"] for e in uniform)
+        expect = 1 - res["bound"] / res["epoch_bytes"]
+        lines[-1] += (
+            f" (Measured here: the uniform order fetched {gets / samples:.2f} shards a sample read against "
+            f"{expect:.2f} by that rule for a 10 % bound: more, as a file evicted before its last read is fetched "
+            "again, so the uniform column below is an upper bound.)"
+        )
+    lines += ["", "| link | shard-aware: samples/s the link carries | compact (18 kB) | uniform |",
+              "|---|---:|---:|---:|"]  # fmt: skip
+    for gbps in LINKS_GBPS:
+        rate = gbps * 1e9 / 8
+        lines.append(
+            f"| {gbps} Gb/s | {rate / (tf['sample_bytes'] * fetched):,.0f} | "
+            f"{rate / (tf['compact_sample_bytes'] * fetched):,.0f} | {rate / (shard * miss):.1f} |"
+        )
+    lines += [
+        "",
+        "Above ~1 Gb/s the shard-aware epoch is bound by the loader's decode and the GPU (a GPU reads ~1,000 "
+        "samples/s), not by the store; the uniform shuffle is bound by the link at a few samples a second. "
+        "Latency: 4 files ahead are two shards, ~4,100 samples (~4 s of a GPU's reading), against ~0.2 s to fetch "
+        "a 50 MB shard on one of 4 threads sharing 10 Gb/s, plus a request's round trip: hidden.",
+    ]
+    return lines
 
 
 if __name__ == "__main__":

@@ -48,6 +48,10 @@ SCALE = {
 }
 
 
+# issue 25: epochs from a bucket ten times the local cache, shard-aware order (ceilings)
+BUCKET_EPOCH = {"fetched": 1.1, "vs_warm": 1.5}  # shard bytes fetched / read; epoch time / a warm local epoch's
+
+
 def spread(values: Iterable[float]) -> dict[str, float] | None:
     """min / median / max of the passes (None when there are none)."""
     vals = sorted(float(v) for v in values if v is not None)

@@ -15,6 +15,7 @@ the cache, so their blocks are freed and the local cache's bound holds on disk t
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import threading
 import time
@@ -257,15 +258,10 @@ def shard_files() -> OpenFileCache:
     return _CACHE
 
 
-_RANGED: RangedFiles | None = None
-
-
+@functools.cache
 def ranged_files() -> RangedFiles:
     """The process's one table of shard files read by byte ranges."""
-    global _RANGED
-    if _RANGED is None:
-        _RANGED = RangedFiles()
-    return _RANGED
+    return RangedFiles()
 
 
 def read_exact(entry: OpenFile, nbytes: int, offset: int, what: str) -> bytes:

@@ -178,3 +178,32 @@ def test_close_frees_the_shared_memory(small_catalog):
     loader.close()
     assert not any(os.path.exists(f"/dev/shm/{n}") for n in names)
     assert not any(p.is_alive() for p in procs)
+
+
+class _Counting:
+    """A sampler that counts the indices drawn from it so far."""
+
+    def __init__(self, n: int) -> None:
+        self.n, self.drawn = n, 0
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self):
+        for i in range(self.n):
+            self.drawn += 1
+            yield i
+
+
+def test_the_sampler_is_drawn_as_batches_are_dispatched_not_all_at_once(small_catalog):
+    """What a prefetching sampler relies on to know where the readers are (PrefetchSampler): at the first batch,
+    only the batches the workers' slots hold have been drawn; a drop_last pass ends at its last full batch."""
+    ds = ShardDataset(small_catalog, "syn", "none", inputs="trackfree")
+    assert len(ds) > 2 * 2 * 2 + 2  # more batches than the slots hold
+    sampler = _Counting(len(ds))
+    with ShardLoader(ds, 2, sampler, workers=2, slots=2, drop_last=True) as loader:
+        it = iter(loader)
+        next(it)
+        assert sampler.drawn <= (2 * 2 + 1) * 2 < len(ds)  # the slots' batches (and the one being drawn)
+        ids = [int(i) for b in it for i in b["sample_id"]]
+        assert sampler.drawn == len(ds) and len(ids) == len(ds) // 2 * 2 - 2  # full batches after the first
