@@ -3,8 +3,8 @@
 (``ShardDataset.epoch_sampler``: ``EpochSampler(order="shard_blocks")`` prefetched) against the uniform shuffle,
 beside a warm local epoch, on moto's S3 API on loopback, directly and behind a delaying proxy.
 
-    .venv/bin/python benchmarks/bench_bucket_epoch.py [--scenes 100] [--epochs 2] [--latency-ms 20] [--mbps 20]
-        [--workers 2] [--batch-size 2] [--uniform-epochs 1] [--out result.json]
+    .venv/bin/python benchmarks/bench_bucket_epoch.py [--scenes 100] [--epochs 3] [--latency-ms 20] [--mbps 20]
+        [--workers 2] [--batch-size 2] [--uniform-epochs 1] [--uniform-samples 300] [--out result.json]
 
 The catalog: a store of ``--scenes`` small scenes (20 frames, the tests' 128² features, setting ``none``), one shard
 each, built once on local disk and uploaded into a bucket. Every row reads it back through ``tests/cache/proxy.py``
@@ -13,9 +13,11 @@ all response bodies through one ``--mbps`` MB/s link) with ``ShardLoader`` (``--
 the clock), a fresh local cache of 10 % of the shard bytes an epoch reads, and a thread sampling what the local
 cache holds (its files, and on disk: allocated blocks plus evicted files a reader still has open). Rows: ``warm
 local`` (a local cache with room for everything, filled by one epoch first: every read a local file); ``shard-
-aware`` (the window ``shard_window`` picks); ``shard-aware, no prefetch`` (the same order, the reader fetching each
-shard itself: what the prefetch thread hides); ``uniform`` (``order="uniform"``, ``--uniform-epochs``: it refetches
-nearly a shard per sample). ``fetched`` is GET bytes of shard files over the shard bytes an epoch reads. A shared,
+aware`` (the window ``shard_window`` picks; ``--epochs`` passes); ``shard-aware, no prefetch`` (the same order,
+the reader fetching each shard itself: what the prefetch thread hides); ``uniform`` (``order="uniform"``,
+``--uniform-epochs`` of ``--uniform-samples`` samples each: it refetches nearly a shard per sample, so a whole
+epoch takes minutes; its rate and bytes per sample read are what compare). ``fetched`` is GET bytes of shard
+files over the shard bytes of the samples read. A shared,
 noisy 2-core machine: compare rows of one run only. ``files`` / ``blocks`` / ``+open``: the most the local cache
 held over its bound, as file bytes, as allocated blocks, and with the blocks of evicted files a worker still had
 open.
@@ -38,6 +40,8 @@ import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+import numpy as np  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
@@ -49,8 +53,9 @@ from tests.cache.s3 import DUMMY_ENV, S3, moto_server, new_bucket  # noqa: E402
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenes", type=int, default=100)
-    ap.add_argument("--epochs", type=int, default=2)
+    ap.add_argument("--epochs", type=int, default=3)
     ap.add_argument("--uniform-epochs", type=int, default=1)
+    ap.add_argument("--uniform-samples", type=int, default=300, help="a uniform epoch stops after these samples")
     ap.add_argument("--latency-ms", type=float, default=20.0)
     ap.add_argument("--mbps", type=float, default=20.0, help="the delayed link's MB/s")
     ap.add_argument("--workers", type=int, default=2)
@@ -92,21 +97,52 @@ def main() -> None:
                 print(f"({name}: window {run.window}, {eps}, disk {run.max_disk / run.bound:.2f}x bound)",
                       file=sys.stderr)  # fmt: skip
 
-            row("warm local", plain, bound=20 * total, epochs=2, order="uniform")
+            row("warm local", plain, bound=20 * total, epochs=3, order="uniform")
             row("shard-aware", plain, bound=bound, epochs=args.epochs)
             if not args.skip_plain_uniform:
-                row("uniform", plain, bound=bound, epochs=args.uniform_epochs, order="uniform")
-            row("delayed: warm local", delayed, bound=20 * total, epochs=2, order="uniform")
+                row("uniform", plain, bound=bound, epochs=args.uniform_epochs, order="uniform",
+                    max_samples=args.uniform_samples)  # fmt: skip
+            row("delayed: warm local", delayed, bound=20 * total, epochs=3, order="uniform")
             row("delayed: shard-aware", delayed, bound=bound, epochs=args.epochs)
-            row("delayed: shard-aware, no prefetch", delayed, bound=bound, epochs=args.epochs, prefetch=False)
+            row("delayed: shard-aware, no prefetch", delayed, bound=bound, epochs=min(2, args.epochs), prefetch=False)
             if not args.skip_delayed_uniform:
-                row("delayed: uniform", delayed, bound=bound, epochs=args.uniform_epochs, order="uniform")
+                row("delayed: uniform", delayed, bound=bound, epochs=args.uniform_epochs, order="uniform",
+                    max_samples=args.uniform_samples)  # fmt: skip
             result["rows"] = rows
+            result["targets"] = targets(result)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     print(markdown(result))
     if args.out:
         args.out.write_text(json.dumps(result, indent=1))
+
+
+def vs_warm(res: dict, name: str) -> list[float]:
+    """Seconds per sample of each epoch of row ``name`` over the median warm local epoch's (same proxy)."""
+    prefix = "delayed: " if name.startswith("delayed") else ""
+    warm = [e["samples"] / e["seconds"] for r in _rows(res, f"{prefix}warm local") for e in r["epochs"][1:]]
+    if not warm:
+        return []
+    base = float(np.median(warm))
+    return [base / (e["samples"] / e["seconds"]) for r in _rows(res, name) for e in r["epochs"]]
+
+
+def targets(res: dict) -> list[dict]:
+    """Issue 25's goals for the shard-aware rows, judged on the spread of their epochs."""
+    from benchmarks import goals
+
+    out = []
+    for name in ("shard-aware", "delayed: shard-aware"):
+        fetched = [e["shard_bytes"] / res["epoch_bytes"] for r in _rows(res, name) for e in r["epochs"]]
+        ratios = vs_warm(res, name)
+        g = goals.BUCKET_EPOCH
+        out.append({"issue": 25, "target": f"{name}: fetched ≤ {g['fetched']:g}× the shard bytes an epoch reads",
+                    "value": goals.spread_text(goals.spread(fetched), "{:.2f}"),
+                    "met": goals.judge(fetched, g["fetched"], at_least=False)})  # fmt: skip
+        out.append({"issue": 25, "target": f"{name}: epoch time ≤ {g['vs_warm']:g}× a warm local epoch's",
+                    "value": goals.spread_text(goals.spread(ratios), "{:.2f}"),
+                    "met": goals.judge(ratios, g["vs_warm"], at_least=False)})  # fmt: skip
+    return out
 
 
 def markdown(res: dict) -> str:
@@ -115,26 +151,35 @@ def markdown(res: dict) -> str:
         f"{res['scenes']} shards ({res['parts']} shard files, {total / 1e6:.1f} MB an epoch reads), local cache "
         f"bound {bound / 1e6:.2f} MB (10 %), `ShardLoader` {res['workers']} workers, batch {res['batch_size']}; "
         f"moto on 127.0.0.1 through a counting proxy; `delayed`: +{res['latency_ms']:g} ms a request and one "
-        f"{res['mbps']:g} MB/s link. Build and upload: {res['build_s']:.0f} s.",
+        f"{res['mbps']:g} MB/s link. Build and upload: {res['build_s']:.0f} s. `vs warm`: seconds per sample over "
+        "the median warm local epoch's (the warm rows' first epoch fills the cache and is not counted); `fetched`: "
+        "GET bytes of shard files over the shard bytes of the samples read.",
         "",
-        "| run | order (window) | epoch | s | samples/s | vs warm | fetched | GETs | files | blocks | +open |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| run | order (window) | epoch | samples | s | samples/s | vs warm | fetched | GETs | files | blocks "
+        "| +open |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     warm: dict[bool, float] = {}
     for r in res["rows"]:
-        delayed = r["name"].startswith("delayed")
         if r["name"].endswith("warm local"):
-            warm[delayed] = r["epochs"][-1]["seconds"]
+            rates = [e["samples"] / e["seconds"] for e in r["epochs"][1:]]
+            warm[r["name"].startswith("delayed")] = float(np.median(rates))
+    summary = []
+    for r in res["rows"]:
+        delayed = r["name"].startswith("delayed")
+        ratios = []
         for k, e in enumerate(r["epochs"]):
             if r["name"].endswith("warm local") and k == 0:
                 continue  # the filling epoch
             rate = e["samples"] / e["seconds"]
-            vs = e["seconds"] / warm[delayed] if delayed in warm else float("nan")
+            vs = warm[delayed] / rate if delayed in warm else float("nan")
+            ratios.append(vs)
+            read = total * e["samples"] / r["per_epoch"]
             window = f" ({r['window']})" if r["window"] else ""
             fits = r["bound"] > total
             lines.append(
-                f"| {r['name']} | {r['order']}{window} | {k + 1} | {e['seconds']:.1f} | {rate:.0f} | {vs:.2f}× | "
-                f"{e['shard_bytes'] / total:.2f}× | {e['shard_gets']} | "
+                f"| {r['name']} | {r['order']}{window} | {k + 1} | {e['samples']} | {e['seconds']:.1f} | {rate:.0f} | "
+                f"{vs:.2f}× | {e['shard_bytes'] / read:.2f}× | {e['shard_gets']} | "
                 + (
                     "– | – | – |"
                     if fits
@@ -142,7 +187,75 @@ def markdown(res: dict) -> str:
                     f"{r['max_disk'] / r['bound']:.2f} |"
                 )
             )
-    return "\n".join(lines)
+        summary.append(
+            f"| {r['name']} | {len(ratios)} | {min(ratios):.2f}× | {float(np.median(ratios)):.2f}× | "
+            f"{max(ratios):.2f}× |"
+        )
+    lines += ["", "| run | epochs | vs warm: min | median | max |", "|---|---:|---:|---:|---:|", *summary]
+    return "\n".join([*lines, "", *projection(res)])
+
+
+# train_full (issue 25's figures: BENCHMARKS.md's scale and build sections): shards, samples a shard, bytes a sample
+# reads today and after the cache-size issue, the default local bound and what it keeps besides shards
+TRAIN_FULL = {"shards": 16_800, "per_shard": 2_048, "sample_bytes": 24e3, "compact_sample_bytes": 18e3,
+              "bound": 32 * 2**30, "kept": 3e9}  # fmt: skip
+LINKS_GBPS = (1, 10, 25)
+
+
+def _rows(res: dict, name: str) -> list[dict]:
+    return [r for r in res["rows"] if r["name"] == name]
+
+
+def projection(res: dict) -> list[str]:
+    """train_full from a bucket at a few link speeds, from this run's measured ratios (fetched bytes of the
+    shard-aware order, refetches per sample of the uniform one) and shard_window's rule for the window."""
+    shard_aware = [e for r in _rows(res, "shard-aware") + _rows(res, "delayed: shard-aware") for e in r["epochs"]]
+    if not shard_aware:
+        return []
+    fetched = max(e["shard_bytes"] for e in shard_aware) / res["epoch_bytes"]  # the worst epoch
+    tf = TRAIN_FULL
+    shard = tf["per_shard"] * tf["sample_bytes"]
+    extra = -(-4 // 2) + 1  # PrefetchSampler's 4 files ahead (two shards) and one download (shard_window)
+    window = (int((tf["bound"] - tf["kept"]) // shard) - extra) // 2
+    uniform = [e for r in _rows(res, "uniform") + _rows(res, "delayed: uniform") for e in r["epochs"]]
+    files_per_shard = res["parts"] / res["scenes"]  # a sample reads two files of its shard
+    miss = 1 - tf["bound"] / (tf["shards"] * shard)  # a uniform sample's shard is local with this chance only
+    lines = [
+        f"**Projection for train_full on a bucket** ({tf['shards']:,} shards of ~{tf['per_shard']:,} samples, "
+        f"~{tf['sample_bytes'] / 1e3:.0f} kB read a sample (~{shard / 1e6:.0f} MB a shard, "
+        f"~{tf['shards'] * shard / 1e9:.0f} GB an epoch; ~{tf['compact_sample_bytes'] / 1e3:.0f} kB after the "
+        f"cache-size issue), the default {tf['bound'] / 2**30:.0f} GiB local bound, ~{tf['kept'] / 1e9:.0f} GB of it "
+        f"indices and map rasters): `shard_window` gives K = {window} shards (two blocks of "
+        f"~{window * shard / 1e9:.0f} GB beside 4 prefetched files and one download), a block of "
+        f"~{window * tf['per_shard'] / 1e3:.0f} k samples. The shard-aware order fetched at most {fetched:.2f}× the "
+        "shard bytes an epoch reads in this run, so a sample costs that much transfer; the uniform order's sample "
+        f"lands in a shard that is not local with probability ~{miss:.2f} and fetches the whole shard.",
+    ]
+    if uniform:
+        gets = sum(e["shard_gets"] for e in uniform) / files_per_shard
+        samples = sum(e["samples"] for e in uniform)
+        expect = 1 - res["bound"] / res["epoch_bytes"]
+        lines[-1] += (
+            f" (Measured here: the uniform order fetched {gets / samples:.2f} shards a sample read against "
+            f"{expect:.2f} by that rule for a 10 % bound: more, as a file evicted before its last read is fetched "
+            "again, so the uniform column below is an upper bound.)"
+        )
+    lines += ["", "| link | shard-aware: samples/s the link carries | compact (18 kB) | uniform |",
+              "|---|---:|---:|---:|"]  # fmt: skip
+    for gbps in LINKS_GBPS:
+        rate = gbps * 1e9 / 8
+        lines.append(
+            f"| {gbps} Gb/s | {rate / (tf['sample_bytes'] * fetched):,.0f} | "
+            f"{rate / (tf['compact_sample_bytes'] * fetched):,.0f} | {rate / (shard * miss):.1f} |"
+        )
+    lines += [
+        "",
+        "Above ~1 Gb/s the shard-aware epoch is bound by the loader's decode and the GPU (a GPU reads ~1,000 "
+        "samples/s), not by the store; the uniform shuffle is bound by the link at a few samples a second. "
+        "Latency: 4 files ahead are two shards, ~4,100 samples (~4 s of a GPU's reading), against ~0.2 s to fetch "
+        "a 50 MB shard on one of 4 threads sharing 10 Gb/s, plus a request's round trip: hidden.",
+    ]
+    return lines
 
 
 if __name__ == "__main__":
