@@ -24,6 +24,9 @@ class ArrayField:
     dims: tuple[str | int, ...]
     doc: str
     columns: tuple[str, ...] = ()  # names of the last axis' entries, for packed records
+    # what the leading axis counts: "sample" (one chunk per sample) or "block" (one chunk per trajectory block of
+    # frames, lyftprep.features.trajectory_table: the rows that consecutive samples share, stored once)
+    per: str = "sample"
 
 
 @dataclass(frozen=True)
@@ -79,14 +82,15 @@ class Table:
 
 AGENT_FLOAT_COLUMNS = ("x_m", "y_m", "yaw_rad", "length_m", "width_m", "speed_mps", "nn_dist_m")
 AGENT_INT_COLUMNS = ("agent_row", "track_id", "label", "cell_row", "cell_col", "cell_rank")
-TARGET_COLUMNS = ("dx_m", "dy_m", "yaw_rad")
 BOX_COLUMNS = ("step", "slot", "pool_index")
 EGO_COLUMNS = ("x_m", "y_m", "avail")
+TRAJECTORY_COLUMNS = ("first_block", "n_blocks")
+TRAJECTORY_HEADER_COLUMNS = ("scene_index", "first_frame", "first_row", "n_tracks")
 
 # Identity-free tensors of every sample of a shard (written once per source, whatever the noise settings).
 STATIC = ArrayGroup(
     name="static",
-    version=4,
+    version=5,
     doc="identity-free per-sample tensors",
     arrays=(
         ArrayField(
@@ -117,25 +121,9 @@ STATIC = ArrayGroup(
             "agent_ids",
             "int64",
             ("A", len(AGENT_INT_COLUMNS)),
-            "agents at t: global agents row, dataset track id, arg-max label, output-grid (row, col), rank in the "
+            "agents at t: scene-relative agent row (the trajectory blocks are found by it), dataset track id, arg-max label, output-grid (row, col), rank in the "
             "cell by distance to its centre (0 = the cell's agent)",
             AGENT_INT_COLUMNS,
-        ),
-        ArrayField(
-            "targets",
-            "float32",
-            ("A", "F", len(TARGET_COLUMNS)),
-            "future positions minus the present position (BEV) and BEV headings, t+1 … t+F, dataset identities, "
-            "0 where unavailable",
-            TARGET_COLUMNS,
-        ),
-        ArrayField("targets_avail", "bool", ("A", "F"), "availability of each future step"),
-        ArrayField(
-            "pool_xy",
-            "float32",
-            ("R", 2),
-            "BEV positions of every agent row of frames t-k, k = 0 … P-1 (step-major, storage order within a "
-            "frame; offsets in the sample index), whatever the label: what history indices point into",
         ),
         ArrayField(
             "boxes",
@@ -167,6 +155,45 @@ STATIC = ArrayGroup(
             ("T",),
             "traffic-light state for the map crop: group * 4 + colour code of every lit group, sorted, 0-padded "
             "(schemas/MAP.md)",
+        ),
+        ArrayField(
+            "trajectory",
+            "int32",
+            (len(TRAJECTORY_COLUMNS),),
+            "where the sample's rows lie in the trajectory blocks below: the first block holding frame "
+            "max(0, t-P+1) and the number of consecutive blocks up to frame t+F (or the scene's end); the pool "
+            "(BEV positions of every agent row of frames t … t-P+1) and the targets are rebuilt from them on read",
+            TRAJECTORY_COLUMNS,
+        ),
+        # trajectory blocks: every agent row of BF consecutive frames of one scene (frames some sample's window
+        # covers), in storage order; one chunk per block
+        ArrayField(
+            "traj_header",
+            "int64",
+            (len(TRAJECTORY_HEADER_COLUMNS),),
+            "the block: scene, its first scene-relative frame, the scene-relative agent row of its first row, and "
+            "the scene's number of dataset tracks (track ranks are below it)",
+            TRAJECTORY_HEADER_COLUMNS,
+            per="block",
+        ),
+        ArrayField(
+            "traj_frame_rows", "int32", ("BF",), "agent rows of each of the block's frames (0 past the scene's end)",
+            per="block",
+        ),
+        ArrayField(
+            "traj_xy",
+            "float64",
+            ("N", 2),
+            "world centroid of each row (what the pool and the targets are transformed from, bit for bit); 0 pads",
+            per="block",
+        ),
+        ArrayField("traj_yaw", "float32", ("N",), "world yaw of each row (the targets' headings)", per="block"),
+        ArrayField(
+            "traj_track",
+            "int32",
+            ("N",),
+            "dense rank of the row's dataset track id in its scene (what finds a track's future rows)",
+            per="block",
         ),
     ),
 )

@@ -122,21 +122,27 @@ def _shard_key(inner: tuple[int, ...]) -> str:
     return "/".join(["c", "0", *["0"] * len(inner)])
 
 
-def group_metadata(group: ArrayGroup, n_samples: int, dims: Mapping[str, int]) -> dict[str, bytes]:
+def group_metadata(
+    group: ArrayGroup, n_samples: int, dims: Mapping[str, int], n_blocks: int = 0
+) -> dict[str, bytes]:
     """The zarr.json documents of the group and its arrays, as zarr itself writes them (cached: every noise
     setting of a shard has the same group, count and dims, and zarr takes ~10 ms to make them)."""
-    return _group_metadata(group, int(n_samples), tuple(sorted((k, int(v)) for k, v in dims.items())))
+    items = tuple(sorted((k, int(v)) for k, v in dims.items()))
+    return _group_metadata(group, int(n_samples), items, int(n_blocks))
 
 
 @functools.lru_cache(maxsize=16)
-def _group_metadata(group: ArrayGroup, n_samples: int, dims_items: tuple) -> dict[str, bytes]:
+def _group_metadata(group: ArrayGroup, n_samples: int, dims_items: tuple, n_blocks: int) -> dict[str, bytes]:
     dims = dict(dims_items)
     docs: dict[str, Any] = {}
     root = zarr.open_group(MemoryStore(docs), mode="w", zarr_format=3)
-    n = max(int(n_samples), 1)
-    root.attrs.update({"group": group.name, "version": group.version, "dims": dict(dims), "n_samples": n_samples})
+    attrs = {"group": group.name, "version": group.version, "dims": dict(dims), "n_samples": n_samples}
+    if any(f.per == "block" for f in group.arrays):
+        attrs["n_blocks"] = n_blocks
+    root.attrs.update(attrs)
     for f in group.arrays:
         inner = resolve_shape(group, f.name, dims)
+        n = max(n_blocks if f.per == "block" else n_samples, 1)
         root.create_array(
             f.name,
             shape=(n, *inner),
@@ -153,12 +159,15 @@ def _group_metadata(group: ArrayGroup, n_samples: int, dims_items: tuple) -> dic
 class ArrayGroupWriter:
     """Encode a group's samples one by one (:meth:`add`), then write the zip (:meth:`finish`).
 
+    Arrays declared ``per="block"`` have ``n_blocks`` chunks instead, added by :meth:`add_block`.
     Memory holds the compressed chunks of the shard, never its raw rasters.
     """
 
-    def __init__(self, group: ArrayGroup, n_samples: int, dims: Mapping[str, int]) -> None:
+    def __init__(self, group: ArrayGroup, n_samples: int, dims: Mapping[str, int], n_blocks: int = 0) -> None:
         self.group = group
         self.n_samples = int(n_samples)
+        self.n_blocks = int(n_blocks)
+        self._per_block = tuple(f.name for f in group.arrays if f.per == "block")
         self.dims = {k: int(v) for k, v in dims.items()}
         # a leading dim missing from ``dims`` is *late*: known only once every sample is made (the label blocks,
         # counted after drawing); such arrays are encoded unpadded and padded to the shard's maximum at finish
@@ -180,6 +189,7 @@ class ArrayGroupWriter:
         self._zstd_open = zstandard.ZstdCompressor(level=ZSTD_LEVEL, write_content_size=False)
         self._chunks: dict[str, list[bytes]] = {f.name: [] for f in group.arrays}
         self._added = 0
+        self._added_blocks = 0
 
     def dtype(self, name: str) -> np.dtype:
         return self._dtypes[name]
@@ -189,6 +199,8 @@ class ArrayGroupWriter:
         if self._added >= self.n_samples:
             raise ValueError(f"group {self.group.name}: more than the declared {self.n_samples} samples")
         for name, chunks in self._chunks.items():
+            if name in self._per_block:
+                continue
             if name in self._late:
                 data = np.ascontiguousarray(sample[name], dtype=self._dtypes[name])
                 if data.shape[1:] != self._rest[name]:
@@ -199,6 +211,15 @@ class ArrayGroupWriter:
             data = pad_to(np.asarray(sample[name]), self._shapes[name], self._dtypes[name])
             chunks.append(self._zstd.compress(np.ascontiguousarray(data)))
         self._added += 1
+
+    def add_block(self, block: Mapping[str, np.ndarray]) -> None:
+        """Append one block of the ``per="block"`` arrays (zero-padded like a sample's)."""
+        if self._added_blocks >= self.n_blocks:
+            raise ValueError(f"group {self.group.name}: more than the declared {self.n_blocks} blocks")
+        for name in self._per_block:
+            data = pad_to(np.asarray(block[name]), self._shapes[name], self._dtypes[name])
+            self._chunks[name].append(self._zstd.compress(np.ascontiguousarray(data)))
+        self._added_blocks += 1
 
     def _pad_late(self) -> None:
         """Resolve the late dims (the shard's maximum, at least 1) and close every late chunk's frame with the
@@ -223,9 +244,10 @@ class ArrayGroupWriter:
         """Write the zip to ``path`` (every declared sample must have been added)."""
         if self._added != self.n_samples:
             raise ValueError(f"group {self.group.name}: {self._added} samples added, {self.n_samples} declared")
+        if self._added_blocks != self.n_blocks:
+            raise ValueError(f"group {self.group.name}: {self._added_blocks} blocks added, {self.n_blocks} declared")
         self._pad_late()
-        n = max(self.n_samples, 1)
-        metadata = group_metadata(self.group, self.n_samples, self.dims)
+        metadata = group_metadata(self.group, self.n_samples, self.dims, self.n_blocks)
         arrays: dict[str, dict] = {}
         with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
             for key, doc in metadata.items():
@@ -233,6 +255,7 @@ class ArrayGroupWriter:
             for name, chunks in self._chunks.items():
                 key = f"{name}/{_shard_key(self._shapes[name])}"
                 info = _member(key)
+                n = max(self.n_blocks if name in self._per_block else self.n_samples, 1)
                 zf.writestr(info, encode_shard(chunks, n))
                 arrays[name] = {
                     "offset": info.header_offset + _LOCAL_HEADER + len(info.filename.encode()) + len(info.extra),
@@ -240,6 +263,8 @@ class ArrayGroupWriter:
                     "dtype": self._dtypes[name].str,
                     "inner": list(self._shapes[name]),
                 }
+                if name in self._per_block:
+                    arrays[name]["n"] = n
             zf.comment = json.dumps(
                 {
                     "format": LAYOUT_FORMAT,
@@ -247,6 +272,7 @@ class ArrayGroupWriter:
                     "group": self.group.name,
                     "group_version": self.group.version,
                     "n_samples": self.n_samples,
+                    **({"n_blocks": self.n_blocks} if self._per_block else {}),
                     "dims": self.dims,
                     "arrays": arrays,
                 },
@@ -302,6 +328,7 @@ class _ArrayLayout:
     size: int
     dtype: np.dtype
     inner: tuple[int, ...]
+    n: int | None = None  # its chunks, where not one per sample (a per-block array)
 
 
 @dataclass(frozen=True)
@@ -335,13 +362,17 @@ def parse_layout(entry: OpenFile) -> GroupLayout | None:
     if not isinstance(doc, dict) or doc.get("format") != LAYOUT_FORMAT or doc.get("version") != LAYOUT_VERSION:
         return None
     arrays = {
-        name: _ArrayLayout(int(a["offset"]), int(a["size"]), np.dtype(a["dtype"]), tuple(a["inner"]))
+        name: _ArrayLayout(
+            int(a["offset"]), int(a["size"]), np.dtype(a["dtype"]), tuple(a["inner"]), a.get("n") and int(a["n"])
+        )
         for name, a in doc["arrays"].items()
     }
     for name, a in arrays.items():
         if a.offset + a.size > entry.size:
             raise CacheError(f"shard file '{entry.path}', array '{name}'", f"truncated ({entry.size} bytes)")
     attrs = {"group": doc["group"], "version": doc["group_version"], "dims": doc["dims"], "n_samples": doc["n_samples"]}
+    if "n_blocks" in doc:
+        attrs["n_blocks"] = doc["n_blocks"]
     return GroupLayout(int(doc["n_samples"]), dict(doc["dims"]), attrs, arrays)
 
 
@@ -407,9 +438,9 @@ class ArrayGroupReader:
         a = layout.arrays.get(name)
         if a is None:
             a = self._array_layout(layout, name)  # raises, naming the array
-        n = layout.n_samples or 1
+        n = a.n or layout.n_samples or 1
         if not 0 <= sample < n:
-            raise IndexError(f"sample {sample} of a shard of {layout.n_samples}")
+            raise IndexError(f"{'block' if a.n else 'sample'} {sample} of a shard of {a.n or layout.n_samples}")
         if out is None:
             out = np.empty(a.inner, dtype=a.dtype)
         elif out.shape != a.inner or out.dtype != a.dtype or not out.flags.c_contiguous:

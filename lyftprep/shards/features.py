@@ -25,6 +25,14 @@ from lyftprep.features.samples import (
     static_samples,
 )
 from lyftprep.features.selection import in_l5kit_population, sample_frames
+from lyftprep.features.trajectory_table import (
+    BLOCK_FRAMES,
+    encode_block,
+    max_block_rows,
+    sample_blocks,
+    scene_blocks,
+    track_ranks,
+)
 from lyftprep.labels import short_label
 from lyftprep.scene import Scene
 from lyftprep.schemas.shards import AGENT_INDEX, AGENT_NOISE_INDEX, IDENTITY, SAMPLE_INDEX, STATIC
@@ -41,10 +49,15 @@ class ShardPlan:
     dims: dict[str, int]
     structures: tuple[list[SampleStructure], ...] = ()
     light_states: tuple[list[np.ndarray], ...] = ()  # per scene, per sample: the packed traffic-light state
+    blocks: tuple[list[int], ...] = ()  # per scene, the trajectory blocks its samples' windows touch
 
     @property
     def n_samples(self) -> int:
         return int(sum(f.size for f in self.frames))
+
+    @property
+    def n_blocks(self) -> int:
+        return int(sum(len(b) for b in self.blocks))
 
 
 def plan_shard(
@@ -56,11 +69,13 @@ def plan_shard(
     """Count agents, pool rows, boxes, slots and lit light groups of every sample (cheap: no rasters).
 
     ``chosen_frames``: per scene, its sample frames (a source's ``mask:``); default :func:`sample_frames`."""
-    a_max = r_max = b_max = s_max = t_max = 1
-    frames, structures, lights = [], [], []
+    a_max = r_max = b_max = s_max = t_max = n_max = 1
+    frames, structures, lights, blocks = [], [], [], []
     for k, scene in enumerate(scenes):
         fr = sample_frames(scene.n_frames, params) if chosen_frames is None else chosen_frames[k]
         frames.append(fr)
+        blocks.append(scene_blocks(scene.n_frames, fr, params.history_steps, params.future_steps))
+        n_max = max(n_max, max_block_rows(scene, blocks[-1]))
         st = sample_structures(scene, params, fr)
         structures.append(st)
         tl = [_light_state(light_state, scene, int(t)) for t in fr]
@@ -83,8 +98,10 @@ def plan_shard(
         "F": params.future_steps,
         "H": h,
         "W": w,
+        "BF": BLOCK_FRAMES,
+        "N": n_max,
     }
-    return ShardPlan(tuple(frames), dims, tuple(structures), tuple(lights))
+    return ShardPlan(tuple(frames), dims, tuple(structures), tuple(lights), tuple(blocks))
 
 
 def _light_state(fn: LightStateFn | None, scene: Scene, t: int) -> np.ndarray:
@@ -133,12 +150,13 @@ def _split_diff(setting: np.ndarray, truth: np.ndarray, offsets: np.ndarray) -> 
     return np.split(d, cut[1:-1])
 
 
-def _static_arrays(s: StaticSample, tl_state: np.ndarray, truth: IdentitySample) -> dict[str, np.ndarray]:
+def _static_arrays(
+    s: StaticSample, tl_state: np.ndarray, truth: IdentitySample, trajectory: np.ndarray
+) -> dict[str, np.ndarray]:
     agents = np.column_stack([s.xy, s.yaw, s.extent, s.speed_mps, s.nn_dist_m]).astype(np.float32)
     ids = np.column_stack(
         [s.agent_row, s.track_id, s.label.astype(np.int64), s.cell.astype(np.int64), s.cell_rank.astype(np.int64)]
     ).astype(np.int64)
-    targets = np.concatenate([s.targets, s.targets_yaw[..., None]], axis=-1)
     boxes = np.column_stack([s.box_step.astype(np.int32), s.box_slot, s.box_pool]).astype(np.int32)
     ego = np.column_stack([s.ego_xy, s.ego_avail.astype(np.float32)]).astype(np.float32)
     return {
@@ -146,14 +164,12 @@ def _static_arrays(s: StaticSample, tl_state: np.ndarray, truth: IdentitySample)
         "label_block_numbers": np.diff(s.label_block_numbers.astype(np.int64) + 1, prepend=0),  # 0 pads
         "agents": agents.reshape(-1, 7),
         "agent_ids": ids.reshape(-1, 6),
-        "targets": targets,
-        "targets_avail": s.targets_avail,
-        "pool_xy": s.pool_xy,
         "boxes": boxes.reshape(-1, 3),
         "ego": ego,
         "tl_state": tl_state,
         "history_index": truth.history_index,
         "box_link": truth.box_link,
+        "trajectory": trajectory,  # pool and targets: rebuilt from the blocks (features.trajectory_table)
     }
 
 
@@ -173,14 +189,20 @@ def write_static_shard(
     (:func:`true_identities`) is computed when not given. Row ``offset`` is the sample's position in the shard.
     """
     truth = truth if truth is not None else true_identities(scenes, params, plan)
-    writer = ArrayGroupWriter(STATIC, plan.n_samples, plan.dims)
+    writer = ArrayGroupWriter(STATIC, plan.n_samples, plan.dims, plan.n_blocks)
     samples: dict[str, list] = {c: [] for c in SAMPLE_INDEX.names if c not in _INDEX_ONLY}
     agents: dict[str, list] = {c: [] for c in AGENT_INDEX.names if c != "sample_id"}
     agents["offset"] = []
-    offset = 0
-    for scene, frames, lights in zip(scenes, plan.frames, plan.light_states):
+    offset = first_block = 0
+    p, f = params.history_steps, params.future_steps
+    for scene, frames, lights, blocks in zip(scenes, plan.frames, plan.light_states, plan.blocks):
+        ranks, n_tracks = track_ranks(scene)
+        for j in blocks:
+            writer.add_block(encode_block(scene, j, ranks, n_tracks))
         for s, tl in zip(static_samples(scene, params, frames, reuse_labels=True), lights):
-            writer.add(_static_arrays(s, tl, truth.sample(offset)))
+            b, nb = sample_blocks(s.frame_index, scene.n_frames, p, f, blocks)
+            trajectory = np.array([first_block + b, nb], dtype=np.int32)
+            writer.add(_static_arrays(s, tl, truth.sample(offset), trajectory))
             t = s.frame_index
             a = s.agent_row.size
             samples["store_index"].append(store_index)
@@ -231,6 +253,7 @@ def write_static_shard(
             agents["l5kit_future"].extend(s.l5kit_mask[:, 1].tolist())
             agents["l5kit_agent"].extend(in_l5kit_population(s.l5kit_mask).tolist())
             offset += 1
+        first_block += len(blocks)
     writer.finish(path)
     agents["history_steps_true"] = (truth.history_index >= 0).sum(axis=1)
     sample_schema = {k: v for k, v in SAMPLE_INDEX.polars_schema().items() if k not in _INDEX_ONLY}

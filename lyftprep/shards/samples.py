@@ -28,10 +28,11 @@ from lyftprep.features.label_blocks import from_blocks
 from lyftprep.features.trajectories import agent_states
 from lyftprep.schemas.shards import AGENT_FLOAT_COLUMNS, AGENT_INT_COLUMNS
 from lyftprep.shards.arrays import ArrayGroupReader
+from lyftprep.shards.trajectories import TrajectoryBlocks
 
 INPUTS = ("trackfree", "trackbased", "hybrid")
 # what a sample reads from each group (one read_many per group file: one open-file lookup for all of them)
-_AGENT_ARRAYS = ("agents", "agent_ids", "targets", "targets_avail", "pool_xy", "history_index")
+_AGENT_ARRAYS = ("agents", "agent_ids", "history_index", "trajectory")
 _BLOCK_ARRAYS = ("label_block_numbers", "label_blocks")
 _BOX_ARRAYS = ("boxes", "ego", "box_link")  # track-based inputs only
 _F = {name: i for i, name in enumerate(AGENT_FLOAT_COLUMNS)}
@@ -93,6 +94,7 @@ class SampleReader:
         else:
             self._map_args = None
         self._readers: dict[str, ArrayGroupReader] = {}
+        self._trajectories = TrajectoryBlocks()
         self._map = None
         self._map_interpolation = map_interpolation
         self._raster_from_bev = self.params.raster_from_bev()
@@ -103,6 +105,7 @@ class SampleReader:
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state["_readers"] = {}
+        state["_trajectories"] = TrajectoryBlocks()  # decoded blocks stay in their process
         state["_map"] = None
         state["_records"] = None  # re-mapped from its file in the other process, never pickled
         return state
@@ -290,13 +293,25 @@ class SampleReader:
         return np.empty(shape, dtype=dtype)
 
     def _agents_part(self, sid: int, rec, arrays: dict, ident: dict, wfb: np.ndarray):
-        """Keys, transforms and the per-agent arrays (history composed from the setting's pool indices); and the
-        pool, which the displacement vectors also need."""
+        """Keys, transforms and the per-agent arrays (history composed from the setting's pool indices; pool and
+        targets rebuilt from the shard's trajectory blocks); and the pool, which the displacement vectors also
+        need."""
         a, r = int(rec["n_agents"]), int(rec["n_pool"])
         agents = arrays["agents"][:a]
         ids = arrays["agent_ids"][:a]
-        targets = arrays["targets"][:a]
-        pool_xy = arrays["pool_xy"][:r]
+        shard = int(rec["shard_index"])
+        first, n_blocks = (int(v) for v in arrays["trajectory"])
+        window = self._trajectories.window(self._reader(self._static_paths[shard]), first, n_blocks)
+        t, bfw = int(rec["frame_index"]), invert_rigid(wfb)
+        pool_xy, _ = window.pool_xy(t, self.params.history_steps, bfw)
+        if pool_xy.shape[0] != r:
+            raise CacheError(
+                f"shard file '{self._static_paths[shard]}', sample {int(rec['offset'])}",
+                f"its trajectory blocks give {pool_xy.shape[0]} pool rows, the index {r} (rerun `lyftprep build`)",
+            )
+        targets, targets_avail, targets_yaw = window.targets(
+            window.window_row(ids[:, _I["agent_row"]]), t, self.params.future_steps, bfw, float(rec["ego_yaw_rad"])
+        )
         xy = agents[:, [_F["x_m"], _F["y_m"]]]
         history_index = apply_identity_diff(arrays["history_index"], ident["diff"])[:a]
         history, history_avail = compose_history(xy, pool_xy, history_index)
@@ -317,9 +332,9 @@ class SampleReader:
             "agents_cell_rank": ids[:, _I["cell_rank"]].copy(),
             "history": history,
             "history_avail": history_avail,
-            "targets": np.ascontiguousarray(targets[..., :2]),
-            "targets_yaw": np.ascontiguousarray(targets[..., 2]),
-            "targets_avail": arrays["targets_avail"][:a].copy(),
+            "targets": targets,
+            "targets_yaw": targets_yaw,
+            "targets_avail": targets_avail,
         }
         return sample, pool_xy
 

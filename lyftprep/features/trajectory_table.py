@@ -1,0 +1,202 @@
+"""Trajectory tables: a scene's agent rows stored once, from which every sample's pool and targets are rebuilt.
+
+A sample's pool (BEV positions of every agent row of frames t … t − P + 1) and its targets (the dataset track's
+rows at t + 1 … t + F) are gathers of the scene's rows, and consecutive samples gather nearly the same rows; so
+the build stores the rows themselves — world centroid (float64), world yaw, the dataset track's dense rank —
+in *blocks* of ``BLOCK_FRAMES`` consecutive frames (the blocks some sample's window touches), and a sample
+stores only which blocks hold its window. The reader joins those blocks into a :class:`TrajectoryWindow` and
+recomputes the float32 values with the build's own functions (:func:`transform_points`,
+:func:`gather_relative`, :func:`gather_headings`) on the same float64 inputs, in the same shapes, so they are
+equal bit for bit.
+
+The query API is general: :meth:`TrajectoryWindow.future_rows` answers any list of (row, present frame)
+queries inside the window — the rows of the same dataset track at the F frames after each query's present,
+exactly as :class:`~lyftprep.features.trajectories.TrackLookup` would over the whole scene (the first row in
+storage order where a track appears twice in a frame) — and :meth:`TrajectoryWindow.targets` turns any such
+query list into targets in one sample's BEV frame. A setting whose targets come from ground truth for other
+agents than the sample's (detection noise) asks with its own rows and present frames.
+
+Pure numerics; the block files are read by :mod:`lyftprep.shards.trajectories`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from lyftprep.features.geometry import transform_points
+from lyftprep.features.trajectories import gather_headings, gather_relative
+from lyftprep.scene import Scene
+
+BLOCK_FRAMES = 16  # frames per block: a study sample (P = 11, F = 50) reads 4-5 of them
+
+
+def window_frames(t: int, n_frames: int, history: int, future: int) -> tuple[int, int]:
+    """First and last frame (inclusive) that sample ``t``'s pool and targets read."""
+    return max(0, t - history + 1), min(n_frames - 1, t + future)
+
+
+def scene_blocks(n_frames: int, frames: np.ndarray, history: int, future: int) -> list[int]:
+    """The blocks (``j``: frames ``j * BLOCK_FRAMES …``) of a scene that some sample frame's window touches."""
+    used: set[int] = set()
+    for t in np.asarray(frames, dtype=np.int64).tolist():
+        lo, hi = window_frames(t, n_frames, history, future)
+        used.update(range(lo // BLOCK_FRAMES, hi // BLOCK_FRAMES + 1))
+    return sorted(used)
+
+
+def sample_blocks(t: int, n_frames: int, history: int, future: int, block_ids: Sequence[int]) -> tuple[int, int]:
+    """(position in ``block_ids`` of the block holding sample ``t``'s first window frame, number of blocks)."""
+    lo, hi = window_frames(t, n_frames, history, future)
+    first = list(block_ids).index(lo // BLOCK_FRAMES)
+    return first, hi // BLOCK_FRAMES - lo // BLOCK_FRAMES + 1
+
+
+def block_rows(scene: Scene, j: int) -> tuple[int, int]:
+    """Scene-relative agent rows [start, stop) of block ``j``."""
+    lo = j * BLOCK_FRAMES
+    hi = min(lo + BLOCK_FRAMES, scene.n_frames)
+    return int(scene.agent_offsets[lo]), int(scene.agent_offsets[hi])
+
+
+def max_block_rows(scene: Scene, block_ids: Sequence[int]) -> int:
+    """The most rows any of the scene's blocks ``block_ids`` holds (the shard's padded ``N``)."""
+    return max((stop - start for start, stop in (block_rows(scene, j) for j in block_ids)), default=0)
+
+
+def track_ranks(scene: Scene) -> tuple[np.ndarray, int]:
+    """Dense rank of each row's dataset track id in the scene, and the number of tracks."""
+    ids, rank = np.unique(np.asarray(scene.track_id, dtype=np.int64), return_inverse=True)
+    return rank.astype(np.int32), int(ids.size)
+
+
+def encode_block(scene: Scene, j: int, ranks: np.ndarray, n_tracks: int) -> dict[str, np.ndarray]:
+    """The arrays of block ``j`` (schemas/shards.py, the ``traj_*`` arrays of the static group)."""
+    lo = j * BLOCK_FRAMES
+    hi = min(lo + BLOCK_FRAMES, scene.n_frames)
+    r0, r1 = block_rows(scene, j)
+    frame_rows = np.zeros(BLOCK_FRAMES, dtype=np.int32)
+    frame_rows[: hi - lo] = np.diff(scene.agent_offsets[lo : hi + 1])
+    return {
+        "traj_header": np.array([scene.scene_index, lo, r0, n_tracks], dtype=np.int64),
+        "traj_frame_rows": frame_rows,
+        "traj_xy": scene.centroid_m[r0:r1],
+        "traj_yaw": scene.yaw_rad[r0:r1],
+        "traj_track": ranks[r0:r1],
+    }
+
+
+@dataclass(frozen=True)
+class DecodedBlock:
+    """One block as the reader keeps it (per worker, :mod:`lyftprep.shards.trajectories`): its rows, and their
+    (frame, track) keys sorted once, so a window's keys are a concatenation (frames ascend block to block)."""
+
+    scene_index: int
+    first_frame: int
+    first_row: int  # scene-relative agent row of its first row
+    n_tracks: int
+    frame_rows: np.ndarray  # (BLOCK_FRAMES,) int64
+    xy: np.ndarray  # (n, 2) float64
+    yaw: np.ndarray  # (n,)
+    track: np.ndarray  # (n,) int64, dense rank of the dataset track id in the scene
+    keys: np.ndarray  # (n,) int64 sorted: frame * n_tracks + track
+    order: np.ndarray  # (n,) int64: the block row of each sorted key (stable: storage order among equals)
+
+    @classmethod
+    def of(cls, header: np.ndarray, frame_rows: np.ndarray, xy: np.ndarray, yaw: np.ndarray,
+           track: np.ndarray) -> DecodedBlock:  # fmt: skip
+        n = int(frame_rows.sum())
+        counts = frame_rows.astype(np.int64)
+        frame = np.repeat(int(header[1]) + np.arange(counts.size, dtype=np.int64), counts)
+        rank = track[:n].astype(np.int64)
+        key = frame * int(header[3]) + rank
+        order = np.argsort(key, kind="stable")
+        return cls(int(header[0]), int(header[1]), int(header[2]), int(header[3]), counts, xy[:n], yaw[:n], rank,
+                   key[order], order)  # fmt: skip
+
+
+class TrajectoryWindow:
+    """Consecutive blocks of one scene joined: the rows of frames ``first_frame …`` in storage order."""
+
+    def __init__(self, blocks: Sequence[DecodedBlock]) -> None:
+        if not blocks:
+            raise ValueError("a trajectory window needs at least one block")
+        b0 = blocks[0]
+        for prev, b in zip(blocks, blocks[1:]):
+            if b.scene_index != b0.scene_index or b.first_frame != prev.first_frame + BLOCK_FRAMES:
+                raise ValueError(
+                    f"trajectory blocks not consecutive: scene {prev.scene_index} frame {prev.first_frame}, "
+                    f"then scene {b.scene_index} frame {b.first_frame}"
+                )
+        self.scene_index, self.first_frame, self.first_row = b0.scene_index, b0.first_frame, b0.first_row
+        self.n_tracks = b0.n_tracks
+        counts = np.concatenate([b.frame_rows for b in blocks])
+        self.frame_offsets = np.concatenate([[0], np.cumsum(counts)])  # window row of each frame's first row
+        self.n_frames = counts.size
+        if len(blocks) == 1:
+            self.xy, self.yaw, self.track, self.keys, self.order = b0.xy, b0.yaw, b0.track, b0.keys, b0.order
+        else:
+            base = np.cumsum([0] + [b.xy.shape[0] for b in blocks[:-1]])
+            self.xy = np.concatenate([b.xy for b in blocks])
+            self.yaw = np.concatenate([b.yaw for b in blocks])
+            self.track = np.concatenate([b.track for b in blocks])
+            self.keys = np.concatenate([b.keys for b in blocks])
+            self.order = np.concatenate([b.order + o for b, o in zip(blocks, base)])
+
+    def _local(self, frame: int) -> int:
+        f = frame - self.first_frame
+        if not 0 <= f < self.n_frames:
+            raise ValueError(f"frame {frame} outside the trajectory window {self.first_frame} … "
+                             f"{self.first_frame + self.n_frames - 1} of scene {self.scene_index}")  # fmt: skip
+        return f
+
+    def frame_rows(self, frame: int) -> np.ndarray:
+        """Window rows of ``frame`` (storage order)."""
+        f = self._local(frame)
+        return np.arange(self.frame_offsets[f], self.frame_offsets[f + 1])
+
+    def window_row(self, scene_row: np.ndarray) -> np.ndarray:
+        """Window rows of scene-relative agent rows (the static group's ``agent_ids`` ``agent_row``)."""
+        return np.asarray(scene_row, dtype=np.int64) - self.first_row
+
+    def pool_rows(self, t: int, history: int) -> tuple[np.ndarray, np.ndarray]:
+        """(window rows, offsets) of the pool of sample ``t``: every row of frames t, t − 1, … t − P + 1 (those
+        in the scene), step-major, storage order within a frame — the build's pool order."""
+        frames = [t - k for k in range(history)]
+        starts = np.array([self.frame_offsets[self._local(f)] if f >= 0 else 0 for f in frames], dtype=np.int64)
+        stops = np.array([self.frame_offsets[self._local(f) + 1] if f >= 0 else 0 for f in frames], dtype=np.int64)
+        counts = stops - starts
+        offsets = np.concatenate([[0], np.cumsum(counts)])
+        rows = np.repeat(starts - offsets[:-1], counts) + np.arange(offsets[-1])
+        return rows, offsets
+
+    def pool_xy(self, t: int, history: int, bev_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """float32 BEV positions of sample ``t``'s pool (as the build computes them) and the pool offsets."""
+        rows, offsets = self.pool_rows(t, history)
+        return transform_points(self.xy[rows], bev_from_world).astype(np.float32), offsets
+
+    def future_rows(self, rows: np.ndarray, t: np.ndarray | int, steps: int) -> np.ndarray:
+        """(Q, steps) window rows of the dataset track of each query row at frames t + 1 … t + steps (−1 where
+        absent or outside the window); ``t`` per query or one present frame for all."""
+        rows = np.asarray(rows, dtype=np.int64)
+        t = np.broadcast_to(np.asarray(t, dtype=np.int64), rows.shape)
+        frame = t[:, None] + 1 + np.arange(steps, dtype=np.int64)[None, :]
+        inside = frame <= self.first_frame + self.n_frames - 1
+        query = frame * self.n_tracks + self.track[rows][:, None]
+        if self.keys.size == 0:
+            return np.full(query.shape, -1, dtype=np.int64)
+        at = np.minimum(np.searchsorted(self.keys, query), self.keys.size - 1)
+        found = inside & (self.keys[at] == query)
+        return np.where(found, self.order[at], -1)
+
+    def targets(
+        self, rows: np.ndarray, t: np.ndarray | int, steps: int, bev_from_world: np.ndarray, ego_yaw_rad: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Targets of query rows in one sample's BEV frame, as the build computes them: float32 (Q, steps, 2)
+        future minus present position, bool (Q, steps) availability, float32 (Q, steps) BEV headings."""
+        future = self.future_rows(rows, t, steps)
+        rows = np.asarray(rows, dtype=np.int64)
+        rel, avail = gather_relative(future, self.xy, self.xy[rows], bev_from_world[:2, :2])
+        return rel, avail, gather_headings(future, self.yaw, ego_yaw_rad)

@@ -1,0 +1,61 @@
+"""A reader's trajectory blocks (the static group's ``traj_*`` arrays), decoded once per process and kept.
+
+Consecutive samples of a scene read the same 4-5 blocks (:mod:`lyftprep.features.trajectory_table`), so a
+loader that walks a shard's samples in order, or shuffles within blocks of them, decodes each block once
+instead of once per sample; a fully shuffled loader decodes the blocks of each sample (~1.3 kB of zstd each
+on the real scene). The cache is per process (a DataLoader worker builds its own) and bounded.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+
+from lyftprep.errors import CacheError
+from lyftprep.features.trajectory_table import DecodedBlock, TrajectoryWindow
+from lyftprep.shards.arrays import ArrayGroupReader
+
+_BLOCK_ARRAYS = ("traj_header", "traj_frame_rows", "traj_xy", "traj_yaw", "traj_track")
+MAX_BLOCKS = 64  # ~64 × 40 kB decoded on the real scene: a few scenes' worth per worker
+MAX_WINDOWS = 8  # consecutive samples share one window (the same blocks) for ~16 frames
+
+
+class TrajectoryBlocks:
+    """Decoded blocks and joined windows, least recently used first out."""
+
+    def __init__(self, max_blocks: int = MAX_BLOCKS, max_windows: int = MAX_WINDOWS) -> None:
+        self._blocks: OrderedDict[tuple[str, int], DecodedBlock] = OrderedDict()
+        self._windows: OrderedDict[tuple[str, int, int], TrajectoryWindow] = OrderedDict()
+        self.max_blocks, self.max_windows = max_blocks, max_windows
+
+    def window(self, reader: ArrayGroupReader, first: int, n: int) -> TrajectoryWindow:
+        """The window of blocks ``first … first + n − 1`` of ``reader``'s file."""
+        key = (reader.path, int(first), int(n))
+        w = self._windows.get(key)
+        if w is not None:
+            self._windows.move_to_end(key)
+            return w
+        try:
+            w = TrajectoryWindow([self._block(reader, b) for b in range(first, first + n)])
+        except ValueError as exc:
+            raise CacheError(f"shard file '{reader.path}', trajectory blocks {first}-{first + n - 1}", str(exc)) from None
+        self._windows[key] = w
+        if len(self._windows) > self.max_windows:
+            self._windows.popitem(last=False)
+        return w
+
+    def _block(self, reader: ArrayGroupReader, b: int) -> DecodedBlock:
+        key = (reader.path, b)
+        block = self._blocks.get(key)
+        if block is not None:
+            self._blocks.move_to_end(key)
+            return block
+        a = reader.read_many(_BLOCK_ARRAYS, b)
+        block = DecodedBlock.of(a["traj_header"], a["traj_frame_rows"], a["traj_xy"], a["traj_yaw"], a["traj_track"])
+        self._blocks[key] = block
+        if len(self._blocks) > self.max_blocks:
+            self._blocks.popitem(last=False)
+        return block
+
+    def clear(self) -> None:
+        self._blocks.clear()
+        self._windows.clear()
