@@ -121,8 +121,8 @@ STATIC = ArrayGroup(
             "agent_ids",
             "int64",
             ("A", len(AGENT_INT_COLUMNS)),
-            "agents at t: scene-relative agent row (the trajectory blocks are found by it), dataset track id, arg-max label, output-grid (row, col), rank in the "
-            "cell by distance to its centre (0 = the cell's agent)",
+            "agents at t: scene-relative agent row (what finds its trajectory rows), dataset track id, arg-max "
+            "label, output-grid (row, col), rank in the cell by distance to its centre (0 = the cell's agent)",
             AGENT_INT_COLUMNS,
         ),
         ArrayField(
@@ -177,7 +177,10 @@ STATIC = ArrayGroup(
             per="block",
         ),
         ArrayField(
-            "traj_frame_rows", "int32", ("BF",), "agent rows of each of the block's frames (0 past the scene's end)",
+            "traj_frame_rows",
+            "int32",
+            ("BF",),
+            "agent rows of each of the block's frames (0 past the scene's end)",
             per="block",
         ),
         ArrayField(

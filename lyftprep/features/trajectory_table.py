@@ -21,6 +21,7 @@ Pure numerics; the block files are read by :mod:`lyftprep.shards.trajectories`.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -124,7 +125,7 @@ class TrajectoryWindow:
         if not blocks:
             raise ValueError("a trajectory window needs at least one block")
         b0 = blocks[0]
-        for prev, b in zip(blocks, blocks[1:]):
+        for prev, b in itertools.pairwise(blocks):
             if b.scene_index != b0.scene_index or b.first_frame != prev.first_frame + BLOCK_FRAMES:
                 raise ValueError(
                     f"trajectory blocks not consecutive: scene {prev.scene_index} frame {prev.first_frame}, "

@@ -122,9 +122,7 @@ def _shard_key(inner: tuple[int, ...]) -> str:
     return "/".join(["c", "0", *["0"] * len(inner)])
 
 
-def group_metadata(
-    group: ArrayGroup, n_samples: int, dims: Mapping[str, int], n_blocks: int = 0
-) -> dict[str, bytes]:
+def group_metadata(group: ArrayGroup, n_samples: int, dims: Mapping[str, int], n_blocks: int = 0) -> dict[str, bytes]:
     """The zarr.json documents of the group and its arrays, as zarr itself writes them (cached: every noise
     setting of a shard has the same group, count and dims, and zarr takes ~10 ms to make them)."""
     items = tuple(sorted((k, int(v)) for k, v in dims.items()))

@@ -37,7 +37,9 @@ class TrajectoryBlocks:
         try:
             w = TrajectoryWindow([self._block(reader, b) for b in range(first, first + n)])
         except ValueError as exc:
-            raise CacheError(f"shard file '{reader.path}', trajectory blocks {first}-{first + n - 1}", str(exc)) from None
+            raise CacheError(
+                f"shard file '{reader.path}', trajectory blocks {first}-{first + n - 1}", str(exc)
+            ) from None
         self._windows[key] = w
         if len(self._windows) > self.max_windows:
             self._windows.popitem(last=False)

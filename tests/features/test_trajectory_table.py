@@ -1,0 +1,112 @@
+"""Trajectory blocks (issue 24): a window of blocks answers pool and future-row queries exactly as the build's
+whole-scene gathers do (TrackLookup, transform_points, gather_relative, gather_headings), bit for bit."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from lyftprep.features.geometry import invert_rigid, pose_matrices, transform_points
+from lyftprep.features.trajectories import TrackLookup, gather_headings, gather_relative
+from lyftprep.features.trajectory_table import (
+    BLOCK_FRAMES,
+    DecodedBlock,
+    TrajectoryWindow,
+    encode_block,
+    sample_blocks,
+    scene_blocks,
+    track_ranks,
+)
+from tests.factories import make_scene
+
+P, F = 4, 20
+
+
+def _window(scene, t):
+    ranks, n_tracks = track_ranks(scene)
+    blocks = scene_blocks(scene.n_frames, np.array([t]), P, F)
+    first, n = sample_blocks(t, scene.n_frames, P, F, blocks)
+    decoded = []
+    for j in blocks[first : first + n]:
+        a = encode_block(scene, j, ranks, n_tracks)
+        decoded.append(DecodedBlock.of(*(a[k] for k in ("traj_header", "traj_frame_rows", "traj_xy", "traj_yaw",
+                                                         "traj_track"))))  # fmt: skip
+    return TrajectoryWindow(decoded)
+
+
+def _with_duplicates(scene, seed):
+    """The scene with some rows' track ids replaced by another row's of the same frame (a track twice in a
+    frame: the lookup must pick the first row in storage order, as TrackLookup does)."""
+    rng = np.random.default_rng(seed)
+    tid = scene.track_id.copy()
+    for f in rng.choice(scene.n_frames, size=scene.n_frames // 3, replace=False):
+        lo, hi = int(scene.agent_offsets[f]), int(scene.agent_offsets[f + 1])
+        if hi - lo >= 2:
+            tid[hi - 1] = tid[lo]
+    return dataclasses.replace(scene, track_id=tid, _cache={})
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_future_rows_equal_the_whole_scene_lookup(seed):
+    scene = _with_duplicates(make_scene(n_frames=70, n_tracks=9, seed=seed, drop_prob=0.3), seed)
+    lookup = TrackLookup(scene.track_id, scene.agent_frame, scene.n_frames)
+    for t in range(scene.n_frames):
+        w = _window(scene, t)
+        rows = np.arange(int(scene.agent_offsets[t]), int(scene.agent_offsets[t + 1]))
+        expect = lookup.rows(scene.track_id[rows][:, None], t + 1 + np.arange(F)[None, :])
+        got = w.future_rows(w.window_row(rows), t, F)
+        got = np.where(got >= 0, got + w.first_row, -1)
+        np.testing.assert_array_equal(got, expect, err_msg=f"frame {t}")
+
+
+def test_queries_with_their_own_present_frames():
+    """Any list of (row, present frame) inside the window: each query looks ahead from its own frame."""
+    scene = make_scene(n_frames=70, n_tracks=7, seed=3, drop_prob=0.2)
+    lookup = TrackLookup(scene.track_id, scene.agent_frame, scene.n_frames)
+    t = 30
+    w = _window(scene, t)
+    frames = np.array([t - 2, t - 1, t, t - 3])
+    rows = np.array([int(scene.agent_offsets[f]) for f in frames])
+    got = w.future_rows(w.window_row(rows), frames, 5)
+    expect = lookup.rows(scene.track_id[rows][:, None], frames[:, None] + 1 + np.arange(5)[None, :])
+    np.testing.assert_array_equal(np.where(got >= 0, got + w.first_row, -1), expect)
+
+
+def test_pool_and_targets_are_the_builds_bits():
+    scene = make_scene(n_frames=80, n_tracks=11, seed=4, drop_prob=0.25)
+    lookup = TrackLookup(scene.track_id, scene.agent_frame, scene.n_frames)
+    wfb_all = pose_matrices(scene.ego_translation_m[:, :2], scene.ego_yaw_rad)
+    bfw_all = invert_rigid(wfb_all)
+    for t in (0, 3, 17, 40, 79):
+        bfw = bfw_all[t]
+        w = _window(scene, t)
+        # the pool: every row of frames t, t-1, … t-P+1, step-major
+        rows = np.concatenate([np.arange(scene.agent_offsets[f], scene.agent_offsets[f + 1]) for f in
+                               range(t, t - P, -1) if f >= 0]).astype(np.int64)  # fmt: skip
+        got, offsets = w.pool_xy(t, P, invert_rigid(pose_matrices(scene.ego_translation_m[t : t + 1, :2],
+                                                                  scene.ego_yaw_rad[t : t + 1]))[0])  # fmt: skip
+        assert offsets[-1] == rows.size
+        expect = transform_points(scene.centroid_m[rows], bfw).astype(np.float32)
+        assert got.tobytes() == expect.tobytes()
+        agents = np.arange(int(scene.agent_offsets[t]), int(scene.agent_offsets[t + 1]))
+        future = lookup.rows(scene.track_id[agents][:, None], t + 1 + np.arange(F)[None, :])
+        rel, avail = gather_relative(future, scene.centroid_m, scene.centroid_m[agents], bfw[:2, :2])
+        yaw = gather_headings(future, scene.yaw_rad, float(scene.ego_yaw_rad[t]))
+        g_rel, g_avail, g_yaw = w.targets(w.window_row(agents), t, F, bfw, float(scene.ego_yaw_rad[t]))
+        assert g_rel.tobytes() == rel.tobytes() and g_yaw.tobytes() == yaw.tobytes()
+        np.testing.assert_array_equal(g_avail, avail)
+
+
+def test_blocks_cover_every_window_and_refuse_gaps():
+    scene = make_scene(n_frames=100, n_tracks=3, seed=5)
+    frames = np.array([12, 80])  # a chopped source's few frames: blocks between the windows are not stored
+    blocks = scene_blocks(scene.n_frames, frames, P, F)
+    assert blocks == sorted({f // BLOCK_FRAMES for t in frames for f in range(max(0, t - P + 1), min(99, t + F) + 1)})
+    ranks, n_tracks = track_ranks(scene)
+    dec = [DecodedBlock.of(*encode_block(scene, j, ranks, n_tracks).values()) for j in (blocks[0], blocks[-1])]
+    with pytest.raises(ValueError, match="not consecutive"):
+        TrajectoryWindow(dec)
+    with pytest.raises(ValueError, match="outside the trajectory window"):
+        _window(scene, 12).frame_rows(99)
