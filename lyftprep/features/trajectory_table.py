@@ -165,12 +165,14 @@ class TrajectoryWindow:
     def pool_rows(self, t: int, history: int) -> tuple[np.ndarray, np.ndarray]:
         """(window rows, offsets) of the pool of sample ``t``: every row of frames t, t − 1, … t − P + 1 (those
         in the scene), step-major, storage order within a frame — the build's pool order."""
-        frames = [t - k for k in range(history)]
-        starts = np.array([self.frame_offsets[self._local(f)] if f >= 0 else 0 for f in frames], dtype=np.int64)
-        stops = np.array([self.frame_offsets[self._local(f) + 1] if f >= 0 else 0 for f in frames], dtype=np.int64)
-        counts = stops - starts
-        offsets = np.concatenate([[0], np.cumsum(counts)])
-        rows = np.repeat(starts - offsets[:-1], counts) + np.arange(offsets[-1])
+        self._local(t), self._local(max(0, t - history + 1))  # raise where the window misses a pool frame
+        local = t - self.first_frame - np.arange(history)
+        present = local >= 0  # frames before the scene's first are not in the window (nor in the pool)
+        lo = np.where(present, self.frame_offsets[np.maximum(local, 0)], 0)
+        counts = np.where(present, self.frame_offsets[np.maximum(local, 0) + 1], 0) - lo
+        offsets = np.zeros(history + 1, dtype=np.int64)
+        np.cumsum(counts, out=offsets[1:])
+        rows = np.repeat(lo - offsets[:-1], counts) + np.arange(offsets[-1])
         return rows, offsets
 
     def pool_xy(self, t: int, history: int, bev_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -180,17 +182,15 @@ class TrajectoryWindow:
 
     def future_rows(self, rows: np.ndarray, t: np.ndarray | int, steps: int) -> np.ndarray:
         """(Q, steps) window rows of the dataset track of each query row at frames t + 1 … t + steps (−1 where
-        absent or outside the window); ``t`` per query or one present frame for all."""
+        absent or outside the window: no key there); ``t`` per query or one present frame for all."""
         rows = np.asarray(rows, dtype=np.int64)
-        t = np.broadcast_to(np.asarray(t, dtype=np.int64), rows.shape)
-        frame = t[:, None] + 1 + np.arange(steps, dtype=np.int64)[None, :]
-        inside = frame <= self.first_frame + self.n_frames - 1
-        query = frame * self.n_tracks + self.track[rows][:, None]
+        base = (np.asarray(t, dtype=np.int64) + 1) * self.n_tracks + self.track[rows]
+        query = base[:, None] + np.arange(0, steps * self.n_tracks, self.n_tracks, dtype=np.int64)[None, :]
         if self.keys.size == 0:
             return np.full(query.shape, -1, dtype=np.int64)
-        at = np.minimum(np.searchsorted(self.keys, query), self.keys.size - 1)
-        found = inside & (self.keys[at] == query)
-        return np.where(found, self.order[at], -1)
+        at = np.searchsorted(self.keys, query)
+        np.minimum(at, self.keys.size - 1, out=at)
+        return np.where(self.keys[at] == query, self.order[at], -1)
 
     def targets(
         self, rows: np.ndarray, t: np.ndarray | int, steps: int, bev_from_world: np.ndarray, ego_yaw_rad: float

@@ -95,6 +95,7 @@ class SampleReader:
             self._map_args = None
         self._readers: dict[str, ArrayGroupReader] = {}
         self._trajectories = TrajectoryBlocks()
+        self._pose: tuple[np.ndarray | None, np.ndarray | None] = (None, None)  # the last (world_from_bev, inverse)
         self._map = None
         self._map_interpolation = map_interpolation
         self._raster_from_bev = self.params.raster_from_bev()
@@ -106,6 +107,7 @@ class SampleReader:
         state = self.__dict__.copy()
         state["_readers"] = {}
         state["_trajectories"] = TrajectoryBlocks()  # decoded blocks stay in their process
+        state["_pose"] = (None, None)
         state["_map"] = None
         state["_records"] = None  # re-mapped from its file in the other process, never pickled
         return state
@@ -172,7 +174,8 @@ class SampleReader:
             r = self._records[sid]
             tl = self._light_state(sid, self._reader(self._static_paths[int(r["shard_index"])]), int(r["n_lights"]))
         wfb = self.world_from_bev(sid) if wfb is None else wfb
-        return m.crop(self._raster_from_bev @ invert_rigid(wfb), tl, size_px=(w, h), out=out)
+        bfw = self._pose[1] if wfb is self._pose[0] else invert_rigid(wfb)
+        return m.crop(self._raster_from_bev @ bfw, tl, size_px=(w, h), out=out)
 
     def map_chw(self, i: int, out: np.ndarray) -> np.ndarray:
         """The map crop of sample ``i`` written channel-first into ``out`` (3, H, W) uint8."""
@@ -303,6 +306,7 @@ class SampleReader:
         first, n_blocks = (int(v) for v in arrays["trajectory"])
         window = self._trajectories.window(self._reader(self._static_paths[shard]), first, n_blocks)
         t, bfw = int(rec["frame_index"]), invert_rigid(wfb)
+        self._pose = (wfb, bfw)  # the map crop of this sample reuses the inverse
         pool_xy, _ = window.pool_xy(t, self.params.history_steps, bfw)
         if pool_xy.shape[0] != r:
             raise CacheError(

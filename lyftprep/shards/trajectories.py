@@ -16,7 +16,9 @@ from lyftprep.shards.arrays import ArrayGroupReader
 
 _BLOCK_ARRAYS = ("traj_header", "traj_frame_rows", "traj_xy", "traj_yaw", "traj_track")
 MAX_BLOCKS = 64  # ~64 × 40 kB decoded on the real scene: a few scenes' worth per worker
-MAX_WINDOWS = 8  # consecutive samples share one window (the same blocks) for ~16 frames
+# consecutive samples share one window (the same blocks) for 16 frames: a 250-frame scene has ~16 windows of
+# ~0.3 MB joined, so a worker shuffling within a shard's blocks of samples keeps a scene's windows (~10 MB)
+MAX_WINDOWS = 32
 
 
 class TrajectoryBlocks:
