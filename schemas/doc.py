@@ -24,7 +24,12 @@ def generated_section() -> str:
             f"### `{g.name}` group (`{GROUP_FILES[g.name]}`) — version {g.version}: {g.doc}",
             "",
             "Shape per array: `(n_samples, *dims)`: one zstd chunk per sample, one zarr shard per array, the whole "
-            "group in one zip.",
+            "group in one zip"
+            + (
+                "; arrays marked *per block* are `(n_blocks, *dims)`, one chunk per trajectory block."
+                if any(f.per == "block" for f in g.arrays)
+                else "."
+            ),
             "",
             "| array | dtype | dims per sample | columns | meaning |",
             "|---|---|---|---|---|",
@@ -32,8 +37,9 @@ def generated_section() -> str:
         for f in g.arrays:
             dtype = "uint8 (uint16 when a shard has > 255 slots)" if f.dtype == "label" else f.dtype
             dims = ", ".join(str(d) for d in f.dims)
+            dims = f"*per block* ({dims})" if f.per == "block" else f"({dims})"
             cols = ", ".join(f.columns) if f.columns else ""
-            out.append(f"| `{f.name}` | {dtype} | ({dims}) | {cols} | {f.doc} |")
+            out.append(f"| `{f.name}` | {dtype} | {dims} | {cols} | {f.doc} |")
         out.append("")
     for t in TABLES.values():
         out += [

@@ -86,6 +86,7 @@ BOX_COLUMNS = ("step", "slot", "pool_index")
 EGO_COLUMNS = ("x_m", "y_m", "avail")
 TRAJECTORY_COLUMNS = ("first_block", "n_blocks")
 TRAJECTORY_HEADER_COLUMNS = ("scene_index", "first_frame", "first_row", "n_tracks")
+TRAJECTORY_ROW_FIELDS = ("x_m", "y_m", "yaw_rad", "track_rank")
 
 # Identity-free tensors of every sample of a shard (written once per source, whatever the noise settings).
 STATIC = ArrayGroup(
@@ -165,37 +166,25 @@ STATIC = ArrayGroup(
             "(BEV positions of every agent row of frames t … t-P+1) and the targets are rebuilt from them on read",
             TRAJECTORY_COLUMNS,
         ),
-        # trajectory blocks: every agent row of BF consecutive frames of one scene (frames some sample's window
+        # trajectory blocks: every agent row of 16 consecutive frames of one scene (frames some sample's window
         # covers), in storage order; one chunk per block
         ArrayField(
-            "traj_header",
+            "traj_frames",
             "int64",
-            (len(TRAJECTORY_HEADER_COLUMNS),),
-            "the block: scene, its first scene-relative frame, the scene-relative agent row of its first row, and "
-            "the scene's number of dataset tracks (track ranks are below it)",
-            TRAJECTORY_HEADER_COLUMNS,
+            ("BH",),
+            "the block: its scene, first scene-relative frame, the scene-relative agent row of its first row and the "
+            "scene's number of dataset tracks (TRAJECTORY_HEADER_COLUMNS), then the agent rows of each of its 16 "
+            "frames (0 past the scene's end)",
             per="block",
         ),
         ArrayField(
-            "traj_frame_rows",
-            "int32",
-            ("BF",),
-            "agent rows of each of the block's frames (0 past the scene's end)",
-            per="block",
-        ),
-        ArrayField(
-            "traj_xy",
+            "traj_rows",
             "float64",
-            ("N", 2),
-            "world centroid of each row (what the pool and the targets are transformed from, bit for bit); 0 pads",
-            per="block",
-        ),
-        ArrayField("traj_yaw", "float32", ("N",), "world yaw of each row (the targets' headings)", per="block"),
-        ArrayField(
-            "traj_track",
-            "int32",
-            ("N",),
-            "dense rank of the row's dataset track id in its scene (what finds a track's future rows)",
+            (len(TRAJECTORY_ROW_FIELDS), "N"),
+            "by field, then by row (storage order): world centroid x, y (what the pool and the targets are "
+            "transformed from, bit for bit), world yaw (a float32, exact), and the dense rank of the row's dataset "
+            "track id in its scene (exact; what finds a track's future rows); 0 pads. One array, so a block is one "
+            "read and one decode",
             per="block",
         ),
     ),

@@ -30,8 +30,10 @@ import numpy as np
 from lyftprep.features.geometry import transform_points
 from lyftprep.features.trajectories import gather_headings, gather_relative
 from lyftprep.scene import Scene
+from lyftprep.schemas.shards import TRAJECTORY_HEADER_COLUMNS
 
 BLOCK_FRAMES = 16  # frames per block: a study sample (P = 11, F = 50) reads 4-5 of them
+HEADER = len(TRAJECTORY_HEADER_COLUMNS)  # traj_frames: the header, then each frame's row count
 
 
 def window_frames(t: int, n_frames: int, history: int, future: int) -> tuple[int, int]:
@@ -74,19 +76,16 @@ def track_ranks(scene: Scene) -> tuple[np.ndarray, int]:
 
 
 def encode_block(scene: Scene, j: int, ranks: np.ndarray, n_tracks: int) -> dict[str, np.ndarray]:
-    """The arrays of block ``j`` (schemas/shards.py, the ``traj_*`` arrays of the static group)."""
+    """The arrays of block ``j`` (schemas/shards.py: the static group's ``traj_frames``, ``traj_rows``)."""
     lo = j * BLOCK_FRAMES
     hi = min(lo + BLOCK_FRAMES, scene.n_frames)
     r0, r1 = block_rows(scene, j)
-    frame_rows = np.zeros(BLOCK_FRAMES, dtype=np.int32)
-    frame_rows[: hi - lo] = np.diff(scene.agent_offsets[lo : hi + 1])
-    return {
-        "traj_header": np.array([scene.scene_index, lo, r0, n_tracks], dtype=np.int64),
-        "traj_frame_rows": frame_rows,
-        "traj_xy": scene.centroid_m[r0:r1],
-        "traj_yaw": scene.yaw_rad[r0:r1],
-        "traj_track": ranks[r0:r1],
-    }
+    frames = np.zeros(HEADER + BLOCK_FRAMES, dtype=np.int64)
+    frames[:HEADER] = (scene.scene_index, lo, r0, n_tracks)
+    frames[HEADER : HEADER + hi - lo] = np.diff(scene.agent_offsets[lo : hi + 1])
+    xy = scene.centroid_m[r0:r1]
+    rows = np.stack([xy[:, 0], xy[:, 1], scene.yaw_rad[r0:r1].astype(np.float64), ranks[r0:r1].astype(np.float64)])
+    return {"traj_frames": frames, "traj_rows": rows}
 
 
 @dataclass(frozen=True)
@@ -100,21 +99,22 @@ class DecodedBlock:
     n_tracks: int
     frame_rows: np.ndarray  # (BLOCK_FRAMES,) int64
     xy: np.ndarray  # (n, 2) float64
-    yaw: np.ndarray  # (n,)
+    yaw: np.ndarray  # (n,) float32
     track: np.ndarray  # (n,) int64, dense rank of the dataset track id in the scene
     keys: np.ndarray  # (n,) int64 sorted: frame * n_tracks + track
     order: np.ndarray  # (n,) int64: the block row of each sorted key (stable: storage order among equals)
 
     @classmethod
-    def of(cls, header: np.ndarray, frame_rows: np.ndarray, xy: np.ndarray, yaw: np.ndarray,
-           track: np.ndarray) -> DecodedBlock:  # fmt: skip
-        n = int(frame_rows.sum())
-        counts = frame_rows.astype(np.int64)
-        frame = np.repeat(int(header[1]) + np.arange(counts.size, dtype=np.int64), counts)
-        rank = track[:n].astype(np.int64)
-        key = frame * int(header[3]) + rank
+    def of(cls, frames: np.ndarray, rows: np.ndarray) -> DecodedBlock:
+        """From the block's ``traj_frames`` and ``traj_rows`` as stored (padded)."""
+        scene_index, first_frame, first_row, n_tracks = (int(v) for v in frames[:HEADER])
+        counts = frames[HEADER:].astype(np.int64)
+        n = int(counts.sum())
+        track = rows[3, :n].astype(np.int64)
+        key = np.repeat(first_frame + np.arange(counts.size, dtype=np.int64), counts) * n_tracks + track
         order = np.argsort(key, kind="stable")
-        return cls(int(header[0]), int(header[1]), int(header[2]), int(header[3]), counts, xy[:n], yaw[:n], rank,
+        xy = np.ascontiguousarray(rows[:2, :n].T)
+        return cls(scene_index, first_frame, first_row, n_tracks, counts, xy, rows[2, :n].astype(np.float32), track,
                    key[order], order)  # fmt: skip
 
 

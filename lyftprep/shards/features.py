@@ -27,6 +27,7 @@ from lyftprep.features.samples import (
 from lyftprep.features.selection import in_l5kit_population, sample_frames
 from lyftprep.features.trajectory_table import (
     BLOCK_FRAMES,
+    HEADER,
     encode_block,
     max_block_rows,
     sample_blocks,
@@ -98,7 +99,7 @@ def plan_shard(
         "F": params.future_steps,
         "H": h,
         "W": w,
-        "BF": BLOCK_FRAMES,
+        "BH": HEADER + BLOCK_FRAMES,
         "N": n_max,
     }
     return ShardPlan(tuple(frames), dims, tuple(structures), tuple(lights), tuple(blocks))

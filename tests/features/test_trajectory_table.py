@@ -31,8 +31,7 @@ def _window(scene, t):
     decoded = []
     for j in blocks[first : first + n]:
         a = encode_block(scene, j, ranks, n_tracks)
-        decoded.append(DecodedBlock.of(*(a[k] for k in ("traj_header", "traj_frame_rows", "traj_xy", "traj_yaw",
-                                                         "traj_track"))))  # fmt: skip
+        decoded.append(DecodedBlock.of(a["traj_frames"], a["traj_rows"]))
     return TrajectoryWindow(decoded)
 
 

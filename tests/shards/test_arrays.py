@@ -226,3 +226,51 @@ def test_a_damaged_chunk_is_named_not_returned(tmp_path):
     shard_files().forget(str(path))
     with pytest.raises(CacheError, match=r"g\.zip.*'lab'"):
         ArrayGroupReader(str(path)).read("lab", 0)
+
+
+BLOCKED = ArrayGroup(
+    name="b",
+    version=1,
+    doc="test",
+    arrays=(
+        ArrayField("vec", "float32", ("A", 3), "per sample"),
+        ArrayField("row", "float64", ("N", 2), "per block", per="block"),
+    ),
+)
+
+
+@pytest.mark.parametrize("n_samples, n_blocks", [(7, 3), (2, 5)])
+def test_per_block_arrays_have_their_own_count(tmp_path, n_samples, n_blocks):
+    """A ``per="block"`` array holds one chunk per block (more or fewer than samples); zarr reads them too."""
+    rng = np.random.default_rng(1)
+    w = ArrayGroupWriter(BLOCKED, n_samples, {"A": 4, "N": 6}, n_blocks)
+    vec = rng.normal(size=(n_samples, 4, 3)).astype(np.float32)
+    rows = [rng.normal(size=(rng.integers(1, 7), 2)) for _ in range(n_blocks)]
+    for b in rows:
+        w.add_block({"row": b})
+    for v in vec:
+        w.add({"vec": v})
+    with pytest.raises(ValueError, match="more than the declared"):
+        w.add_block({"row": rows[0]})
+    w.finish(str(tmp_path / "g.zip"))
+    reader = ArrayGroupReader(str(tmp_path / "g.zip"))
+    z = zarr.open_group(ZipStore(str(tmp_path / "g.zip"), mode="r"), mode="r")
+    assert z["row"].shape == (n_blocks, 6, 2) and z["vec"].shape == (n_samples, 4, 3)
+    assert reader.attrs["n_blocks"] == n_blocks
+    for b, r in enumerate(rows):
+        padded = np.zeros((6, 2))
+        padded[: len(r)] = r
+        np.testing.assert_array_equal(reader.read("row", b), padded)
+        np.testing.assert_array_equal(z["row"][b], padded)
+    for i in range(n_samples):
+        np.testing.assert_array_equal(reader.read("vec", i), vec[i])
+    with pytest.raises(IndexError, match="block"):
+        reader.read("row", n_blocks)
+
+
+def test_every_declared_block_must_be_added(tmp_path):
+    w = ArrayGroupWriter(BLOCKED, 1, {"A": 4, "N": 6}, 2)
+    w.add({"vec": np.zeros((4, 3), np.float32)})
+    w.add_block({"row": np.zeros((1, 2))})
+    with pytest.raises(ValueError, match="1 blocks added, 2 declared"):
+        w.finish(str(tmp_path / "g.zip"))
