@@ -86,7 +86,6 @@ BOX_COLUMNS = ("step", "slot", "pool_index")
 EGO_COLUMNS = ("x_m", "y_m", "avail")
 TRAJECTORY_COLUMNS = ("first_block", "n_blocks")
 TRAJECTORY_HEADER_COLUMNS = ("scene_index", "first_frame", "first_row", "n_tracks")
-TRAJECTORY_ROW_FIELDS = ("x_m", "y_m", "yaw_rad", "track_rank")
 
 # Identity-free tensors of every sample of a shard (written once per source, whatever the noise settings).
 STATIC = ArrayGroup(
@@ -178,13 +177,20 @@ STATIC = ArrayGroup(
             per="block",
         ),
         ArrayField(
-            "traj_rows",
+            "traj_xy",
             "float64",
-            (len(TRAJECTORY_ROW_FIELDS), "N"),
-            "by field, then by row (storage order): world centroid x, y (what the pool and the targets are "
-            "transformed from, bit for bit), world yaw (a float32, exact), and the dense rank of the row's dataset "
-            "track id in its scene (exact; what finds a track's future rows); 0 pads. One array, so a block is one "
-            "read and one decode",
+            (2, "N"),
+            "world centroid x (first row), y (second) of each of the block's rows in storage order (what the pool "
+            "and the targets are transformed from, bit for bit); 0 pads",
+            per="block",
+        ),
+        ArrayField(
+            "traj_yaw_track",
+            "int32",
+            (2, "N"),
+            "per row: the bits of its float32 world yaw (first row; view as float32), the dense rank of its "
+            "dataset track id in the scene (second; what finds a track's future rows); 0 pads. One array for "
+            "both, so a block is three reads",
             per="block",
         ),
     ),

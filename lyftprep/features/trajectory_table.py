@@ -76,16 +76,19 @@ def track_ranks(scene: Scene) -> tuple[np.ndarray, int]:
 
 
 def encode_block(scene: Scene, j: int, ranks: np.ndarray, n_tracks: int) -> dict[str, np.ndarray]:
-    """The arrays of block ``j`` (schemas/shards.py: the static group's ``traj_frames``, ``traj_rows``)."""
+    """The arrays of block ``j`` (schemas/shards.py: the static group's ``traj_*``)."""
     lo = j * BLOCK_FRAMES
     hi = min(lo + BLOCK_FRAMES, scene.n_frames)
     r0, r1 = block_rows(scene, j)
     frames = np.zeros(HEADER + BLOCK_FRAMES, dtype=np.int64)
     frames[:HEADER] = (scene.scene_index, lo, r0, n_tracks)
     frames[HEADER : HEADER + hi - lo] = np.diff(scene.agent_offsets[lo : hi + 1])
-    xy = scene.centroid_m[r0:r1]
-    rows = np.stack([xy[:, 0], xy[:, 1], scene.yaw_rad[r0:r1].astype(np.float64), ranks[r0:r1].astype(np.float64)])
-    return {"traj_frames": frames, "traj_rows": rows}
+    yaw_bits = np.ascontiguousarray(scene.yaw_rad[r0:r1], dtype=np.float32).view(np.int32)
+    return {
+        "traj_frames": frames,
+        "traj_xy": scene.centroid_m[r0:r1].T,
+        "traj_yaw_track": np.stack([yaw_bits, ranks[r0:r1].astype(np.int32)]),
+    }
 
 
 @dataclass(frozen=True)
@@ -105,17 +108,17 @@ class DecodedBlock:
     order: np.ndarray  # (n,) int64: the block row of each sorted key (stable: storage order among equals)
 
     @classmethod
-    def of(cls, frames: np.ndarray, rows: np.ndarray) -> DecodedBlock:
-        """From the block's ``traj_frames`` and ``traj_rows`` as stored (padded)."""
+    def of(cls, frames: np.ndarray, xy: np.ndarray, yaw_track: np.ndarray) -> DecodedBlock:
+        """From the block's ``traj_frames``, ``traj_xy``, ``traj_yaw_track`` as stored (padded)."""
         scene_index, first_frame, first_row, n_tracks = (int(v) for v in frames[:HEADER])
         counts = frames[HEADER:].astype(np.int64)
         n = int(counts.sum())
-        track = rows[3, :n].astype(np.int64)
+        track = yaw_track[1, :n].astype(np.int64)
         key = np.repeat(first_frame + np.arange(counts.size, dtype=np.int64), counts) * n_tracks + track
         order = np.argsort(key, kind="stable")
-        xy = np.ascontiguousarray(rows[:2, :n].T)
-        return cls(scene_index, first_frame, first_row, n_tracks, counts, xy, rows[2, :n].astype(np.float32), track,
-                   key[order], order)  # fmt: skip
+        yaw = yaw_track[0, :n].view(np.float32)
+        return cls(scene_index, first_frame, first_row, n_tracks, counts, np.ascontiguousarray(xy[:, :n].T), yaw,
+                   track, key[order], order)  # fmt: skip
 
 
 class TrajectoryWindow:

@@ -1,4 +1,4 @@
-"""A reader's trajectory blocks (the static group's ``traj_frames``, ``traj_rows``), decoded once per process.
+"""A reader's trajectory blocks (the static group's ``traj_*`` arrays), decoded once per process.
 
 Consecutive samples of a scene read the same 4-5 blocks (:mod:`lyftprep.features.trajectory_table`), so a
 loader that walks a shard's samples in order, or shuffles within blocks of them, decodes each block once
@@ -14,7 +14,7 @@ from lyftprep.errors import CacheError
 from lyftprep.features.trajectory_table import DecodedBlock, TrajectoryWindow
 from lyftprep.shards.arrays import ArrayGroupReader
 
-_BLOCK_ARRAYS = ("traj_frames", "traj_rows")
+_BLOCK_ARRAYS = ("traj_frames", "traj_xy", "traj_yaw_track")
 MAX_BLOCKS = 64  # ~64 × 40 kB decoded on the real scene: a few scenes' worth per worker
 # consecutive samples share one window (the same blocks) for 16 frames: a 250-frame scene has ~16 windows of
 # ~0.3 MB joined, so a worker shuffling within a shard's blocks of samples keeps a scene's windows (~10 MB)
@@ -54,7 +54,7 @@ class TrajectoryBlocks:
             self._blocks.move_to_end(key)
             return block
         a = reader.read_many(_BLOCK_ARRAYS, b)
-        block = DecodedBlock.of(a["traj_frames"], a["traj_rows"])
+        block = DecodedBlock.of(a["traj_frames"], a["traj_xy"], a["traj_yaw_track"])
         self._blocks[key] = block
         if len(self._blocks) > self.max_blocks:
             self._blocks.popitem(last=False)

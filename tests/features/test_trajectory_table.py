@@ -31,7 +31,7 @@ def _window(scene, t):
     decoded = []
     for j in blocks[first : first + n]:
         a = encode_block(scene, j, ranks, n_tracks)
-        decoded.append(DecodedBlock.of(a["traj_frames"], a["traj_rows"]))
+        decoded.append(DecodedBlock.of(a["traj_frames"], a["traj_xy"], a["traj_yaw_track"]))
     return TrajectoryWindow(decoded)
 
 
