@@ -4,7 +4,8 @@ Per sample: one ranged read + zstd decode per array of the identity-free group a
 group that the inputs need (each group file looked up once for all of its arrays), the map crop from the global
 raster (one warp), then composition: the label
 stack from its stored 16 × 16 blocks and occupancy = labels > 0 (dense forms; the compact forms ship the blocks
-and leave both to the model's device); history, LSTM states and
+and leave both to the model's device); the pool and the targets from the shard's trajectory blocks (decoded once
+per process, :mod:`lyftprep.shards.trajectories`); history, LSTM states and
 displacement vectors from the setting's pool indices. Readers open lazily and per process,
 so an instance can be pickled into DataLoader workers.
 """

@@ -1,9 +1,10 @@
 """A reader's trajectory blocks (the static group's ``traj_*`` arrays), decoded once per process.
 
 Consecutive samples of a scene read the same 4-5 blocks (:mod:`lyftprep.features.trajectory_table`), so a
-loader that walks a shard's samples in order, or shuffles within blocks of them, decodes each block once
-instead of once per sample; a fully shuffled loader decodes the blocks of each sample (~1.3 kB of zstd each
-on the real scene). The cache is per process (a DataLoader worker builds its own) and bounded.
+loader that stays within a few scenes for a while decodes each block once instead of once per sample; a
+shuffle over more scenes than the cache holds decodes each sample's blocks (~14 kB of zstd, ~45 kB decoded
+each on the real scene: ~0.6-0.9 ms a sample more on this project's shared machine, schemas/README.md). The
+cache is per process (a DataLoader worker builds its own) and bounded.
 """
 
 from __future__ import annotations
