@@ -180,8 +180,16 @@ class TrajectoryWindow:
 
     def pool_xy(self, t: int, history: int, bev_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """float32 BEV positions of sample ``t``'s pool (as the build computes them) and the pool offsets."""
-        rows, offsets = self.pool_rows(t, history)
-        return transform_points(self.xy[rows], bev_from_world).astype(np.float32), offsets
+        self._local(t), self._local(max(0, t - history + 1))  # raise where the window misses a pool frame
+        fo = self.frame_offsets
+        # the frames' row ranges joined newest first: the same (R, 2) float64 values as ``xy[pool_rows]``, ~3x
+        # cheaper than the fancy-index gather
+        local = [f - self.first_frame for f in range(t, max(-1, t - history), -1)]
+        parts = [self.xy[fo[f] : fo[f + 1]] for f in local]
+        offsets = np.zeros(history + 1, dtype=np.int64)
+        offsets[1 : len(parts) + 1] = np.cumsum([p.shape[0] for p in parts])
+        offsets[len(parts) + 1 :] = offsets[len(parts)]
+        return transform_points(np.concatenate(parts), bev_from_world).astype(np.float32), offsets
 
     def future_rows(self, rows: np.ndarray, t: np.ndarray | int, steps: int) -> np.ndarray:
         """(Q, steps) window rows of the dataset track of each query row at frames t + 1 … t + steps (−1 where

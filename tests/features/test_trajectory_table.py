@@ -109,3 +109,14 @@ def test_blocks_cover_every_window_and_refuse_gaps():
         TrajectoryWindow(dec)
     with pytest.raises(ValueError, match="outside the trajectory window"):
         _window(scene, 12).frame_rows(99)
+
+
+def test_pool_xy_is_the_gather_of_pool_rows():
+    scene = make_scene(n_frames=60, n_tracks=8, seed=6, drop_prob=0.4)
+    bfw = invert_rigid(pose_matrices(scene.ego_translation_m[:, :2], scene.ego_yaw_rad))
+    for t in (0, 2, 3, 30, 59):
+        w = _window(scene, t)
+        rows, offsets = w.pool_rows(t, P)
+        got, got_offsets = w.pool_xy(t, P, bfw[t])
+        np.testing.assert_array_equal(got_offsets, offsets)
+        assert got.tobytes() == transform_points(w.xy[rows], bfw[t]).astype(np.float32).tobytes()
