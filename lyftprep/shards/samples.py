@@ -4,7 +4,8 @@ Per sample: one ranged read + zstd decode per array of the identity-free group a
 group that the inputs need (each group file looked up once for all of its arrays), the map crop from the global
 raster (one warp), then composition: the label
 stack from its stored 16 × 16 blocks and occupancy = labels > 0 (dense forms; the compact forms ship the blocks
-and leave both to the model's device); history, LSTM states and
+and leave both to the model's device); the pool and the targets from the shard's trajectory blocks (decoded once
+per process, :mod:`lyftprep.shards.trajectories`); history, LSTM states and
 displacement vectors from the setting's pool indices. Readers open lazily and per process,
 so an instance can be pickled into DataLoader workers.
 """
@@ -31,11 +32,12 @@ from lyftprep.features.label_diff import apply_block_difference, decode_changed
 from lyftprep.features.trajectories import agent_states
 from lyftprep.schemas.shards import AGENT_FLOAT_COLUMNS, AGENT_INT_COLUMNS
 from lyftprep.shards.arrays import ArrayGroupReader
+from lyftprep.shards.trajectories import TrajectoryBlocks
 
 INPUTS = ("trackfree", "trackbased", "hybrid")
 READS = ("whole", "ranged")
 # what a sample reads from each group (one read_many per group file: one open-file lookup for all of them)
-_AGENT_ARRAYS = ("agents", "agent_ids", "targets", "targets_avail", "pool_xy", "history_index")
+_AGENT_ARRAYS = ("agents", "agent_ids", "history_index", "trajectory")
 _BOX_ARRAYS = ("boxes", "ego", "box_link")  # track-based inputs only
 _F = {name: i for i, name in enumerate(AGENT_FLOAT_COLUMNS)}
 _I = {name: i for i, name in enumerate(AGENT_INT_COLUMNS)}
@@ -114,6 +116,8 @@ class SampleReader:
         else:
             self._map_args = None
         self._readers: dict[str, ArrayGroupReader] = {}
+        self._trajectories = TrajectoryBlocks()
+        self._pose: tuple[np.ndarray | None, np.ndarray | None] = (None, None)  # the last (world_from_bev, inverse)
         self._map = None
         self._map_interpolation = map_interpolation
         self._raster_from_bev = self.params.raster_from_bev()
@@ -125,6 +129,8 @@ class SampleReader:
         state = self.__dict__.copy()
         state["_readers"] = {}
         state["_tables"] = {}
+        state["_trajectories"] = TrajectoryBlocks()  # decoded blocks stay in their process
+        state["_pose"] = (None, None)
         state["_map"] = None
         state["_records"] = None  # re-mapped from its file in the other process, never pickled
         return state
@@ -197,7 +203,8 @@ class SampleReader:
             r = self._records[sid]
             tl = self._light_state(sid, self._reader(self._static_paths[int(r["shard_index"])]), int(r["n_lights"]))
         wfb = self.world_from_bev(sid) if wfb is None else wfb
-        return m.crop(self._raster_from_bev @ invert_rigid(wfb), tl, size_px=(w, h), out=out)
+        bfw = self._pose[1] if wfb is self._pose[0] else invert_rigid(wfb)
+        return m.crop(self._raster_from_bev @ bfw, tl, size_px=(w, h), out=out)
 
     def map_chw(self, i: int, out: np.ndarray) -> np.ndarray:
         """The map crop of sample ``i`` written channel-first into ``out`` (3, H, W) uint8."""
@@ -325,12 +332,27 @@ class SampleReader:
         return np.empty(shape, dtype=dtype)
 
     def _agents_part(self, sid: int, rec, arrays: dict, ident: dict, wfb: np.ndarray):
-        """Keys, transforms and the per-agent arrays (history composed from the setting's pool indices); and the
-        pool, which the displacement vectors also need."""
+        """Keys, transforms and the per-agent arrays (history composed from the setting's pool indices; pool and
+        targets rebuilt from the shard's trajectory blocks); and the pool, which the displacement vectors also
+        need."""
         a, r = int(rec["n_agents"]), int(rec["n_pool"])
         agents = arrays["agents"][:a]
         ids = arrays["agent_ids"][:a]
-        targets = arrays["targets"][:a]
+        shard = int(rec["shard_index"])
+        first, n_blocks = (int(v) for v in arrays["trajectory"])
+        traj = self._trajectories.window(self._reader(self._static_paths[shard]), first, n_blocks)
+        t, bfw = int(rec["frame_index"]), invert_rigid(wfb)
+        self._pose = (wfb, bfw)  # the map crop of this sample reuses the inverse
+        static_pool, _ = traj.pool_xy(t, self.params.history_steps, bfw)
+        if static_pool.shape[0] != r:
+            raise CacheError(
+                f"shard file '{self._static_paths[shard]}', sample {int(rec['offset'])}",
+                f"its trajectory blocks give {static_pool.shape[0]} pool rows, the index {r} (rerun `lyftprep build`)",
+            )
+        # targets are the dataset's under every setting (a detection-noise setting included: PROTOCOL.md)
+        targets, targets_avail, targets_yaw = traj.targets(
+            traj.window_row(ids[:, _I["agent_row"]]), t, self.params.future_steps, bfw, float(rec["ego_yaw_rad"])
+        )
         xy = agents[:, [_F["x_m"], _F["y_m"]]]
         speed = agents[:, _F["speed_mps"]].copy()
         if self._detection:
@@ -345,7 +367,7 @@ class SampleReader:
             history, history_avail = compose_history(ref.astype(np.float32), pool_xy, history_index)
             speed = ident["seen"][:a, 0].copy()
         else:
-            pool_xy = arrays["pool_xy"][:r]
+            pool_xy = static_pool
             history_index = apply_identity_diff(from_deltas(arrays["history_index"], 1), ident["diff"])[:a]
             history, history_avail = compose_history(xy, pool_xy, history_index)
         sample = {
@@ -365,9 +387,9 @@ class SampleReader:
             "agents_cell_rank": ids[:, _I["cell_rank"]].copy(),
             "history": history,
             "history_avail": history_avail,
-            "targets": np.ascontiguousarray(targets[..., :2]),
-            "targets_yaw": np.ascontiguousarray(targets[..., 2]),
-            "targets_avail": arrays["targets_avail"][:a].copy(),
+            "targets": targets,
+            "targets_yaw": targets_yaw,
+            "targets_avail": targets_avail,
         }
         return sample, pool_xy
 
