@@ -94,7 +94,7 @@ TRAJECTORY_HEADER_COLUMNS = ("scene_index", "first_frame", "first_row", "n_track
 # Identity-free tensors of every sample of a shard (written once per source, whatever the noise settings).
 STATIC = ArrayGroup(
     name="static",
-    version=5,
+    version=6,
     doc="identity-free per-sample tensors",
     arrays=(
         ArrayField(
