@@ -25,9 +25,11 @@ DEFAULTS: dict[str, float] = {
     "static": 2.9e-3,  # s per sample: rasters, targets, pool, map state, encode
     "identity": 0.08e-3,  # s per sample and setting
     "task": 0.05,  # s per shard task: fixed costs (zarr metadata, Parquet footers, manifests, fsync)
-    "bytes:static": 21_100,  # per sample
-    "bytes:identity": 600,  # per sample and setting
-    "bytes:tracks": 2.5,  # per agent row and setting
+    # bytes of the compact layout (static v6, tracks v3): re-measured the same way on the real scene repeated 4
+    # times (were 21,100 / 600 / 2.5 for static v4's per-sample pools, targets and full tracks tables)
+    "bytes:static": 6_070,  # per sample
+    "bytes:identity": 60,  # per sample and setting
+    "bytes:tracks": 0.19,  # per agent row and setting
 }
 
 
