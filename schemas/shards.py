@@ -64,9 +64,6 @@ class Table:
     # DELTA_BINARY_PACKED encoding, which stores them in ~0 bytes a row where dictionary + zstd took ~1.6 (the
     # tracks table's agent_row); lyftprep.pipeline.parquet writes every table
     delta_columns: tuple[str, ...] = field(default_factory=tuple)
-    # float columns written with Parquet's BYTE_STREAM_SPLIT encoding (no dictionary): a value's bytes grouped
-    # by position, so zstd finds the shared exponents (world positions: 209 B a sample against 382 on the real scene)
-    split_columns: tuple[str, ...] = field(default_factory=tuple)
 
     @property
     def names(self) -> list[str]:
@@ -436,8 +433,7 @@ DETECTIONS = Table(
     version=1,
     doc="one row per noisy detection of the scenes: its source row, identity and box",
     sort_by=("store_index", "scene_index", "frame_index"),
-    delta_columns=("frame_index", "agent_row"),
-    split_columns=("x_m", "y_m"),
+    delta_columns=("frame_index", "agent_row"),  # its float columns byte-stream-split, as every table's
     columns=(
         *TRACKS.columns[:3],
         ColumnField("agent_row", "Int64", "global row in agents of the row it was made from (-1: a false positive)"),
