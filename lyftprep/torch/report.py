@@ -466,10 +466,13 @@ def perception_scores(cat, source: str | None, names: Sequence[str]) -> pl.DataF
 
 
 def tracking_scores(cat, source: str | None, settings: Sequence[str]) -> pl.DataFrame:
-    """CLEAR-MOT / IDF1 of each setting's cached identities against the dataset's (``score_settings``)."""
+    """CLEAR-MOT / IDF1 / HOTA of each setting's cached identities against the dataset's: an identity setting's
+    tracks table per agent row (``score_settings``), a detection-noise setting's stored noisy rows as detections
+    (``composition.score_noisy_rows``, the same scores as running it on the scenes), in the order given."""
     import numpy as np
 
-    from lyftprep.tracking.scoring import score_settings
+    from lyftprep.tracking.composition import COVERAGE_KEYS, NoisyRows, score_noisy_rows
+    from lyftprep.tracking.scoring import combine, score_settings
     from lyftprep.tracking.settings import Identities
 
     name = cat.source_name(source)
@@ -484,8 +487,31 @@ def tracking_scores(cat, source: str | None, settings: Sequence[str]) -> pl.Data
             raise ValueError(f"tracks table of {setting.name!r} has {rows.height} rows for scene {scene.scene_index}")
         return Identities(rows["track_id"].to_numpy(), np.asarray(rows["confirmed"].to_numpy(), dtype=bool), {})
 
-    objs = [cat.config.setting(s) for s in settings]
-    return score_settings(scenes, objs, identities=identities, per_scene=False).drop("scene_index")
+    def detection_row(setting) -> dict:
+        per_scene = []
+        for scene in scenes:
+            t = tables[setting.name].filter(pl.col("scene_index") == scene.scene_index)
+            agent_row = t["agent_row"].to_numpy()
+            rows = NoisyRows(
+                frame=t["frame_index"].to_numpy().astype(np.int64),
+                track_id=t["track_id"].to_numpy(),
+                confirmed=t["confirmed"].to_numpy().astype(bool),
+                xy=np.stack([t["x_m"].to_numpy(), t["y_m"].to_numpy()], axis=1),
+                label_pass=t["label_pass"].to_numpy().astype(bool),
+                source_row=np.where(agent_row >= 0, agent_row - scene.agent_row0, -1),
+            )
+            per_scene.append(score_noisy_rows(scene, rows, setting.label_threshold))
+        coverage = {k: sum(r[k] for r in per_scene) for k in COVERAGE_KEYS}
+        return {"noise": setting.name, **combine(per_scene), **coverage}
+
+    frames = []
+    for s in settings:
+        setting = cat.config.setting(s)
+        if setting.kind == "detection":
+            frames.append(pl.DataFrame([detection_row(setting)]))
+        else:
+            frames.append(score_settings(scenes, [setting], identities=identities, per_scene=False).drop("scene_index"))
+    return pl.concat(frames, how="diagonal_relaxed") if frames else pl.DataFrame()
 
 
 # ---- training under noise: the train-setting × eval-setting matrix ----------------------------------------------

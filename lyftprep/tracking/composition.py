@@ -64,6 +64,31 @@ def run_setting(scene: Scene, setting: NoiseSetting) -> tuple[Detections, Identi
 COVERAGE_KEYS = ("gt_agent_rows", "gt_detection_missing", "gt_detection_duplicated")
 
 
+@dataclass(frozen=True)
+class NoisyRows:
+    """The noisy rows a tracking score needs, scene-relative and sorted by frame: from a composition run on the
+    scene (:meth:`of`) or from a built setting's stored rows (``DETECTIONS``), so both score alike."""
+
+    frame: np.ndarray  # (N,) frame of each noisy row
+    track_id: np.ndarray  # (N,) the setting's identity
+    confirmed: np.ndarray  # (N,) bool
+    xy: np.ndarray  # (N, 2) float64 world centroid
+    label_pass: np.ndarray  # (N,) bool: drawn, scored as a detection
+    source_row: np.ndarray  # (N,) the clean scene's row it was made from (-1: a false positive)
+
+    @classmethod
+    def of(cls, det: Detections, ident: Identities, label_threshold: float = DEFAULT_FILTER_THRESHOLD) -> NoisyRows:
+        s = det.scene
+        return cls(
+            frame=s.agent_frame,
+            track_id=np.asarray(ident.track_id, dtype=np.int64),
+            confirmed=np.asarray(ident.confirmed, dtype=bool),
+            xy=np.asarray(s.centroid_m, dtype=np.float64),
+            label_pass=s.label_pass(label_threshold),
+            source_row=np.asarray(det.source_row, dtype=np.int64),
+        )
+
+
 def detection_coverage(scene: Scene, det: Detections, label_threshold: float = DEFAULT_FILTER_THRESHOLD) -> dict:
     """Per ground-truth agent row (clean rows passing the label filter; each a possible present frame): how
     many have no detection of their own in their frame and how many have two or more.
@@ -71,11 +96,16 @@ def detection_coverage(scene: Scene, det: Detections, label_threshold: float = D
     A row's own detection is a noisy row of the same frame made from it (``source_row``) that passes the label
     filter; a false positive (-1) is no one's, and a stale row shown in a later frame (latency) is not the present
     detection of the row it came from. Pure: counts only; all these agents stay scored (PROTOCOL.md)."""
+    s = det.scene
+    return _coverage(scene, s.agent_frame, s.label_pass(label_threshold), det.source_row, label_threshold)
+
+
+def _coverage(scene: Scene, frame: np.ndarray, label_pass: np.ndarray, source_row: np.ndarray,
+              label_threshold: float) -> dict:  # fmt: skip
     gt = np.flatnonzero(scene.label_pass(label_threshold))
-    own = det.source_row >= 0
-    shown = det.scene.label_pass(label_threshold) & own
-    src = det.source_row[shown]
-    same_frame = det.scene.agent_frame[shown] == scene.agent_frame[src]
+    shown = label_pass & (source_row >= 0)
+    src = source_row[shown]
+    same_frame = frame[shown] == scene.agent_frame[src]
     n = np.bincount(src[same_frame], minlength=scene.n_agents)[gt]
     return {
         "gt_agent_rows": int(gt.shape[0]),
@@ -89,15 +119,19 @@ def score_composition(
 ) -> dict:
     """Tracking metrics of noisy detections with identities against the clean scene's dataset identities, with
     the ground-truth agent rows whose own present detection is missing or duplicated (:func:`detection_coverage`)."""
-    thr = label_threshold
-    gt = scene.label_pass(thr)
-    hyp = det.scene.label_pass(thr) & np.asarray(ident.confirmed, dtype=bool)
+    return score_noisy_rows(scene, NoisyRows.of(det, ident, label_threshold), label_threshold)
+
+
+def score_noisy_rows(scene: Scene, rows: NoisyRows, label_threshold: float = DEFAULT_FILTER_THRESHOLD) -> dict:
+    """:func:`score_composition` of noisy rows however they were obtained (run here, or read from the cache)."""
+    gt = scene.label_pass(label_threshold)
+    hyp = rows.label_pass & rows.confirmed
     scores = score_tracks(
         scene.n_frames,
         (scene.agent_frame[gt], scene.track_id[gt], scene.centroid_m[gt]),
-        (det.scene.agent_frame[hyp], ident.track_id[hyp], det.scene.centroid_m[hyp]),
+        (rows.frame[hyp], rows.track_id[hyp], rows.xy[hyp]),
     )
-    return {**scores, **detection_coverage(scene, det, thr)}
+    return {**scores, **_coverage(scene, rows.frame, rows.label_pass, rows.source_row, label_threshold)}
 
 
 def score_compositions(

@@ -264,3 +264,30 @@ def test_the_group_is_the_same_whether_the_static_blocks_are_read_back_or_drawn(
     b = write_detection_shard(str(tmp_path / "read.zip"), *args, blocks)
     assert a.equals(b)
     assert (tmp_path / "drawn.zip").read_bytes() == (tmp_path / "read.zip").read_bytes()
+
+
+def test_a_built_settings_rows_score_as_the_setting_run_on_the_scene(real_catalog, real_scene):
+    """``Catalog.tracks`` of a detection setting gives its stored noisy rows (one per detection, a false positive's
+    ``agent_row`` -1), and ``lyftprep report --tracking-scores`` scores them: the same numbers as running the
+    setting on the scene (``score_compositions``), not an error about rows per agent row."""
+    from lyftprep.torch.report import tracking_scores
+    from lyftprep.tracking.composition import COVERAGE_KEYS, score_compositions
+
+    names = ["drop-p0.1", "jitter-0.3m", COMPOSITION]
+    for name in names:
+        det, ident = run_setting(real_scene, real_catalog.config.setting(name))
+        rows = real_catalog.tracks("real", name)
+        assert rows.height == det.scene.n_agents
+        own = det.source_row >= 0
+        assert np.array_equal(rows["agent_row"].to_numpy(), np.where(own, det.source_row + real_scene.agent_row0, -1))
+        assert np.array_equal(rows["track_id"].to_numpy(), ident.track_id)
+    got = tracking_scores(real_catalog, "real", names)
+    fresh = {r["noise"]: r for r in score_compositions([real_scene], names, seed=real_catalog.config.noise_seed)}
+    assert got["noise"].to_list() == names
+    for row in got.iter_rows(named=True):
+        ref = fresh[row["noise"]]
+        keys = ("mota", "motp_m", "idf1", "hota", "deta", "assa", "num_switches", "num_fragmentations")
+        for k in (*keys, *COVERAGE_KEYS):
+            assert row[k] == pytest.approx(ref[k], rel=1e-12), (row["noise"], k)
+    assert got.filter(pl.col("noise") == "drop-p0.1")["gt_detection_missing"][0] > 0
+    assert got.filter(pl.col("noise") == COMPOSITION)["num_switches"][0] > 0
