@@ -95,7 +95,23 @@ small:
         - idswitch-p0.1-2
         - idswitch-p0.1-N
         - tracker-lyft-10hz
-  train: {source: train, noise: none, also_noise: [idswitch-p0.2-1]}   # + 2 runs (track-based, hybrid)
+        # detection noise (issue 26), one sweep per family, built into the cache like the rest (the eval source
+        # builds every setting; the train source only what is trained on): what the models are evaluated under
+        - drop-p0                 # the detection path with nothing changed: equals `none`, a check
+        - drop-p0.1
+        - drop-p0.2
+        - drop-p0.5
+        - jitter-0m               # ditto
+        - jitter-0.3m
+        - jitter-1m
+        - drop-p0.2+tracker-lyft-10hz   # the tracker on top of the noisy detections (its 0 point: tracker-lyft-10hz)
+        - drop-p0.5+tracker-lyft-10hz
+        - jitter-0.3m+tracker-lyft-10hz
+        - jitter-1m+tracker-lyft-10hz
+  train:                          # + 4 runs (track-based, hybrid on each): a switch row and a detection row
+    source: train
+    noise: none
+    also_noise: [idswitch-p0.2-1, drop-p0.2+tracker-lyft-10hz]
   evaluate: {source: val, noise: all, workers: 0, batch_size: 16}
   training:
     backbone: tiny
@@ -116,13 +132,15 @@ small:
     dir: ../docs/img
     prefix: study_small_
     modes_p: 0.1
-    perception_noise:             # one sweep per new family, scored as tracking on the eval source (a catalog that
-      - drop-p0                   # declares one also builds it: train.also_noise may then name it)
+    perception_noise:             # the detection settings above, also scored as tracking on the eval source (the
+      - drop-p0                   # prediction models are evaluated on them as on every catalog setting)
       - drop-p0.1
       - drop-p0.2
       - drop-p0.5
+      - jitter-0m
       - jitter-0.3m
       - jitter-1m
-      - drop-p0.2+tracker-lyft-10hz   # the tracker on top of the noisy detections
+      - drop-p0.2+tracker-lyft-10hz
+      - drop-p0.5+tracker-lyft-10hz
       - jitter-0.3m+tracker-lyft-10hz
       - jitter-1m+tracker-lyft-10hz

@@ -223,6 +223,97 @@ def tracker_table(df: pl.DataFrame) -> pl.DataFrame | None:
     return pl.DataFrame(rows)
 
 
+# ---- perception noise: prediction error against the level of each detection-noise family ------------------------
+# (family, parameter) → the axis label of a sweep's level; other families say their parameter's name
+LEVEL_LABELS = {("drop", "p"): "missed-detection chance p", ("jitter", "sigma_m"): "position jitter σ (m)"}
+DETECTION_COUNTS = {
+    "gt_detection_missing": "gt detection missing",
+    "gt_detection_duplicated": "gt detection duplicated",
+}
+
+
+@dataclass(frozen=True)
+class DetectionSweep:
+    """One family's evaluated levels: settings of a single one-parameter noise part under one identity stage
+    (``none`` or a tracker); its 0 point is that stage on the dataset's boxes when no level-0 setting was
+    evaluated (``none``, or the tracker alone)."""
+
+    family: str
+    param: str
+    identity: str
+    points: tuple[tuple[float, str], ...]  # (level, setting), by level
+
+    @property
+    def label(self) -> str:
+        return self.family if self.identity == "none" else f"{self.family} + {self.identity}"
+
+    @property
+    def level_label(self) -> str:
+        return LEVEL_LABELS.get((self.family, self.param), f"{self.family} {self.param}")
+
+
+def detection_sweeps(df: pl.DataFrame) -> list[DetectionSweep]:
+    """The detection-noise sweeps of a results frame (those with two levels or more), plain families first."""
+    from lyftprep.tracking.composition import Composition
+    from lyftprep.tracking.perception import is_detection_noise
+
+    names = df["noise"].unique(maintain_order=True).to_list()
+    found: dict[tuple[str, str, str], dict[float, str]] = {}
+    for name in names:
+        if not is_detection_noise(name):
+            continue
+        try:
+            comp = Composition.parse(name)
+        except Exception:  # a hook of the catalog's (not known here): no sweep of its own
+            continue
+        if len(comp.parts) != 1 or len(comp.parts[0].params) != 1:
+            continue
+        ((param, value),) = comp.parts[0].params.items()
+        found.setdefault((comp.parts[0].family, param, comp.identity.name), {})[float(value)] = name
+    sweeps = []
+    for (family, param, identity), pts in found.items():
+        if 0.0 not in pts and identity in names:
+            pts[0.0] = identity
+        if len(pts) >= 2:
+            sweeps.append(DetectionSweep(family, param, identity, tuple(sorted(pts.items()))))
+    return sorted(sweeps, key=lambda s: (s.identity != "none", s.identity, s.family))
+
+
+def _detection_counts(df: pl.DataFrame, model: str, noise: str, subset: str) -> dict[str, str]:
+    sel = df.filter((pl.col("model") == model) & (pl.col("noise") == noise) & (pl.col("subset") == subset))
+    out = {}
+    for col, head in DETECTION_COUNTS.items():
+        vals = sel[col].drop_nulls().to_list() if col in sel.columns else []
+        out[head] = str(int(vals[0])) if vals else "–"
+    return out
+
+
+def perception_table(df: pl.DataFrame, subset: str = "all") -> pl.DataFrame | None:
+    """One row per (sweep, level, model): AT, CT, ADE, FDE (metres), ADE on dense agents, the agents scored and,
+    of those, the ones whose own present detection is missing or duplicated (pipelines/PROTOCOL.md)."""
+    rows = []
+    for sweep in detection_sweeps(df):
+        for level, name in sweep.points:
+            for m in _models(df):
+                sel = df.filter((pl.col("model") == m) & (pl.col("noise") == name) & (pl.col("subset") == subset))
+                if sel.height == 0:
+                    continue
+                r = sel.row(0, named=True)
+                rows.append(
+                    {
+                        "sweep": sweep.label,
+                        "level": f"{sweep.param} = {level:g}",
+                        "setting": name,
+                        "model": m,
+                        **{k: r[k] for k in ("AT", "CT", "ADE", "FDE")},
+                        "ADE dense": _value(df, m, name, "dense", "ADE"),
+                        "scored": r["agents"],
+                        **_detection_counts(df, m, name, subset),
+                    }
+                )
+    return pl.DataFrame(rows) if rows else None
+
+
 # ---- figures -------------------------------------------------------------------------------------------
 def _pyplot():
     import matplotlib
@@ -323,6 +414,40 @@ def plot_trackers(df: pl.DataFrame, path: str) -> bool:
     return _bars(df, path, groups, "ADE with a real tracker's identities")
 
 
+def plot_perception(df: pl.DataFrame, path: str, subset: str = "all") -> bool:
+    """ADE against the noise level, one panel per detection-noise sweep; each tick says how many scored agents
+    had no present detection at that level."""
+    sweeps = detection_sweeps(df)
+    if not sweeps:
+        return False
+    plt = _pyplot()
+    cols = min(2, len(sweeps))
+    rows = -(-len(sweeps) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.4 * rows + 0.6), dpi=110, squeeze=False)
+    models = _models(df)
+    for ax, sweep in zip(axes.flat, sweeps, strict=False):
+        xs = [level for level, _ in sweep.points]
+        for m in models:
+            ys = [_value(df, m, name, subset, "ADE") for _, name in sweep.points]
+            ax.plot(xs, [float("nan") if y is None else y for y in ys], marker="o", label=m)
+        missing = [_detection_counts(df, models[0], name, subset)["gt detection missing"] for _, name in sweep.points]
+        ax.set_xticks(xs, [f"{x:g}\n({n} missed)" for x, n in zip(xs, missing, strict=True)], fontsize=7)
+        ax.set_xlabel(sweep.level_label, fontsize=8)
+        ax.set_ylabel(f"ADE (m), {subset} agents", fontsize=8)
+        ax.set_title(f"{sweep.label}: {sweep.points[0][1]} → {sweep.points[-1][1]}", fontsize=8)
+        ax.grid(True, alpha=0.3)
+    for ax in list(axes.flat)[len(sweeps) :]:
+        ax.axis("off")
+    axes.flat[0].legend(loc="best", fontsize=7)
+    names = [name for s in sweeps for _, name in s.points]
+    fig.suptitle(f"ADE under detection noise (missed: scored agents without a present detection)\n"
+                 f"{caption(df, subset, names)}", fontsize=9)  # fmt: skip
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return True
+
+
 @dataclass
 class Section:
     """One part of a report: a heading, a table and/or a paragraph, and the figures (PNG paths) that go with it;
@@ -334,6 +459,16 @@ class Section:
     figures: list[str] = field(default_factory=list)
 
 
+PERCEPTION_HEADING = "Prediction under perception noise: error against the detection-noise level (metres)"
+PERCEPTION_TEXT = (
+    "One sweep per detection-noise family, built into the cache and evaluated like every other setting (the "
+    "models trained on the dataset's identities; all agents). A sweep's 0 point is its level-0 setting, or the "
+    "identity stage alone on the dataset's boxes (`none`, the tracker). The scored agents are those of `none` "
+    "under every setting; *gt detection missing* / *duplicated*: how many of them had no present detection of "
+    "their own, or two (pipelines/PROTOCOL.md). Every subset's rows, AT and CT included: `results.csv`."
+)
+
+
 def report_sections(df: pl.DataFrame, out_dir: str, prefix: str = "study_", modes_p: float = 0.01) -> list[Section]:
     """The report's sections (those whose settings were evaluated), with their figures written into ``out_dir``."""
     os.makedirs(out_dir, exist_ok=True)
@@ -342,6 +477,7 @@ def report_sections(df: pl.DataFrame, out_dir: str, prefix: str = "study_", mode
         "subsets": ("subsets", plot_subsets),
         "modes": ("modes", lambda d, path: plot_modes(d, path, modes_p)),
         "trackers": ("trackers", plot_trackers),
+        "perception": ("perception_noise", plot_perception),
     }
     specs = [
         ("Noise-free comparison (metres; the paper's Table 1)", noise_free_table(df), None),
@@ -357,13 +493,15 @@ def report_sections(df: pl.DataFrame, out_dir: str, prefix: str = "study_", mode
             "modes",
         ),
         ("Real tracker (metres; the paper's Table 2 and Fig. 7)", tracker_table(df), "trackers"),
+        (PERCEPTION_HEADING, perception_table(df), "perception"),
     ]
     figures = {}
     for key, (name, fn) in plots.items():
         path = os.path.join(out_dir, f"{prefix}{name}.png")
         if fn(df, path):
             figures[key] = path
-    sections = [Section(h, table, figures=[figures.pop(k)] if k in figures else []) for h, table, k in specs
+    texts = {PERCEPTION_HEADING: PERCEPTION_TEXT}
+    sections = [Section(h, table, texts.get(h, ""), [figures.pop(k)] if k in figures else []) for h, table, k in specs
                 if table is not None]  # fmt: skip
     if figures:  # a figure whose table was left out still belongs to the report
         sections.append(Section("Figures", figures=list(figures.values())))

@@ -304,7 +304,9 @@ def _tracking_section(cat_path: str, source: str, noise: list[str]):
 
     heading = "Tracking scores of the noise settings (eval source)"
     try:
-        scores = tracking_scores(Catalog.open(cat_path), source, [n for n in noise if n != "none"])
+        cat = Catalog.open(cat_path)  # the detection settings' tracks are over noisy boxes: the next table's
+        keep = [n for n in noise if n != "none" and cat.config.setting(n).kind != "detection"]
+        scores = tracking_scores(cat, source, keep)
     except Exception as exc:  # the tables above stand on their own; say why this one is missing
         return Section(heading, text=f"tracking scores not computed: {exc}")
     keep = [c for c in TRACKING_COLUMNS if c in scores.columns]
@@ -312,7 +314,8 @@ def _tracking_section(cat_path: str, source: str, noise: list[str]):
 
 
 def _perception_section(cat_path: str, source: str, names: Sequence[str]):
-    """Tracking under detection noise on the eval source (the compositions run directly on the scenes)."""
+    """Tracking under detection noise on the eval source (the compositions run directly on the scenes; the
+    prediction models' scores under them are the report's perception-noise section)."""
     from lyftprep.catalog import Catalog
     from lyftprep.torch.report import Section, perception_scores
 
@@ -322,9 +325,10 @@ def _perception_section(cat_path: str, source: str, names: Sequence[str]):
     except Exception as exc:  # the tables above stand on their own; say why this one is missing
         return Section(heading, text=f"not computed: {exc}")
     text = (
-        "Each composition runs directly on the scenes (lyftprep.tracking.composition). gt_detection_missing / "
-        "_duplicated: ground-truth agent rows (of gt_agent_rows) whose own present detection is missing or "
-        "doubled; they would stay scored (pipelines/PROTOCOL.md)."
+        "Each composition runs directly on the scenes (lyftprep.tracking.composition), the same noise as the "
+        "built setting the models are evaluated on. gt_detection_missing / _duplicated: ground-truth agent rows "
+        "(of gt_agent_rows, every frame of every agent) whose own present detection is missing or doubled; such "
+        "agents stay scored (pipelines/PROTOCOL.md)."
     )
     return Section(heading, table, text=text)
 
@@ -345,6 +349,18 @@ def _check_noise_names(study: Study, cfg) -> None:
             Composition.parse(n, cfg.noise_seed, cfg.noise_hooks)
         except BadInputError as exc:
             raise BadInputError(_where(study.path, "report.perception_noise"), str(exc)) from exc
+
+
+def build_plan(
+    study: Study, train_source: str, eval_source: str, lyft_source: str | None, noise: Sequence[str]
+) -> list[tuple[list[str], list[str]]]:
+    """(sources, settings) of each build: the train source gets the settings models are trained on, the scored
+    sources every evaluated one (a detection setting builds new samples: the train source needs only its own)."""
+    trained = list(dict.fromkeys([study.train_noise, *study.also_train_noise]))
+    scored = list(dict.fromkeys([eval_source] + ([lyft_source] if lyft_source else [])))
+    if train_source in scored:  # scoring the training source (allow_train_source): one build of everything
+        return [(scored, list(dict.fromkeys([*trained, *noise])))]
+    return [([train_source], trained), (scored, list(dict.fromkeys(noise)))]
 
 
 def run_study(study: Study, log=print) -> str:
@@ -372,21 +388,20 @@ def run_study(study: Study, log=print) -> str:
     _check_noise_names(study, cfg)
     for n in [*noise, study.train_noise, *study.also_train_noise]:
         cfg.setting(n)  # unknown names fail here, naming the catalog
-    needed = list(dict.fromkeys([study.train_noise, *study.also_train_noise, *noise]))
     log(
         f"[study {study.name}] train on '{train_source}' ({cfg.source(train_source).split} split), evaluate on "
         f"'{eval_source}' ({cfg.source(eval_source).split} split), {study.protocol} protocol"
     )
-    log(f"[study {study.name}] 1/4 build: {len(needed)} noise setting(s) of '{train_source}', '{eval_source}'")
     t = time.perf_counter()
     lyft_source = _lyft_source(study, cfg)
-    built = [train_source, eval_source] + ([lyft_source] if lyft_source else [])
-    used = cfg.selected(list(dict.fromkeys(built)))  # what `lyftprep build --source A --source B` builds
-    report = run_build(used, noise=needed, workers=study.build_workers, progress=False, log=log)  # not the others
-    if report.failures:
-        raise BadInputError(
-            f"catalog '{cat_path}'", f"{len(report.failures)} shard(s) failed to build (see the ledger)"
-        )
+    for sources, settings in build_plan(study, train_source, eval_source, lyft_source, noise):
+        log(f"[study {study.name}] 1/4 build: {len(settings)} noise setting(s) of {', '.join(sources)}")
+        used = cfg.selected(sources)  # what `lyftprep build --source A --source B` builds, not the others
+        report = run_build(used, noise=settings, workers=study.build_workers, progress=False, log=log)
+        if report.failures:
+            raise BadInputError(
+                f"catalog '{cat_path}'", f"{len(report.failures)} shard(s) failed to build (see the ledger)"
+            )
     log(f"[study {study.name}] build done in {time.perf_counter() - t:.1f} s")
 
     results, lyft = [], []

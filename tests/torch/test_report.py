@@ -143,3 +143,52 @@ def test_cli_report_of_a_study_s_results_shows_the_matrix(tmp_path, capsys):
     assert [line.split(" | ")[3] for line in noise_free.splitlines() if "CNN" in line] == ["0.000", "100.000"]
     assert "## Training under noise: ADE" in text and "| track-based CNN | tracker-lyft-10hz | 120.000 |" in text
     assert page.read_text().count("<table>") == text.count("\n|---")
+
+
+def _detection_results() -> pl.DataFrame:
+    """Results under two detection sweeps (drop; jitter with the tracker on top) and their 0 points; ADE grows
+    with the level, the missed agents with the drop chance."""
+    base = _results().filter(pl.col("subset").is_in(["all", "dense"]))
+    frames = []
+    levels = {"none": (0.0, 0), "drop-p0.2": (0.2, 8), "drop-p0.5": (0.5, 20), "tracker-lyft-10hz": (0.1, 0),
+              "jitter-0.3m+tracker-lyft-10hz": (0.3, 0), "jitter-1m+tracker-lyft-10hz": (1.0, 0)}  # fmt: skip
+    for name, (bump, missing) in levels.items():
+        counts = [pl.lit(missing).alias("gt_detection_missing"), pl.lit(0).alias("gt_detection_duplicated")]
+        frames.append(
+            base.with_columns(pl.lit(name).alias("noise"), pl.col("ADE") + bump, pl.col("FDE") + 2 * bump, *counts)
+        )
+    return pl.concat(frames)
+
+
+def test_detection_sweeps_group_the_settings_by_family_with_their_zero_points():
+    from lyftprep.torch.report import detection_sweeps
+
+    sweeps = detection_sweeps(_detection_results())
+    assert [(s.label, s.level_label) for s in sweeps] == [
+        ("drop", "missed-detection chance p"), ("jitter + tracker-lyft-10hz", "position jitter σ (m)"),
+    ]  # fmt: skip
+    assert sweeps[0].points == ((0.0, "none"), (0.2, "drop-p0.2"), (0.5, "drop-p0.5"))
+    assert sweeps[1].points == (
+        (0.0, "tracker-lyft-10hz"), (0.3, "jitter-0.3m+tracker-lyft-10hz"), (1.0, "jitter-1m+tracker-lyft-10hz"),
+    )  # the tracker alone on the dataset's boxes is the 0 point of the sweep on the tracker  # fmt: skip
+    one_level = _detection_results().filter(pl.col("noise").is_in(["none", "drop-p0.2", "tracker-lyft-10hz"]))
+    assert [s.label for s in detection_sweeps(one_level)] == ["drop"]  # a lone level beside no 0 point: no sweep
+
+
+def test_perception_section_scores_every_level_and_counts_the_missed_agents(tmp_path):
+    from lyftprep.torch.report import PERCEPTION_HEADING, perception_table, report_sections
+
+    df = _detection_results()
+    table = perception_table(df)
+    assert table.height == 6 * 2  # six levels in all, two models
+    row = table.filter((pl.col("setting") == "drop-p0.5") & (pl.col("model") == "hybrid CNN-LSTM")).row(0, named=True)
+    assert row["ADE"] == pytest.approx(2.0) and row["FDE"] == pytest.approx(4.0) and row["scored"] == 40
+    assert row["ADE dense"] == pytest.approx(2.0) and row["level"] == "p = 0.5"
+    assert row["gt detection missing"] == "20" and row["gt detection duplicated"] == "0"
+    zero = table.filter(pl.col("setting") == "none")
+    assert zero["sweep"].to_list() == ["drop", "drop"] and zero["gt detection missing"].to_list() == ["0", "0"]
+    sections = {s.heading: s for s in report_sections(df, str(tmp_path), prefix="t_")}
+    sec = sections[PERCEPTION_HEADING]
+    assert sec.figures == [str(tmp_path / "t_perception_noise.png")] and "PROTOCOL.md" in sec.text
+    assert (tmp_path / "t_perception_noise.png").stat().st_size > 10_000
+    assert perception_table(_results()) is None  # no detection setting evaluated: no section
