@@ -24,10 +24,12 @@ def _frame(doc: dict) -> pl.DataFrame:
 
 
 def summary(doc: dict) -> str:
-    """Noise-free scores per model, the identity-switch sweep's ends and the real trackers, as sentences."""
-    from lyftprep.torch.report import _counts, _models, _value, sweep_points
+    """Noise-free scores per model, the identity-switch sweep's ends, the real trackers, each detection-noise
+    sweep's ends and the train × eval matrix on the training settings, as sentences."""
+    from lyftprep.torch.report import TRAIN_NOISE, _counts, _models, _value, sweep_points
 
-    df = _frame(doc)
+    full = _frame(doc)
+    df = full.filter(pl.col(TRAIN_NOISE) == "none") if TRAIN_NOISE in full.columns else full  # the paper's tables
     models = _models(df)
     counts = _counts(df, "all", models, ["none"])
     scores = "; ".join(
@@ -57,7 +59,44 @@ def summary(doc: dict) -> str:
             if _value(df, m, name, "all", "ADE") is not None
         )
         out.append(f"ADE with the real tracker `{name}`: {cells}.")
+    out += _detection_sentences(df, models) + _matrix_sentences(full)
     return "\n".join(out)
+
+
+def _detection_sentences(df: pl.DataFrame, models: list[str]) -> list[str]:
+    """One sentence per detection-noise sweep: its ends per model and the scored agents left without a detection."""
+    from lyftprep.torch.report import _detection_counts, _value, detection_sweeps
+
+    out = []
+    for sweep in detection_sweeps(df):
+        (x0, lo), (x1, hi) = sweep.points[0], sweep.points[-1]
+        ends = "; ".join(
+            f"{m} {_value(df, m, lo, 'all', 'ADE'):.3f} → {_value(df, m, hi, 'all', 'ADE'):.3f}"
+            for m in models
+            if _value(df, m, lo, "all", "ADE") is not None and _value(df, m, hi, "all", "ADE") is not None
+        )
+        missed = [_detection_counts(df, models[0], n, "all")["gt detection missing"] for n in (lo, hi)]
+        out.append(
+            f"ADE under detection noise, {sweep.label} ({sweep.param} {x0:g} → {x1:g}: {lo} → {hi}; scored agents "
+            f"without a present detection {missed[0]} → {missed[1]}): {ends}."
+        )
+    return out
+
+
+def _matrix_sentences(df: pl.DataFrame) -> list[str]:
+    """Per model trained on several settings: its ADE (all agents) under each training setting, per training."""
+    from lyftprep.torch.report import _matrix_models, matrix_cells, train_settings
+
+    out = []
+    cells = matrix_cells(df, "ADE")
+    for m in _matrix_models(df):
+        trained = train_settings(df.filter(pl.col("model") == m))
+        rows = "; ".join(
+            f"trained on `{tr}` " + " / ".join(f"{cells[(m, tr, ev)]:.3f}" for ev in trained if (m, tr, ev) in cells)
+            for tr in trained
+        )
+        out.append(f"Training under noise, {m} (ADE evaluated on {' / '.join(f'`{t}`' for t in trained)}): {rows}.")
+    return out
 
 
 def with_summary(readme: str, path: Path = RESULTS_JSON) -> str:

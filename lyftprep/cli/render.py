@@ -50,23 +50,98 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--frames", default=None, metavar="A:B", help="with --animate: frames A..B-1 (default: all)")
     p.add_argument("--step", type=int, default=1, help="with --animate: every STEP-th frame (default 1)")
     p.add_argument("--fps", type=float, default=10.0, help="with --animate: frames per second (default 10)")
-    p.add_argument("--seed", type=int, default=0, help="with --noise: the setting's seed (default 0)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="with --noise: the setting's seed (default: the catalog's noise seed from a catalog source, else 0)",
+    )
     return p
 
 
-def _run_noise(args: argparse.Namespace, store, scene) -> int:
-    """``--noise``: the side-by-side view of ``scene`` under a setting (one frame, or ``--animate``)."""
-    from lyftprep.render import write_png
-    from lyftprep.render_tracks import render_tracking_frame, tracking_marks, write_gif
+def _built(cat, source: str, store_index: int, scene, noise: str):
+    """(detections, identities) of ``scene`` under ``noise`` as the catalog's cache holds them (what a model
+    trained or evaluated on the setting got), or None when the catalog does not declare the setting or its
+    cache has not built it for this scene. A detection setting's table stores each noisy row's source row,
+    position, identity and label flag, not its box: the boxes are recomputed (the build's function, the
+    catalog's seed and hooks) and every stored column is checked against them."""
+    import numpy as np
+    import polars as pl
+
+    from lyftprep.errors import CacheError, CatalogError
+    from lyftprep.tracking.composition import run_setting
+    from lyftprep.tracking.perception import Detections
+    from lyftprep.tracking.settings import Identities
+
+    try:
+        setting = cat.config.setting(noise)
+        table = cat.tracks(source, noise)
+    except (CatalogError, CacheError, FileNotFoundError):
+        return None
+    if setting.kind != "detection":
+        lo = scene.agent_row0
+        rows = table.filter((pl.col("agent_row") >= lo) & (pl.col("agent_row") < lo + scene.n_agents))
+        if rows.height != scene.n_agents:  # the scene is not in the built shards (excluded, quarantined)
+            return None
+        rows = rows.sort("agent_row")
+        ident = Identities(rows["track_id"].to_numpy(), rows["confirmed"].to_numpy().astype(bool), {})
+        return Detections.of(scene), ident
+    rows = table.filter((pl.col("store_index") == store_index) & (pl.col("scene_index") == scene.scene_index))
+    if rows.height == 0 and scene.n_agents:
+        return None
+    det, ident = run_setting(scene, setting)
+    src = det.source_row
+    want = {
+        "agent_row": np.where(src >= 0, src + scene.agent_row0, -1),
+        "track_id": ident.track_id,
+        "confirmed": ident.confirmed,
+        "x_m": det.scene.centroid_m[:, 0],
+        "y_m": det.scene.centroid_m[:, 1],
+        "label_pass": det.scene.label_pass(setting.identity.label_threshold),
+    }
+    for col, values in want.items():
+        got = rows[col].to_numpy()
+        if got.shape != values.shape or not np.array_equal(got, values):
+            raise BadInputError(
+                f"catalog '{cat.path}', source '{source}', scene {scene.scene_index}",
+                f"the cache's built '{noise}' differs from the setting recomputed here (column {col!r}): the cache "
+                f"was built by another lyftprep; rebuild it (`{cat.config.command(noise=[noise], sources=[source])}`)",
+            )
+    built = Identities(rows["track_id"].to_numpy(), rows["confirmed"].to_numpy().astype(bool), ident.stats)
+    return det, built
+
+
+def _noise_views(args: argparse.Namespace, scene):
+    """(detections, identities, where they come from) of ``scene`` under ``--noise``: a catalog source's built
+    setting when its cache has it, else computed here."""
     from lyftprep.tracking.composition import Composition, run_composition
     from lyftprep.tracking.perception import Detections, is_detection_noise
     from lyftprep.tracking.settings import NoiseSetting, assign_identities
 
+    cat = getattr(args, "_catalog", None)
+    if cat is not None and args.seed in (None, cat.config.noise_seed):
+        got = _built(cat, args._source, args._store_index, scene, args.noise)
+        if got is not None:
+            return *got, f"read from the built cache ({cat.cache})"
+    seed = args.seed if args.seed is not None else cat.config.noise_seed if cat is not None else 0
+    hooks = cat.config.noise_hooks if cat is not None else None
     if is_detection_noise(args.noise):
-        det, ident = run_composition(scene, Composition.parse(args.noise, seed=args.seed))
+        det, ident = run_composition(scene, Composition.parse(args.noise, seed=seed, hooks=hooks))
     else:
         det = Detections.of(scene)
-        ident = assign_identities(scene, NoiseSetting.parse(args.noise, seed=args.seed))
+        ident = assign_identities(scene, NoiseSetting.parse(args.noise, seed=seed))
+    return det, ident, f"computed here (seed {seed}; not built in a catalog's cache)"
+
+
+def _run_noise(args: argparse.Namespace, store, scene) -> int:
+    """``--noise``: the side-by-side view of ``scene`` under a setting (one frame, or ``--animate``)."""
+    import sys
+
+    from lyftprep.render import write_png
+    from lyftprep.render_tracks import render_tracking_frame, tracking_marks, write_gif
+
+    det, ident, origin = _noise_views(args, scene)
+    print(f"{args.noise}: {origin}", file=sys.stderr)
     marks = tracking_marks(scene, det, ident)
     if args.animate is None:
         out = write_png(Path(args.out), render_tracking_frame(scene, det, ident, marks, args.frame, args.noise))
@@ -105,6 +180,7 @@ def run(args: argparse.Namespace) -> int:
         source = cat.config.source(cat.source_name(args.source))
         inputs = resolve_inputs(cat.fs, source)
         args.store, args.map_pb, args.meta = inputs.store, inputs.map_pb, inputs.meta
+        args._catalog, args._source, args._store_index = cat, source.name, 0  # --noise: its built setting, if any
         # where `lyftprep build` put the raster (under --cache when given); from a bucket: drawn in a temporary one
         args.cache = None if cat.fs.is_remote else f"{cat.cache}/maps"
     if args.map_pb and not args.meta:

@@ -88,3 +88,76 @@ def test_render_cli_animates_a_setting(real_zarr, tmp_path, capsys):
     assert "needs --noise" in capsys.readouterr().err
     assert cli_main(["render", "--store", str(real_zarr), "--noise", "drop-p2", "--animate", str(gif)]) == 2
     assert "drop-p2" in capsys.readouterr().err
+
+
+RENDER_CATALOG = """\
+version: 1
+cache: cache
+sources:
+  syn: {synthetic: {scenes: 1, seed: 2, frames: 30}}
+features: {raster_size_px: [64, 64], pixel_size_m: 0.5, output_grid: 16, future_steps: 5}
+noise:
+  seed: 4
+  settings: [none, idswitch-p0.5-1, drop-p0.3+tracker-lyft-10hz]
+"""
+
+
+@pytest.fixture(scope="module")
+def built_catalog(tmp_path_factory):
+    from lyftprep.pipeline.config import load_catalog
+    from lyftprep.pipeline.runner import run_build
+
+    path = tmp_path_factory.mktemp("render-built") / "catalog.yaml"
+    path.write_text(RENDER_CATALOG)
+    report = run_build(load_catalog(str(path)), workers=0, progress=False, log=lambda *a: None)
+    assert not report.failures
+    return path
+
+
+def test_render_reads_a_built_setting_from_the_catalogs_cache(built_catalog, tmp_path, capsys, monkeypatch):
+    import polars as pl
+
+    from lyftprep.catalog import Catalog
+    from lyftprep.cli.render import _built
+    from lyftprep.io import open_store
+    from lyftprep.pipeline.inputs import resolve_inputs
+    from lyftprep.tracking.composition import run_setting
+    from lyftprep.tracking.settings import assign_identities
+
+    cat = Catalog.open(str(built_catalog))
+    scene = open_store(resolve_inputs(cat.fs, cat.config.source("syn")).store).read_scene(0)
+    det_name = "drop-p0.3+tracker-lyft-10hz"
+    det, ident = _built(cat, "syn", 0, scene, det_name)  # the built rows, checked against the recomputation
+    want_det, _ = run_setting(scene, cat.config.setting(det_name))  # the catalog's seed (4)
+    np.testing.assert_array_equal(det.source_row, want_det.source_row)
+    seed0, _ = run_composition(scene, Composition.parse(det_name, seed=0))
+    assert not np.array_equal(seed0.source_row, det.source_row)  # what `--store` would draw is another picture
+    np.testing.assert_array_equal(ident.track_id, cat.tracks("syn", det_name)["track_id"].to_numpy())
+    assert (det.source_row < 0).sum() == 0 and det.scene.n_agents < scene.n_agents  # rows were dropped
+    _, sw = _built(cat, "syn", 0, scene, "idswitch-p0.5-1")
+    np.testing.assert_array_equal(sw.track_id, assign_identities(scene, cat.config.setting("idswitch-p0.5-1")).track_id)
+    assert _built(cat, "syn", 0, scene, "jitter-0.5m") is None  # not declared: not in the cache
+    assert _built(cat, "syn", 0, scene, "tracker-lyft-10hz") is None
+
+    png = tmp_path / "f.png"
+    base = ["render", "--catalog", str(built_catalog), "--frame", "5", "--out", str(png)]
+    assert cli_main([*base, "--noise", det_name]) == 0
+    assert "read from the built cache" in capsys.readouterr().err and png.stat().st_size > 0
+    assert cli_main([*base, "--noise", "jitter-0.5m"]) == 0
+    assert "computed here (seed 4" in capsys.readouterr().err  # the catalog's noise seed all the same
+    assert cli_main([*base, "--noise", det_name, "--seed", "9"]) == 0  # another seed than the built one
+    assert "computed here (seed 9" in capsys.readouterr().err
+
+    # a built table that is not what the setting gives (another lyftprep built it): refused, naming the cache
+    real = Catalog.tracks
+
+    def tampered(self, source=None, noise="none"):
+        df = real(self, source, noise)
+        return df.with_columns(
+            pl.when(pl.int_range(pl.len()) == 3).then(-7).otherwise(pl.col("track_id")).alias("track_id")
+        )
+
+    monkeypatch.setattr(Catalog, "tracks", tampered)
+    assert cli_main([*base, "--noise", det_name]) == 2
+    err = capsys.readouterr().err
+    assert "differs from the setting recomputed here (column 'track_id')" in err and "lyftprep build" in err
