@@ -463,9 +463,9 @@ PERCEPTION_HEADING = "Prediction under perception noise: error against the detec
 PERCEPTION_TEXT = (
     "One sweep per detection-noise family, built into the cache and evaluated like every other setting (the "
     "models trained on the dataset's identities; all agents). A sweep's 0 point is its level-0 setting, or the "
-    "identity stage alone on the dataset's boxes (`none`, the tracker). The scored agents are those of `none` "
-    "under every setting; *gt detection missing* / *duplicated*: how many of them had no present detection of "
-    "their own, or two (pipelines/PROTOCOL.md). Every subset's rows, AT and CT included: `results.csv`."
+    "identity stage alone on the dataset's boxes (none, or the tracker). The scored agents are those of none "
+    "under every setting; gt detection missing / duplicated: how many of them had no present detection of their "
+    "own, or two (pipelines/PROTOCOL.md). Every subset's rows: results.csv."
 )
 
 

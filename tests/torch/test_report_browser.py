@@ -34,6 +34,11 @@ def test_the_study_report_renders_in_a_headless_browser(tmp_path, capsys):
     page = tmp_path / "report.html"
     code = main(["report", str(csv), "--html", str(page), "--out-dir", str(tmp_path / "img")])
     assert code == 0, capsys.readouterr().out
+    html = page.read_text()  # every section of the committed run, the perception-noise sweep's figure embedded
+    figures = sorted(p.name for p in (tmp_path / "img").glob("*.png"))
+    assert "study_perception_noise.png" in figures and "study_train_eval.png" in figures
+    assert html.count("data:image/png;base64,") == len(figures)
+    assert "Prediction under perception noise" in html and "Training under noise: ADE" in html
     shot = tmp_path / "shot.png"
     argv = [BROWSER, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
             f"--user-data-dir={tmp_path / 'profile'}", "--window-size=1200,2400", f"--screenshot={shot}",

@@ -34,17 +34,21 @@ class _Stop(Exception):
 
 
 def test_the_study_builds_only_its_two_sources(tmp_path, monkeypatch):
+    import types
+
     import lyftprep.pipeline.runner as runner
 
-    seen = {}
+    seen = []
 
-    def fake_build(cfg, **kwargs):
-        seen["sources"], seen["noise"] = list(cfg.sources), kwargs.get("noise")
-        raise _Stop
+    def fake_build(cfg, **kwargs):  # records each build; stops the study before it trains
+        seen.append((list(cfg.sources), kwargs.get("noise")))
+        if len(seen) == 2:
+            raise _Stop
+        return types.SimpleNamespace(failures=[])
 
     monkeypatch.setattr(runner, "run_build", fake_build)
     path = tmp_path / "study.yaml"
     path.write_text(STUDY)
     with pytest.raises(_Stop):
         run_study(load_study(path, small=True), log=lambda *a: None)
-    assert seen == {"sources": ["tr", "va"], "noise": ["none"]}
+    assert seen == [(["tr"], ["none"]), (["va"], ["none"])]  # the train source, then the scored one; not `big`
