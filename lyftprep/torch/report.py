@@ -604,12 +604,15 @@ def perception_scores(cat, source: str | None, names: Sequence[str]) -> pl.DataF
 
 
 def tracking_scores(cat, source: str | None, settings: Sequence[str]) -> pl.DataFrame:
-    """CLEAR-MOT / IDF1 of each setting's cached identities against the dataset's (``score_settings``)."""
+    """CLEAR-MOT / IDF1 of each setting's cached identities against the dataset's (``score_settings``). The
+    detection-noise settings among ``settings`` are left out: their tracks are noisy rows, not the dataset's
+    (:func:`perception_scores` scores them)."""
     import numpy as np
 
     from lyftprep.tracking.scoring import score_settings
     from lyftprep.tracking.settings import Identities
 
+    settings = [s for s in settings if cat.config.setting(s).kind != "detection"]
     name = cat.source_name(source)
     scenes = source_scenes(cat, name)
     tables = {s: cat.tracks(name, s) for s in settings}

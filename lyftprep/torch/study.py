@@ -304,9 +304,7 @@ def _tracking_section(cat_path: str, source: str, noise: list[str]):
 
     heading = "Tracking scores of the noise settings (eval source)"
     try:
-        cat = Catalog.open(cat_path)  # the detection settings' tracks are over noisy boxes: the next table's
-        keep = [n for n in noise if n != "none" and cat.config.setting(n).kind != "detection"]
-        scores = tracking_scores(cat, source, keep)
+        scores = tracking_scores(Catalog.open(cat_path), source, [n for n in noise if n != "none"])
     except Exception as exc:  # the tables above stand on their own; say why this one is missing
         return Section(heading, text=f"tracking scores not computed: {exc}")
     keep = [c for c in TRACKING_COLUMNS if c in scores.columns]
