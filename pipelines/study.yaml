@@ -59,7 +59,7 @@ report: {dir: ../docs/img, prefix: study_, modes_p: 0.01, tracking_scores: true}
 
 # The small variant: the same experiment on a synthetic train/validation pair (two synthetic sources, seeds 0 and 1)
 # at 128² × 0.5 m/px (64 m square), a 32² output grid (2 m cells), 3 s horizon, every other frame; tiny backbones,
-# a few epochs; the paper's protocol (agents with all 30 future steps). A few minutes on 2 CPU cores.
+# a few epochs; the paper's protocol (agents with all 30 future steps). About 16 min on 2 shared CPU cores.
 # The synthetic validation set has few tracks (~100), so switches at ≤ 2 % chance are rare: the modes are shown
 # at 10 % and the sweep goes on to 50 and 100 %.
 small:
