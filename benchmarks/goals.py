@@ -52,6 +52,13 @@ SCALE = {
 # issue 25: epochs from a bucket ten times the local cache, shard-aware order (ceilings)
 BUCKET_EPOCH = {"fetched": 1.1, "vs_warm": 1.5}  # shard bytes fetched / read; epoch time / a warm local epoch's
 
+# issue 26: detection-noise settings in the cache (ceilings; benchmarks/perception_cache.py)
+DETECTION_SETTING = {
+    "bytes": 3_000,  # B a sample per setting, every file of its folders
+    "build_vs_none": 0.6,  # its tracks + identity stages per frame ÷ a `none` build's (added to a built cache)
+    "loading_vs_none": 1.0,  # loading CPU a sample, compact, shuffled ÷ `none`'s
+}
+
 
 def spread(values: Iterable[float]) -> dict[str, float] | None:
     """min / median / max of the passes (None when there are none)."""

@@ -201,7 +201,7 @@ MOVE_BOXES = tuple(n for n in SETTINGS if n not in KEEP_BOXES)  # every box move
 
 def targets(res: dict) -> list[dict]:
     """The issue's three goals, one row per group of settings (the per-setting numbers are in the section)."""
-    out = []
+    out, goal = [], goals.DETECTION_SETTING
     for name in ("real", "synthetic"):
         r = res.get(name)
         if not r:
@@ -210,7 +210,7 @@ def targets(res: dict) -> list[dict]:
             b = [r["bytes"][s]["total"] for s in group]
             out.append({"issue": 26, "target": f"≤ 3 kB a sample per detection-noise setting, {label} ({name}, "
                         f"{len(group)} settings)", "value": f"{min(b):,}–{max(b):,} B",
-                        "met": goals.judge([min(b), max(b)], 3000, at_least=False)})  # fmt: skip
+                        "met": goals.judge([min(b), max(b)], goal["bytes"], at_least=False)})  # fmt: skip
     real = res.get("real") or {}
     build = (real.get("build") or {}).get("ratio", {})
     if build:
@@ -218,15 +218,23 @@ def targets(res: dict) -> list[dict]:
         med = statistics.median(v["median"] for v in build.values())
         out.append({"issue": 26, "target": f"build ≤ 0.6× a `none` build per frame (real scene, {len(build)} "
                     "settings added to a built cache)", "value": f"{lo:.2f}–{hi:.2f}× (median {med:.2f}×)",
-                    "met": goals.judge([lo, hi], 0.6, at_least=False)})  # fmt: skip
+                    "met": goals.judge([lo, hi], goal["build_vs_none"], at_least=False)})  # fmt: skip
     load = real.get("loading") or {}
     if load:
         lo, hi = min(v["ratio"]["min"] for v in load.values()), max(v["ratio"]["max"] for v in load.values())
         med = statistics.median(v["ratio"]["median"] for v in load.values())
         out.append({"issue": 26, "target": "loading no slower than `none` (real scene, compact, shuffled, "
                     f"{len(load)} form × setting pairs)", "value": f"{lo:.2f}–{hi:.2f}× (median {med:.2f}×)",
-                    "met": goals.judge([lo, hi], 1.0, at_least=False)})  # fmt: skip
+                    "met": goals.judge([lo, hi], goal["loading_vs_none"], at_least=False)})  # fmt: skip
     return out
+
+
+def _changed_cells(a: dict) -> str:
+    """The changed blocks' bytes and their numbers' (detections group v2: label-bit rows; v1's arrays in older
+    records)."""
+    if "changed_bits" in a:
+        return f"{a['changed_slots'] + a['changed_bits']} | {a['changed_steps']}"
+    return f"{a.get('changed_blocks', '')} | {a.get('block_changes', '')}"
 
 
 def _spread(sp: dict | None, fmt: str = "{:.2f}") -> str:
@@ -252,7 +260,7 @@ def markdown(res: dict) -> str:
         for s in ("none", *SETTINGS):
             b, a = r["bytes"][s], r["arrays"].get(s, {})
             cells = [b["total"], b.get("table", 0), b.get("group", 0), b.get("agent rows", 0)]
-            blocks = f"{a.get('changed_blocks', '')} | {a.get('block_changes', '')}"
+            blocks = _changed_cells(a)
             lines.append(f"| {s} | " + " | ".join(f"{c:,}" for c in cells) + f" | {blocks} |")
         lines.append("")
     real = res.get("real") or {}

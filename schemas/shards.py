@@ -241,10 +241,11 @@ SEEN_COLUMNS = ("speed_mps", "nn_dist_m")
 # cannot be recomputed cheaply from its per-shard detections table (DETECTIONS: the noisy pool, the boxes' pool
 # indices, links and the agents' history are computed from it at load): the label blocks as differences from the
 # static group, the boxes' slots, what each agent's detection shows. Agents and targets stay the static group's
-# (pipelines/PROTOCOL.md).
+# (pipelines/PROTOCOL.md). v2: the changed blocks as label-bit rows (changed_steps / changed_slots / changed_bits)
+# instead of v1's block numbers and raw 16 x 16 slots (block_changes / changed_blocks).
 DETECTION = ArrayGroup(
     name="detections",
-    version=1,
+    version=2,
     doc="per detection-noise setting: its boxes' slots, its agents' present detections, its changed label blocks",
     arrays=(
         ArrayField(
@@ -275,18 +276,27 @@ DETECTION = ArrayGroup(
             SEEN_COLUMNS,
         ),
         ArrayField(
-            "block_changes",
+            "changed_steps",
             "block_number",
             ("LD",),
-            "first differences of 1 + the number of every label block whose content differs from the static "
-            "group's (ascending, as label_block_numbers; 0 pads the shard's LD)",
+            "the label blocks whose content differs from the static group's, as rows (lyftprep.features."
+            "label_bits, as label_steps): rows 0 .. n-1 one per changed block in ascending block number, then one "
+            "per further slot of a changed block holding several; first differences of 1 + each row's block "
+            "number, modular in the dtype; 0 pads the shard's LD",
         ),
         ArrayField(
-            "changed_blocks",
+            "changed_slots",
             "label",
-            ("LD", 16, 16),
-            "the new contents of those blocks (all 0: the block is empty under the setting), encoded by "
-            "lyftprep.features.label_diff.encode_changed (today the raw slots)",
+            ("LD",),
+            "each row's slot (>= 1; as label_slots): a changed block that empties under the setting is one row of "
+            "slot 1 and no bits; 0 pads",
+        ),
+        ArrayField(
+            "changed_bits",
+            "uint8",
+            ("LD", 32),
+            "each row's pixels of its changed block holding its slot (as label_bits): the block's new contents "
+            "are the sum of its rows' bits times their slots",
         ),
     ),
 )

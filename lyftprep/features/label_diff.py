@@ -5,18 +5,20 @@ a missed box touches the 1-4 blocks it covered at each step it appears in, so st
 blocks (:mod:`lyftprep.features.label_blocks`) of the noisy stack against the static group's costs a few blocks
 a sample, not a copy. A block that empties under the setting is stored as a block of zeros.
 
-``encode_changed`` / ``decode_changed`` are the boundary where the changed blocks' bytes are encoded, given the
-base stack (so an encoding may refer to it): today the raw slot values, zstd'd per sample (level 1) by the shard
-writer. Measured on the real scene (frame 100): XOR with the base block stored fewer non-zero pixels but
-compressed worse (jitter-0.3m's 549 changed blocks 5,859 → 6,712 B; drop-p0.1's 46 blocks 199 → 611 B: scattered
-edge pixels and whole dropped boxes), so it is not used; occupancy bits (``np.packbits``, 90 % of the changed
-blocks hold one slot) took 2,735 B and zstd level 9 on the raw slots 3,710 B. The static group's label-block
-encoding (bits) is meant to replace these two functions without touching the difference itself.
+``encode_changed`` / ``decode_changed`` are the boundary where the changed blocks' bytes are encoded: as the
+static group's label-bit rows (:mod:`lyftprep.features.label_bits`; three arrays, zstd'd per sample by the shard
+writer). Measured on the real scene (246 samples, zstd level 1, bytes a sample of the changed blocks): jitter-0.3m
+raw slots 5,911 → bits 3,143; yawjitter-5deg 5,269 → 2,849; drop-p0.1 111 → 106. Rejected, same data: the XOR of
+each slot's pixels against the static block, as bits (3,837; 2,368; 410: a moved box flips its edge pixels,
+~1 px wide at 0.25 m a pixel, which is no sparser than the mask) and the XOR of the raw slots (6,766; 3,426; 629).
+The block numbers are the rows' first column (``steps``), so they are not stored again.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from lyftprep.features.label_bits import decode_block_list, encode_block_list
 
 
 def block_difference(
@@ -31,7 +33,7 @@ def block_difference(
     b = np.zeros_like(a)
     a[np.searchsorted(union, base_numbers)] = base_blocks
     b[np.searchsorted(union, numbers)] = blocks
-    changed = (a != b).reshape(union.size, -1).any(axis=1)
+    changed = (a != b).any(axis=(1, 2))  # (no reshape: the empty stack has no -1 to infer)
     return union[changed].astype(np.int32), np.ascontiguousarray(b[changed])
 
 
@@ -52,14 +54,17 @@ def apply_block_difference(
     return all_numbers[order], np.ascontiguousarray(all_blocks[order])
 
 
-def encode_changed(base_numbers: np.ndarray, base_blocks: np.ndarray, numbers: np.ndarray,
-                   blocks: np.ndarray) -> np.ndarray:  # fmt: skip
-    """The stored form of a sample's changed blocks (``numbers``, ``blocks``) against the base stack (raw slots
-    today; see the module docstring)."""
-    return blocks
+def encode_changed(numbers: np.ndarray, blocks: np.ndarray, step_dtype: np.dtype | type = np.int64):
+    """(steps, slots, bits): the stored form of a sample's changed blocks (``numbers`` ascending, ``blocks``
+    (n, 16, 16); an emptied block as zeros) — :func:`lyftprep.features.label_bits.encode_block_list`'s rows."""
+    return encode_block_list(numbers, blocks, step_dtype)
 
 
-def decode_changed(base_numbers: np.ndarray, base_blocks: np.ndarray, numbers: np.ndarray,
-                   stored: np.ndarray) -> np.ndarray:  # fmt: skip
-    """The changed blocks from their stored form (the inverse of :func:`encode_changed`)."""
-    return stored
+def decode_changed(steps: np.ndarray, slots: np.ndarray, bits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(numbers, blocks) of the changed blocks from their stored rows (the inverse of :func:`encode_changed`;
+    zero-padded rows ignored)."""
+    return decode_block_list(steps, slots, bits)
+
+
+# The stored arrays of the changed blocks, in :func:`decode_changed`'s argument order (the detections group's)
+CHANGED_ARRAYS = ("changed_steps", "changed_slots", "changed_bits")

@@ -34,6 +34,7 @@ from lyftprep.pipeline.fingerprint import digest
 from lyftprep.schemas.shards import (
     AGENT_INDEX,
     AGENT_NOISE_INDEX,
+    DETECTION,
     GROUP_VERSIONS,
     IDENTITY,
     SAMPLE_INDEX,
@@ -70,7 +71,7 @@ STAGES: tuple[Stage, ...] = (
     ),
     Stage(
         "identity",
-        1 + IDENTITY.version * 100 + AGENT_NOISE_INDEX.version * 10_000,
+        1 + IDENTITY.version * 100 + AGENT_NOISE_INDEX.version * 10_000 + DETECTION.version * 1_000_000,
         "shard × setting",
         ("scenes", "tracks"),
         ("identity.zarr", "agents_noise.parquet"),

@@ -4,7 +4,7 @@ The noisy detections of a shard's scenes (``perception``, then the identity sour
 per shard (``DETECTIONS``, the setting's tracks stage). Per sample, the setting's ``detections`` group then
 holds what the sample's inputs need beyond the static group (schemas/README.md, "Detection-noise settings"):
 
-* the noisy label stack as the blocks where it differs from the static one (``label_diff``);
+* the noisy label stack as the blocks where it differs from the static one (``label_diff``), as label-bit rows;
 * the noisy boxes (step, slot, noisy-pool index) and their links to the present row of their identity;
 * each static agent's history as indices into the noisy pool, followed from its own present detection (the
   noisy row of frame t made from its row that passes the label filter) by the setting's identities;
@@ -252,14 +252,16 @@ def detection_samples(scene: Scene, noisy: Scene, rows: SceneRows, params: Featu
         if seen.any():
             speed[seen] = _speeds(identified, lookup, w.present_row[seen], t, params)
             nn[seen] = _nearest_neighbour(noisy, w.present_row[seen], t, params)
+        steps, slots, bits = encode_changed(changed_numbers, changed)
         yield (
             {
                 "counts": np.array([boxes.step.size, boxes.n_slots, changed_numbers.size], dtype=np.int32),
                 "box_slot": boxes.slot.astype(np.int16),
                 "present": np.minimum(w.present, 127).astype(np.int8),
                 "seen": np.column_stack([speed, nn]).astype(np.float32).reshape(-1, 2),
-                "block_changes": np.diff(changed_numbers.astype(np.int64) + 1, prepend=0),
-                "changed_blocks": encode_changed(base_numbers, base_blocks, changed_numbers, changed),
+                "changed_steps": steps,
+                "changed_slots": slots,
+                "changed_bits": bits,
             },
             w,
         )

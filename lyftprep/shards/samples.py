@@ -28,7 +28,7 @@ from lyftprep.features.geometry import invert_rigid, pose_matrices
 from lyftprep.features.index_deltas import from_deltas
 from lyftprep.features.label_bits import LABEL_ARRAYS, decode_block_list
 from lyftprep.features.label_blocks import from_blocks
-from lyftprep.features.label_diff import apply_block_difference, decode_changed
+from lyftprep.features.label_diff import CHANGED_ARRAYS, apply_block_difference, decode_changed
 from lyftprep.features.trajectories import agent_states
 from lyftprep.schemas.shards import AGENT_FLOAT_COLUMNS, AGENT_INT_COLUMNS
 from lyftprep.shards.arrays import ArrayGroupReader
@@ -43,7 +43,7 @@ _F = {name: i for i, name in enumerate(AGENT_FLOAT_COLUMNS)}
 _I = {name: i for i, name in enumerate(AGENT_INT_COLUMNS)}
 _NO_LIGHTS = np.zeros(0, dtype=np.int32)
 # a detection-noise setting's group (schemas DETECTION): read whole for every input kind
-_DETECTION_ARRAYS = ("counts", "seen", "block_changes", "changed_blocks")  # + box_slot, track-based only
+_DETECTION_ARRAYS = ("counts", "seen", *CHANGED_ARRAYS)  # + box_slot, track-based only
 
 
 class SampleReader:
@@ -270,7 +270,7 @@ class SampleReader:
         rec = self._records[sid]
         arrays, ident = self._read_arrays(rec)
         if self._detection:
-            arrays.update({k: ident[k] for k in ("counts", "block_changes", "changed_blocks")})
+            arrays.update({k: ident[k] for k in ("counts", *CHANGED_ARRAYS)})
         wfb = self.world_from_bev(sid)
         sample, pool_xy = self._agents_part(sid, rec, arrays, ident, wfb)
         if self.inputs == "hybrid":
@@ -435,11 +435,8 @@ class SampleReader:
         (:mod:`lyftprep.features.label_bits`; the shard's padding cut); under a detection-noise setting its
         changed blocks put over the static ones."""
         numbers, blocks = decode_block_list(*(arrays[k] for k in LABEL_ARRAYS))
-        if "block_changes" in arrays:  # a detection-noise setting's changed blocks, put over the static ones
-            m = int(arrays["counts"][2])
-            changed = np.cumsum(arrays["block_changes"][:m], dtype=np.int32) - 1
-            stored = arrays["changed_blocks"][:m]
-            return apply_block_difference(numbers, blocks, changed, decode_changed(numbers, blocks, changed, stored))
+        if CHANGED_ARRAYS[0] in arrays:  # a detection-noise setting's changed blocks, put over the static ones
+            return apply_block_difference(numbers, blocks, *decode_changed(*(arrays[k] for k in CHANGED_ARRAYS)))
         return numbers, blocks
 
     def _labels(self, arrays: dict, out: np.ndarray | None = None) -> np.ndarray:
@@ -454,7 +451,7 @@ class SampleReader:
         image = self._new_image(out)
         u8 = (
             arrays["label_slots"].dtype == np.uint8
-            and arrays.get("changed_blocks", _NO_LIGHTS[:0].view(np.uint8)).dtype == np.uint8
+            and arrays.get("changed_slots", _NO_LIGHTS[:0].view(np.uint8)).dtype == np.uint8
         )
         labels = self._labels(arrays, out=image[3:] if u8 else None)
         self._map_chw(sid, image[:3], wfb, tl)
