@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path)
     parser.add_argument("--no-cache", action="store_true", help="skip the cache section (bytes, build, loading)")
-    parser.add_argument("--rounds", type=int, default=2, help="cache section: build rounds")
+    parser.add_argument("--rounds", type=int, default=3, help="cache section: build rounds")
     parser.add_argument("--passes", type=int, default=3, help="cache section: loading passes")
     args = parser.parse_args(argv)
     scene = open_store(args.store).read_scene(0)

@@ -10,7 +10,9 @@ Used by ``bench_perception.py`` (its second section); runs on its own too:
 * **Build**: ``run_shard`` in-process (one core), rounds: ``none`` alone into a fresh folder (scenes, tracks,
   static, identity: what a source's first build costs), then each setting alone added to that folder (its
   tracks stage: the noise and the identity source; its identity stage: drawing the noisy stack, differences
-  against the static blocks it reads back, encoding); the ratio of a setting's two stages to ``none``'s task.
+  against the static blocks it reads back, encoding); the ratio of the setting's job's CPU to ``none``'s (the
+  goal's figure: the shared machine's load moves wall time by ±50 % between rounds), and of its two stages' wall
+  time to ``none``'s four.
 * **Loading**: ``SampleReader[i]`` in one process, shuffled order (the same for both), CPU time
   (``process_time``), compact forms; passes alternate ``none`` and the setting; the ratio per pass.
 """
@@ -83,19 +85,25 @@ def _arrays(cache: Path) -> dict[str, dict[str, int]]:
     return out
 
 
-def _time_job(job, keep: bool = False) -> dict:
+def _time_job(job, keep: bool = False) -> tuple[dict, float]:
+    """(wall seconds per stage, CPU seconds of the whole job) of one ``run_shard``."""
     from lyftprep.pipeline.stages import run_shard
 
+    c0 = time.process_time()
     res = run_shard(job)
+    cpu = time.process_time() - c0
     if res.failures:
         f = res.failures[0]
         raise SystemExit(f"error: build failed at {f['stage']}: {f['message']}\n{f['traceback']}")
     if not keep:
         shutil.rmtree(job.cache, ignore_errors=True)
-    return res.seconds
+    return res.seconds, cpu
 
 
 def build_times(cat_path: Path, tmp: Path, rounds: int, names: list[str]) -> dict:
+    """Per round, `none` into a fresh folder, then each setting added to it alone. The goal is judged on CPU
+    (``process_time`` of each ``run_shard``: the setting's job, its scenes read included, ÷ `none`'s whole job),
+    which the shared machine's load changes far less than wall time; the stages' wall-time ratio is kept too."""
     from lyftprep.cache.storage import open_cache_fs
     from lyftprep.pipeline.config import load_catalog
     from lyftprep.pipeline.plan import plan_build
@@ -105,23 +113,28 @@ def build_times(cat_path: Path, tmp: Path, rounds: int, names: list[str]) -> dic
     by = {s.name: s for s in job.tracks}
     frames = job.shard.n_samples
     none_job = dataclasses.replace(job, tracks=(by["none"],), identity=(by["none"],))
-    ratios: dict[str, list[float]] = {n: [] for n in names}
+    wall: dict[str, list[float]] = {n: [] for n in names}
+    cpu: dict[str, list[float]] = {n: [] for n in names}
     none_ms: list[float] = []
+    none_cpu_ms: list[float] = []
     _time_job(dataclasses.replace(none_job, cache=str(tmp / "warm")))
     for r in range(rounds):
         # `none` into a fresh folder (a source's first build), then each setting added to that folder alone, as
         # `lyftprep build --noise X` adds it to a built cache (its identity stage reads the static label blocks)
         folder = str(tmp / f"round-{r}")
-        sec = _time_job(dataclasses.replace(none_job, cache=folder), keep=True)
+        sec, none_cpu = _time_job(dataclasses.replace(none_job, cache=folder), keep=True)
         base = sec["scenes"] + sec["tracks:none"] + sec["static"] + sec["identity:none"]
         none_ms.append(1e3 * base / frames)
+        none_cpu_ms.append(1e3 * none_cpu / frames)
         for n in names:
             alone = dataclasses.replace(job, cache=folder, static=False, tracks=(by[n],), identity=(by[n],))
-            s = _time_job(alone, keep=True)
-            ratios[n].append((s[f"tracks:{n}"] + s[f"identity:{n}"]) / base)
+            s, c = _time_job(alone, keep=True)
+            wall[n].append((s[f"tracks:{n}"] + s[f"identity:{n}"]) / base)
+            cpu[n].append(c / none_cpu)
         shutil.rmtree(folder, ignore_errors=True)
     return {"frames": frames, "none_ms_per_frame": goals.spread(none_ms),
-            "ratio": {n: goals.spread(v) for n, v in ratios.items()}}  # fmt: skip
+            "none_cpu_ms_per_frame": goals.spread(none_cpu_ms), "ratio": {n: goals.spread(v) for n, v in cpu.items()},
+            "wall_ratio": {n: goals.spread(v) for n, v in wall.items()}}  # fmt: skip
 
 
 def _cpu_per_sample(reader, order) -> float:
@@ -216,7 +229,7 @@ def targets(res: dict) -> list[dict]:
     if build:
         lo, hi = min(v["min"] for v in build.values()), max(v["max"] for v in build.values())
         med = statistics.median(v["median"] for v in build.values())
-        out.append({"issue": 26, "target": f"build ≤ 0.6× a `none` build per frame (real scene, {len(build)} "
+        out.append({"issue": 26, "target": f"build ≤ 0.6× a `none` build per frame (real scene, CPU, {len(build)} "
                     "settings added to a built cache)", "value": f"{lo:.2f}–{hi:.2f}× (median {med:.2f}×)",
                     "met": goals.judge([lo, hi], goal["build_vs_none"], at_least=False)})  # fmt: skip
     load = real.get("loading") or {}
@@ -266,11 +279,20 @@ def markdown(res: dict) -> str:
     real = res.get("real") or {}
     if real.get("build"):
         bt = real["build"]
-        lines += [f"Build per frame (real scene, {bt['frames']} frames, one core, `run_shard` in-process): `none` "
-                  f"{_spread(bt['none_ms_per_frame'], '{:.1f}').replace('×', ' ms')}; each setting's tracks + "
-                  "identity stages ÷ that (min / median / max over rounds):", "",
-                  "| setting | × none |", "|---|---:|"]  # fmt: skip
-        lines += [f"| {s} | {_spread(sp)} |" for s, sp in bt["ratio"].items()]
+        if "wall_ratio" in bt:  # CPU per job (the goal's figure), and the stages' wall time
+            lines += [f"Build per frame (real scene, {bt['frames']} frames, one core, `run_shard` in-process): `none` "
+                      f"{_spread(bt['none_cpu_ms_per_frame'], '{:.1f}').replace('×', ' ms')} of CPU "
+                      f"({_spread(bt['none_ms_per_frame'], '{:.1f}').replace('×', ' ms')} wall, its stages); each "
+                      "setting added to that cache alone ÷ that (min / median / max over rounds): its job's CPU "
+                      "(its scenes read included), and its tracks + identity stages' wall time:", "",
+                      "| setting | CPU × none | wall × none |", "|---|---:|---:|"]  # fmt: skip
+            lines += [f"| {s} | {_spread(sp)} | {_spread(bt['wall_ratio'][s])} |" for s, sp in bt["ratio"].items()]
+        else:  # records before the CPU figure: wall time only
+            lines += [f"Build per frame (real scene, {bt['frames']} frames, one core, `run_shard` in-process): "
+                      f"`none` {_spread(bt['none_ms_per_frame'], '{:.1f}').replace('×', ' ms')}; each setting's "
+                      "tracks + identity stages ÷ that (min / median / max over rounds):", "",
+                      "| setting | × none |", "|---|---:|"]  # fmt: skip
+            lines += [f"| {s} | {_spread(sp)} |" for s, sp in bt["ratio"].items()]
         lines.append("")
     if real.get("loading"):
         lines += ["Loading CPU per sample, shuffled, compact forms (real scene), setting ÷ `none` per pass:", "",
@@ -283,7 +305,7 @@ def markdown(res: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--passes", type=int, default=3)
     parser.add_argument("--out", type=Path)
     args = parser.parse_args(argv)

@@ -68,3 +68,40 @@ def decode_changed(steps: np.ndarray, slots: np.ndarray, bits: np.ndarray) -> tu
 
 # The stored arrays of the changed blocks, in :func:`decode_changed`'s argument order (the detections group's)
 CHANGED_ARRAYS = ("changed_steps", "changed_slots", "changed_bits")
+
+
+def merge_changed(
+    static: tuple[np.ndarray, np.ndarray, np.ndarray], changed: tuple[np.ndarray, np.ndarray, np.ndarray]
+):
+    """(numbers, blocks) of the stack after the changed blocks replace the static ones, from both lists' stored
+    rows ((steps, slots, bits) each, as stored: zero-padded): what :func:`apply_block_difference` gives for the
+    two lists decoded, but the static rows of replaced blocks are dropped before they are expanded (a setting that
+    moves every box replaces ~95 % of them: expanding them was half the merge) and the result is written in
+    place rather than concatenated and sorted. Measured on the real scene (246 samples, ms a sample): jitter-0.3m
+    0.57 → 0.36, yawjitter-5deg 0.28 → 0.24; drop-p0.1 (few changes: the plain merge) 0.18."""
+    numbers, blocks = decode_block_list(*changed)
+    if numbers.size == 0:
+        return decode_block_list(*static)
+    steps, slots, bits = static
+    m = int(np.count_nonzero(slots))
+    if 4 * numbers.size < m:  # few changes (missed boxes): filtering the rows costs more than it saves
+        return apply_block_difference(*decode_block_list(*static), numbers, blocks)
+    row_number = np.cumsum(steps[:m], dtype=steps.dtype).astype(np.int64) - 1  # each static row's block
+    at = np.minimum(np.searchsorted(numbers, row_number), numbers.size - 1)
+    keep = numbers[at] != row_number  # rows of blocks the changes leave as they are (a further row: its block's)
+    kept = row_number[keep]
+    base_numbers, base_blocks = decode_block_list(
+        np.diff(kept + 1, prepend=0).astype(steps.dtype), slots[:m][keep], bits[:m][keep]
+    )
+    nonempty = blocks.any(axis=(1, 2))
+    new_numbers = numbers[nonempty]
+    dtype = np.promote_types(base_blocks.dtype, blocks.dtype)
+    total = base_numbers.size + new_numbers.size
+    out_numbers = np.empty(total, dtype=np.int32)
+    out = np.empty((total, *blocks.shape[1:]), dtype=dtype)
+    # both ascending and disjoint: a block's place is its rank in the other list plus its own index
+    at_base = np.arange(base_numbers.size) + np.searchsorted(new_numbers, base_numbers)
+    at_new = np.arange(new_numbers.size) + np.searchsorted(base_numbers, new_numbers)
+    out_numbers[at_base], out_numbers[at_new] = base_numbers, new_numbers
+    out[at_base], out[at_new] = base_blocks, blocks[nonempty]
+    return out_numbers, out

@@ -121,13 +121,14 @@ class WindowIndex:
 
 
 def window_index(rows: SceneRows, t: int, p: int, ego_history: bool, agent_rows: np.ndarray,
-                 agent_tracks: np.ndarray) -> WindowIndex:  # fmt: skip
+                 agent_tracks: np.ndarray, boxes: bool = True) -> WindowIndex:  # fmt: skip
     """Boxes, box links and the agents' history of sample ``t`` (``agent_rows``, ``agent_tracks``: the static
     agents' global rows and dataset ids). An agent's *own present detection* is a row of frame t made from its row
     and passing the filter (counted: ``present``); the detection *shown* for it is the first row of frame t made
     from its dataset track and passing the filter (its own present detection, or a stale one under latency), and
     its history follows that row's identity. Identities are looked up as the build's ``TrackLookup`` does: the
-    lowest row of a frame with the id."""
+    lowest row of a frame with the id. ``boxes=False``: the box arrays come back empty (inputs without box
+    vectors need only the history: the reader's track-free and hybrid forms)."""
     n = rows.offsets.size - 1
     ks = np.arange(p)
     f = t - ks
@@ -137,11 +138,43 @@ def window_index(rows: SceneRows, t: int, p: int, ego_history: bool, agent_rows:
     counts = np.where(valid, rows.offsets[fc + 1] - rows.offsets[fc], 0)
     pool_offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     n_pool = int(pool_offsets[-1])
+    pool_rows = np.repeat(starts - pool_offsets[:-1], counts) + np.arange(n_pool, dtype=np.int64)
+    lookup = rows.lookup
+    n0 = int(counts[0])
+    present_rows = pool_rows[:n0]  # frame t's rows: the pool's first
+    passing0 = rows.label_pass[present_rows]
+    if boxes:
+        box_step, box_pool, box_link = _window_boxes(rows, t, p, ego_history, pool_rows, counts, starts[0])
+    else:
+        box_step = box_pool = box_link = np.zeros(0, dtype=np.int64)
+    agent_rows, agent_tracks = np.asarray(agent_rows), np.asarray(agent_tracks)
+    own = (rows.source_row[present_rows][None, :] == agent_rows[:, None]) & passing0[None, :]
+    present = own.sum(axis=1)
+    shown = (rows.slot_id[present_rows][None, :] == agent_tracks[:, None]) & passing0[None, :]
+    first = np.where(shown.any(axis=1), np.argmax(shown, axis=1), -1) if n0 else np.full(len(agent_rows), -1)
+    first_id = np.where(first >= 0, rows.track_id[present_rows[np.maximum(first, 0)]] if n0 else _NO_ID, _NO_ID)
+    hist_rows = lookup.rows(first_id[:, None], f[None, :])  # -1 outside the scene or where the id is absent
+    history = np.where(hist_rows >= 0, pool_offsets[None, :p] + hist_rows - starts[None, :], NO_LINK)
+    return WindowIndex(
+        pool_rows=pool_rows,
+        box_step=box_step,
+        box_pool=box_pool,
+        box_link=box_link,
+        history_index=history.astype(np.int64).reshape(-1, p),
+        present=present.astype(np.int64),
+        present_row=np.where(first >= 0, present_rows[np.maximum(first, 0)] if n0 else -1, -1).astype(np.int64),
+    )
+
+
+def _window_boxes(rows: SceneRows, t: int, p: int, ego_history: bool, pool_rows: np.ndarray, counts: np.ndarray,
+                  start0: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """(box_step, box_pool, box_link) of :func:`window_index`: per step (frames t … max(t - P + 1, 0)) the AV's
+    (every step with ego history, else step 0), then the step's rows that pass the filter, in row order
+    (features.rasters.sample_boxes); each box's link to the row of frame t with its identity."""
+    ks = np.arange(p)
+    n_pool = pool_rows.size
     pos = np.arange(n_pool, dtype=np.int64)
     step_of = np.repeat(ks, counts)
-    pool_rows = np.repeat(starts - pool_offsets[:-1], counts) + pos
-    # boxes: per step (frames t … max(t - P + 1, 0)) the AV's (every step with ego history, else step 0), then
-    # the step's rows that pass the filter, in row order (features.rasters.sample_boxes)
     steps = int(min(p, t + 1))
     av_step = ks[:steps] if ego_history else ks[:1]
     passing = rows.label_pass[pool_rows]
@@ -150,29 +183,12 @@ def window_index(rows: SceneRows, t: int, p: int, ego_history: bool, agent_rows:
     box_step = np.concatenate([av_step, step_of[passing]])[order]
     box_pool = np.concatenate([np.full(av_step.size, AV_LINK), pos[passing]])[order]
     ids = rows.track_id[pool_rows]
-    lookup = rows.lookup
     is_av = box_pool == AV_LINK
     box_id = np.where(is_av, _NO_ID, ids[np.maximum(box_pool, 0)] if n_pool else _NO_ID)
-    present_rows = lookup.rows(box_id, t)
-    box_link = np.where(present_rows >= 0, present_rows - starts[0], NO_LINK)
+    present_rows = rows.lookup.rows(box_id, t)
+    box_link = np.where(present_rows >= 0, present_rows - start0, NO_LINK)
     box_link = np.where(is_av, AV_LINK, box_link)
-    n0 = int(counts[0])
-    own = (rows.source_row[pool_rows[:n0]][None, :] == np.asarray(agent_rows)[:, None]) & passing[None, :n0]
-    present = own.sum(axis=1)
-    shown = (rows.slot_id[pool_rows[:n0]][None, :] == np.asarray(agent_tracks)[:, None]) & passing[None, :n0]
-    first = np.where(shown.any(axis=1), np.argmax(shown, axis=1), -1) if n0 else np.full(len(agent_rows), -1)
-    first_id = np.where(first >= 0, ids[np.maximum(first, 0)] if n_pool else _NO_ID, _NO_ID)
-    hist_rows = lookup.rows(first_id[:, None], f[None, :])  # -1 outside the scene or where the id is absent
-    history = np.where(hist_rows >= 0, pool_offsets[None, :p] + hist_rows - starts[None, :], NO_LINK)
-    return WindowIndex(
-        pool_rows=pool_rows,
-        box_step=box_step.astype(np.int64),
-        box_pool=box_pool.astype(np.int64),
-        box_link=box_link.astype(np.int64),
-        history_index=history.astype(np.int64).reshape(-1, p),
-        present=present.astype(np.int64),
-        present_row=np.where(first >= 0, pool_rows[np.maximum(first, 0)] if n0 else -1, -1).astype(np.int64),
-    )
+    return box_step.astype(np.int64), box_pool.astype(np.int64), box_link.astype(np.int64)
 
 
 _NO_ID = np.iinfo(np.int64).min  # no identity to look up (the AV; an agent without a present detection)
@@ -345,8 +361,9 @@ class DetectionTable:
         self._empty = SceneRows.of_table(df.clear())
 
     def sample(self, scene_index: int, t: int, params: FeatureParams, agent_rows: np.ndarray,
-               agent_tracks: np.ndarray, bev_from_world: np.ndarray):  # fmt: skip
-        """(window index, (R', 2) float32 BEV pool) of sample ``t``: the build's, computed the build's way."""
+               agent_tracks: np.ndarray, bev_from_world: np.ndarray, boxes: bool = True):  # fmt: skip
+        """(window index, (R', 2) float32 BEV pool) of sample ``t``: the build's, computed the build's way
+        (``boxes=False``: without the box arrays, see :func:`window_index`)."""
         rows = self._scenes.get(int(scene_index), self._empty)
-        w = window_index(rows, t, params.history_steps, params.render_ego_history, agent_rows, agent_tracks)
+        w = window_index(rows, t, params.history_steps, params.render_ego_history, agent_rows, agent_tracks, boxes)
         return w, transform_points(rows.xy[w.pool_rows], bev_from_world).astype(np.float32)

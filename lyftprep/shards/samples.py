@@ -28,7 +28,7 @@ from lyftprep.features.geometry import invert_rigid, pose_matrices
 from lyftprep.features.index_deltas import from_deltas
 from lyftprep.features.label_bits import LABEL_ARRAYS, decode_block_list
 from lyftprep.features.label_blocks import from_blocks
-from lyftprep.features.label_diff import CHANGED_ARRAYS, apply_block_difference, decode_changed
+from lyftprep.features.label_diff import CHANGED_ARRAYS, merge_changed
 from lyftprep.features.trajectories import agent_states
 from lyftprep.schemas.shards import AGENT_FLOAT_COLUMNS, AGENT_INT_COLUMNS
 from lyftprep.shards.arrays import ArrayGroupReader
@@ -43,7 +43,7 @@ _F = {name: i for i, name in enumerate(AGENT_FLOAT_COLUMNS)}
 _I = {name: i for i, name in enumerate(AGENT_INT_COLUMNS)}
 _NO_LIGHTS = np.zeros(0, dtype=np.int32)
 # a detection-noise setting's group (schemas DETECTION): read whole for every input kind
-_DETECTION_ARRAYS = ("counts", "seen", *CHANGED_ARRAYS)  # + box_slot, track-based only
+_DETECTION_ARRAYS = ("seen", *CHANGED_ARRAYS)  # + counts, box_slot: track-based only
 
 
 class SampleReader:
@@ -270,7 +270,7 @@ class SampleReader:
         rec = self._records[sid]
         arrays, ident = self._read_arrays(rec)
         if self._detection:
-            arrays.update({k: ident[k] for k in ("counts", *CHANGED_ARRAYS)})
+            arrays.update({k: ident[k] for k in CHANGED_ARRAYS})
         wfb = self.world_from_bev(sid)
         sample, pool_xy = self._agents_part(sid, rec, arrays, ident, wfb)
         if self.inputs == "hybrid":
@@ -297,7 +297,7 @@ class SampleReader:
         names = _AGENT_ARRAYS + LABEL_ARRAYS
         ident_names: tuple[str, ...] = _DETECTION_ARRAYS if self._detection else ("diff",)
         if self._detection and self.inputs == "trackbased":
-            ident_names += ("box_slot",)
+            ident_names += ("counts", "box_slot")
         if self._detection:
             names = tuple(n for n in names if n not in ("pool_xy", "history_index", "boxes", "box_link"))
             names += ("ego",) if "ego" not in names else ()
@@ -343,11 +343,15 @@ class SampleReader:
         traj = self._trajectories.window(self._reader(self._static_paths[shard]), first, n_blocks)
         t, bfw = int(rec["frame_index"]), invert_rigid(wfb)
         self._pose = (wfb, bfw)  # the map crop of this sample reuses the inverse
-        static_pool, _ = traj.pool_xy(t, self.params.history_steps, bfw)
-        if static_pool.shape[0] != r:
+        if self._detection:  # the pool is the setting's noisy rows': the static one is only counted, not made
+            static_pool, n_static = None, int(traj.pool_rows(t, self.params.history_steps)[1][-1])
+        else:
+            static_pool, _ = traj.pool_xy(t, self.params.history_steps, bfw)
+            n_static = static_pool.shape[0]
+        if n_static != r:
             raise CacheError(
                 f"shard file '{self._static_paths[shard]}', sample {int(rec['offset'])}",
-                f"its trajectory blocks give {static_pool.shape[0]} pool rows, the index {r} (rerun `lyftprep build`)",
+                f"its trajectory blocks give {n_static} pool rows, the index {r} (rerun `lyftprep build`)",
             )
         # targets are the dataset's under every setting (a detection-noise setting included: PROTOCOL.md)
         targets, targets_avail, targets_yaw = traj.targets(
@@ -415,7 +419,8 @@ class SampleReader:
             self._tables.clear()  # one shard's table at a time: shard-aware epochs read a shard's samples together
             table = self._tables[shard] = DetectionTable(df)
         t, scene = int(rec["frame_index"]), int(rec["scene_index"])
-        return table.sample(scene, t, self.params, agent_rows, agent_tracks, invert_rigid(wfb))
+        bfw = self._pose[1] if wfb is self._pose[0] else invert_rigid(wfb)  # _agents_part's inverse
+        return table.sample(scene, t, self.params, agent_rows, agent_tracks, bfw, self.inputs == "trackbased")
 
     def _box_vectors(self, rec, arrays: dict, ident: dict, pool_xy: np.ndarray):
         """(P, slots + 1, 2) displacement vectors per step and slot (track-based inputs only)."""
@@ -434,10 +439,10 @@ class SampleReader:
         """(block numbers (n,) int32, blocks (n, 16, 16)) of a sample's label stack, from its stored bit rows
         (:mod:`lyftprep.features.label_bits`; the shard's padding cut); under a detection-noise setting its
         changed blocks put over the static ones."""
-        numbers, blocks = decode_block_list(*(arrays[k] for k in LABEL_ARRAYS))
+        static = tuple(arrays[k] for k in LABEL_ARRAYS)
         if CHANGED_ARRAYS[0] in arrays:  # a detection-noise setting's changed blocks, put over the static ones
-            return apply_block_difference(numbers, blocks, *decode_changed(*(arrays[k] for k in CHANGED_ARRAYS)))
-        return numbers, blocks
+            return merge_changed(static, tuple(arrays[k] for k in CHANGED_ARRAYS))
+        return decode_block_list(*static)
 
     def _labels(self, arrays: dict, out: np.ndarray | None = None) -> np.ndarray:
         """The dense (P, H, W) label stack, composed from its blocks (into ``out`` when given)."""

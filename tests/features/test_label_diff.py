@@ -8,8 +8,15 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from lyftprep.features.label_bits import encode_block_list
 from lyftprep.features.label_blocks import BLOCK_PX
-from lyftprep.features.label_diff import apply_block_difference, block_difference, decode_changed, encode_changed
+from lyftprep.features.label_diff import (
+    apply_block_difference,
+    block_difference,
+    decode_changed,
+    encode_changed,
+    merge_changed,
+)
 from tests.features.test_label_bits import _padded, _random_list
 
 
@@ -51,6 +58,11 @@ def test_the_noisy_blocks_come_back_from_the_static_ones_and_the_stored_differen
     got_numbers, got_blocks = apply_block_difference(base_numbers, base_blocks, *decode_changed(*stored))
     assert np.array_equal(got_numbers, numbers) and got_numbers.dtype == np.int32
     assert got_blocks.dtype == dtype and np.array_equal(got_blocks, blocks)
+    # the reader's merge from both lists' stored rows gives the same
+    static = _padded(encode_block_list(base_numbers, base_blocks), extra, step_dtype)
+    merged_numbers, merged_blocks = merge_changed(static, stored)
+    assert np.array_equal(merged_numbers, numbers) and merged_numbers.dtype == np.int32
+    assert merged_blocks.dtype == dtype and np.array_equal(merged_blocks, blocks)
 
 
 def test_a_block_that_empties_is_one_row_without_bits():
