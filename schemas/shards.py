@@ -242,7 +242,8 @@ SEEN_COLUMNS = ("speed_mps", "nn_dist_m")
 # indices, links and the agents' history are computed from it at load): the label blocks as differences from the
 # static group, the boxes' slots, what each agent's detection shows. Agents and targets stay the static group's
 # (pipelines/PROTOCOL.md). v2: the changed blocks as label-bit rows (changed_steps / changed_slots / changed_bits)
-# instead of v1's block numbers and raw 16 x 16 slots (block_changes / changed_blocks).
+# instead of v1's block numbers and raw 16 x 16 slots (block_changes / changed_blocks), and the agents' history
+# stored (history_index) rather than computed at load.
 DETECTION = ArrayGroup(
     name="detections",
     version=2,
@@ -258,8 +259,16 @@ DETECTION = ArrayGroup(
             "slot of every box drawn in the noisy labels, in the order the window index gives them (per history "
             "step the AV's, then the step's noisy rows passing the filter: lyftprep.shards.detections); slots "
             "number the union of the static window's dataset ids and the noisy rows' ids, so a missed or moved "
-            "box keeps its static slot. Boxes' pool indices, box links and the agents' history are not stored: "
-            "the reader computes them from the setting's detections table with the build's function",
+            "box keeps its static slot. Boxes' pool indices and box links are not stored: the track-based "
+            "reader computes them from the setting's detections table with the build's function",
+        ),
+        ArrayField(
+            "history_index",
+            "int16",
+            ("A", "P"),
+            "noisy-pool index of agent a's row at t-k, followed from its detection shown at t by the setting's "
+            "identities (-1: absent; the window index's, lyftprep.shards.detections): stored so the track-free and "
+            "hybrid readers need not compute the window index; first differences along the steps k, modular",
         ),
         ArrayField(
             "present",

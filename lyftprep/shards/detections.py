@@ -5,9 +5,10 @@ per shard (``DETECTIONS``, the setting's tracks stage). Per sample, the setting'
 holds what the sample's inputs need beyond the static group (schemas/README.md, "Detection-noise settings"):
 
 * the noisy label stack as the blocks where it differs from the static one (``label_diff``), as label-bit rows;
-* the noisy boxes (step, slot, noisy-pool index) and their links to the present row of their identity;
+* the noisy boxes' slots (their step, noisy-pool index and link to the present row of their identity: computed);
 * each static agent's history as indices into the noisy pool, followed from its own present detection (the
-  noisy row of frame t made from its row that passes the label filter) by the setting's identities;
+  noisy row of frame t made from its row that passes the label filter) by the setting's identities (stored;
+  the boxes' pool indices and links are computed from the table at load, by :func:`window_index`);
 * how many such detections it has at t (0: missing, 2+: duplicated; pipelines/PROTOCOL.md) and the present
   speed / nearest-neighbour distance its detection shows.
 
@@ -29,6 +30,7 @@ import polars as pl
 from lyftprep.features import rasters
 from lyftprep.features.config import FeatureParams
 from lyftprep.features.geometry import transform_points
+from lyftprep.features.index_deltas import to_deltas
 from lyftprep.features.label_blocks import candidate_blocks, clear_blocks, to_blocks
 from lyftprep.features.label_diff import block_difference, encode_changed
 from lyftprep.features.rasters import AV_SLOT, SampleBoxes
@@ -121,14 +123,14 @@ class WindowIndex:
 
 
 def window_index(rows: SceneRows, t: int, p: int, ego_history: bool, agent_rows: np.ndarray,
-                 agent_tracks: np.ndarray, boxes: bool = True) -> WindowIndex:  # fmt: skip
+                 agent_tracks: np.ndarray, boxes: bool = True, agents: bool = True) -> WindowIndex:  # fmt: skip
     """Boxes, box links and the agents' history of sample ``t`` (``agent_rows``, ``agent_tracks``: the static
     agents' global rows and dataset ids). An agent's *own present detection* is a row of frame t made from its row
     and passing the filter (counted: ``present``); the detection *shown* for it is the first row of frame t made
     from its dataset track and passing the filter (its own present detection, or a stale one under latency), and
     its history follows that row's identity. Identities are looked up as the build's ``TrackLookup`` does: the
-    lowest row of a frame with the id. ``boxes=False``: the box arrays come back empty (inputs without box
-    vectors need only the history: the reader's track-free and hybrid forms)."""
+    lowest row of a frame with the id. ``boxes=False`` / ``agents=False``: the box arrays / the agents' arrays
+    come back empty (the reader stores the history, and needs the boxes for the track-based form only)."""
     n = rows.offsets.size - 1
     ks = np.arange(p)
     f = t - ks
@@ -148,6 +150,8 @@ def window_index(rows: SceneRows, t: int, p: int, ego_history: bool, agent_rows:
     else:
         box_step = box_pool = box_link = np.zeros(0, dtype=np.int64)
     agent_rows, agent_tracks = np.asarray(agent_rows), np.asarray(agent_tracks)
+    if not agents:
+        agent_rows, agent_tracks = agent_rows[:0], agent_tracks[:0]
     own = (rows.source_row[present_rows][None, :] == agent_rows[:, None]) & passing0[None, :]
     present = own.sum(axis=1)
     shown = (rows.slot_id[present_rows][None, :] == agent_tracks[:, None]) & passing0[None, :]
@@ -273,6 +277,7 @@ def detection_samples(scene: Scene, noisy: Scene, rows: SceneRows, params: Featu
             {
                 "counts": np.array([boxes.step.size, boxes.n_slots, changed_numbers.size], dtype=np.int32),
                 "box_slot": boxes.slot.astype(np.int16),
+                "history_index": to_deltas(w.history_index, 1, np.int16),  # pool rows fit int16 (checked above)
                 "present": np.minimum(w.present, 127).astype(np.int8),
                 "seen": np.column_stack([speed, nn]).astype(np.float32).reshape(-1, 2),
                 "changed_steps": steps,
@@ -361,9 +366,21 @@ class DetectionTable:
         self._empty = SceneRows.of_table(df.clear())
 
     def sample(self, scene_index: int, t: int, params: FeatureParams, agent_rows: np.ndarray,
-               agent_tracks: np.ndarray, bev_from_world: np.ndarray, boxes: bool = True):  # fmt: skip
+               agent_tracks: np.ndarray, bev_from_world: np.ndarray, boxes: bool = True,
+               agents: bool = True):  # fmt: skip
         """(window index, (R', 2) float32 BEV pool) of sample ``t``: the build's, computed the build's way
-        (``boxes=False``: without the box arrays, see :func:`window_index`)."""
+        (``boxes`` / ``agents``: see :func:`window_index`)."""
         rows = self._scenes.get(int(scene_index), self._empty)
-        w = window_index(rows, t, params.history_steps, params.render_ego_history, agent_rows, agent_tracks, boxes)
+        w = window_index(rows, t, params.history_steps, params.render_ego_history, agent_rows, agent_tracks, boxes,
+                         agents)  # fmt: skip
         return w, transform_points(rows.xy[w.pool_rows], bev_from_world).astype(np.float32)
+
+    def pool(self, scene_index: int, t: int, p: int, bev_from_world: np.ndarray) -> np.ndarray:
+        """(R', 2) float32 BEV pool of sample ``t`` alone (frames t … t − P + 1 of the noisy rows, step-major, as
+        :func:`window_index` orders it): what a reader with the stored history needs of the window."""
+        rows = self._scenes.get(int(scene_index), self._empty)
+        n = rows.offsets.size - 1
+        frames = [f for f in range(t, t - p, -1) if 0 <= f < n]
+        parts = [rows.xy[rows.offsets[f] : rows.offsets[f + 1]] for f in frames]  # slices: no gather
+        xy = np.concatenate(parts) if parts else np.zeros((0, 2), dtype=np.float64)
+        return transform_points(xy, bev_from_world).astype(np.float32)

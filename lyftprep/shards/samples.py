@@ -43,7 +43,7 @@ _F = {name: i for i, name in enumerate(AGENT_FLOAT_COLUMNS)}
 _I = {name: i for i, name in enumerate(AGENT_INT_COLUMNS)}
 _NO_LIGHTS = np.zeros(0, dtype=np.int32)
 # a detection-noise setting's group (schemas DETECTION): read whole for every input kind
-_DETECTION_ARRAYS = ("seen", *CHANGED_ARRAYS)  # + counts, box_slot: track-based only
+_DETECTION_ARRAYS = ("seen", "history_index", *CHANGED_ARRAYS)  # + counts, box_slot: track-based only
 
 
 class SampleReader:
@@ -363,8 +363,8 @@ class SampleReader:
             window, pool_xy = self._noisy_window(rec, wfb, ids[:, _I["agent_row"]], ids[:, _I["track_id"]])
             if pool_xy.shape[0] == 0:  # a frame with no detections (latency's first frames): nothing points in
                 pool_xy = np.zeros((1, 2), dtype=np.float32)
-            ident["window"] = window
-            history_index = window.history_index
+            ident["window"] = window  # None but for the track-based form's box vectors
+            history_index = from_deltas(ident["history_index"], 1)[:a]  # stored: the window index's
             # relative to the agent's own present detection (the model never sees the true present position)
             present = history_index[:, 0] if history_index.shape[1] else np.full(a, -1, dtype=np.int32)
             ref = np.where((present >= 0)[:, None], pool_xy[np.maximum(present, 0)], xy)
@@ -398,8 +398,17 @@ class SampleReader:
         return sample, pool_xy
 
     def _noisy_window(self, rec, wfb: np.ndarray, agent_rows: np.ndarray, agent_tracks: np.ndarray):
-        """A detection-noise sample's window index and pool from its shard's noisy rows (each shard's table read
-        once; lyftprep.shards.detections)."""
+        """A detection-noise sample's window index (track-based inputs only: their box vectors; else None) and
+        pool from its shard's noisy rows (lyftprep.shards.detections)."""
+        table = self._detection_table(rec)
+        t, scene = int(rec["frame_index"]), int(rec["scene_index"])
+        bfw = self._pose[1] if wfb is self._pose[0] else invert_rigid(wfb)  # _agents_part's inverse
+        if self.inputs != "trackbased":  # the history is stored: only the pool is gathered (no window index)
+            return None, table.pool(scene, t, self.params.history_steps, bfw)
+        return table.sample(scene, t, self.params, agent_rows, agent_tracks, bfw, boxes=True, agents=False)
+
+    def _detection_table(self, rec):
+        """The sample's shard's noisy rows (each shard's table read once)."""
         from lyftprep.shards.detections import DetectionTable
 
         shard = int(rec["shard_index"])
@@ -418,9 +427,7 @@ class SampleReader:
                 raise CacheError(f"cache file '{path}'", f"unreadable ({exc}); rerun `lyftprep build`") from None
             self._tables.clear()  # one shard's table at a time: shard-aware epochs read a shard's samples together
             table = self._tables[shard] = DetectionTable(df)
-        t, scene = int(rec["frame_index"]), int(rec["scene_index"])
-        bfw = self._pose[1] if wfb is self._pose[0] else invert_rigid(wfb)  # _agents_part's inverse
-        return table.sample(scene, t, self.params, agent_rows, agent_tracks, bfw, self.inputs == "trackbased")
+        return table
 
     def _box_vectors(self, rec, arrays: dict, ident: dict, pool_xy: np.ndarray):
         """(P, slots + 1, 2) displacement vectors per step and slot (track-based inputs only)."""
