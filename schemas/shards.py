@@ -241,10 +241,12 @@ SEEN_COLUMNS = ("speed_mps", "nn_dist_m")
 # cannot be recomputed cheaply from its per-shard detections table (DETECTIONS: the noisy pool, the boxes' pool
 # indices, links and the agents' history are computed from it at load): the label blocks as differences from the
 # static group, the boxes' slots, what each agent's detection shows. Agents and targets stay the static group's
-# (pipelines/PROTOCOL.md).
+# (pipelines/PROTOCOL.md). v2: the changed blocks as label-bit rows (changed_steps / changed_slots / changed_bits)
+# instead of v1's block numbers and raw 16 x 16 slots (block_changes / changed_blocks), and the agents' history
+# stored (history_index) rather than computed at load.
 DETECTION = ArrayGroup(
     name="detections",
-    version=1,
+    version=2,
     doc="per detection-noise setting: its boxes' slots, its agents' present detections, its changed label blocks",
     arrays=(
         ArrayField(
@@ -257,8 +259,16 @@ DETECTION = ArrayGroup(
             "slot of every box drawn in the noisy labels, in the order the window index gives them (per history "
             "step the AV's, then the step's noisy rows passing the filter: lyftprep.shards.detections); slots "
             "number the union of the static window's dataset ids and the noisy rows' ids, so a missed or moved "
-            "box keeps its static slot. Boxes' pool indices, box links and the agents' history are not stored: "
-            "the reader computes them from the setting's detections table with the build's function",
+            "box keeps its static slot. Boxes' pool indices and box links are not stored: the track-based "
+            "reader computes them from the setting's detections table with the build's function",
+        ),
+        ArrayField(
+            "history_index",
+            "int16",
+            ("A", "P"),
+            "noisy-pool index of agent a's row at t-k, followed from its detection shown at t by the setting's "
+            "identities (-1: absent; the window index's, lyftprep.shards.detections): stored so the track-free and "
+            "hybrid readers need not compute the window index; first differences along the steps k, modular",
         ),
         ArrayField(
             "present",
@@ -275,18 +285,27 @@ DETECTION = ArrayGroup(
             SEEN_COLUMNS,
         ),
         ArrayField(
-            "block_changes",
+            "changed_steps",
             "block_number",
             ("LD",),
-            "first differences of 1 + the number of every label block whose content differs from the static "
-            "group's (ascending, as label_block_numbers; 0 pads the shard's LD)",
+            "the label blocks whose content differs from the static group's, as rows (lyftprep.features."
+            "label_bits, as label_steps): rows 0 .. n-1 one per changed block in ascending block number, then one "
+            "per further slot of a changed block holding several; first differences of 1 + each row's block "
+            "number, modular in the dtype; 0 pads the shard's LD",
         ),
         ArrayField(
-            "changed_blocks",
+            "changed_slots",
             "label",
-            ("LD", 16, 16),
-            "the new contents of those blocks (all 0: the block is empty under the setting), encoded by "
-            "lyftprep.features.label_diff.encode_changed (today the raw slots)",
+            ("LD",),
+            "each row's slot (>= 1; as label_slots): a changed block that empties under the setting is one row of "
+            "slot 1 and no bits; 0 pads",
+        ),
+        ArrayField(
+            "changed_bits",
+            "uint8",
+            ("LD", 32),
+            "each row's pixels of its changed block holding its slot (as label_bits): the block's new contents "
+            "are the sum of its rows' bits times their slots",
         ),
     ),
 )

@@ -28,7 +28,7 @@ from lyftprep.features.geometry import invert_rigid, pose_matrices
 from lyftprep.features.index_deltas import from_deltas
 from lyftprep.features.label_bits import LABEL_ARRAYS, decode_block_list
 from lyftprep.features.label_blocks import from_blocks
-from lyftprep.features.label_diff import apply_block_difference, decode_changed
+from lyftprep.features.label_diff import CHANGED_ARRAYS, merge_changed
 from lyftprep.features.trajectories import agent_states
 from lyftprep.schemas.shards import AGENT_FLOAT_COLUMNS, AGENT_INT_COLUMNS
 from lyftprep.shards.arrays import ArrayGroupReader
@@ -43,7 +43,7 @@ _F = {name: i for i, name in enumerate(AGENT_FLOAT_COLUMNS)}
 _I = {name: i for i, name in enumerate(AGENT_INT_COLUMNS)}
 _NO_LIGHTS = np.zeros(0, dtype=np.int32)
 # a detection-noise setting's group (schemas DETECTION): read whole for every input kind
-_DETECTION_ARRAYS = ("counts", "seen", "block_changes", "changed_blocks")  # + box_slot, track-based only
+_DETECTION_ARRAYS = ("seen", "history_index", *CHANGED_ARRAYS)  # + counts, box_slot: track-based only
 
 
 class SampleReader:
@@ -270,7 +270,7 @@ class SampleReader:
         rec = self._records[sid]
         arrays, ident = self._read_arrays(rec)
         if self._detection:
-            arrays.update({k: ident[k] for k in ("counts", "block_changes", "changed_blocks")})
+            arrays.update({k: ident[k] for k in CHANGED_ARRAYS})
         wfb = self.world_from_bev(sid)
         sample, pool_xy = self._agents_part(sid, rec, arrays, ident, wfb)
         if self.inputs == "hybrid":
@@ -297,7 +297,7 @@ class SampleReader:
         names = _AGENT_ARRAYS + LABEL_ARRAYS
         ident_names: tuple[str, ...] = _DETECTION_ARRAYS if self._detection else ("diff",)
         if self._detection and self.inputs == "trackbased":
-            ident_names += ("box_slot",)
+            ident_names += ("counts", "box_slot")
         if self._detection:
             names = tuple(n for n in names if n not in ("pool_xy", "history_index", "boxes", "box_link"))
             names += ("ego",) if "ego" not in names else ()
@@ -343,11 +343,15 @@ class SampleReader:
         traj = self._trajectories.window(self._reader(self._static_paths[shard]), first, n_blocks)
         t, bfw = int(rec["frame_index"]), invert_rigid(wfb)
         self._pose = (wfb, bfw)  # the map crop of this sample reuses the inverse
-        static_pool, _ = traj.pool_xy(t, self.params.history_steps, bfw)
-        if static_pool.shape[0] != r:
+        if self._detection:  # the pool is the setting's noisy rows': the static one is only counted, not made
+            static_pool, n_static = None, int(traj.pool_rows(t, self.params.history_steps)[1][-1])
+        else:
+            static_pool, _ = traj.pool_xy(t, self.params.history_steps, bfw)
+            n_static = static_pool.shape[0]
+        if n_static != r:
             raise CacheError(
                 f"shard file '{self._static_paths[shard]}', sample {int(rec['offset'])}",
-                f"its trajectory blocks give {static_pool.shape[0]} pool rows, the index {r} (rerun `lyftprep build`)",
+                f"its trajectory blocks give {n_static} pool rows, the index {r} (rerun `lyftprep build`)",
             )
         # targets are the dataset's under every setting (a detection-noise setting included: PROTOCOL.md)
         targets, targets_avail, targets_yaw = traj.targets(
@@ -359,8 +363,8 @@ class SampleReader:
             window, pool_xy = self._noisy_window(rec, wfb, ids[:, _I["agent_row"]], ids[:, _I["track_id"]])
             if pool_xy.shape[0] == 0:  # a frame with no detections (latency's first frames): nothing points in
                 pool_xy = np.zeros((1, 2), dtype=np.float32)
-            ident["window"] = window
-            history_index = window.history_index
+            ident["window"] = window  # None but for the track-based form's box vectors
+            history_index = from_deltas(ident["history_index"], 1)[:a]  # stored: the window index's
             # relative to the agent's own present detection (the model never sees the true present position)
             present = history_index[:, 0] if history_index.shape[1] else np.full(a, -1, dtype=np.int32)
             ref = np.where((present >= 0)[:, None], pool_xy[np.maximum(present, 0)], xy)
@@ -394,8 +398,17 @@ class SampleReader:
         return sample, pool_xy
 
     def _noisy_window(self, rec, wfb: np.ndarray, agent_rows: np.ndarray, agent_tracks: np.ndarray):
-        """A detection-noise sample's window index and pool from its shard's noisy rows (each shard's table read
-        once; lyftprep.shards.detections)."""
+        """A detection-noise sample's window index (track-based inputs only: their box vectors; else None) and
+        pool from its shard's noisy rows (lyftprep.shards.detections)."""
+        table = self._detection_table(rec)
+        t, scene = int(rec["frame_index"]), int(rec["scene_index"])
+        bfw = self._pose[1] if wfb is self._pose[0] else invert_rigid(wfb)  # _agents_part's inverse
+        if self.inputs != "trackbased":  # the history is stored: only the pool is gathered (no window index)
+            return None, table.pool(scene, t, self.params.history_steps, bfw)
+        return table.sample(scene, t, self.params, agent_rows, agent_tracks, bfw, boxes=True, agents=False)
+
+    def _detection_table(self, rec):
+        """The sample's shard's noisy rows (each shard's table read once)."""
         from lyftprep.shards.detections import DetectionTable
 
         shard = int(rec["shard_index"])
@@ -414,8 +427,7 @@ class SampleReader:
                 raise CacheError(f"cache file '{path}'", f"unreadable ({exc}); rerun `lyftprep build`") from None
             self._tables.clear()  # one shard's table at a time: shard-aware epochs read a shard's samples together
             table = self._tables[shard] = DetectionTable(df)
-        t, scene = int(rec["frame_index"]), int(rec["scene_index"])
-        return table.sample(scene, t, self.params, agent_rows, agent_tracks, invert_rigid(wfb))
+        return table
 
     def _box_vectors(self, rec, arrays: dict, ident: dict, pool_xy: np.ndarray):
         """(P, slots + 1, 2) displacement vectors per step and slot (track-based inputs only)."""
@@ -434,13 +446,10 @@ class SampleReader:
         """(block numbers (n,) int32, blocks (n, 16, 16)) of a sample's label stack, from its stored bit rows
         (:mod:`lyftprep.features.label_bits`; the shard's padding cut); under a detection-noise setting its
         changed blocks put over the static ones."""
-        numbers, blocks = decode_block_list(*(arrays[k] for k in LABEL_ARRAYS))
-        if "block_changes" in arrays:  # a detection-noise setting's changed blocks, put over the static ones
-            m = int(arrays["counts"][2])
-            changed = np.cumsum(arrays["block_changes"][:m], dtype=np.int32) - 1
-            stored = arrays["changed_blocks"][:m]
-            return apply_block_difference(numbers, blocks, changed, decode_changed(numbers, blocks, changed, stored))
-        return numbers, blocks
+        static = tuple(arrays[k] for k in LABEL_ARRAYS)
+        if CHANGED_ARRAYS[0] in arrays:  # a detection-noise setting's changed blocks, put over the static ones
+            return merge_changed(static, tuple(arrays[k] for k in CHANGED_ARRAYS))
+        return decode_block_list(*static)
 
     def _labels(self, arrays: dict, out: np.ndarray | None = None) -> np.ndarray:
         """The dense (P, H, W) label stack, composed from its blocks (into ``out`` when given)."""
@@ -454,7 +463,7 @@ class SampleReader:
         image = self._new_image(out)
         u8 = (
             arrays["label_slots"].dtype == np.uint8
-            and arrays.get("changed_blocks", _NO_LIGHTS[:0].view(np.uint8)).dtype == np.uint8
+            and arrays.get("changed_slots", _NO_LIGHTS[:0].view(np.uint8)).dtype == np.uint8
         )
         labels = self._labels(arrays, out=image[3:] if u8 else None)
         self._map_chw(sid, image[:3], wfb, tl)
