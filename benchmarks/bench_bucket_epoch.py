@@ -20,7 +20,8 @@ epoch takes minutes; its rate and bytes per sample read are what compare). ``fet
 files over the shard bytes of the samples read. A shared,
 noisy 2-core machine: compare rows of one run only. ``files`` / ``blocks`` / ``+open``: the most the local cache
 held over its bound, as file bytes, as allocated blocks, and with the blocks of evicted files a worker still had
-open.
+open. Below the projection: issue 24's cold epoch before and after the compact cache, from the saved runs that
+``bucket_epoch_layout.json`` records (copied into this run's result).
 """
 
 from __future__ import annotations
@@ -44,6 +45,8 @@ import numpy as np  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+# issue 24's cold epochs before and after the compact cache: entries extracted from saved runs (layout_entry)
+LAYOUT_RECORD = REPO / "benchmarks" / "bucket_epoch_layout.json"
 
 from tests.cache.bucket_epoch import build_into, epoch_parts, run_epochs, through, write_bucket_catalog  # noqa: E402
 from tests.cache.proxy import delaying_proxy  # noqa: E402
@@ -110,6 +113,8 @@ def main() -> None:
                     max_samples=args.uniform_samples)  # fmt: skip
             result["rows"] = rows
             result["targets"] = targets(result)
+            if LAYOUT_RECORD.is_file():  # copied into the result, which the document is rendered from alone
+                result["layout_cold"] = json.loads(LAYOUT_RECORD.read_text())
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     print(markdown(result))
@@ -192,7 +197,47 @@ def markdown(res: dict) -> str:
             f"{max(ratios):.2f}× |"
         )
     lines += ["", "| run | epochs | vs warm: min | median | max |", "|---|---:|---:|---:|---:|", *summary]
-    return "\n".join([*lines, "", *projection(res)])
+    return "\n".join([*lines, "", *projection(res), *layout_lines(res.get("layout_cold"))])
+
+
+LAYOUT_ROWS = ("warm local", "shard-aware", "delayed: warm local", "delayed: shard-aware")
+
+
+def layout_entry(saved: dict, label: str) -> dict:
+    """One entry of :data:`LAYOUT_RECORD` from a saved ``benchmarks/results/bucket_epoch.json`` (its provenance and
+    the epochs of the rows the cold-epoch ratio is computed from, as :func:`vs_warm` computes it)."""
+    p, data = saved["provenance"], saved["data"]
+    keep = ("run_id", "date", "commit", "dirty", "quick", "loadavg_start", "loadavg_end")
+    rows = [{"name": r["name"], "epochs": [{"seconds": e["seconds"], "samples": e["samples"]} for e in r["epochs"]]}
+            for r in data["rows"] if r["name"] in LAYOUT_ROWS]  # fmt: skip
+    return {"label": label, "provenance": {k: p.get(k) for k in keep}, "epoch_bytes": data["epoch_bytes"],
+            "scenes": data["scenes"], "rows": rows}  # fmt: skip
+
+
+def layout_lines(record: dict | None) -> list[str]:
+    """Issue 24's table: the shard-aware cold (first) epoch over the warm local epoch, before and after the
+    compact cache, each from its own saved run (later epochs beside it)."""
+    if not record:
+        return []
+    lines = [
+        "",
+        f"**Issue 24: the cold epoch from the bucket, before and after the compact cache.** {record['what']}",
+        "",
+        "| layout | run (commit, load) | MB an epoch reads | cold epoch vs warm | later epochs | delayed: cold "
+        "| later |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for entry in record["entries"]:
+        p = entry["provenance"]
+        cells = []
+        for name in ("shard-aware", "delayed: shard-aware"):
+            ratios = vs_warm(entry, name)
+            later = f"{min(ratios[1:]):.2f}–{max(ratios[1:]):.2f}×" if len(ratios) > 1 else "–"
+            cells += [f"{ratios[0]:.2f}×" if ratios else "–", later]
+        load = f"{p['loadavg_start'][0]:.1f} → {p['loadavg_end'][0]:.1f}"
+        lines.append(f"| {entry['label']} | {p['date']}, {p['commit']}, load {load} | "
+                     f"{entry['epoch_bytes'] / 1e6:.2f} | " + " | ".join(cells) + " |")  # fmt: skip
+    return lines
 
 
 # train_full (issue 25's figures: BENCHMARKS.md's scale and build sections): shards, samples a shard, bytes a sample
