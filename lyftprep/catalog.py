@@ -226,11 +226,13 @@ class Catalog:
 
     def shard_paths(self, source: str, noise: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
         """Local paths of every shard's feature files, by ``shard_index``: (identity-free, the setting's). From an
-        object store they are paths in the local cache, present once :attr:`shard_fetch` has fetched them."""
+        object store they are paths in the local cache, present once :attr:`shard_fetch` has fetched them; the
+        indices' records of those files (size, sha256) are handed to the storage, so a fetch needs no manifest."""
         idx = self.source_index(source)
         nidx = self.noise_index(idx.name, noise)
         by_key = {s["key"]: s for s in nidx["shards"]}
-        static, identity = [], []
+        paths: dict[str, list[str]] = {"static": [], "identity": []}
+        records: dict[str, dict] = {}
         for shard in idx.shards:
             n = by_key.get(shard["key"])
             if n is None:
@@ -239,9 +241,15 @@ class Catalog:
                     f"its index lacks shard {shard['key']} (built for other scenes); run "
                     f"{self.config.command(noise=[noise], sources=[idx.name])}",
                 )
-            static.append(self._part("static", None, shard["key"], shard["fingerprint"], "features.zarr.zip", idx))
-            identity.append(self._part("identity", noise, shard["key"], n["fingerprint"], "identity.zarr.zip", idx))
-        return tuple(static), tuple(identity)
+            for stage, setting, entry in (("static", None, shard), ("identity", noise, n)):
+                part = layout.READER_PARTS[stage]
+                key = layout.part_key(idx.name, stage, setting, shard["key"], entry["fingerprint"], part)
+                paths[stage].append(self.fs.reader_path(key))
+                record = (entry.get("files") or {}).get(part)  # absent in an index built before it was recorded
+                if record is not None:
+                    records[key] = record
+        self.fs.know_files(records)
+        return tuple(paths["static"]), tuple(paths["identity"])
 
     def detection_paths(self, source: str, noise: str) -> tuple[str, ...]:
         """Local paths of a detection-noise setting's per-shard noisy rows (its tracks stage's ``tracks.parquet``,

@@ -21,7 +21,7 @@ import json
 import os
 import shutil
 import uuid
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from typing import Any
 
 from lyftprep.cache import layout
@@ -72,6 +72,13 @@ class CacheFS:
         """Called with a :meth:`reader_path` that has no local copy: (its size, a ``read(start, end)`` of its
         bytes where it lies), for readers of a few samples (None: local, every file is there)."""
         return None
+
+    def connect(self) -> None:
+        """Open what this process's first request would (a remote storage's client); nothing locally."""
+
+    def know_files(self, records: Mapping[str, dict]) -> None:
+        """Records ({key: {"bytes", "sha256"}}, from an index) that a fetch of those keys may check its copy
+        against instead of reading their manifests; a local cache fetches nothing."""
 
     def local_folder(self, prefix: str) -> str:
         """A local folder holding the folder output at ``prefix`` (a map raster)."""

@@ -17,6 +17,9 @@ STATIC_PARTS = ("features.zarr.zip", "samples.parquet", "agents.parquet", "track
 TRACKS_PARTS = ("tracks.parquet",)
 IDENTITY_PARTS = ("identity.zarr.zip", "agents_noise.parquet")
 STAGE_PARTS = {"static": STATIC_PARTS, "tracks": TRACKS_PARTS, "identity": IDENTITY_PARTS}
+# the part of each stage a sample reader fetches whole from an object store: the index records its size and sha256
+# (index.json's shard tables), so a fetch checks its copy without reading the shard's manifest first
+READER_PARTS = {"static": "features.zarr.zip", "identity": "identity.zarr.zip"}
 
 INDEX_MANIFEST = "index.json"  # a source-level index's manifest
 INDEX_VERSION = 2  # the index.json layout (lyftprep.pipeline.index writes it, lyftprep.catalog reads it)

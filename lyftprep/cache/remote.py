@@ -6,8 +6,10 @@ How it differs from a local cache:
   whole or absent), so no rename is needed; the manifest's PUT, last, is the commit point. The ledger, which
   an object store cannot append to, is read, extended and rewritten by the driver (under the lock).
 * **reading**: :meth:`RemoteCacheFS.local` fetches whole files into the machine's local disk cache
-  (:class:`~lyftprep.cache.mirror.LocalMirror`) and checks each against the manifest that names it (size and
-  sha256) before it is renamed into place; readers then read local files. ``read_bytes`` / ``read_json``
+  (:class:`~lyftprep.cache.mirror.LocalMirror`) and checks each (size and sha256) before it is renamed into
+  place, against the record the source's index gave for it (a shard file a reader fetches: no manifest read) or
+  else the manifest that names it; a copy that does not match the index's record is checked against its
+  manifest read anew (a rebuild since). Readers then read local files. ``read_bytes`` / ``read_json``
   (manifests, index.json, BUILD.json) always go to the store.
 * **listing**: by prefix, with fsspec's listing cache off (other processes write the same bucket).
 * **the lock**: lock objects with conditional puts (:mod:`lyftprep.cache.objlock`).
@@ -85,6 +87,7 @@ class RemoteCacheFS(CacheFS):
         self._pid = 0
         self._staging: str | None = None
         self._manifests = _Recent(MANIFESTS_KEPT)
+        self._known: dict[str, dict] = {}  # key -> {"bytes", "sha256"} from an index (know_files); travels to workers
         if self.storage_options:
             _apply_defaults(self.protocol, self.storage_options)
 
@@ -114,6 +117,14 @@ class RemoteCacheFS(CacheFS):
             self._base = self._base.rstrip("/")
             self._pid = os.getpid()
         return self._fs
+
+    def connect(self) -> None:
+        """Make this process's filesystem and its client now, as its first request would (s3fs: the aiobotocore
+        client, whose service model takes most of a second of CPU to load), so no fetch that a batch waits for
+        pays for it."""
+        connect = getattr(self.fs, "connect", None)  # s3fs's; other fsspec filesystems connect on first use
+        if callable(connect):
+            connect()
 
     def full(self, key: str) -> str:
         """The filesystem path (no protocol) of ``key``."""
@@ -184,9 +195,15 @@ class RemoteCacheFS(CacheFS):
     # ---- reading ------------------------------------------------------------------------------------------
     def read_bytes(self, key: str) -> bytes | None:
         try:
-            return self.fs.cat_file(self.full(key))
+            return self.fs.cat_file(self.full(key), **self._whole_object)
         except (FileNotFoundError, IsADirectoryError):
             return None
+
+    @property
+    def _whole_object(self) -> dict:
+        """s3fs asks an object's size (a HEAD) before every whole-object GET, to split a large one into concurrent
+        ranged GETs; what is read whole here is JSON (manifests, index.json, BUILD.json): one GET, not two."""
+        return {"max_concurrency": 1} if self.protocol in ("s3", "s3a") and hasattr(self.fs, "max_concurrency") else {}
 
     def exists(self, key: str) -> bool:
         return self.size(key) is not None
@@ -276,13 +293,19 @@ class RemoteCacheFS(CacheFS):
 
     def learn_reader_path(self, path: str) -> None:
         """Read the manifest record of a :meth:`reader_path` ahead of its fetch (what a prefetch does for the
-        shards after the ones it fetches: their fetches then take one request)."""
+        shards after the ones it fetches: their fetches then take one request); nothing when an index gave it."""
         self._listed(os.path.relpath(path, self.mirror.folder(self.root)).replace(os.sep, "/"))
 
+    def know_files(self, records: Mapping[str, dict]) -> None:
+        self._known.update(records)
+
     def _listed(self, key: str, fresh: bool = False) -> dict:
-        """The manifest record (bytes, sha256) of ``key``: what a local copy must match. A shard's manifest is
-        read once per process (both files of a shard, and every refetch, share it: one request a fetch instead of
-        two), anew when ``fresh`` or when it does not name ``key``."""
+        """The record (bytes, sha256) of ``key``: what a local copy must match. The index's record when it gave
+        one (:meth:`know_files`: no request); else its manifest's, read once per process (both files of a shard,
+        and every refetch, share it), anew when ``fresh`` or when it does not name ``key``."""
+        known = None if fresh else self._known.get(key)
+        if known is not None:
+            return known
         manifest_key, name = layout.manifest_of(key)
         m = None if fresh else self._manifests.get(manifest_key)
         if m is None or name not in m["files"]:
@@ -321,10 +344,11 @@ class RemoteCacheFS(CacheFS):
         info = self._listed(key)
         try:
             return self.mirror.get(path, self._download(key, info), evictable=evictable, size=info["bytes"])
-        except CacheError:  # the object differs from a manifest read earlier: replaced since? check against a fresh one
-            fresh = self._listed(key, fresh=True)
+        except CacheError:  # the object differs from the record (index or manifest read earlier): replaced since?
+            fresh = self._listed(key, fresh=True)  # its manifest, read now, decides
             if fresh == info:
                 raise
+            self._known.pop(key, None)  # a rebuild since the index was read: the manifest's record from now on
             return self.mirror.get(path, self._download(key, fresh), evictable=evictable, size=fresh["bytes"])
 
     def local_folder(self, prefix: str) -> str:

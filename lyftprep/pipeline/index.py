@@ -6,7 +6,7 @@ whatever the number of scenes. Shards come in plan order (store, scene) and each
 ``sample_id`` is the shard's first sample id plus the sample's offset in it: no global sort or join. Beside the
 Parquet sample index, ``readers.npy`` holds the flat per-sample record readers memory-map
 (``schemas.shards.READER_RECORD``). ``index.json``, written last, is the index's manifest and its shard table:
-what readers find every shard file by.
+what readers find every shard file by, with the size and sha256 of the file a reader fetches whole.
 """
 
 from __future__ import annotations
@@ -122,6 +122,7 @@ def write_index(cfg: CatalogConfig, fs: CacheFS, sp: SourcePlan) -> list[dict]:
             "n_samples": int(m["rows"]["samples"]),
             "dims": m.get("dims"),
             "bytes": m.get("bytes"),
+            "files": reader_files(m, spec.key, spec.static_fp, "static"),
         }
         for i, (spec, m) in enumerate(zip(sp.shards, manifests))
     ]
@@ -173,6 +174,7 @@ def write_noise_index(cfg: CatalogConfig, fs: CacheFS, sp: SourcePlan, setting: 
             "fingerprint": spec.identity_fp[name],
             "tracks_fingerprint": spec.tracks_fp[name],
             "dims": m.get("dims"),
+            "files": reader_files(m, spec.key, spec.identity_fp[name], "identity"),
         }
         for spec, m in zip(sp.shards, manifests)
     ]
@@ -187,6 +189,16 @@ def write_noise_index(cfg: CatalogConfig, fs: CacheFS, sp: SourcePlan, setting: 
             "shards": shards,
         },
     )
+
+
+def reader_files(manifest: dict, shard: str, fingerprint: str, stage: str) -> dict[str, dict]:
+    """{part: {"bytes", "sha256"}} of the shard file a sample reader fetches whole (``layout.READER_PARTS``), as
+    its manifest records it: a fetch from an object store checks its copy against this record instead of reading
+    the manifest first (one request a shard file instead of three on a cold epoch). An index without it (an older
+    one) still reads: the fetch then reads the manifest, as it does when a copy does not match the record."""
+    part = layout.READER_PARTS[stage]
+    info = manifest["files"].get(layout.part_name(shard, fingerprint, part))
+    return {} if info is None else {part: {"bytes": int(info["bytes"]), "sha256": str(info["sha256"])}}
 
 
 def sample_bases(static_manifests: list[dict]) -> np.ndarray:

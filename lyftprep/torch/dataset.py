@@ -126,6 +126,13 @@ class ShardDataset(torch.utils.data.Dataset):
         self.source, self.noise, self.inputs, self.compact = self.reader.source, noise, inputs, compact
         self.params = self.reader.params
         self._catalog = catalog  # for epoch_sampler, in this process only (never pickled into workers)
+        self._storage = catalog.fs  # travels to workers (the reader's fetches use this same object)
+
+    def connect(self) -> None:
+        """Open this process's client of a remote cache now (s3fs's: ~1 s of CPU on its first request), not at the
+        first fetch of a worker, where its batch (and the loader) waits for it; ``ShardLoader`` workers call it
+        before they report ready. Nothing on a local cache."""
+        self._storage.connect()
 
     def __getstate__(self) -> dict:
         return {k: v for k, v in self.__dict__.items() if k != "_catalog"} | {"_catalog": None}

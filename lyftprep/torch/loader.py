@@ -31,6 +31,7 @@ collection).
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
 import queue
@@ -150,6 +151,10 @@ def _worker_main(dataset, shm_name, layout, batch_size, slots, tasks, results, w
     os.environ.clear()
     os.environ.update(environ)
     worker_init(worker_id, threads)
+    connect = getattr(dataset, "connect", None)  # a remote cache's client, made before the worker says it is ready
+    if callable(connect):
+        with contextlib.suppress(Exception):  # a storage that cannot connect fails the fetch that needs it, named
+            connect()
     shm = shared_memory.SharedMemory(name=shm_name)
     views = _views(shm.buf, layout, batch_size, slots)
     direct = _direct_keys(dataset, layout)

@@ -31,8 +31,6 @@ def build_into(s3, catalog: Path, tmp: Path) -> None:
     """Build the catalog on local disk and upload the cache into the bucket (``s3.url()``): the objects a build
     into the bucket writes (a store source: the same bytes but BUILD.json's timings, as
     tests/pipeline/test_object_store.py checks), at a fraction of its time on a loaded machine."""
-    import fsspec
-
     from lyftprep.pipeline.config import load_catalog
     from lyftprep.pipeline.runner import run_build
 
@@ -40,6 +38,13 @@ def build_into(s3, catalog: Path, tmp: Path) -> None:
     report = run_build(load_catalog(catalog, cache=str(local)), workers=0, progress=False, log=lambda *_: None)
     if report.failures:
         raise RuntimeError(f"build failed: {report.failures}")
+    upload(s3, local)
+
+
+def upload(s3, local: Path) -> None:
+    """Every file of the local cache ``local`` into the bucket's cache prefix (``s3.url()``), under its key."""
+    import fsspec
+
     fs = fsspec.filesystem("s3", client_kwargs={"endpoint_url": s3.endpoint}, skip_instance_cache=True)
     files = sorted(p for p in local.rglob("*") if p.is_file() and p.name != ".lock")
     fs.put([str(p) for p in files], [f"{s3.bucket}/cache/{p.relative_to(local).as_posix()}" for p in files])

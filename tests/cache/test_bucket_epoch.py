@@ -1,7 +1,8 @@
 """Training from a bucket ten times bigger than the local cache's bound (issue 25), against moto's S3 API on
 loopback behind a counting proxy (tests/cache/proxy.py): two shuffled epochs of the sampler
 ``ShardDataset.epoch_sampler`` picks, through ``ShardLoader`` with 2 workers, fetch every shard file once per
-epoch (within 1.1× of the shard bytes an epoch reads) and the local cache never holds more than 1.1× its bound:
+epoch (within 1.1× of the shard bytes an epoch reads, and no request but their GETs: no manifest read) and
+the local cache never holds more than 1.1× its bound:
 the bytes of its files and their allocated blocks. (Evicted files that a worker still has open until its next
 read hold blocks beyond that; bench_bucket_epoch.py reports that figure, which this test does not bound.) Counts
 only: ``benchmarks/bench_bucket_epoch.py`` times the same scenario. The bucket's objects are a local build
@@ -47,6 +48,9 @@ def test_two_shuffled_epochs_fetch_each_shard_once_and_stay_within_the_bound(buc
         assert epoch.samples == run.per_epoch
         assert epoch.shards_fetched == len(parts)  # every shard file, in each epoch
         assert epoch.shard_bytes <= 1.1 * total, (epoch.shard_bytes / total, epoch.shard_gets)
+        # the cold first epoch too: one GET a shard file and nothing else (the index records each file's size and
+        # sha256, and the workers have the records: no manifest read, no HEAD)
+        assert epoch.requests == epoch.shard_gets, (epoch.requests, epoch.shard_gets)
     assert run.usage_samples >= 10
     assert run.max_files <= 1.1 * bound and run.max_listed_disk <= 1.1 * bound, (
         run.max_files / bound,
