@@ -88,6 +88,7 @@ def main() -> None:
                   file=sys.stderr)  # fmt: skip
             plain = stack.enter_context(delaying_proxy(endpoint))
             delayed = stack.enter_context(delaying_proxy(endpoint, args.latency_ms, args.mbps))
+            result["store"] = store_rate(s3, plain, sorted(parts)[:100])
             rows = []
 
             def row(name: str, proxy: str, **kw) -> None:
@@ -120,6 +121,44 @@ def main() -> None:
     print(markdown(result))
     if args.out:
         args.out.write_text(json.dumps(result, indent=1))
+
+
+def store_rate(s3, proxy: str, keys: list[str], threads: int = 4) -> dict:
+    """What one request to the store costs here: ``keys`` (shard files) read one after the other, then by
+    ``threads`` at once (as the prefetcher does), through the plain proxy (the epochs' first request to moto
+    is not left to pay for a client's start)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import boto3
+
+    client = boto3.client("s3", endpoint_url=proxy)  # the dummy credentials of the environment (DUMMY_ENV)
+
+    def get(key: str) -> None:
+        client.get_object(Bucket=s3.bucket, Key=f"cache/{key}")["Body"].read()
+
+    get(keys[0])
+    t = time.perf_counter()
+    for k in keys:
+        get(k)
+    serial = (time.perf_counter() - t) / len(keys)
+    t = time.perf_counter()
+    with ThreadPoolExecutor(threads) as pool:
+        list(pool.map(get, keys))
+    return {"requests": len(keys), "serial_ms": serial * 1e3, "threads": threads,
+            "parallel_per_s": len(keys) / (time.perf_counter() - t)}  # fmt: skip
+
+
+def store_lines(store: dict | None) -> list[str]:
+    if not store:
+        return []
+    return [
+        "",
+        f"The store's own cost per request (moto through the plain proxy, {store['requests']} shard-file GETs "
+        f"measured before the rows): {store['serial_ms']:.0f} ms one after the other, "
+        f"{store['parallel_per_s']:.0f} requests/s {store['threads']} at a time (the prefetcher's threads), i.e. "
+        f"~{200 / store['parallel_per_s']:.1f} s for 200 requests: an epoch's shard GETs alone take that long, "
+        "whatever the order, on this 2-core machine where moto's CPU competes with the loader's workers.",
+    ]
 
 
 def vs_warm(res: dict, name: str) -> list[float]:
@@ -158,11 +197,13 @@ def markdown(res: dict) -> str:
         f"moto on 127.0.0.1 through a counting proxy; `delayed`: +{res['latency_ms']:g} ms a request and one "
         f"{res['mbps']:g} MB/s link. Build and upload: {res['build_s']:.0f} s. `vs warm`: seconds per sample over "
         "the median warm local epoch's (the warm rows' first epoch fills the cache and is not counted); `fetched`: "
-        "GET bytes of shard files over the shard bytes of the samples read.",
+        "GET bytes of shard files over the shard bytes of the samples read; `GETs`: of shard files; `requests`: all "
+        "the store was asked during the epoch (manifests, HEADs, …).",
+        *store_lines(res.get("store")),
         "",
-        "| run | order (window) | epoch | samples | s | samples/s | vs warm | fetched | GETs | files | blocks "
-        "| +open |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| run | order (window) | epoch | samples | s | samples/s | vs warm | fetched | GETs | requests | files "
+        "| blocks | +open |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     warm: dict[bool, float] = {}
     for r in res["rows"]:
@@ -184,7 +225,7 @@ def markdown(res: dict) -> str:
             fits = r["bound"] > total
             lines.append(
                 f"| {r['name']} | {r['order']}{window} | {k + 1} | {e['samples']} | {e['seconds']:.1f} | {rate:.0f} | "
-                f"{vs:.2f}× | {e['shard_bytes'] / read:.2f}× | {e['shard_gets']} | "
+                f"{vs:.2f}× | {e['shard_bytes'] / read:.2f}× | {e['shard_gets']} | {e['requests']} | "
                 + (
                     "– | – | – |"
                     if fits
