@@ -7,21 +7,20 @@ beside a warm local epoch, on moto's S3 API on loopback, directly and behind a d
         [--workers 2] [--batch-size 2] [--uniform-epochs 1] [--uniform-samples 300] [--out result.json]
 
 The catalog: a store of ``--scenes`` small scenes (20 frames, the tests' 128² features, setting ``none``), one shard
-each, built once on local disk and uploaded into a bucket. Every row reads it back through ``tests/cache/proxy.py``
-(a counting HTTP proxy in its own process; the ``delayed`` rows add ``--latency-ms`` before every request and pace
-all response bodies through one ``--mbps`` MB/s link) with ``ShardLoader`` (``--workers`` processes started before
-the clock), a fresh local cache of 10 % of the shard bytes an epoch reads, and a thread sampling what the local
-cache holds (its files, and on disk: allocated blocks plus evicted files a reader still has open). Rows: ``warm
-local`` (a local cache with room for everything, filled by one epoch first: every read a local file); ``shard-
-aware`` (the window ``shard_window`` picks; ``--epochs`` passes); ``shard-aware, no prefetch`` (the same order,
-the reader fetching each shard itself: what the prefetch thread hides); ``uniform`` (``order="uniform"``,
-``--uniform-epochs`` of ``--uniform-samples`` samples each: it refetches nearly a shard per sample, so a whole
-epoch takes minutes; its rate and bytes per sample read are what compare). ``fetched`` is GET bytes of shard
-files over the shard bytes of the samples read. A shared,
-noisy 2-core machine: compare rows of one run only. ``files`` / ``blocks`` / ``+open``: the most the local cache
-held over its bound, as file bytes, as allocated blocks, and with the blocks of evicted files a worker still had
-open. Below the projection: issue 24's cold epoch before and after the compact cache, from the saved runs that
-``bucket_epoch_layout.json`` records (copied into this run's result).
+each, built once on local disk and uploaded into a bucket. Every row reads it back through ``tests/cache/proxy.py`` (a
+counting HTTP proxy in its own process; the ``delayed`` rows add ``--latency-ms`` before every request and pace all
+response bodies through one ``--mbps`` MB/s link) with ``ShardLoader`` (``--workers`` processes started before the
+clock, each with its store client made: ``ShardDataset.connect``), a fresh local cache of 10 % of the shard bytes an
+epoch reads, and a thread sampling what the local cache holds (its files, and on disk: allocated blocks plus evicted
+files a reader still has open). Rows: ``warm local`` (a local cache with room for everything, filled by one epoch first:
+every read a local file); ``shard-aware`` (the window ``shard_window`` picks; ``--epochs`` passes); ``shard-aware, no
+prefetch`` (the same order, the reader fetching each shard itself: what the prefetch thread hides); ``uniform``
+(``order="uniform"``, ``--uniform-epochs`` of ``--uniform-samples`` samples each: it refetches nearly a shard per
+sample, so a whole epoch takes minutes; its rate and bytes per sample read are what compare). ``fetched`` is GET bytes
+of shard files over the shard bytes of the samples read. A shared, noisy 2-core machine: compare rows of one run only.
+``files`` / ``blocks`` / ``+open``: the most the local cache held over its bound, as file bytes, as allocated blocks,
+and with the blocks of evicted files a worker still had open. Below the projection: issue 24's cold epoch before and
+after the compact cache, from the saved runs that ``bucket_epoch_layout.json`` records (copied into this run's result).
 """
 
 from __future__ import annotations
@@ -148,7 +147,8 @@ def store_rate(s3, proxy: str, keys: list[str], threads: int = 4) -> dict:
             "parallel_per_s": len(keys) / (time.perf_counter() - t)}  # fmt: skip
 
 
-def store_lines(store: dict | None) -> list[str]:
+def store_lines(res: dict) -> list[str]:
+    store = res.get("store")
     if not store:
         return []
     return [
@@ -156,8 +156,9 @@ def store_lines(store: dict | None) -> list[str]:
         f"The store's own cost per request (moto through the plain proxy, {store['requests']} shard-file GETs "
         f"measured before the rows): {store['serial_ms']:.0f} ms one after the other, "
         f"{store['parallel_per_s']:.0f} requests/s {store['threads']} at a time (the prefetcher's threads), i.e. "
-        f"~{200 / store['parallel_per_s']:.1f} s for 200 requests: an epoch's shard GETs alone take that long, "
-        "whatever the order, on this 2-core machine where moto's CPU competes with the loader's workers.",
+        f"~{res['parts'] / store['parallel_per_s']:.1f} s for {res['parts']} requests: an epoch's shard GETs alone "
+        "take that long, whatever the order, on this 2-core machine where moto's CPU competes with the loader's "
+        "workers.",
     ]
 
 
@@ -199,7 +200,7 @@ def markdown(res: dict) -> str:
         "the median warm local epoch's (the warm rows' first epoch fills the cache and is not counted); `fetched`: "
         "GET bytes of shard files over the shard bytes of the samples read; `GETs`: of shard files; `requests`: all "
         "the store was asked during the epoch (manifests, HEADs, …).",
-        *store_lines(res.get("store")),
+        *store_lines(res),
         "",
         "| run | order (window) | epoch | samples | s | samples/s | vs warm | fetched | GETs | requests | files "
         "| blocks | +open |",
