@@ -56,6 +56,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenes", type=int, default=100)
     ap.add_argument("--epochs", type=int, default=3)
+    ap.add_argument("--cold-runs", type=int, default=2, help="more one-epoch shard-aware runs, each from an empty "
+                    "local cache (the cold epoch's spread)")  # fmt: skip
     ap.add_argument("--uniform-epochs", type=int, default=1)
     ap.add_argument("--uniform-samples", type=int, default=300, help="a uniform epoch stops after these samples")
     ap.add_argument("--latency-ms", type=float, default=20.0)
@@ -102,11 +104,15 @@ def main() -> None:
 
             row("warm local", plain, bound=20 * total, epochs=3, order="uniform")
             row("shard-aware", plain, bound=bound, epochs=args.epochs)
+            for _ in range(args.cold_runs):
+                row("shard-aware, cold", plain, bound=bound, epochs=1)
             if not args.skip_plain_uniform:
                 row("uniform", plain, bound=bound, epochs=args.uniform_epochs, order="uniform",
                     max_samples=args.uniform_samples)  # fmt: skip
             row("delayed: warm local", delayed, bound=20 * total, epochs=3, order="uniform")
             row("delayed: shard-aware", delayed, bound=bound, epochs=args.epochs)
+            for _ in range(args.cold_runs):
+                row("delayed: shard-aware, cold", delayed, bound=bound, epochs=1)
             row("delayed: shard-aware, no prefetch", delayed, bound=bound, epochs=min(2, args.epochs), prefetch=False)
             if not args.skip_delayed_uniform:
                 row("delayed: uniform", delayed, bound=bound, epochs=args.uniform_epochs, order="uniform",
@@ -177,17 +183,29 @@ def targets(res: dict) -> list[dict]:
     from benchmarks import goals
 
     out = []
+    g = goals.BUCKET_EPOCH
     for name in ("shard-aware", "delayed: shard-aware"):
-        fetched = [e["shard_bytes"] / res["epoch_bytes"] for r in _rows(res, name) for e in r["epochs"]]
-        ratios = vs_warm(res, name)
-        g = goals.BUCKET_EPOCH
+        runs = _rows(res, name) + _rows(res, f"{name}, cold")
+        fetched = [e["shard_bytes"] / res["epoch_bytes"] for r in runs for e in r["epochs"]]
         out.append({"issue": 25, "target": f"{name}: fetched ≤ {g['fetched']:g}× the shard bytes an epoch reads",
                     "value": goals.spread_text(goals.spread(fetched), "{:.2f}"),
                     "met": goals.judge(fetched, g["fetched"], at_least=False)})  # fmt: skip
-        out.append({"issue": 25, "target": f"{name}: epoch time ≤ {g['vs_warm']:g}× a warm local epoch's",
-                    "value": goals.spread_text(goals.spread(ratios), "{:.2f}"),
-                    "met": goals.judge(ratios, g["vs_warm"], at_least=False)})  # fmt: skip
+        later = vs_warm(res, name)[1:]
+        cold = cold_ratios(res, name)
+        for what, ratios in (("the cold (first) epoch", cold), ("the later epochs", later)):
+            if not ratios:
+                continue
+            out.append({"issue": 25, "target": f"{name}: {what} ≤ {g['vs_warm']:g}× a warm local epoch's time",
+                        "value": goals.spread_text(goals.spread(ratios), "{:.2f}"),
+                        "met": goals.judge(ratios, g["vs_warm"], at_least=False)})  # fmt: skip
     return out
+
+
+def cold_ratios(res: dict, name: str) -> list[float]:
+    """The first epoch of every run of ``name`` from an empty local cache (``name`` and its ``, cold`` runs) over
+    the warm local epoch."""
+    first = vs_warm(res, name)[:1]
+    return first + vs_warm(res, f"{name}, cold")
 
 
 def markdown(res: dict) -> str:

@@ -14,6 +14,7 @@ import argparse
 import contextlib
 import http.client
 import json
+import socket
 import threading
 import time
 import urllib.parse
@@ -69,6 +70,9 @@ def make_handler(upstream: str, latency_s: float, link: Link, stats: Stats):
 
     class Handler(BaseHTTPRequestHandler):
         protocol_version = "HTTP/1.1"
+        # TCP_NODELAY: without it a response's headers and body leave as two writes, and Nagle's algorithm holds the
+        # second until the client's delayed ACK (~40 ms on loopback): every request paid that on top of the delay
+        disable_nagle_algorithm = True
 
         def log_message(self, *args) -> None:  # quiet
             pass
@@ -110,6 +114,8 @@ def make_handler(upstream: str, latency_s: float, link: Link, stats: Stats):
                 conn = getattr(local, "conn", None)
                 if conn is None:
                     conn = local.conn = http.client.HTTPConnection(target.hostname, target.port, timeout=300)
+                    conn.connect()
+                    conn.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # as above, towards moto
                 try:
                     conn.request(self.command, self.path, body=body or None, headers=headers)
                     resp = conn.getresponse()
