@@ -19,8 +19,10 @@ makes it safe with several loader workers and several processes:
 * **grace**: a file used within the last ``grace_s`` seconds (default 0.25) is not evicted: the time between a
   reader being handed a path and opening it. It is seconds, not minutes: a shuffled epoch touches every
   shard within minutes, and a longer grace let such an epoch overfill the cache tenfold (issue 25). Room a
-  fetch needs that only files in their grace hold is waited for (at most ``grace_s``), and so is room held by
-  other processes' downloads in flight (until they are in place and evictable). A file another process
+  fetch needs that only files in their grace hold is waited for, and so is room held by other processes'
+  downloads in flight (until they are in place and evictable): a file leaves its grace unless it is used again,
+  and readers waiting for room use nothing, so a fast uniform shuffle through a small bound (every file used
+  within the last ``grace_s``) waits instead of failing. A file another process
   already has open may go (unlinking leaves its open descriptor valid on POSIX); its blocks are freed when
   the reader closes it.
 """
@@ -44,7 +46,7 @@ LOW_WATER = 0.9
 TMP = ".tmp-"
 RESERVE = "reserve"  # ``.tmp-<pid>-<id>-reserve``: the bytes a download of ``.tmp-<pid>-<id>-<name>`` will take
 LOCKS = ".locks"
-IN_FLIGHT_WAIT_S = 600.0  # the longest a fetch waits for other downloads that hold the room it needs
+IN_FLIGHT_WAIT_S = 600.0  # the longest a fetch waits for room that downloads in flight or files in use hold
 STALE_TMP_S = 3600.0  # a temporary file of an unknown process, or of an older lyftprep, older than this goes
 _UNITS = {"": 1, "b": 1, "k": 10**3, "kb": 10**3, "m": 10**6, "mb": 10**6, "g": 10**9, "gb": 10**9, "t": 10**12,
           "tb": 10**12, "kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40}  # fmt: skip
@@ -166,8 +168,8 @@ class LocalMirror:
 
     def reserve(self, tmp: str, size: int) -> str:
         """Make room for ``size`` more bytes and hold it with a placeholder next to ``tmp`` (removed by the caller
-        once the file is in place). Room held only by files in their grace is waited for (at most ``grace_s``),
-        room held by other downloads in flight until they end (at most ``IN_FLIGHT_WAIT_S``); else a CacheError."""
+        once the file is in place). Room held by files in their grace or by other downloads in flight is waited
+        for (at most ``IN_FLIGHT_WAIT_S`` in all); room that only indices and map rasters hold is a CacheError."""
         folder, name = os.path.split(tmp)
         placeholder = os.path.join(folder, f"{TMP}{_tmp_id(name)}-{RESERVE}")
         start = time.time()
@@ -179,12 +181,12 @@ class LocalMirror:
                         fh.truncate(size)  # sparse: counted at its size, no blocks written
                     return placeholder
             waited = time.time() - start
-            if wait_s is not None and waited + wait_s <= self.grace_s + 0.05:
-                time.sleep(max(wait_s, 0.01))
-            elif in_flight and waited < IN_FLIGHT_WAIT_S:
-                time.sleep(0.02)  # another download holds the room: once it is in place it can be evicted
-            else:
+            if waited >= IN_FLIGHT_WAIT_S or (wait_s is None and not in_flight):
                 self._no_room(tmp, size, short)
+            # a file in its grace leaves it (used again: it is being read, and its reader moves on), another
+            # download in flight can be evicted once in place; waiting for the grace alone, then failing, made a
+            # uniform shuffle at a fast store's rate fail while every file was in use (bench_bucket_epoch)
+            time.sleep(min(max(wait_s, 0.01), 0.05) if wait_s is not None else 0.02)
 
     def _no_room(self, tmp: str, size: int, short: int) -> None:
         held = sum(e.size for e, _ in self.entries())

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import threading
+import time
 
 import pytest
 
@@ -157,6 +159,43 @@ def test_a_fetch_that_cannot_make_room_says_so_and_leaves_nothing(tmp_path):
         m.get(new, _writer(b"z" * 300, calls), size=300)
     assert calls == [] and not os.path.exists(new) and os.path.exists(index)
     assert sorted(os.listdir(os.path.dirname(new))) == []  # no placeholder, no temporary file
+
+
+def test_a_fetch_waits_for_room_that_files_in_use_hold_for_longer_than_their_grace(tmp_path):
+    """A uniform shuffle at a fast store's rate keeps every file of a small bound in its grace; a fetch then waits
+    until one leaves it (its reader moved on) instead of failing once one grace has passed."""
+    m = LocalMirror(str(tmp_path), max_bytes=1000, grace_s=0.02)
+    root = m.folder("s3://b/c")
+    used = _put(m, root, SHARD, 800, time.time() + 3600)  # in its grace for an hour: used, and used again
+    new = os.path.join(root, *SHARD.replace("s000000", "s000001").split("/"))
+    calls: list = []
+    outcome: list = []
+    looked = threading.Event()
+    make_room, tries = m._make_room, []
+
+    def counted(size: int):
+        tries.append(size)
+        if len(tries) >= 3:  # it has found no room, and looked again, twice
+            looked.set()
+        return make_room(size)
+
+    m._make_room = counted  # type: ignore[method-assign]
+
+    def fetch() -> None:
+        try:
+            outcome.append(m.get(new, _writer(b"n" * 300, calls), size=300))
+        except CacheError as exc:
+            outcome.append(exc)
+        looked.set()
+
+    fetcher = threading.Thread(target=fetch)
+    fetcher.start()
+    assert looked.wait(60)
+    assert outcome == [] and calls == [] and os.path.exists(used)  # waiting: neither failed nor evicted it
+    os.utime(used, (1000.0, 1000.0))  # no longer used: out of its grace
+    fetcher.join(60)
+    assert outcome == [new] and len(calls) == 1 and not os.path.exists(used)
+    assert _held(m) <= 1000
 
 
 def test_leftovers_of_a_dead_download_are_removed(tmp_path):
