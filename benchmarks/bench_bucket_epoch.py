@@ -49,7 +49,7 @@ LAYOUT_RECORD = REPO / "benchmarks" / "bucket_epoch_layout.json"
 
 from tests.cache.bucket_epoch import build_into, epoch_parts, run_epochs, through, write_bucket_catalog  # noqa: E402
 from tests.cache.proxy import delaying_proxy  # noqa: E402
-from tests.cache.s3 import DUMMY_ENV, S3, moto_server, new_bucket  # noqa: E402
+from tests.cache.s3 import DUMMY_ENV, PIDS, S3, moto_server, new_bucket  # noqa: E402
 
 
 def main() -> None:
@@ -95,7 +95,8 @@ def main() -> None:
             def row(name: str, proxy: str, **kw) -> None:
                 local = str(tmp / f"local-{len(rows)}")
                 run = run_epochs(through(catalog, proxy), s3.url(), proxy, local, workers=args.workers,
-                                 batch_size=args.batch_size, **kw)  # fmt: skip
+                                 batch_size=args.batch_size, cpu_of={"moto": PIDS[endpoint], "proxy": PIDS[proxy]},
+                                 **kw)  # fmt: skip
                 rows.append({"name": name, **dataclasses.asdict(run)})
                 shutil.rmtree(local, ignore_errors=True)
                 eps = ", ".join(f"{e.seconds:.1f} s ({e.shard_bytes / total:.2f}x)" for e in run.epochs)
@@ -168,13 +169,20 @@ def store_lines(res: dict) -> list[str]:
     ]
 
 
+def warm_rate(res: dict) -> float | None:
+    """Samples/s of the median warm local epoch, over both warm rows (every epoch but the one filling the cache):
+    they read local files only, so the proxy does not matter, and one row's two epochs alone moved with the load
+    (3.0 s against 5.1 s for the same epochs in one run)."""
+    warm = [r for r in res["rows"] if r["name"].endswith("warm local")]
+    rates = [e["samples"] / e["seconds"] for r in warm for e in r["epochs"][1:]]
+    return float(np.median(rates)) if rates else None
+
+
 def vs_warm(res: dict, name: str) -> list[float]:
-    """Seconds per sample of each epoch of row ``name`` over the median warm local epoch's (same proxy)."""
-    prefix = "delayed: " if name.startswith("delayed") else ""
-    warm = [e["samples"] / e["seconds"] for r in _rows(res, f"{prefix}warm local") for e in r["epochs"][1:]]
-    if not warm:
+    """Seconds per sample of each epoch of row ``name`` over the median warm local epoch's (:func:`warm_rate`)."""
+    base = warm_rate(res)
+    if base is None:
         return []
-    base = float(np.median(warm))
     return [base / (e["samples"] / e["seconds"]) for r in _rows(res, name) for e in r["epochs"]]
 
 
@@ -224,20 +232,15 @@ def markdown(res: dict) -> str:
         "| blocks | +open |",
         "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    warm: dict[bool, float] = {}
-    for r in res["rows"]:
-        if r["name"].endswith("warm local"):
-            rates = [e["samples"] / e["seconds"] for e in r["epochs"][1:]]
-            warm[r["name"].startswith("delayed")] = float(np.median(rates))
+    warm = warm_rate(res)
     summary = []
     for r in res["rows"]:
-        delayed = r["name"].startswith("delayed")
         ratios = []
         for k, e in enumerate(r["epochs"]):
             if r["name"].endswith("warm local") and k == 0:
                 continue  # the filling epoch
             rate = e["samples"] / e["seconds"]
-            vs = warm[delayed] / rate if delayed in warm else float("nan")
+            vs = warm / rate if warm else float("nan")
             ratios.append(vs)
             read = total * e["samples"] / r["per_epoch"]
             window = f" ({r['window']})" if r["window"] else ""
@@ -257,7 +260,27 @@ def markdown(res: dict) -> str:
             f"{max(ratios):.2f}× |"
         )
     lines += ["", "| run | epochs | vs warm: min | median | max |", "|---|---:|---:|---:|---:|", *summary]
-    return "\n".join([*lines, "", *projection(res), *layout_lines(res.get("layout_cold"))])
+    return "\n".join([*lines, *cpu_lines(res), "", *projection(res), *layout_lines(res.get("layout_cold"))])
+
+
+def cpu_lines(res: dict) -> list[str]:
+    """Where an epoch's time goes: CPU seconds of each process (this one: the loader's dispatch, the prefetch
+    threads, the cache sampler; the workers; moto; the proxy) against the two cores' wall seconds."""
+    rows = [r for r in res["rows"] if r["epochs"] and r["epochs"][0].get("cpu")]
+    if not rows:
+        return []
+    names = ("main", "workers", "moto", "proxy")
+    lines = ["", "CPU seconds an epoch (median over the row's epochs; the warm rows without their filling epoch), and "
+             "all of it over 2 cores × the epoch's seconds:", "",
+             "| run | s | " + " | ".join(names) + " | CPU ÷ (2 × s) |",
+             "|---|---:|" + "---:|" * (len(names) + 1)]  # fmt: skip
+    for r in rows:
+        eps = r["epochs"][1:] if r["name"].endswith("warm local") else r["epochs"]
+        sec = float(np.median([e["seconds"] for e in eps]))
+        cpu = {n: float(np.median([e["cpu"].get(n, 0.0) for e in eps])) for n in names}
+        busy = float(np.median([sum(e["cpu"].values()) / (2 * e["seconds"]) for e in eps]))
+        lines.append(f"| {r['name']} | {sec:.1f} | " + " | ".join(f"{cpu[n]:.1f}" for n in names) + f" | {busy:.2f} |")
+    return lines
 
 
 LAYOUT_ROWS = ("warm local", "shard-aware", "delayed: warm local", "delayed: shard-aware")

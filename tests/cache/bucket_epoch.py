@@ -129,6 +129,7 @@ class Epoch:
     shard_gets: int
     shards_fetched: int  # distinct shard files
     requests: int
+    cpu: dict[str, float] = field(default_factory=dict)  # CPU seconds of the epoch: "main", "workers", and others
 
 
 @dataclass
@@ -146,10 +147,15 @@ class Run:
 
 def run_epochs(catalog: Path, url: str, proxy: str, local_cache: str, bound: int, order: str = "auto",
                epochs: int = 2, batch_size: int = 4, workers: int = 2, seed: int = 0,
-               prefetch: bool = True, max_samples: int | None = None) -> Run:  # fmt: skip
+               prefetch: bool = True, max_samples: int | None = None,
+               cpu_of: dict[str, int] | None = None) -> Run:  # fmt: skip
     """``epochs`` shuffled epochs of ``ShardDataset.epoch_sampler(order=order)`` through a ``ShardLoader`` of
     ``workers`` processes (started and set up before any clock), from a local cache at ``local_cache`` of ``bound``
-    bytes; ``prefetch=False``: the same order without its prefetch thread (every shard fetched by the reader)."""
+    bytes; ``prefetch=False``: the same order without its prefetch thread (every shard fetched by the reader);
+    ``cpu_of``: other processes (name → pid: the store, the proxy) whose CPU time each epoch records beside this
+    process's and the workers'."""
+    import psutil
+
     from lyftprep.catalog import Catalog
     from lyftprep.torch import ShardDataset
     from lyftprep.torch.loader import ShardLoader
@@ -164,22 +170,30 @@ def run_epochs(catalog: Path, url: str, proxy: str, local_cache: str, bound: int
         if not loader.wait_ready():
             raise RuntimeError("the loader's workers did not start")
         usage = CacheUsage(local_cache, [p.pid for p in loader._procs] + [os.getpid()])
+        procs = {"main": [psutil.Process()], "workers": [psutil.Process(p.pid) for p in loader._procs]}
+        procs |= {name: [psutil.Process(pid)] for name, pid in (cpu_of or {}).items()}
+
+        def cpu() -> dict[str, float]:
+            return {name: sum(sum(p.cpu_times()[:2]) for p in ps) for name, ps in procs.items()}
+
         fetch_stats(proxy, reset=True)
         with usage:
             for e in range(epochs):
                 sampler.set_epoch(e)
+                c0 = cpu()
                 t0, n = time.perf_counter(), 0
                 for batch in loader:
                     n += int(batch["sample_id"].shape[0])
                     if max_samples is not None and n >= max_samples:
                         break
                 seconds = time.perf_counter() - t0
+                used = {k: v - c0[k] for k, v in cpu().items()}
                 if hasattr(sampler, "stop"):
                     sampler.stop()
                 stats = fetch_stats(proxy, reset=True)
                 shard = {k: v for k, v in stats["gets"].items() if k.endswith(READ_PARTS)}
                 got, gets = sum(v[1] for v in shard.values()), sum(v[0] for v in shard.values())
-                run.epochs.append(Epoch(seconds, n, got, gets, len(shard), stats["requests"]))
+                run.epochs.append(Epoch(seconds, n, got, gets, len(shard), stats["requests"], used))
         usage.sample()
     run.max_files, run.max_disk, run.usage_samples = usage.files, usage.disk, usage.samples
     run.max_listed_disk = usage.listed_disk

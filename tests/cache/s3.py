@@ -44,6 +44,9 @@ def moto_server(start_timeout_s: float = 30.0) -> Iterator[str]:
         remote._INSTALLED.clear()
 
 
+PIDS: dict[str, int] = {}  # URL -> pid of each running loopback_process (benchmarks read their CPU time)
+
+
 @contextlib.contextmanager
 def loopback_process(args, what: str, start_timeout_s: float = 30.0) -> Iterator[str]:
     """``python <args(port)>`` serving on 127.0.0.1 and a free port; yields its URL once it accepts connections.
@@ -65,8 +68,11 @@ def loopback_process(args, what: str, start_timeout_s: float = 30.0) -> Iterator
                 if proc.poll() is not None or time.monotonic() > deadline:
                     raise RuntimeError(f"{what} did not start on 127.0.0.1:{port}") from None
                 time.sleep(0.05)
-        yield f"http://127.0.0.1:{port}"
+        url = f"http://127.0.0.1:{port}"
+        PIDS[url] = proc.pid
+        yield url
     finally:
+        PIDS.pop(f"http://127.0.0.1:{port}", None)
         proc.terminate()
         try:
             proc.wait(timeout=10)
