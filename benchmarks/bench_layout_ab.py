@@ -18,7 +18,15 @@ and doing the same work at one thread:
 - **build**: CPU (``time.process_time``) of that real-scene build per frame.
 - **loading per core**: ``ShardDataset[i]`` compact track-free / hybrid / track-based under ``none``, an
   identity-switch setting and a tracker setting, every sample in a fresh seeded random order per pass, CPU per
-  sample, median of ``--passes`` passes after a warm-up pass.
+  sample, ``--passes`` passes after a warm-up pass; each twice: **cached** (the worker's per-process trajectory
+  blocks kept: a loader that stays in a scene a while; after the warm-up the one-scene sample's blocks are all
+  cached) and **cache missing** (the reader's trajectory cache emptied before every sample, so every sample
+  reads and decodes its blocks: a shuffle over more scenes than a worker keeps, as on train_full; code without
+  such a cache, the baseline, reads its per-sample arrays either way).
+
+The loading ratio of a form is one per pass (``goals.paired_ratios``: pass *i* of the current code's round over
+pass *i* of the baseline's in the same round), judged against 1 (no slower) on its spread; so is the build's.
+The script prints the section's Markdown and writes the runs, the ratios and the targets to ``--out``.
 """
 
 from __future__ import annotations
@@ -34,9 +42,11 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parents[1]
+
 SAMPLE = Path(os.environ.get("LYFTPREP_SHARED", HERE.parent / "shared")) / "data" / "lyft-sample"
 LOAD_SETTINGS = ("none", "idswitch-p0.01-1", "tracker-lyft-10hz")
 KINDS = ("trackfree", "hybrid", "trackbased")
+MODES = ("cached", "missing")  # the reader's trajectory blocks kept between samples, or emptied before each
 BASELINE_REV = "478c231"  # main before the tracks diffs and the Parquet encodings (issue 24)
 
 
@@ -82,24 +92,30 @@ def _worker(code: Path, out: Path, passes: int, with_sample: bool) -> None:
             raise SystemExit(f"real build failed: {rep.failures[0]}")
         real = account(Path(cfg.cache), "real", benchmarks.zarr_v2_chunk_bytes(SAMPLE / "single_scene.zarr"))
         res["real"] = real
-        res["build_cpu_ms_per_frame"] = 1e3 * build_cpu / 248
+        res["build_cpu_ms_per_frame"] = 1e3 * build_cpu / _n_frames(SAMPLE / "single_scene.zarr")
         cat = Catalog.open(str(path))
         load: dict = {}
-        for setting in LOAD_SETTINGS:
-            for kind in KINDS:
-                ds = ShardDataset(cat, "real", setting, inputs=kind, compact=True)
-                n = len(ds)
-                rng = np.random.default_rng(0)
-                per = []
-                for p in range(passes + 1):
-                    order = rng.permutation(n)
-                    c0 = time.process_time()
-                    for i in order:
-                        ds[int(i)]
-                    if p:
-                        per.append(1e3 * (time.process_time() - c0) / n)
-                load[f"{setting}/{kind}"] = statistics.median(per)
+        for mode in MODES:
+            for setting in LOAD_SETTINGS:
+                for kind in KINDS:
+                    ds = ShardDataset(cat, "real", setting, inputs=kind, compact=True)
+                    blocks = getattr(getattr(ds, "reader", None), "_trajectories", None)  # None: no such cache
+                    clear = blocks.clear if mode == "missing" and blocks is not None else None
+                    n = len(ds)
+                    rng = np.random.default_rng(0)
+                    per = []
+                    for p in range(passes + 1):
+                        order = rng.permutation(n).tolist()
+                        c0 = time.process_time()
+                        for i in order:
+                            if clear is not None:
+                                clear()
+                            ds[i]
+                        if p:
+                            per.append(1e3 * (time.process_time() - c0) / n)
+                    load[f"{mode}/{setting}/{kind}"] = per
         res["load_cpu_ms_per_sample"] = load
+        res["trajectory_cache"] = blocks is not None
         if with_sample:
             cfg = load_catalog(HERE / "catalog.yaml", cache=str(tmp / "cache-sample"))
             rep = run_build(cfg, workers=0, progress=False, log=lambda *a: None)
@@ -131,6 +147,7 @@ def _summary(runs: list[dict]) -> dict:
                 },
             }
     out["build_cpu_ms_per_frame"] = [r["build_cpu_ms_per_frame"] for r in runs]
+    out["trajectory_cache"] = first.get("trajectory_cache", False)
     out["load_cpu_ms_per_sample"] = {
         k: [r["load_cpu_ms_per_sample"][k] for r in runs] for k in runs[0]["load_cpu_ms_per_sample"]
     }
@@ -153,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         _worker(args.worker, args.worker_out, args.passes, args.with_sample)
         return 0
     with tempfile.TemporaryDirectory(prefix="lyftprep-ab-base-") as base:
+        args.baseline_given = args.baseline is not None
         if args.baseline is None:
             args.baseline = _checkout(args.baseline_rev, Path(base))
         return _compare(args)
@@ -184,13 +202,173 @@ def _compare(args: argparse.Namespace) -> int:
                 print(f"(round {r} {name} done)", file=sys.stderr)
     res = {
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "baseline_rev": None if args.baseline_given else args.baseline_rev,
+        "rounds": args.rounds,
+        "passes": args.passes,
         "runs": {k: _summary(v) for k, v in runs.items()},
     }
-    text = json.dumps(res, indent=1)
-    print(text)
+    res["ab"] = _ratios(runs)
+    res["targets"] = _targets(res)
+    print(_markdown(res))
     if args.out:
-        args.out.write_text(text)
+        args.out.write_text(json.dumps(res, indent=1))
     return 0
+
+
+def _goals():
+    """``benchmarks.goals``, imported in the parent only (a worker binds lyftprep to its checkout before anything
+    of this repo is imported)."""
+    if str(HERE) not in sys.path:
+        sys.path.insert(0, str(HERE))
+    from benchmarks import goals
+
+    return goals
+
+
+def _n_frames(store: Path) -> int:
+    return int(json.loads((store / "frames" / ".zarray").read_text())["shape"][0])
+
+
+def _ratios(runs: dict[str, list[dict]]) -> dict:
+    """Per loading configuration and for the build: the current code's spread, the baseline's, and one ratio per
+    pass (current ÷ baseline, pass *i* of the same round: ``goals.paired_ratios``)."""
+    out: dict = {"load": {}}
+    for key in runs["current"][0]["load_cpu_ms_per_sample"]:
+        cur = [r["load_cpu_ms_per_sample"][key] for r in runs["current"]]
+        # the baseline has no trajectory cache: its "missing" passes are its cached ones' twins (measured again)
+        base = [r["load_cpu_ms_per_sample"][key] for r in runs["baseline"]]
+        out["load"][key] = {
+            "current": _goals().spread(v for p in cur for v in p),
+            "baseline": _goals().spread(v for p in base for v in p),
+            "ratio": _goals().spread(_goals().paired_ratios(cur, base)),
+        }
+    cur = [[r["build_cpu_ms_per_frame"]] for r in runs["current"]]
+    base = [[r["build_cpu_ms_per_frame"]] for r in runs["baseline"]]
+    out["build"] = {"current": _goals().spread(v for p in cur for v in p),
+                    "baseline": _goals().spread(v for p in base for v in p),
+                    "ratio": _goals().spread(_goals().paired_ratios(cur, base))}  # fmt: skip
+    return out
+
+
+def _form(ab: dict, mode: str, kind: str) -> dict:
+    """One form's ratios over the loading settings, pooled: min of the mins, median of the medians, max."""
+    rs = [v["ratio"] for k, v in ab["load"].items() if k.startswith(f"{mode}/") and k.endswith(f"/{kind}")]
+    rs = [r for r in rs if r]
+    if not rs:
+        return {}
+    return {"min": min(r["min"] for r in rs), "median": statistics.median(r["median"] for r in rs),
+            "max": max(r["max"] for r in rs), "n": sum(r["n"] for r in rs)}  # fmt: skip
+
+
+def _targets(res: dict) -> list[dict]:
+    cur, base, ab = res["runs"]["current"], res["runs"]["baseline"], res["ab"]
+    out = []
+    for name, what in (("real", "real scene"), ("sample", "8-scene synthetic sample")):
+        if name in cur:
+            v, was = cur[name]["cache_vs_raw"], base.get(name, {}).get("cache_vs_raw")
+            target = f"whole cache ≤ 4× the raw zarr, all 14 settings, frame_stride 1 ({what})"
+            out.append({"issue": 24, "target": target,
+                        "value": f"{v:.2f}×" + (f" (was {was:.2f}×)" if was else ""),
+                        "met": _goals().judge(v, 4.0, at_least=False)})  # fmt: skip
+    if "real" in cur:
+        ext = cur["real"]["extra_setting_bytes_per_sample"]
+        switch = max(b for k, b in ext.items() if k.startswith("idswitch"))
+        trackers = max(b for k, b in ext.items() if k.startswith("tracker"))
+        out.append({"issue": 24, "target": "each further identity-switch setting ≤ 0.3 kB a sample (real scene, max)",
+                    "value": f"{switch:.0f} B", "met": _goals().judge(switch, 300, at_least=False)})  # fmt: skip
+        out.append({"issue": 24, "target": "each tracker setting ≤ 1 kB a sample (real scene, max)",
+                    "value": f"{trackers:.0f} B", "met": _goals().judge(trackers, 1000, at_least=False)})  # fmt: skip
+    for mode, what in (("cached", "trajectory blocks in the worker's cache"),
+                       ("missing", "trajectory blocks not cached (every sample decodes its blocks)")):  # fmt: skip
+        forms = {k: _form(ab, mode, k) for k in KINDS}
+        forms = {k: f for k, f in forms.items() if f}
+        if not forms:
+            continue
+        lo, hi = min(f["min"] for f in forms.values()), max(f["max"] for f in forms.values())
+        value = ", ".join(f"{k} {f['min']:.2f} / {f['median']:.2f} / {f['max']:.2f}" for k, f in forms.items())
+        out.append({"issue": 24, "target": f"loading per core no slower than the layout before (compact, shuffled; "
+                    f"{what}): current ÷ before per pass, min / median / max", "value": value,
+                    "met": _goals().judge([lo, hi], 1.0, at_least=False)})  # fmt: skip
+    b = ab["build"]["ratio"]
+    if b:
+        out.append({"issue": 24, "target": "build per frame no slower than the layout before (real scene, 14 settings)",
+                    "value": f"{b['min']:.2f} / {b['median']:.2f} / {b['max']:.2f} per round",
+                    "met": _goals().judge([b["min"], b["max"]], 1.0, at_least=False)})  # fmt: skip
+    return out
+
+
+def _sp(s: dict | None, fmt: str = "{:.2f}") -> str:
+    if not s:
+        return "–"
+    return " / ".join(fmt.format(s[k]) for k in ("min", "median", "max"))
+
+
+def _markdown(res: dict) -> str:
+    cur, base, ab = res["runs"]["current"], res["runs"]["baseline"], res["ab"]
+    rev = res.get("baseline_rev") or "the given baseline checkout"
+    lines = [
+        f'{res["date"]}: this checkout against {rev} ("before"), {res["rounds"]} alternating rounds of one fresh '
+        f"process per code version, {res['passes']} timed passes per loading configuration after a warm-up. The "
+        "study's features (512², 0.25 m/px, P = 11, F = 50), `frame_stride` 1, all 14 settings of `catalog.yaml`, "
+        "built in-process at one thread. Samples are equal bit for bit to the frozen references "
+        "(tests/shards/test_layout_equality.py).",
+        "",
+    ]
+    if "real" in cur:
+        lines += ["| | real scene: before | after | 8-scene synthetic sample: before | after |",
+                  "|---|---:|---:|---:|---:|"]  # fmt: skip
+
+        def row(label: str, get, fmt: str) -> str:
+            cells = []
+            for name in ("real", "sample"):
+                for side in (base, cur):
+                    v = get(side[name]) if name in side else None
+                    cells.append(fmt.format(v) if v is not None else "–")
+            return f"| {label} | " + " | ".join(cells) + " |"
+
+        lines += [
+            row("samples", lambda a: a["n_samples"], "{:,}"),
+            row("**whole cache ÷ raw zarr (14 settings, map raster, indices)**", lambda a: a["cache_vs_raw"],
+                "**{:.2f}×**"),
+            row("whole cache", lambda a: a["cache_bytes"] / 1e6, "{:.2f} MB"),
+            row("raw zarr (chunk files)", lambda a: a["raw_zarr_bytes"] / 1e6, "{:.3f} MB"),
+            row("one `none` sample (static + none + indices)", lambda a: a["none_sample_bytes"] / 1e3, "{:.2f} kB"),
+            row("each further identity-switch setting, per sample (max)",
+                lambda a: max(v for k, v in a["extra_setting_bytes_per_sample"].items() if k.startswith("idswitch")),
+                "{:.0f} B"),
+            row("each tracker setting, per sample (max)",
+                lambda a: max(v for k, v in a["extra_setting_bytes_per_sample"].items() if k.startswith("tracker")),
+                "{:.0f} B"),
+        ]  # fmt: skip
+        lines += ["", "The static group's arrays now (real scene, bytes a sample):", "", "| field | bytes a sample |",
+                  "|---|---:|"]  # fmt: skip
+        lines += [f"| {k} | {v:,.0f} |" for k, v in cur["real"]["static_fields_per_sample"].items()]
+        lines.append("")
+    lines += [
+        "Loading per core, CPU ms a sample (min / median / max over every pass of every round) and the ratio after ÷ "
+        "before (one per pass, pass *i* of the same round). **cached**: the worker's trajectory blocks kept (after "
+        "the warm-up, every block of the one-scene sample is cached); **missing**: the reader's trajectory cache "
+        "emptied before every sample, so each sample reads and decodes its blocks (a shuffle over more scenes than "
+        "a worker keeps). "
+        + ("The baseline has no trajectory cache: its two rows are the same work measured twice."
+           if not base.get("trajectory_cache") else ""),
+        "",
+        "| blocks | setting | form | before ms | after ms | after ÷ before |",
+        "|---|---|---|---:|---:|---:|",
+    ]  # fmt: skip
+    for key, v in ab["load"].items():
+        mode, setting, kind = key.split("/")
+        lines.append(f"| {mode} | {setting} | {kind} | {_sp(v['baseline'])} | {_sp(v['current'])} | "
+                     f"{_sp(v['ratio'])} |")  # fmt: skip
+    lines += ["", "Per form, pooled over the three settings (min of the minima / median of the medians / max):", "",
+              "| form | cached: after ÷ before | missing: after ÷ before |", "|---|---:|---:|"]  # fmt: skip
+    for kind in KINDS:
+        lines.append(f"| {kind} | {_sp(_form(ab, 'cached', kind))} | {_sp(_form(ab, 'missing', kind))} |")
+    b = ab["build"]
+    lines += ["", "Build CPU per frame (real scene, 14 settings, one per round): before "
+              f"{_sp(b['baseline'], '{:.1f}')} ms, after {_sp(b['current'], '{:.1f}')} ms, "
+              f"after ÷ before {_sp(b['ratio'])}."]  # fmt: skip
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

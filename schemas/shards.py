@@ -87,11 +87,14 @@ BOX_COLUMNS = ("step", "slot", "pool_index")
 EGO_COLUMNS = ("x_m", "y_m", "avail")
 TRAJECTORY_COLUMNS = ("first_block", "n_blocks")
 TRAJECTORY_HEADER_COLUMNS = ("scene_index", "first_frame", "first_row", "n_tracks")
+# a trajectory block's agent-track rows (traj_agents): the float64 world centroid's bits as int32 words, the
+# float32 world yaw's bits, the dataset track's dense rank, the row's place in the block
+TRAJECTORY_AGENT_COLUMNS = ("x_lo", "x_hi", "y_lo", "y_hi", "yaw_bits", "track", "row")
 
 # Identity-free tensors of every sample of a shard (written once per source, whatever the noise settings).
 STATIC = ArrayGroup(
     name="static",
-    version=6,
+    version=7,
     doc="identity-free per-sample tensors",
     arrays=(
         ArrayField(
@@ -180,32 +183,36 @@ STATIC = ArrayGroup(
             "(BEV positions of every agent row of frames t … t-P+1) and the targets are rebuilt from them on read",
             TRAJECTORY_COLUMNS,
         ),
-        # trajectory blocks: every agent row of 16 consecutive frames of one scene (frames some sample's window
-        # covers), in storage order; one chunk per block
+        # trajectory blocks: the agent rows of 16 consecutive frames of one scene (frames some sample's window
+        # covers), in storage order, in two parts that a sample reads apart (lyftprep.features.trajectory_table);
+        # one chunk per block
         ArrayField(
             "traj_frames",
             "int64",
             ("BH",),
             "the block: its scene, first scene-relative frame, the scene-relative agent row of its first row and the "
             "scene's number of dataset tracks (TRAJECTORY_HEADER_COLUMNS), then the agent rows of each of its 16 "
-            "frames (0 past the scene's end)",
+            "frames, then the agent-track rows (traj_agents) of each (0 past the scene's end)",
             per="block",
         ),
         ArrayField(
             "traj_xy",
             "float64",
             (2, "N"),
-            "world centroid x (first row), y (second) of each of the block's rows in storage order (what the pool "
-            "and the targets are transformed from, bit for bit); 0 pads",
+            "world centroid x (first row), y (second) of every row of the block in storage order: what the pool is "
+            "transformed from, bit for bit (read for a sample's pool frames t-P+1 … t only); 0 pads",
             per="block",
         ),
         ArrayField(
-            "traj_yaw_track",
+            "traj_agents",
             "int32",
-            (2, "N"),
-            "per row: the bits of its float32 world yaw (first row; view as float32), the dense rank of its "
-            "dataset track id in the scene (second; what finds a track's future rows); 0 pads. One array for "
-            "both, so a block is three reads",
+            (len(TRAJECTORY_AGENT_COLUMNS), "NA"),
+            "the block's rows of the agent tracks (the dataset tracks that are an agent of some sample of the "
+            "scene), in storage order: the bits of the float64 world centroid as four int32 words (x low, x high, "
+            "y low, y high), of the float32 world yaw, the track's dense rank in the scene (what finds a track's "
+            "future rows) and the row's place in the block; what the targets are computed from, bit for bit "
+            "(read for frames t … t+F); 0 pads",
+            TRAJECTORY_AGENT_COLUMNS,
             per="block",
         ),
     ),

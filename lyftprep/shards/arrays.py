@@ -448,21 +448,33 @@ class ArrayGroupReader:
         except FileNotFoundError:
             raise CacheError(f"shard file '{self.path}'", "missing (rerun `lyftprep build`)") from None
 
-    def _read_fast(self, entry: OpenFile, name: str, sample: int, out: np.ndarray | None) -> np.ndarray:
+    def read_chunks(self, names: tuple[str, ...] | list[str], first: int, n: int) -> dict[str, list[np.ndarray]]:
+        """Chunks ``first`` … ``first + n − 1`` of several arrays (name → list of arrays): per array one read of
+        their index entries and one of their bytes (the writer appends a shard's chunks in order, so consecutive
+        chunks lie together), not two reads per chunk — a reader's consecutive trajectory blocks."""
+        first, n = int(first), int(n)
+        try:
+            with self._opened() as entry:
+                if entry.parsed is None:
+                    return {name: [self._read_zarr(name, c, None) for c in range(first, first + n)] for name in names}
+                return {name: self._read_span(entry, name, first, n) for name in names}
+        except FileNotFoundError:
+            raise CacheError(f"shard file '{self.path}'", "missing (rerun `lyftprep build`)") from None
+
+    def _index_entries(self, entry: OpenFile, name: str, first: int, n: int) -> tuple[_ArrayLayout, bytes, int]:
+        """The array's layout, the raw (offset, nbytes) index entries of its chunks ``first`` … ``first + n − 1``
+        (the whole index checked against its crc32c once per open file) and the size of its chunk data."""
         layout: GroupLayout = entry.parsed
         a = layout.arrays.get(name)
         if a is None:
             a = self._array_layout(layout, name)  # raises, naming the array
-        n = a.n or layout.n_samples or 1
-        if not 0 <= sample < n:
-            raise IndexError(f"{'block' if a.n else 'sample'} {sample} of a shard of {a.n or layout.n_samples}")
-        if out is None:
-            out = np.empty(a.inner, dtype=a.dtype)
-        elif out.shape != a.inner or out.dtype != a.dtype or not out.flags.c_contiguous:
-            raise ValueError(f"out must be a C-contiguous {a.dtype} array of shape {a.inner}")
-        index_at = a.offset + a.size - 4 - 16 * n
+        total = a.n or layout.n_samples or 1
+        if n < 1 or not (0 <= first and first + n <= total):
+            what = "block" if a.n else "sample"
+            raise IndexError(f"{what} {first if n == 1 else f'{first}-{first + n - 1}'} of a shard of {total}")
+        index_at = a.offset + a.size - 4 - 16 * total
         if name not in entry.checked:  # once per open file: the whole index against its crc32c
-            raw = read_exact(entry, 16 * n + 4, index_at, f"array '{name}' shard index")
+            raw = read_exact(entry, 16 * total + 4, index_at, f"array '{name}' shard index")
             if crc32c_value(raw[:-4]) != int.from_bytes(raw[-4:], "little"):
                 raise CacheError(f"shard file '{self.path}', array '{name}'", "index checksum mismatch (corrupt file)")
             entry.checked.add(name)
@@ -470,24 +482,57 @@ class ArrayGroupReader:
                 entry.indices[name] = raw
         kept = entry.indices.get(name) if isinstance(entry, RangedFile) else None
         if kept is not None:
-            raw = kept[16 * sample : 16 * sample + 16]
+            raw = kept[16 * first : 16 * (first + n)]
         else:
-            raw = read_exact(entry, 16, index_at + 16 * sample, f"array '{name}' index entry")
+            raw = read_exact(entry, 16 * n, index_at + 16 * first, f"array '{name}' index entry")
+        return a, raw, a.size - 16 * total - 4
+
+    def _decode(self, name: str, chunk: int, raw: bytes | memoryview, out: np.ndarray) -> np.ndarray:
+        try:
+            got = decode_into(raw, out)
+        except zstandard.ZstdError as exc:
+            raise CacheError(f"shard file '{self.path}', array '{name}'", f"undecodable chunk {chunk}: {exc}") from exc
+        if got != out.nbytes:
+            raise CacheError(
+                f"shard file '{self.path}', array '{name}'", f"chunk {chunk} decodes to {got} bytes, not {out.nbytes}"
+            )
+        return out
+
+    def _read_fast(self, entry: OpenFile, name: str, sample: int, out: np.ndarray | None) -> np.ndarray:
+        a, raw, data_size = self._index_entries(entry, name, sample, 1)
+        if out is None:
+            out = np.empty(a.inner, dtype=a.dtype)
+        elif out.shape != a.inner or out.dtype != a.dtype or not out.flags.c_contiguous:
+            raise ValueError(f"out must be a C-contiguous {a.dtype} array of shape {a.inner}")
         offset, nbytes = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:], "little")
         if offset == _EMPTY_CHUNK:
             out.fill(0)
             return out
-        if offset + nbytes > a.size - 16 * n - 4:
+        if offset + nbytes > data_size:
             raise CacheError(f"shard file '{self.path}', array '{name}'", f"chunk {sample} lies outside its shard")
         raw = read_exact(entry, nbytes, a.offset + offset, f"array '{name}' chunk {sample}")
-        try:
-            got = decode_into(raw, out)
-        except zstandard.ZstdError as exc:
-            raise CacheError(f"shard file '{self.path}', array '{name}'", f"undecodable chunk {sample}: {exc}") from exc
-        if got != out.nbytes:
-            raise CacheError(
-                f"shard file '{self.path}', array '{name}'", f"chunk {sample} decodes to {got} bytes, not {out.nbytes}"
-            )
+        return self._decode(name, sample, raw, out)
+
+    def _read_span(self, entry: OpenFile, name: str, first: int, n: int) -> list[np.ndarray]:
+        a, raw, data_size = self._index_entries(entry, name, first, n)
+        index = [(int.from_bytes(raw[k : k + 8], "little"), int.from_bytes(raw[k + 8 : k + 16], "little"))
+                 for k in range(0, 16 * n, 16)]  # fmt: skip
+        written = [(offset, nbytes) for offset, nbytes in index if offset != _EMPTY_CHUNK]
+        out = [np.zeros(a.inner, dtype=a.dtype) if offset == _EMPTY_CHUNK else np.empty(a.inner, dtype=a.dtype)
+               for offset, _ in index]  # fmt: skip
+        if not written:
+            return out
+        lo, hi = min(o for o, _ in written), max(o + b for o, b in written)
+        for k, (offset, nbytes) in enumerate(index):
+            if offset != _EMPTY_CHUNK and offset + nbytes > data_size:
+                where = f"shard file '{self.path}', array '{name}'"
+                raise CacheError(where, f"chunk {first + k} lies outside its shard")
+        if hi - lo > 2 * sum(b for _, b in written):  # not lying together (another writer): chunk by chunk
+            return [self._read_fast(entry, name, first + k, o) for k, o in enumerate(out)]
+        span = memoryview(read_exact(entry, hi - lo, a.offset + lo, f"array '{name}' chunks {first}-{first + n - 1}"))
+        for k, (offset, nbytes) in enumerate(index):
+            if offset != _EMPTY_CHUNK:
+                self._decode(name, first + k, span[offset - lo : offset - lo + nbytes], out[k])
         return out
 
     def _zarr_group(self) -> Any:

@@ -28,9 +28,10 @@ from lyftprep.features.samples import (
 )
 from lyftprep.features.selection import in_l5kit_population, sample_frames
 from lyftprep.features.trajectory_table import (
-    BLOCK_FRAMES,
-    HEADER,
+    FRAMES_LEN,
+    agent_tracks,
     encode_block,
+    max_block_agent_rows,
     max_block_rows,
     sample_blocks,
     scene_blocks,
@@ -53,6 +54,7 @@ class ShardPlan:
     structures: tuple[list[SampleStructure], ...] = ()
     light_states: tuple[list[np.ndarray], ...] = ()  # per scene, per sample: the packed traffic-light state
     blocks: tuple[list[int], ...] = ()  # per scene, the trajectory blocks its samples' windows touch
+    agent_tracks: tuple[np.ndarray, ...] = ()  # per scene, its agent tracks (features.trajectory_table)
 
     @property
     def n_samples(self) -> int:
@@ -72,8 +74,8 @@ def plan_shard(
     """Count agents, pool rows, boxes, slots and lit light groups of every sample (cheap: no rasters).
 
     ``chosen_frames``: per scene, its sample frames (a source's ``mask:``); default :func:`sample_frames`."""
-    a_max = r_max = b_max = s_max = t_max = n_max = 1
-    frames, structures, lights, blocks = [], [], [], []
+    a_max = r_max = b_max = s_max = t_max = n_max = na_max = 1
+    frames, structures, lights, blocks, agents = [], [], [], [], []
     for k, scene in enumerate(scenes):
         fr = sample_frames(scene.n_frames, params) if chosen_frames is None else chosen_frames[k]
         frames.append(fr)
@@ -81,6 +83,9 @@ def plan_shard(
         n_max = max(n_max, max_block_rows(scene, blocks[-1]))
         st = sample_structures(scene, params, fr)
         structures.append(st)
+        ranks, n_tracks = track_ranks(scene)
+        agents.append(agent_tracks(ranks, n_tracks, [s.rows for s in st]))
+        na_max = max(na_max, max_block_agent_rows(scene, blocks[-1], ranks, agents[-1]))
         tl = [_light_state(light_state, scene, int(t)) for t in fr]
         lights.append(tl)
         for s, state in zip(st, tl):
@@ -101,10 +106,11 @@ def plan_shard(
         "F": params.future_steps,
         "H": h,
         "W": w,
-        "BH": HEADER + BLOCK_FRAMES,
+        "BH": FRAMES_LEN,
         "N": n_max,
+        "NA": na_max,
     }
-    return ShardPlan(tuple(frames), dims, tuple(structures), tuple(lights), tuple(blocks))
+    return ShardPlan(tuple(frames), dims, tuple(structures), tuple(lights), tuple(blocks), tuple(agents))
 
 
 def _light_state(fn: LightStateFn | None, scene: Scene, t: int) -> np.ndarray:
@@ -204,10 +210,12 @@ def write_static_shard(
     agents["offset"] = []
     offset = first_block = 0
     p, f = params.history_steps, params.future_steps
-    for scene, frames, lights, blocks in zip(scenes, plan.frames, plan.light_states, plan.blocks):
+    for scene, frames, lights, blocks, agent in zip(
+        scenes, plan.frames, plan.light_states, plan.blocks, plan.agent_tracks, strict=True
+    ):
         ranks, n_tracks = track_ranks(scene)
         for j in blocks:
-            writer.add_block(encode_block(scene, j, ranks, n_tracks))
+            writer.add_block(encode_block(scene, j, ranks, n_tracks, agent))
         for s, tl in zip(static_samples(scene, params, frames, reuse_labels=True), lights):
             b, nb = sample_blocks(s.frame_index, scene.n_frames, p, f, blocks)
             trajectory = np.array([first_block + b, nb], dtype=np.int32)

@@ -340,8 +340,8 @@ class SampleReader:
         ids = arrays["agent_ids"][:a]
         shard = int(rec["shard_index"])
         first, n_blocks = (int(v) for v in arrays["trajectory"])
-        traj = self._trajectories.window(self._reader(self._static_paths[shard]), first, n_blocks)
         t, bfw = int(rec["frame_index"]), invert_rigid(wfb)
+        traj = self._trajectories.window(self._reader(self._static_paths[shard]), first, n_blocks, t)
         self._pose = (wfb, bfw)  # the map crop of this sample reuses the inverse
         static_pool, _ = traj.pool_xy(t, self.params.history_steps, bfw)
         if static_pool.shape[0] != r:

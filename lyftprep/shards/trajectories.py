@@ -1,66 +1,96 @@
 """A reader's trajectory blocks (the static group's ``traj_*`` arrays), decoded once per process.
 
 Consecutive samples of a scene read the same 4-5 blocks (:mod:`lyftprep.features.trajectory_table`), so a
-loader that stays within a few scenes for a while decodes each block once instead of once per sample; a
-shuffle over more scenes than the cache holds decodes each sample's blocks (~14 kB of zstd, ~45 kB decoded
-each on the real scene: ~0.6-0.9 ms a sample more on this project's shared machine, schemas/README.md). The
-cache is per process (a DataLoader worker builds its own) and bounded.
+loader that stays within a few scenes for a while decodes each block once instead of once per sample. A
+shuffle over more scenes than the cache holds decodes each sample's blocks; so a sample decodes only the parts
+it reads (every row's centroids for its pool frames, the agent tracks' rows from its present frame on), each
+array's consecutive blocks in one read of their bytes (:meth:`ArrayGroupReader.read_chunks`). The cache is
+per process (a DataLoader worker builds its own) and bounded.
 """
 
 from __future__ import annotations
 
 from collections import OrderedDict
+from collections.abc import Callable
+from typing import Any
 
 from lyftprep.errors import CacheError
-from lyftprep.features.trajectory_table import DecodedBlock, TrajectoryWindow
+from lyftprep.features.trajectory_table import (
+    BLOCK_FRAMES,
+    BlockHeader,
+    TrajectoryWindow,
+    decode_agents,
+    decode_pool,
+)
 from lyftprep.shards.arrays import ArrayGroupReader
 
-_BLOCK_ARRAYS = ("traj_frames", "traj_xy", "traj_yaw_track")
-MAX_BLOCKS = 64  # ~64 × 40 kB decoded on the real scene: a few scenes' worth per worker
-# consecutive samples share one window (the same blocks) for 16 frames: a 250-frame scene has ~16 windows of
-# ~0.3 MB joined, so a worker shuffling within a shard's blocks of samples keeps a scene's windows (~10 MB)
+MAX_BLOCKS = 64  # per part: ~64 × 30 kB (pool) + 64 × 11 kB (agent rows) decoded on the real scene
+# consecutive samples share one window (the same blocks and present block) for 16 frames: a 250-frame scene has
+# ~16 windows, so a worker shuffling within a shard's blocks of samples keeps a scene's windows
 MAX_WINDOWS = 32
 
 
 class TrajectoryBlocks:
-    """Decoded blocks and joined windows, least recently used first out."""
+    """Decoded block headers and parts and joined windows, least recently used first out."""
 
     def __init__(self, max_blocks: int = MAX_BLOCKS, max_windows: int = MAX_WINDOWS) -> None:
-        self._blocks: OrderedDict[tuple[str, int], DecodedBlock] = OrderedDict()
-        self._windows: OrderedDict[tuple[str, int, int], TrajectoryWindow] = OrderedDict()
+        self._heads: OrderedDict[tuple[str, int], BlockHeader] = OrderedDict()
+        self._pools: OrderedDict[tuple[str, int], Any] = OrderedDict()
+        self._agents: OrderedDict[tuple[str, int], Any] = OrderedDict()
+        self._windows: OrderedDict[tuple[str, int, int, int], TrajectoryWindow] = OrderedDict()
         self.max_blocks, self.max_windows = max_blocks, max_windows
 
-    def window(self, reader: ArrayGroupReader, first: int, n: int) -> TrajectoryWindow:
-        """The window of blocks ``first … first + n − 1`` of ``reader``'s file."""
-        key = (reader.path, int(first), int(n))
+    def window(self, reader: ArrayGroupReader, first: int, n: int, t: int) -> TrajectoryWindow:
+        """The window of blocks ``first … first + n − 1`` of ``reader``'s file for a sample at frame ``t``: its
+        pool part up to the block holding ``t``, its agent part from that block on."""
+        first, n, t = int(first), int(n), int(t)
+        where = f"shard file '{reader.path}', trajectory blocks {first}-{first + n - 1}"
+        key = (reader.path, first, n, t // BLOCK_FRAMES)
         w = self._windows.get(key)
         if w is not None:
             self._windows.move_to_end(key)
             return w
         try:
-            w = TrajectoryWindow([self._block(reader, b) for b in range(first, first + n)])
-        except ValueError as exc:
-            raise CacheError(
-                f"shard file '{reader.path}', trajectory blocks {first}-{first + n - 1}", str(exc)
-            ) from None
+            heads = self._parts(self._heads, reader, "traj_frames", first, n, lambda b, a: BlockHeader.of(a))
+            present = (t - heads[0].first_frame) // BLOCK_FRAMES  # the window's block holding frame t
+            if not 0 <= present < n:
+                raise ValueError(f"frame {t} is not in them (rerun `lyftprep build`)")
+            pools = self._parts(self._pools, reader, "traj_xy", first, present + 1,
+                                lambda b, a: decode_pool(heads[b - first], a))  # fmt: skip
+            agents = self._parts(self._agents, reader, "traj_agents", first + present, n - present,
+                                 lambda b, a: decode_agents(heads[b - first], a))  # fmt: skip
+            w = TrajectoryWindow(heads, pools, agents)
+        except (ValueError, IndexError) as exc:
+            raise CacheError(where, str(exc)) from None
         self._windows[key] = w
         if len(self._windows) > self.max_windows:
             self._windows.popitem(last=False)
         return w
 
-    def _block(self, reader: ArrayGroupReader, b: int) -> DecodedBlock:
-        key = (reader.path, b)
-        block = self._blocks.get(key)
-        if block is not None:
-            self._blocks.move_to_end(key)
-            return block
-        a = reader.read_many(_BLOCK_ARRAYS, b)
-        block = DecodedBlock.of(a["traj_frames"], a["traj_xy"], a["traj_yaw_track"])
-        self._blocks[key] = block
-        if len(self._blocks) > self.max_blocks:
-            self._blocks.popitem(last=False)
-        return block
+    def _parts(self, cache: OrderedDict, reader: ArrayGroupReader, name: str, first: int, n: int,
+               decode: Callable[[int, Any], Any]) -> list:  # fmt: skip
+        """Blocks ``first … first + n − 1`` of one part: the cached ones as they are, each run of missing ones
+        in one :meth:`~ArrayGroupReader.read_chunks`."""
+        got = [cache.get((reader.path, b)) for b in range(first, first + n)]
+        k = 0
+        while k < n:
+            if got[k] is not None:
+                cache.move_to_end((reader.path, first + k))
+                k += 1
+                continue
+            stop = k
+            while stop < n and got[stop] is None:
+                stop += 1
+            for i, raw in enumerate(reader.read_chunks((name,), first + k, stop - k)[name]):
+                b = first + k + i
+                got[k + i] = cache[(reader.path, b)] = decode(b, raw)
+            k = stop
+        while len(cache) > self.max_blocks:
+            cache.popitem(last=False)
+        return got
 
     def clear(self) -> None:
-        self._blocks.clear()
+        self._heads.clear()
+        self._pools.clear()
+        self._agents.clear()
         self._windows.clear()
