@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """The cache layout against an earlier one, side by side in one run (issue 24): bytes, build CPU, loading CPU.
 
-    .venv/bin/python benchmarks/bench_layout_ab.py [--baseline DIR | --baseline-rev REV] [--rounds 2] [--passes 5]
+    .venv/bin/python benchmarks/bench_layout_ab.py [--baseline DIR | --baseline-rev REV] [--rounds 3] [--passes 5]
         [--out result.json]
 
 ``DIR`` (and ``--current DIR``, default this checkout) is a checkout of the code (default: ``REV``'s, by default
@@ -159,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--baseline", type=Path, help="a checkout of the earlier code (default: --baseline-rev's)")
     ap.add_argument("--baseline-rev", default=BASELINE_REV, help="the commit to check out when --baseline is absent")
     ap.add_argument("--current", type=Path, default=HERE, help="the code to compare (default: this checkout)")
-    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--passes", type=int, default=5)
     ap.add_argument("--out", type=Path)
     ap.add_argument("--worker", type=Path, help=argparse.SUPPRESS)

@@ -208,7 +208,8 @@ STATIC = ArrayGroup(
             "int32",
             (len(TRAJECTORY_AGENT_COLUMNS), "NA"),
             "the block's rows of the agent tracks (the dataset tracks that are an agent of some sample of the "
-            "scene), in storage order: the bits of the float64 world centroid as four int32 words (x low, x high, "
+            "scene), in (frame, track rank) order, storage order among equals (the reader's lookup keys come "
+            "sorted): the bits of the float64 world centroid as four int32 words (x low, x high, "
             "y low, y high), of the float32 world yaw, the track's dense rank in the scene (what finds a track's "
             "future rows) and the row's place in the block; what the targets are computed from, bit for bit "
             "(read for frames t … t+F); 0 pads",

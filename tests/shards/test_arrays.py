@@ -289,6 +289,49 @@ def test_per_block_arrays_have_their_own_count(tmp_path, n_samples, n_blocks):
         np.testing.assert_array_equal(reader.read("vec", i), vec[i])
     with pytest.raises(IndexError, match="block"):
         reader.read("row", n_blocks)
+    # consecutive blocks in one read of their bytes: what one-by-one reads and zarr give, any span
+    for first in range(n_blocks):
+        for n in range(1, n_blocks - first + 1):
+            got = reader.read_chunks(("row",), first, n)["row"]
+            assert len(got) == n
+            for k, g in enumerate(got):
+                np.testing.assert_array_equal(g, z["row"][first + k])
+    with pytest.raises(IndexError, match="block"):
+        reader.read_chunks(("row",), n_blocks - 1, 2)
+
+
+def test_read_chunks_of_empty_damaged_and_zarr_rewritten_files(tmp_path):
+    """A span with empty chunks reads them as zeros; a damaged chunk in a span is named, not returned; a file
+    rewritten by zarr (no layout comment) is read chunk by chunk through zarr, the same values."""
+    rows = [np.arange(8, dtype=np.int32).reshape(4, 2), np.zeros((0, 2), np.int32), np.ones((2, 2), np.int32)]
+    group = ArrayGroup("g", 1, (ArrayField("diff", "int32", ("D", 2), "pairs"),), "test")
+    w = ArrayGroupWriter(group, len(rows), {})
+    for r in rows:
+        w.add({"diff": r})
+    path = tmp_path / "g.zip"
+    w.finish(str(path))
+    reader = ArrayGroupReader(str(path))
+    one_by_one = [reader.read("diff", i) for i in range(len(rows))]
+    got = reader.read_chunks(("diff",), 0, len(rows))["diff"]
+    assert not got[1].any()
+    for g, e in zip(got, one_by_one, strict=True):
+        np.testing.assert_array_equal(g, e)
+    with zipfile.ZipFile(path) as src, zipfile.ZipFile(tmp_path / "plain.zip", "w") as dst:
+        for info in src.infolist():
+            dst.writestr(info.filename, src.read(info))
+    plain = ArrayGroupReader(str(tmp_path / "plain.zip")).read_chunks(("diff",), 1, 2)["diff"]
+    for g, e in zip(plain, one_by_one[1:], strict=True):
+        np.testing.assert_array_equal(g, e)
+    (name,) = [n for n in zipfile.ZipFile(path).namelist() if n.startswith("diff/c")]
+    info = zipfile.ZipFile(path).getinfo(name)
+    data = bytearray(path.read_bytes())
+    start = info.header_offset + 30 + len(info.filename)
+    for i in range(start + 4, start + 12):  # inside the first chunk's frame (past its magic number)
+        data[i] ^= 0x5A
+    path.write_bytes(bytes(data))
+    shard_files().forget(str(path))
+    with pytest.raises(CacheError, match=r"g\.zip.*'diff'.*chunk 0"):
+        ArrayGroupReader(str(path)).read_chunks(("diff",), 0, 3)
 
 
 def test_every_declared_block_must_be_added(tmp_path):
