@@ -87,9 +87,9 @@ BOX_COLUMNS = ("step", "slot", "pool_index")
 EGO_COLUMNS = ("x_m", "y_m", "avail")
 TRAJECTORY_COLUMNS = ("first_block", "n_blocks")
 TRAJECTORY_HEADER_COLUMNS = ("scene_index", "first_frame", "first_row", "n_tracks")
-# a trajectory block's agent-track rows (traj_agents): the float64 world centroid's bits as int32 words, the
-# float32 world yaw's bits, the dataset track's dense rank, the row's place in the block
-TRAJECTORY_AGENT_COLUMNS = ("x_lo", "x_hi", "y_lo", "y_hi", "yaw_bits", "track", "row")
+# a trajectory block's agent-track rows (traj_agents): the float32 world yaw's bits, the dataset track's dense
+# rank, the row's place in the block
+TRAJECTORY_AGENT_COLUMNS = ("yaw_bits", "track", "row")
 
 # Identity-free tensors of every sample of a shard (written once per source, whatever the noise settings).
 STATIC = ArrayGroup(
@@ -197,22 +197,28 @@ STATIC = ArrayGroup(
         ),
         ArrayField(
             "traj_xy",
-            "float64",
+            "centroid",  # float32 where every centroid of the shard's blocks is one exactly (Lyft's are), else float64
             (2, "N"),
             "world centroid x (first row), y (second) of every row of the block in storage order: what the pool is "
-            "transformed from, bit for bit (read for a sample's pool frames t-P+1 … t only); 0 pads",
+            "transformed from, bit for bit, as float64 (read for a sample's pool frames t-P+1 … t only); 0 pads",
+            per="block",
+        ),
+        ArrayField(
+            "traj_agent_xy",
+            "centroid",
+            (2, "NA"),
+            "world centroid x (first row), y (second) of the block's rows of the agent tracks (the dataset tracks "
+            "that are an agent of some sample of the scene), in (frame, track rank) order, storage order among "
+            "equals: what the targets are computed from, bit for bit (read for frames t … t+F); 0 pads",
             per="block",
         ),
         ArrayField(
             "traj_agents",
             "int32",
             (len(TRAJECTORY_AGENT_COLUMNS), "NA"),
-            "the block's rows of the agent tracks (the dataset tracks that are an agent of some sample of the "
-            "scene), in (frame, track rank) order, storage order among equals (the reader's lookup keys come "
-            "sorted): the bits of the float64 world centroid as four int32 words (x low, x high, "
-            "y low, y high), of the float32 world yaw, the track's dense rank in the scene (what finds a track's "
-            "future rows) and the row's place in the block; what the targets are computed from, bit for bit "
-            "(read for frames t … t+F); 0 pads",
+            "the same rows (traj_agent_xy's order: the reader's lookup keys come sorted): the bits of the float32 "
+            "world yaw, the track's dense rank in the scene (what finds a track's future rows) and the row's place "
+            "in the block; 0 pads",
             TRAJECTORY_AGENT_COLUMNS,
             per="block",
         ),

@@ -95,9 +95,20 @@ def max_block_agent_rows(scene: Scene, block_ids: Sequence[int], ranks: np.ndarr
     return max(counts, default=0)
 
 
+def centroid_bytes(scenes: Sequence[Scene]) -> int:
+    """Bytes a stored world coordinate needs (the static group's ``XYB``): 4 where every centroid of ``scenes`` is
+    exactly a float32 (Lyft's are: its zarr holds float32 values as float64), else 8. Half the bytes to decode
+    where a sample's blocks are not cached, and the reader's float64 are the same values."""
+    for scene in scenes:
+        c = np.asarray(scene.centroid_m, dtype=np.float64)
+        if not np.array_equal(c.astype(np.float32).astype(np.float64), c):
+            return 8
+    return 4
+
+
 def encode_block(scene: Scene, j: int, ranks: np.ndarray, n_tracks: int, agent: np.ndarray) -> dict[str, np.ndarray]:
     """The arrays of block ``j`` (schemas/shards.py: the static group's ``traj_*``); ``agent``: the scene's agent
-    tracks (:func:`agent_tracks`)."""
+    tracks (:func:`agent_tracks`). Centroids stay float64 here; the writer casts them to the shard's ``XYB``."""
     lo = j * BLOCK_FRAMES
     hi = min(lo + BLOCK_FRAMES, scene.n_frames)
     r0, r1 = block_rows(scene, j)
@@ -111,13 +122,15 @@ def encode_block(scene: Scene, j: int, ranks: np.ndarray, n_tracks: int, agent: 
     # in (frame, track) order (storage order among equals): the reader's lookup keys come sorted, no sort per read
     rows = rows[np.argsort(frame[rows] * n_tracks + ranks[r0:r1][rows], kind="stable")]
     agents = np.zeros((len(TRAJECTORY_AGENT_COLUMNS), rows.size), dtype=np.int32)
-    # the float64 centroid's bits as int32 words (x low, x high, y low, y high): one int32 array, one chunk
-    xy = np.ascontiguousarray(scene.centroid_m[r0:r1][rows], dtype=np.float64)
-    agents[: _AGENT["yaw_bits"]] = xy.view(np.int32).T
     agents[_AGENT["yaw_bits"]] = np.ascontiguousarray(scene.yaw_rad[r0:r1][rows], dtype=np.float32).view(np.int32)
     agents[_AGENT["track"]] = ranks[r0:r1][rows]
     agents[_AGENT["row"]] = rows
-    return {"traj_frames": frames, "traj_xy": scene.centroid_m[r0:r1].T, "traj_agents": agents}
+    return {
+        "traj_frames": frames,
+        "traj_xy": scene.centroid_m[r0:r1].T,
+        "traj_agent_xy": scene.centroid_m[r0:r1][rows].T,
+        "traj_agents": agents,
+    }
 
 
 @dataclass(frozen=True)
@@ -139,22 +152,26 @@ class BlockHeader:
 
 
 def decode_pool(head: BlockHeader, xy: np.ndarray) -> np.ndarray:
-    """(n, 2) float64 world centroids of every row of the block, from its ``traj_xy`` as stored (padded)."""
-    return np.ascontiguousarray(xy[:, : int(head.frame_rows.sum())].T)
+    """(n, 2) float64 world centroids of every row of the block, from its ``traj_xy`` as stored (padded; float32
+    or float64: the same values)."""
+    return np.ascontiguousarray(xy[:, : int(head.frame_rows.sum())].T, dtype=np.float64)
 
 
-def decode_agents(head: BlockHeader, agents: np.ndarray) -> np.ndarray:
-    """(len(TRAJECTORY_AGENT_COLUMNS), n) int32: the block's agent-track rows, from its ``traj_agents`` as stored
-    (padded); kept as they are (a view) and converted once per window (:class:`TrajectoryWindow`): ~10 numpy
-    calls a window instead of a block."""
-    return agents[:, : int(head.agent_rows.sum())]
+def decode_agents(head: BlockHeader, xy: np.ndarray, agents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The block's agent-track rows from its ``traj_agent_xy`` and ``traj_agents`` as stored (padded): (2, n)
+    centroids and (len(TRAJECTORY_AGENT_COLUMNS), n) int32, kept as they are (views) and converted once per
+    window (:class:`TrajectoryWindow`): ~10 numpy calls a window instead of a block."""
+    n = int(head.agent_rows.sum())
+    return xy[:, :n], agents[:, :n]
 
 
 class TrajectoryWindow:
     """Consecutive blocks of one scene joined: every row of the first ``len(pools)`` blocks (the pool frames) and
     the agent-track rows of the last ``len(agents)`` blocks (the target frames), each in storage order."""
 
-    def __init__(self, heads: Sequence[BlockHeader], pools: Sequence[np.ndarray], agents: Sequence[np.ndarray]) -> None:
+    def __init__(
+        self, heads: Sequence[BlockHeader], pools: Sequence[np.ndarray], agents: Sequence[tuple[np.ndarray, np.ndarray]]
+    ) -> None:
         """``pools[i]``: block ``i``'s :func:`decode_pool`; ``agents[k]``: block ``len(heads) − len(agents) + k``'s
         :func:`decode_agents`."""
         if not heads:
@@ -178,10 +195,13 @@ class TrajectoryWindow:
         k0 = len(heads) - len(agents)
         self.agent_first_frame = self.first_frame + k0 * BLOCK_FRAMES
         self._agent_row0 = heads[k0].first_row if agents else self.first_row
-        a = np.concatenate(agents, axis=1) if agents else np.zeros((len(TRAJECTORY_AGENT_COLUMNS), 0), np.int32)
-        a = np.ascontiguousarray(a)
+        if agents:
+            xy = np.concatenate([x for x, _ in agents], axis=1)
+            a = np.ascontiguousarray(np.concatenate([v for _, v in agents], axis=1))
+        else:
+            xy, a = np.zeros((2, 0)), np.zeros((len(TRAJECTORY_AGENT_COLUMNS), 0), np.int32)
         # agent-part rows, in (frame, track) order (the build's): world centroid, yaw, track rank, scene row
-        self.agent_xy = np.ascontiguousarray(a[: _AGENT["yaw_bits"]].T).view(np.float64)
+        self.agent_xy = np.ascontiguousarray(xy.T, dtype=np.float64)
         self.agent_yaw = a[_AGENT["yaw_bits"]].view(np.float32)
         self.track = a[_AGENT["track"]].astype(np.int64)
         counts = np.concatenate([h.agent_rows for h in heads[k0:]]) if agents else np.zeros(0, np.int64)

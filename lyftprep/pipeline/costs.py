@@ -26,7 +26,9 @@ DEFAULTS: dict[str, float] = {
     "identity": 0.08e-3,  # s per sample and setting
     "task": 0.05,  # s per shard task: fixed costs (zarr metadata, Parquet footers, manifests, fsync)
     # bytes of the compact layout (static v6, tracks v3): re-measured the same way on the real scene repeated 4
-    # times (were 21,100 / 600 / 2.5 for static v4's per-sample pools, targets and full tracks tables)
+    # times (were 21,100 / 600 / 2.5 for static v4's per-sample pools, targets and full tracks tables); static v7
+    # (the trajectory blocks' two parts) is 27 B a sample less on the real scene (bench_layout_ab), not re-measured
+    # here
     "bytes:static": 6_070,  # per sample
     "bytes:identity": 60,  # per sample and setting
     "bytes:tracks": 0.19,  # per agent row and setting

@@ -59,6 +59,8 @@ def resolve_dtype(group: ArrayGroup, name: str, dims: Mapping[str, int]) -> np.d
     if dtype == "pool_index":  # pool indices, slots, steps (and their modular differences) of the shard
         big = max(int(dims.get("R", 0)), int(dims.get("S", 0)), int(dims.get("P", 0))) + 2
         return np.dtype(np.int16 if big <= np.iinfo(np.int16).max else np.int32)
+    if dtype == "centroid":  # XYB: the bytes of a stored world coordinate (4 where all are exactly float32)
+        return np.dtype(np.float32 if int(dims.get("XYB", 8)) == 4 else np.float64)
     if dtype == "block_number":  # a label block's number (or a difference of two) fits uint16 in common rasters
         hb, wb = -(-int(dims.get("H", 0)) // 16), -(-int(dims.get("W", 0)) // 16)
         return np.dtype(np.uint16 if int(dims.get("P", 0)) * hb * wb < 65_535 else np.int32)

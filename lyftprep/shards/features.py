@@ -30,6 +30,7 @@ from lyftprep.features.selection import in_l5kit_population, sample_frames
 from lyftprep.features.trajectory_table import (
     FRAMES_LEN,
     agent_tracks,
+    centroid_bytes,
     encode_block,
     max_block_agent_rows,
     max_block_rows,
@@ -109,6 +110,7 @@ def plan_shard(
         "BH": FRAMES_LEN,
         "N": n_max,
         "NA": na_max,
+        "XYB": centroid_bytes(scenes),  # not an axis: the bytes of a stored centroid coordinate (dtype "centroid")
     }
     return ShardPlan(tuple(frames), dims, tuple(structures), tuple(lights), tuple(blocks), tuple(agents))
 

@@ -51,14 +51,14 @@ class TrajectoryBlocks:
             self._windows.move_to_end(key)
             return w
         try:
-            heads = self._parts(self._heads, reader, "traj_frames", first, n, lambda b, a: BlockHeader.of(a))
+            heads = self._parts(self._heads, reader, ("traj_frames",), first, n, lambda b, a: BlockHeader.of(a))
             present = (t - heads[0].first_frame) // BLOCK_FRAMES  # the window's block holding frame t
             if not 0 <= present < n:
                 raise ValueError(f"frame {t} is not in them (rerun `lyftprep build`)")
-            pools = self._parts(self._pools, reader, "traj_xy", first, present + 1,
+            pools = self._parts(self._pools, reader, ("traj_xy",), first, present + 1,
                                 lambda b, a: decode_pool(heads[b - first], a))  # fmt: skip
-            agents = self._parts(self._agents, reader, "traj_agents", first + present, n - present,
-                                 lambda b, a: decode_agents(heads[b - first], a))  # fmt: skip
+            agents = self._parts(self._agents, reader, ("traj_agent_xy", "traj_agents"), first + present,
+                                 n - present, lambda b, xy, a: decode_agents(heads[b - first], xy, a))  # fmt: skip
             w = TrajectoryWindow(heads, pools, agents)
         except (ValueError, IndexError) as exc:
             raise CacheError(where, str(exc)) from None
@@ -67,10 +67,10 @@ class TrajectoryBlocks:
             self._windows.popitem(last=False)
         return w
 
-    def _parts(self, cache: OrderedDict, reader: ArrayGroupReader, name: str, first: int, n: int,
-               decode: Callable[[int, Any], Any]) -> list:  # fmt: skip
-        """Blocks ``first … first + n − 1`` of one part: the cached ones as they are, each run of missing ones
-        in one :meth:`~ArrayGroupReader.read_chunks`."""
+    def _parts(self, cache: OrderedDict, reader: ArrayGroupReader, names: tuple[str, ...], first: int, n: int,
+               decode: Callable[..., Any]) -> list:  # fmt: skip
+        """Blocks ``first … first + n − 1`` of one part (``decode(block, *arrays)`` of its arrays ``names``): the
+        cached ones as they are, each run of missing ones in one :meth:`~ArrayGroupReader.read_chunks`."""
         got = [cache.get((reader.path, b)) for b in range(first, first + n)]
         k = 0
         while k < n:
@@ -81,9 +81,10 @@ class TrajectoryBlocks:
             stop = k
             while stop < n and got[stop] is None:
                 stop += 1
-            for i, raw in enumerate(reader.read_chunks((name,), first + k, stop - k)[name]):
+            raw = reader.read_chunks(names, first + k, stop - k)
+            for i in range(stop - k):
                 b = first + k + i
-                got[k + i] = cache[(reader.path, b)] = decode(b, raw)
+                got[k + i] = cache[(reader.path, b)] = decode(b, *(raw[name][i] for name in names))
             k = stop
         while len(cache) > self.max_blocks:
             cache.popitem(last=False)

@@ -15,6 +15,7 @@ from lyftprep.features.trajectory_table import (
     BlockHeader,
     TrajectoryWindow,
     agent_tracks,
+    centroid_bytes,
     decode_agents,
     decode_pool,
     encode_block,
@@ -37,7 +38,7 @@ def _decoded(scene, blocks, agent=None):
         a = encode_block(scene, j, ranks, n_tracks, agent)
         heads.append(BlockHeader.of(a["traj_frames"]))
         pools.append(decode_pool(heads[-1], a["traj_xy"]))
-        agents.append(decode_agents(heads[-1], a["traj_agents"]))
+        agents.append(decode_agents(heads[-1], a["traj_agent_xy"], a["traj_agents"]))
     return heads, pools, agents
 
 
@@ -169,3 +170,27 @@ def test_only_agent_tracks_are_kept_for_targets_and_the_pool_keeps_every_row():
                                               range(t - P + 1, t + 1))  # fmt: skip
     with pytest.raises(ValueError, match="its pool blocks"):
         w.pool_xy(w.first_frame + w.pool_frames, P, bfw)
+
+
+def test_centroids_stored_as_float32_only_where_every_one_is_exactly_one():
+    """``XYB`` 4 (float32 centroids) only when casting back gives every float64 value; a scene with one other
+    value keeps float64; the window of float32-stored blocks equals the float64 one bit for bit."""
+    scene = make_scene(n_frames=40, n_tracks=6, seed=8)
+    exact = dataclasses.replace(scene, centroid_m=scene.centroid_m.astype(np.float32).astype(np.float64), _cache={})
+    assert centroid_bytes([scene]) == 8 and centroid_bytes([exact]) == 4 and centroid_bytes([exact, scene]) == 8
+    t = 20
+    blocks = scene_blocks(exact.n_frames, np.array([t]), P, F)
+    first, n = sample_blocks(t, exact.n_frames, P, F, blocks)
+    heads, pools, agents = _decoded(exact, blocks[first : first + n])
+    ranks, n_tracks = track_ranks(exact)
+    stored = [encode_block(exact, j, ranks, n_tracks, np.ones(n_tracks, bool)) for j in blocks[first : first + n]]
+    pools32 = [decode_pool(h, a["traj_xy"].astype(np.float32)) for h, a in zip(heads, stored)]
+    agents32 = [
+        decode_agents(h, a["traj_agent_xy"].astype(np.float32), a["traj_agents"]) for h, a in zip(heads, stored)
+    ]
+    w64, w32 = TrajectoryWindow(heads, pools, agents), TrajectoryWindow(heads, pools32, agents32)
+    bfw = invert_rigid(pose_matrices(exact.ego_translation_m[t : t + 1, :2], exact.ego_yaw_rad[t : t + 1]))[0]
+    assert w32.pool_xy(t, P, bfw)[0].tobytes() == w64.pool_xy(t, P, bfw)[0].tobytes()
+    rows = w64.window_row(np.arange(int(exact.agent_offsets[t]), int(exact.agent_offsets[t + 1])))
+    for a, b in zip(w32.targets(rows, t, F, bfw, 0.3), w64.targets(rows, t, F, bfw, 0.3)):
+        assert a.tobytes() == b.tobytes()
