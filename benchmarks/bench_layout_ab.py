@@ -18,11 +18,11 @@ and doing the same work at one thread:
 - **build**: CPU (``time.process_time``) of that real-scene build per frame.
 - **loading per core**: ``ShardDataset[i]`` compact track-free / hybrid / track-based under ``none``, an
   identity-switch setting and a tracker setting, every sample in a fresh seeded random order per pass, CPU per
-  sample, ``--passes`` passes after a warm-up pass; each twice: **cached** (the worker's per-process trajectory
-  blocks kept: a loader that stays in a scene a while; after the warm-up the one-scene sample's blocks are all
-  cached) and **cache missing** (the reader's trajectory cache emptied before every sample, so every sample
-  reads and decodes its blocks: a shuffle over more scenes than a worker keeps, as on train_full; code without
-  such a cache, the baseline, reads its per-sample arrays either way).
+  sample, ``--passes`` passes of each mode after a warm-up pass, the two modes' passes interleaved: **cached**
+  (the worker's per-process trajectory blocks kept: a loader that stays in a scene a while; after the warm-up
+  the one-scene sample's blocks are all cached) and **cache missing** (a trajectory cache of its own, emptied
+  before every sample, so every sample reads and decodes its blocks: a shuffle over more scenes than a worker
+  keeps, as on train_full; code without such a cache, the baseline, reads its per-sample arrays either way).
 
 The loading ratio of a form is one per pass (``goals.paired_ratios``: pass *i* of the current code's round over
 pass *i* of the baseline's in the same round), judged against 1 (no slower) on its spread; so is the build's.
@@ -95,25 +95,30 @@ def _worker(code: Path, out: Path, passes: int, with_sample: bool) -> None:
         res["build_cpu_ms_per_frame"] = 1e3 * build_cpu / _n_frames(SAMPLE / "single_scene.zarr")
         cat = Catalog.open(str(path))
         load: dict = {}
-        for mode in MODES:
-            for setting in LOAD_SETTINGS:
-                for kind in KINDS:
-                    ds = ShardDataset(cat, "real", setting, inputs=kind, compact=True)
-                    blocks = getattr(getattr(ds, "reader", None), "_trajectories", None)  # None: no such cache
-                    clear = blocks.clear if mode == "missing" and blocks is not None else None
-                    n = len(ds)
-                    rng = np.random.default_rng(0)
-                    per = []
-                    for p in range(passes + 1):
+        for setting in LOAD_SETTINGS:
+            for kind in KINDS:
+                ds = ShardDataset(cat, "real", setting, inputs=kind, compact=True)
+                blocks = getattr(getattr(ds, "reader", None), "_trajectories", None)  # None: no such cache
+                n = len(ds)
+                rng = np.random.default_rng(0)
+                for i in rng.permutation(n).tolist():  # warm-up: every block of the one-scene sample cached
+                    ds[i]
+                # the two modes' passes interleaved, so their ratio is measured in the same spell of the load; a
+                # missing pass uses a cache of its own (emptied before every sample), the warm one stays warm
+                cold = type(blocks)() if blocks is not None else None
+                for _ in range(passes):
+                    for mode in MODES:
+                        if blocks is not None:
+                            ds.reader._trajectories = cold if mode == "missing" else blocks
+                        clear = cold.clear if mode == "missing" and cold is not None else None
                         order = rng.permutation(n).tolist()
                         c0 = time.process_time()
                         for i in order:
                             if clear is not None:
                                 clear()
                             ds[i]
-                        if p:
-                            per.append(1e3 * (time.process_time() - c0) / n)
-                    load[f"{mode}/{setting}/{kind}"] = per
+                        ms = 1e3 * (time.process_time() - c0) / n
+                        load.setdefault(f"{mode}/{setting}/{kind}", []).append(ms)
         res["load_cpu_ms_per_sample"] = load
         res["trajectory_cache"] = blocks is not None
         if with_sample:
@@ -242,6 +247,18 @@ def _ratios(runs: dict[str, list[dict]]) -> dict:
             "baseline": _goals().spread(v for p in base for v in p),
             "ratio": _goals().spread(_goals().paired_ratios(cur, base)),
         }
+    # what a cache miss costs the same code: missing ÷ cached, pass by pass (interleaved in one process)
+    out["miss_vs_cached"] = {}
+    for side, rs in runs.items():
+        for kind in KINDS:
+            ratios = []
+            for r in rs:
+                load = r["load_cpu_ms_per_sample"]
+                for setting in LOAD_SETTINGS:
+                    ratios += _goals().paired_ratios(
+                        [load[f"missing/{setting}/{kind}"]], [load[f"cached/{setting}/{kind}"]]
+                    )
+            out["miss_vs_cached"][f"{side}/{kind}"] = _goals().spread(ratios)
     cur = [[r["build_cpu_ms_per_frame"]] for r in runs["current"]]
     base = [[r["build_cpu_ms_per_frame"]] for r in runs["baseline"]]
     out["build"] = {"current": _goals().spread(v for p in cur for v in p),
@@ -364,6 +381,12 @@ def _markdown(res: dict) -> str:
               "| form | cached: after ÷ before | missing: after ÷ before |", "|---|---:|---:|"]  # fmt: skip
     for kind in KINDS:
         lines.append(f"| {kind} | {_sp(_form(ab, 'cached', kind))} | {_sp(_form(ab, 'missing', kind))} |")
+    lines += ["", "What a cache miss costs each code itself: missing ÷ cached, one per pass (the two modes' passes "
+              "interleaved in one process, so each pair is measured in the same spell of the load; the baseline "
+              "does the same work in both):", "", "| form | before | after |", "|---|---:|---:|"]  # fmt: skip
+    for kind in KINDS:
+        mc = ab["miss_vs_cached"]
+        lines.append(f"| {kind} | {_sp(mc.get(f'baseline/{kind}'))} | {_sp(mc.get(f'current/{kind}'))} |")
     b = ab["build"]
     lines += ["", "Build CPU per frame (real scene, 14 settings, one per round): before "
               f"{_sp(b['baseline'], '{:.1f}')} ms, after {_sp(b['current'], '{:.1f}')} ms, "
