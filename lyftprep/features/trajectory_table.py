@@ -4,14 +4,16 @@ A sample's pool (BEV positions of every agent row of frames t … t − P + 1) a
 rows at t + 1 … t + F) are gathers of the scene's rows, and consecutive samples gather nearly the same rows; so
 the build stores the rows themselves in *blocks* of ``BLOCK_FRAMES`` consecutive frames (the blocks some sample's
 window touches), and a sample stores only which blocks hold its window. A block has two parts, read apart: every
-row's world centroid (float64: the pool), and the rows of the *agent tracks* — the dataset tracks that are an
-agent of some sample of the scene, ~26 % of the real scene's rows — with centroid, world yaw, the track's dense
-rank and the row's place (the targets: only an agent's track has targets). A sample reads the first part of the
-blocks of its pool frames only and the second part of the blocks from frame t on, so a sample whose blocks are
-not cached decodes ~100 kB, not the ~200 kB of every part of every block (schemas/README.md, "The compact
-cache"). The reader joins the blocks into a :class:`TrajectoryWindow` and recomputes the float32 values with the
-build's own functions (:func:`transform_points`, :func:`gather_relative`, :func:`gather_headings`) on the same
-float64 inputs, in the same shapes, so they are equal bit for bit.
+row's world centroid (the pool), and the rows of the *agent tracks* — the dataset tracks that are an agent of
+some sample of the scene, ~26 % of the real scene's rows — with centroid, world yaw, the track's dense rank and
+the row's place (the targets: only an agent's track has targets). Centroids are stored as float32 where every one
+of the shard is exactly a float32 (Lyft's are), else float64; read back as float64 either way. A sample reads
+the first part of the blocks of its pool frames only and the second part of the blocks from frame t on, so a
+sample whose blocks are not cached decodes ~65 kB on the real scene, not the ~200 kB of every part of every
+block at float64 (schemas/README.md, "The compact cache", item 9). The reader joins the blocks into a
+:class:`TrajectoryWindow` and recomputes the float32 values with the build's own functions
+(:func:`transform_points`, :func:`gather_relative`, :func:`gather_headings`) on the same float64 inputs, in the
+same shapes, so they are equal bit for bit.
 
 The query API is general: :meth:`TrajectoryWindow.future_rows` answers any list of (agent-track row, present
 frame) queries inside the window's agent part — the rows of the same dataset track at the F frames after each

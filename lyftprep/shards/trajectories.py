@@ -24,7 +24,7 @@ from lyftprep.features.trajectory_table import (
 )
 from lyftprep.shards.arrays import ArrayGroupReader
 
-MAX_BLOCKS = 64  # per part: ~64 × 30 kB (pool) + 64 × 11 kB (agent rows) decoded on the real scene
+MAX_BLOCKS = 64  # per part: ~64 × 15 kB (pool) + 64 × 8 kB (agent rows) decoded on the real scene
 # consecutive samples share one window (the same blocks and present block) for 16 frames: a 250-frame scene has
 # ~16 windows, so a worker shuffling within a shard's blocks of samples keeps a scene's windows
 MAX_WINDOWS = 32
