@@ -340,8 +340,8 @@ class SampleReader:
         ids = arrays["agent_ids"][:a]
         shard = int(rec["shard_index"])
         first, n_blocks = (int(v) for v in arrays["trajectory"])
-        traj = self._trajectories.window(self._reader(self._static_paths[shard]), first, n_blocks)
         t, bfw = int(rec["frame_index"]), invert_rigid(wfb)
+        traj = self._trajectories.window(self._reader(self._static_paths[shard]), first, n_blocks, t)
         self._pose = (wfb, bfw)  # the map crop of this sample reuses the inverse
         if self._detection:  # the pool is the setting's noisy rows': the static one is only counted, not made
             static_pool, n_static = None, int(traj.pool_rows(t, self.params.history_steps)[1][-1])
