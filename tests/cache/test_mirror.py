@@ -6,7 +6,6 @@ from __future__ import annotations
 import multiprocessing
 import os
 import threading
-import time
 
 import pytest
 
@@ -166,7 +165,7 @@ def test_a_fetch_waits_for_room_that_files_in_use_hold_for_longer_than_their_gra
     until one leaves it (its reader moved on) instead of failing once one grace has passed."""
     m = LocalMirror(str(tmp_path), max_bytes=1000, grace_s=0.02)
     root = m.folder("s3://b/c")
-    used = _put(m, root, SHARD, 800, time.time() + 3600)  # in its grace for an hour: used, and used again
+    used = _put(m, root, SHARD, 800, 4_102_444_800.0)  # last used in 2100: in its grace throughout (no clock read)
     new = os.path.join(root, *SHARD.replace("s000000", "s000001").split("/"))
     calls: list = []
     outcome: list = []
