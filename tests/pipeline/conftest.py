@@ -48,6 +48,16 @@ def write_catalog(
     return path
 
 
+def real_source(real_sample_dir: Path) -> dict:
+    """The catalog source of the real Lyft scene (``../shared/data/lyft-sample``) with map A, split train."""
+    return {
+        "store": str(real_sample_dir / "single_scene.zarr"),
+        "map": str(real_sample_dir / "maps" / "map_a.pb"),
+        "meta": str(real_sample_dir / "meta.json"),
+        "split": "train",
+    }
+
+
 @pytest.fixture
 def small_catalog(tmp_path) -> Path:
     store = write_small_store(tmp_path / "data" / "scenes.zarr")

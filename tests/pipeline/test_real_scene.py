@@ -11,18 +11,13 @@ from lyftprep.pipeline.config import load_catalog
 from lyftprep.pipeline.runner import run_build
 from lyftprep.shards.samples import SampleReader
 from tests.conftest import GOLDEN
-from tests.pipeline.conftest import write_catalog
+from tests.pipeline.conftest import real_source, write_catalog
 
 
 @pytest.fixture(scope="module")
 def real_catalog(real_sample_dir, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("real")
-    source = {
-        "store": str(real_sample_dir / "single_scene.zarr"),
-        "map": str(real_sample_dir / "maps" / "map_a.pb"),
-        "meta": str(real_sample_dir / "meta.json"),
-        "split": "train",
-    }
+    source = real_source(real_sample_dir)
     path = write_catalog(tmp / "catalog.yaml", {"real": source}, ["none", "idswitch-p0.2-N"], features={})
     report = run_build(load_catalog(path), workers=0, progress=False, log=lambda *_: None)
     assert report.failures == []

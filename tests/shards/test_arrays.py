@@ -189,15 +189,23 @@ def test_reader_survives_pickling(tmp_path):
     np.testing.assert_array_equal(clone.read("lab", 5), lab[5])
 
 
+def _flip(path, member: str, lo: int, hi: int, mask: int) -> None:
+    """XOR bytes ``lo`` … ``hi − 1`` of a zip member's stored data with ``mask``, in place, and drop the reader's
+    open copy of the file (a damaged file as a reader meets it)."""
+    info = zipfile.ZipFile(path).getinfo(member)
+    data = bytearray(path.read_bytes())
+    start = info.header_offset + 30 + len(info.filename)  # past the local file header (fixed 30 bytes + name)
+    for i in range(start + lo, start + hi):
+        data[i] ^= mask
+    path.write_bytes(bytes(data))
+    shard_files().forget(str(path))
+
+
 def test_corrupt_shard_index_is_named(tmp_path):
     _write(tmp_path / "g.zip", 8)
     path = tmp_path / "g.zip"
-    zf = zipfile.ZipFile(path)
-    info = zf.getinfo("vec/c/0/0/0")
-    data = bytearray(path.read_bytes())
-    data[info.header_offset + 30 + len(info.filename) + info.file_size - 10] ^= 0xFF  # inside the index
-    path.write_bytes(bytes(data))
-    shard_files().forget(str(path))
+    size = zipfile.ZipFile(path).getinfo("vec/c/0/0/0").file_size
+    _flip(path, "vec/c/0/0/0", size - 10, size - 9, 0xFF)  # inside the index
     with pytest.raises(CacheError, match=r"vec.*checksum mismatch"):
         ArrayGroupReader(str(path)).read("vec", 5)
 
@@ -217,13 +225,7 @@ def test_a_damaged_chunk_is_named_not_returned(tmp_path):
     """Bytes of a chunk's compressed data changed: the read fails naming the file and array (never garbage)."""
     _write(tmp_path / "g.zip", 8)
     path = tmp_path / "g.zip"
-    info = zipfile.ZipFile(path).getinfo("lab/c/0/0/0/0")
-    data = bytearray(path.read_bytes())
-    start = info.header_offset + 30 + len(info.filename)
-    for i in range(start + 4, start + 40):  # inside the first chunk's frame (past its magic number)
-        data[i] ^= 0x5A
-    path.write_bytes(bytes(data))
-    shard_files().forget(str(path))
+    _flip(path, "lab/c/0/0/0/0", 4, 40, 0x5A)  # inside the first chunk's frame (past its magic number)
     with pytest.raises(CacheError, match=r"g\.zip.*'lab'"):
         ArrayGroupReader(str(path)).read("lab", 0)
 
@@ -323,13 +325,7 @@ def test_read_chunks_of_empty_damaged_and_zarr_rewritten_files(tmp_path):
     for g, e in zip(plain, one_by_one[1:], strict=True):
         np.testing.assert_array_equal(g, e)
     (name,) = [n for n in zipfile.ZipFile(path).namelist() if n.startswith("diff/c")]
-    info = zipfile.ZipFile(path).getinfo(name)
-    data = bytearray(path.read_bytes())
-    start = info.header_offset + 30 + len(info.filename)
-    for i in range(start + 4, start + 12):  # inside the first chunk's frame (past its magic number)
-        data[i] ^= 0x5A
-    path.write_bytes(bytes(data))
-    shard_files().forget(str(path))
+    _flip(path, name, 4, 12, 0x5A)  # inside the first chunk's frame (past its magic number)
     with pytest.raises(CacheError, match=r"g\.zip.*'diff'.*chunk 0"):
         ArrayGroupReader(str(path)).read_chunks(("diff",), 0, 3)
 

@@ -25,7 +25,7 @@ from lyftprep.pipeline.runner import run_build
 from lyftprep.shards.detections import noisy_rows, scene_rows, window_index
 from lyftprep.shards.samples import SampleReader
 from lyftprep.tracking.composition import run_setting
-from tests.pipeline.conftest import write_catalog
+from tests.pipeline.conftest import real_source, write_catalog
 
 COMPOSITION = "drop-p0.1+jitter-0.3m+tracker-lyft-10hz"
 FAMILIES = ("drop-p0.1", "droprun-p0.1-3f", "droprange-20m-40m", "fp-r1", "jitter-0.3m", "yawjitter-5deg",
@@ -43,12 +43,7 @@ def _build(path: Path) -> Catalog:
 @pytest.fixture(scope="module")
 def real_catalog(real_sample_dir, tmp_path_factory) -> Catalog:
     tmp = tmp_path_factory.mktemp("detnoise-real")
-    source = {
-        "store": str(real_sample_dir / "single_scene.zarr"),
-        "map": str(real_sample_dir / "maps" / "map_a.pb"),
-        "meta": str(real_sample_dir / "meta.json"),
-        "split": "train",
-    }
+    source = real_source(real_sample_dir)
     names = ["none", *LEVEL0, "drop-p0.1", "jitter-0.3m", COMPOSITION]
     return _build(write_catalog(tmp / "catalog.yaml", {"real": source}, names, features={}))
 
