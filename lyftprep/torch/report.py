@@ -627,8 +627,11 @@ def tracking_scores(cat, source: str | None, settings: Sequence[str]) -> pl.Data
 
     def detection_row(setting) -> dict:
         per_scene = []
+        # one pass over the table, not one filter of it per scene (a source has up to ~16k scenes)
+        by_scene = tables[setting.name].partition_by("scene_index", as_dict=True)
+        empty = tables[setting.name].clear()
         for scene in scenes:
-            t = tables[setting.name].filter(pl.col("scene_index") == scene.scene_index)
+            t = by_scene.get((scene.scene_index,), empty)
             agent_row = t["agent_row"].to_numpy()
             rows = NoisyRows(
                 frame=t["frame_index"].to_numpy().astype(np.int64),
